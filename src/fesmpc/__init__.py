@@ -1,0 +1,37 @@
+"""fesmpc: gradient-projection nonlinear MPC of functional electrical stimulation of the quadriceps.
+
+The public API is re-exported here lazily (importing :mod:`fesmpc` does not import numba or compile anything).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from ._version import __version__
+
+_EXPORTS = {
+    # model
+    "KneeParams": "fesmpc.model",
+    "KneeModel": "fesmpc.model",
+    "Participant": "fesmpc.model",
+    "load_participant": "fesmpc.model",
+    "list_participants": "fesmpc.model",
+    "check_derivative": "fesmpc.model",
+    "MuscleModel": "fesmpc.model",
+    "HILL": "fesmpc.model",
+    "SIGMOID": "fesmpc.model",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'fesmpc' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

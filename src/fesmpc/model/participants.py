@@ -1,0 +1,384 @@
+"""Participants: the parameter files (TOML), their validation, and the lookup of built-in and user files.
+
+A participant file has the sections ``[model]`` (every parameter of ``spec/model.md``, SI units, with
+``theta_opt_deg`` in degrees), ``[stimulation]`` (current range in mA), ``[weights]`` (Q, R of the NMPC),
+and optionally ``[fatigue]``, ``[pid]`` and ``[virtual]`` (the mismatch profile of the virtual participant).
+Unknown keys are errors. Built-in participants ship in ``fesmpc/model/data``; user participants are read
+from ``$FESMPC_PARTICIPANTS`` (a folder, ``os.pathsep``-separated list allowed) or given as a path.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .params import KneeParams
+
+__all__ = [
+    "Participant",
+    "Stimulation",
+    "PIDGains",
+    "VirtualProfile",
+    "ParticipantFileError",
+    "load_participant",
+    "list_participants",
+    "builtin_participants",
+]
+
+
+class ParticipantFileError(ValueError):
+    """A participant file is missing, unreadable or invalid. The message names the file and the field."""
+
+
+# ----------------------------------------------------------------------------------- file schema
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+def _pos() -> Any:
+    return Field(gt=0, allow_inf_nan=False)
+
+
+def _nonneg() -> Any:
+    return Field(ge=0, allow_inf_nan=False)
+
+
+class _ModelSection(_Strict):
+    J: float = _pos()
+    m: float = _pos()
+    l: float = _pos()
+    k1: float = _nonneg()
+    k2: float = _pos()
+    k3: float = Field(allow_inf_nan=False)
+    B1: float = _nonneg()
+    B2: float = _nonneg()
+    B3: float = _nonneg()
+    Fmax: float = _pos()
+    theta_opt_deg: float = Field(ge=0, le=180, allow_inf_nan=False)
+    w: float = _pos()
+    Ta: float = _pos()
+    r0: float = Field(allow_inf_nan=False)
+    r1: float = Field(allow_inf_nan=False)
+    r2: float = Field(allow_inf_nan=False)
+    c1: float = Field(ge=0, lt=1, allow_inf_nan=False)
+    c2: float = _nonneg()
+    g: float = Field(default=9.81, gt=0, allow_inf_nan=False)
+    L_load: float = Field(default=0.35, gt=0, allow_inf_nan=False)
+
+
+class _StimulationSection(_Strict):
+    I_thr_mA: float = _pos()
+    I_sat_mA: float = _pos()
+    I_max_mA: float | None = Field(default=None, gt=0, allow_inf_nan=False)
+    frequency_Hz: float = Field(default=35.0, gt=0, allow_inf_nan=False)
+    pulse_width_us: float = Field(default=400.0, gt=0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _order(self) -> "_StimulationSection":
+        if self.I_sat_mA <= self.I_thr_mA:
+            raise ValueError(
+                f"I_sat_mA must be greater than I_thr_mA (got I_thr_mA={self.I_thr_mA}, I_sat_mA={self.I_sat_mA})"
+            )
+        if self.I_max_mA is not None and not self.I_thr_mA < self.I_max_mA <= self.I_sat_mA:
+            raise ValueError(f"I_max_mA must be in (I_thr_mA, I_sat_mA] = ({self.I_thr_mA}, {self.I_sat_mA}]")
+        return self
+
+
+class _WeightsSection(_Strict):
+    Q: list[float] | list[list[float]] = Field(default_factory=lambda: [10.0, 5.0, 1.0])
+    R: float = Field(default=1.0, allow_inf_nan=False)
+
+    @field_validator("R")
+    @classmethod
+    def _r_positive(cls, v: float) -> float:
+        if not v > 0:
+            raise ValueError(f"R must be > 0 (got {v})")
+        return v
+
+    @field_validator("Q")
+    @classmethod
+    def _q_psd(cls, v: Any) -> Any:
+        q = np.asarray(v, dtype=float)
+        if q.shape == (3,):
+            q = np.diag(q)
+        if q.shape != (3, 3):
+            raise ValueError(f"Q must be 3 diagonal entries or a 3x3 matrix (got shape {q.shape})")
+        if not np.all(np.isfinite(q)):
+            raise ValueError("Q must be finite")
+        if not np.allclose(q, q.T, rtol=0, atol=1e-12):
+            raise ValueError("Q must be symmetric")
+        lam = np.linalg.eigvalsh(q)
+        if lam.min() < -1e-12 * max(1.0, abs(lam).max()):
+            raise ValueError(f"Q must be positive semidefinite (smallest eigenvalue {lam.min():.4g})")
+        return v
+
+
+class _FatigueSection(_Strict):
+    mu_min: float = Field(default=0.2, gt=0, le=1, allow_inf_nan=False)
+    T_fat_s: float = Field(default=90.0, gt=0, allow_inf_nan=False)
+    T_rec_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
+
+
+class _PIDSection(_Strict):
+    kp: float = Field(default=2.0, ge=0, allow_inf_nan=False)
+    ki: float = Field(default=4.0, ge=0, allow_inf_nan=False)
+    kd: float = Field(default=0.15, ge=0, allow_inf_nan=False)
+
+
+class _VirtualSection(_Strict):
+    param_scale: dict[str, float] = Field(default_factory=dict)
+    param_spread: float = Field(default=0.10, ge=0, lt=0.5, allow_inf_nan=False)
+    delay_s: float = Field(default=0.03, ge=0, le=0.2, allow_inf_nan=False)
+    encoder_counts: int = Field(default=4000, ge=16)
+    noise_deg: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+    tremor_deg: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+    tremor_Hz: float = Field(default=6.0, gt=0, allow_inf_nan=False)
+    fatigue: bool = True
+
+    @field_validator("param_scale")
+    @classmethod
+    def _known(cls, v: dict[str, float]) -> dict[str, float]:
+        allowed = set(_ModelSection.model_fields) - {"theta_opt_deg"} | {"theta_opt"}
+        for k, s in v.items():
+            if k not in allowed:
+                raise ValueError(f"unknown model parameter {k!r} (allowed: {', '.join(sorted(allowed))})")
+            if not (math.isfinite(s) and 0.5 <= s <= 2.0):
+                raise ValueError(f"scale of {k!r} must be in [0.5, 2.0] (got {s})")
+        return v
+
+
+class _ParticipantFile(_Strict):
+    name: str = Field(min_length=1)
+    description: str = ""
+    model: _ModelSection
+    stimulation: _StimulationSection
+    weights: _WeightsSection = Field(default_factory=_WeightsSection)
+    fatigue: _FatigueSection = Field(default_factory=_FatigueSection)
+    pid: _PIDSection = Field(default_factory=_PIDSection)
+    virtual: _VirtualSection = Field(default_factory=_VirtualSection)
+
+
+# ----------------------------------------------------------------------------------- public objects
+@dataclass(frozen=True)
+class Stimulation:
+    """Stimulator settings of a participant.
+
+    Attributes
+    ----------
+    I_thr_mA, I_sat_mA : float
+        Current at motor threshold and at saturation [mA]; ``I = I_thr + u (I_sat - I_thr)`` for ``u > 0``.
+    I_max_mA : float
+        Hard current limit for this participant [mA] (``<= I_sat_mA``).
+    frequency_Hz : float
+        Pulse frequency [Hz].
+    pulse_width_us : float
+        Pulse width [us].
+    """
+
+    I_thr_mA: float
+    I_sat_mA: float
+    I_max_mA: float
+    frequency_Hz: float = 35.0
+    pulse_width_us: float = 400.0
+
+    @property
+    def u_max(self) -> float:
+        """Largest normalised stimulation the current limit allows [-]."""
+        return (self.I_max_mA - self.I_thr_mA) / (self.I_sat_mA - self.I_thr_mA)
+
+    def current_mA(self, u: np.ndarray | float) -> np.ndarray:
+        """Current [mA] for normalised stimulation ``u`` (0 for ``u <= 0``)."""
+        u = np.asarray(u, dtype=float)
+        return np.where(u > 0.0, self.I_thr_mA + u * (self.I_sat_mA - self.I_thr_mA), 0.0)
+
+
+@dataclass(frozen=True)
+class PIDGains:
+    """PID gains on the angle error ``theta - theta_ref`` [rad] giving normalised stimulation.
+
+    Attributes
+    ----------
+    kp : float
+        Proportional gain [1/rad].
+    ki : float
+        Integral gain [1/(rad s)].
+    kd : float
+        Derivative gain [s/rad].
+    """
+
+    kp: float
+    ki: float
+    kd: float
+
+
+@dataclass(frozen=True)
+class VirtualProfile:
+    """How the virtual participant's leg differs from the controller's model.
+
+    Attributes
+    ----------
+    param_scale : dict
+        Fixed multiplicative errors per model parameter (applied before the random spread).
+    param_spread : float
+        Relative standard deviation of the seeded random parameter errors [-].
+    delay_s : float
+        Electromechanical delay [s].
+    encoder_counts : int
+        Encoder resolution [counts/rev].
+    noise_deg : float
+        Standard deviation of white measurement noise [deg].
+    tremor_deg, tremor_Hz : float
+        Amplitude [deg] and frequency [Hz] of a sinusoidal tremor added to the angle.
+    fatigue : bool
+        Whether the virtual leg fatigues slowly during every protocol.
+    """
+
+    param_scale: dict[str, float] = field(default_factory=dict)
+    param_spread: float = 0.10
+    delay_s: float = 0.03
+    encoder_counts: int = 4000
+    noise_deg: float = 0.0
+    tremor_deg: float = 0.0
+    tremor_Hz: float = 6.0
+    fatigue: bool = True
+
+
+@dataclass(frozen=True)
+class Participant:
+    """One participant: model parameters, stimulator settings, NMPC weights, PID gains, mismatch profile."""
+
+    name: str
+    params: KneeParams
+    stimulation: Stimulation
+    Q: np.ndarray
+    R: float
+    pid: PIDGains
+    virtual: VirtualProfile
+    description: str = ""
+    source: str = "built-in"
+
+    def current_mA(self, u: np.ndarray | float) -> np.ndarray:
+        """Stimulation current [mA] for normalised stimulation ``u``."""
+        return self.stimulation.current_mA(u)
+
+
+def _format_errors(path: str, err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (not part of the participant format)"
+        elif e["type"] == "missing":
+            msg = "missing required field"
+        got = "" if e["type"] in ("missing",) else f" (got {e.get('input')!r})"
+        lines.append(f"  field `{loc}`: {msg}{got}")
+    return f"invalid participant file {path}:\n" + "\n".join(lines)
+
+
+def participant_from_dict(data: dict[str, Any], source: str = "<dict>") -> Participant:
+    """Validate a parsed participant file and build the :class:`Participant`."""
+    try:
+        f = _ParticipantFile.model_validate(data)
+    except ValidationError as err:
+        raise ParticipantFileError(_format_errors(source, err)) from None
+    m = f.model
+    model_kw = m.model_dump(exclude={"theta_opt_deg"})
+    params = KneeParams(
+        **model_kw,
+        theta_opt=math.radians(m.theta_opt_deg),
+        mu_min=f.fatigue.mu_min,
+        T_fat=f.fatigue.T_fat_s,
+        T_rec=f.fatigue.T_rec_s,
+    )
+    s = f.stimulation
+    stim = Stimulation(
+        I_thr_mA=s.I_thr_mA,
+        I_sat_mA=s.I_sat_mA,
+        I_max_mA=s.I_sat_mA if s.I_max_mA is None else s.I_max_mA,
+        frequency_Hz=s.frequency_Hz,
+        pulse_width_us=s.pulse_width_us,
+    )
+    Q = np.asarray(f.weights.Q, dtype=float)
+    if Q.ndim == 1:
+        Q = np.diag(Q)
+    Q.setflags(write=False)
+    v = f.virtual
+    return Participant(
+        name=f.name,
+        params=params,
+        stimulation=stim,
+        Q=Q,
+        R=float(f.weights.R),
+        pid=PIDGains(**f.pid.model_dump()),
+        virtual=VirtualProfile(**v.model_dump()),
+        description=f.description,
+        source=source,
+    )
+
+
+def _read(path: Path) -> Participant:
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ParticipantFileError(f"cannot read participant file {path}: {err.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ParticipantFileError(f"participant file {path} is not valid TOML: {err}") from None
+    return participant_from_dict(data, str(path))
+
+
+def builtin_participants() -> list[str]:
+    """Names of the participants shipped with the package."""
+    data = resources.files("fesmpc.model") / "data"
+    return sorted(p.name[:-5] for p in data.iterdir() if p.name.endswith(".toml"))
+
+
+def _user_dirs() -> list[Path]:
+    env = os.environ.get("FESMPC_PARTICIPANTS", "")
+    return [Path(d) for d in env.split(os.pathsep) if d]
+
+
+def list_participants(extra_dirs: list[Path] | None = None) -> list[Participant]:
+    """All participants: built-in ones, then those in ``$FESMPC_PARTICIPANTS`` and ``extra_dirs``."""
+    out = [load_participant(n) for n in builtin_participants()]
+    for d in _user_dirs() + list(extra_dirs or []):
+        if d.is_file():
+            out.append(_read(d))
+        elif d.is_dir():
+            out += [_read(p) for p in sorted(d.glob("*.toml"))]
+        else:
+            raise ParticipantFileError(f"participant folder {d} does not exist")
+    return out
+
+
+def load_participant(name_or_path: str | os.PathLike[str]) -> Participant:
+    """Load a participant by built-in name (``"P1"``), by name from a user folder, or from a file path."""
+    text = str(name_or_path)
+    path = Path(text)
+    if path.suffix == ".toml" or os.sep in text or path.is_file():
+        if not path.is_file():
+            raise ParticipantFileError(f"participant file {path} does not exist")
+        return _read(path)
+    if text in builtin_participants():
+        ref = resources.files("fesmpc.model") / "data" / f"{text}.toml"
+        with resources.as_file(ref) as p:
+            participant = _read(Path(p))
+        return participant.__class__(**{**participant.__dict__, "source": "built-in"})
+    for d in _user_dirs():
+        candidate = d / f"{text}.toml"
+        if candidate.is_file():
+            return _read(candidate)
+    known = builtin_participants() + sorted(p.stem for d in _user_dirs() if d.is_dir() for p in d.glob("*.toml"))
+    raise ParticipantFileError(
+        f"unknown participant {text!r}: give a built-in name ({', '.join(known)}) or a path to a .toml file"
+    )

@@ -1,0 +1,122 @@
+"""The knee–quadriceps dynamics written once, symbolically.
+
+This is the single definition of the model. The compiled right-hand sides and their Jacobians
+(:mod:`fesmpc.model.codegen`), the CasADi expressions used by the reference NLP solver, and the tests all
+derive from it, so a new muscle model is added by writing its torque once (see :class:`MuscleModel`).
+
+State ``x = [theta, omega, a]`` (knee flexion angle [rad], angular velocity [rad/s], activation [-]) or,
+with the fatigue state, ``[theta, omega, a, mu]`` (fitness [-]). Input ``u``: normalised stimulation [-].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import sympy as sp
+
+from .params import PARAM_NAMES
+
+__all__ = ["MuscleModel", "HILL", "SIGMOID", "knee_dynamics", "SymbolicModel"]
+
+TorqueFn = Callable[[sp.Symbol, sp.Symbol, sp.Symbol, Mapping[str, sp.Symbol]], sp.Expr]
+
+
+@dataclass(frozen=True)
+class MuscleModel:
+    """A muscle model: the extension torque it produces at the knee.
+
+    Parameters
+    ----------
+    name : str
+        Identifier; also the name of the generated kernel module (``[a-z_][a-z0-9_]*``).
+    torque : callable
+        ``torque(theta, omega, a, p) -> sympy.Expr``: the extension torque [N m] produced at activation ``a``,
+        where ``p`` maps every name in :data:`~fesmpc.model.params.PARAM_NAMES` (and ``extra_params``) to a
+        SymPy symbol. It is multiplied by the fitness ``mu`` and enters ``omega_dot`` with a minus sign
+        (quadriceps torque extends the knee).
+    extra_params : tuple of str
+        Names of additional parameters the torque uses; they are appended to the parameter vector.
+    """
+
+    name: str
+    torque: TorqueFn
+    extra_params: tuple[str, ...] = field(default=())
+
+
+def _hill_torque(theta, omega, a, p):
+    f_length = sp.exp(-(((theta - p["theta_opt"]) / p["w"]) ** 2))
+    f_velocity = 1 + p["c1"] * sp.tanh(p["c2"] * omega)
+    moment_arm = p["r0"] + p["r1"] * theta + p["r2"] * theta**2
+    return a * p["Fmax"] * f_length * f_velocity * moment_arm
+
+
+def _sigmoid_torque(theta, omega, a, p):
+    # A phenomenological recruitment curve in activation on the Hill force-length/moment-arm geometry:
+    # torque saturates smoothly with activation (steepness s_k, midpoint s_a).
+    s = 1 / (1 + sp.exp(-p["s_k"] * (a - p["s_a"]))) - 1 / (1 + sp.exp(p["s_k"] * p["s_a"]))
+    f_length = sp.exp(-(((theta - p["theta_opt"]) / p["w"]) ** 2))
+    moment_arm = p["r0"] + p["r1"] * theta + p["r2"] * theta**2
+    return s * p["Fmax"] * f_length * moment_arm
+
+
+#: The chapter's Hill-type quadriceps (force-length, force-velocity, moment arm).
+HILL = MuscleModel("hill", _hill_torque)
+#: Example of a user muscle model: sigmoid recruitment on the same geometry (no force-velocity term).
+SIGMOID = MuscleModel("sigmoid", _sigmoid_torque, extra_params=("s_k", "s_a"))
+
+
+@dataclass(frozen=True)
+class SymbolicModel:
+    """Symbolic right-hand side ``f(x, u; p)`` and its Jacobians."""
+
+    states: tuple[sp.Symbol, ...]
+    u: sp.Symbol
+    params: tuple[sp.Symbol, ...]
+    f: sp.Matrix
+    A: sp.Matrix  # df/dx
+    B: sp.Matrix  # df/du
+    muscle_torque: sp.Expr
+
+
+def knee_dynamics(muscle: MuscleModel = HILL, *, fatigue_state: bool = False) -> SymbolicModel:
+    """Build the symbolic knee dynamics for ``muscle``.
+
+    Parameters
+    ----------
+    muscle : MuscleModel
+        Source of the quadriceps torque.
+    fatigue_state : bool
+        If True the state has a fourth entry, the fitness ``mu`` with Riener-type dynamics
+        ``mu_dot = (mu_min - mu) a fat_rate + (1 - mu) (1 - a) rec_rate``; otherwise ``mu`` is a parameter.
+    """
+    names = PARAM_NAMES + tuple(muscle.extra_params)
+    psyms = tuple(sp.Symbol(f"p_{n}", real=True) for n in names)
+    p = dict(zip(names, psyms))
+    theta, omega, a, mu_s = sp.symbols("theta omega a mu", real=True)
+    u = sp.Symbol("u", real=True)
+    mu = mu_s if fatigue_state else p["mu"]
+
+    tau_g = p["m"] * p["g"] * p["l"] * sp.cos(theta)
+    tau_e = -p["k1"] * sp.exp(-p["k2"] * theta) * (theta - p["k3"])
+    tau_v = -p["B1"] * sp.tanh(p["B2"] * omega) - p["B3"] * omega
+    tau_load = p["m_load"] * p["g"] * p["L_load"] * sp.cos(theta)
+    tau_m = muscle.torque(theta, omega, a, p)
+    inertia = p["J"] + p["m_load"] * p["L_load"] ** 2
+    omega_dot = (tau_g + tau_e + tau_v - mu * tau_m + tau_load + p["tau_d"]) / inertia
+    a_dot = (u - a) / p["Ta"]
+    exprs = [omega, omega_dot, a_dot]
+    states: tuple[sp.Symbol, ...] = (theta, omega, a)
+    if fatigue_state:
+        exprs.append((p["mu_min"] - mu_s) * a * p["fat_rate"] + (1 - mu_s) * (1 - a) * p["rec_rate"])
+        states = states + (mu_s,)
+    f = sp.Matrix(exprs)
+    return SymbolicModel(
+        states=states,
+        u=u,
+        params=psyms,
+        f=f,
+        A=f.jacobian(sp.Matrix(states)),
+        B=f.jacobian(sp.Matrix([u])),
+        muscle_torque=tau_m,
+    )
