@@ -97,6 +97,59 @@ def _cmd_linearize(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------------- solve / bench
+def _cmd_solve(args: argparse.Namespace) -> int:
+    import math
+
+    import numpy as np
+
+    from .control.gpm import GPMSolver, GradientProjection
+    from .control.ocp import OCP, InputBox, QuadraticCost
+    from .model import KneeModel, LB_TO_KG, load_participant
+
+    part = load_participant(args.participant)
+    model = KneeModel(part.params.with_load(args.load_lb * LB_TO_KG) if args.load_lb else part.params)
+    theta_ref = math.radians(args.ref)
+    a_eq, u_eq = model.equilibrium(theta_ref)
+    P = model.terminal_weight(math.radians(args.terminal_angle) if args.terminal_angle is not None else theta_ref,
+                              part.Q, part.R)
+    ocp = OCP(model, QuadraticCost(part.Q, part.R, P), InputBox(0.0, min(1.0, part.stimulation.u_max)),
+              args.horizon, args.dt)
+    if args.tol is not None:
+        method = GradientProjection(max_iter=args.iterations or 100_000, tol=args.tol, step=args.step)
+    else:
+        method = GradientProjection(max_iter=args.iterations or 10, step=args.step)
+    N = ocp.N
+    xdes = np.tile([theta_ref, 0.0, a_eq], (N + 1, 1))
+    udes = np.full(N + 1, u_eq)
+    x0 = np.array([math.radians(args.theta0), 0.0, 0.0])
+    sol = GPMSolver(ocp, method).solve(x0, xdes, udes)
+    out = {
+        "participant": part.name, "theta0_deg": args.theta0, "ref_deg": args.ref, "N": N, "dt_s": args.dt,
+        "step": args.step, "J": sol.J, "J_initial": sol.J_initial, "iterations": sol.iterations,
+        "grad_norm": sol.grad_norm, "status": sol.status.name.lower(), "solve_time_us": sol.solve_time_s * 1e6,
+        "u": sol.u.tolist(), "theta_deg": np.rad2deg(sol.x[:, 0]).tolist(),
+    }
+    if args.json:
+        print(_dump(out))
+    else:
+        print(f"{part.name}: from {args.theta0:g} deg (at rest) to {args.ref:g} deg, N = {N}, dt = {args.dt} s")
+        print(f"J = {sol.J:.10g} (from {sol.J_initial:.6g}), {sol.iterations} iterations, "
+              f"grad norm {sol.grad_norm:.3g}, {sol.status.value}")
+        print("u =", np.array2string(sol.u, precision=4, max_line_width=100))
+    _report_compilation()
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import BenchConfig, format_table, run_benchmark
+
+    cfg = BenchConfig(steps=args.steps, ipopt=not args.no_ipopt)
+    res = run_benchmark(cfg, progress=None if args.json else (lambda s: print(f"... {s}", file=sys.stderr)))
+    print(_dump(res) if args.json else format_table(res))
+    return 0
+
+
 # ----------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fesmpc`` (angles in degrees)."""
@@ -118,6 +171,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--load-lb", type=float, default=0.0, help="weight added to the machine arm [lb]")
     p.add_argument("--json", action="store_true", help="print JSON with keys a_eq, u_eq, A, B, P")
     p.set_defaults(func=_cmd_linearize)
+
+    p = sub.add_parser("solve", help="solve one open-loop OCP from rest to a reference")
+    p.add_argument("--participant", default="P1", help="built-in name or path to a .toml file")
+    p.add_argument("--theta0", type=float, default=90.0, help="initial angle, at rest (omega = a = 0) [deg]")
+    p.add_argument("--ref", type=float, default=40.0, help="reference angle held over the horizon [deg]")
+    p.add_argument("--iterations", type=int, default=None, help="gradient iterations (default 10; with --tol: the cap)")
+    p.add_argument("--tol", type=float, default=None, help="iterate until the projected gradient norm <= TOL")
+    p.add_argument("--step", choices=("adaptive", "bb"), default="adaptive", help="step-size rule")
+    p.add_argument("--horizon", type=int, default=50, help="stages N (default 50)")
+    p.add_argument("--dt", type=float, default=0.01, help="stage length [s] (default 0.01)")
+    p.add_argument("--terminal-angle", type=float, default=None, help="angle of the CARE terminal weight [deg] (default: --ref)")
+    p.add_argument("--load-lb", type=float, default=0.0, help="weight added to the machine arm [lb]")
+    p.add_argument("--json", action="store_true", help="print JSON (keys J, iterations, grad_norm, u, ...)")
+    p.set_defaults(func=_cmd_solve)
+
+    p = sub.add_parser("bench", help="time the NMPC step against CasADi + IPOPT")
+    p.add_argument("--steps", type=int, default=1200, help="closed-loop control steps (default 1200)")
+    p.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT comparison")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_cmd_bench)
 
     for register in _EXTRA_COMMANDS:
         register(sub)

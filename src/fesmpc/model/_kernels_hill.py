@@ -12,11 +12,7 @@ N_PARAMS = 26
 
 
 @numba.njit(cache=True)
-def rhs3(x, u, p, out):
-    theta = x[0]
-    omega = x[1]
-    a = x[2]
-    u_in = u
+def f3(theta, omega, a, u_in, p):
     p_J = p[0]
     p_m = p[1]
     p_l = p[2]
@@ -40,19 +36,80 @@ def rhs3(x, u, p, out):
     p_L_load = p[20]
     p_tau_d = p[21]
     p_mu = p[22]
+    inv0 = 1/(p_J + p_L_load**2*p_m_load)
+    inv1 = 1/p_w
+    inv2 = 1/p_Ta
     c0 = p_g*math.cos(theta)
     c1 = -theta
-    out[0] = omega
-    out[1] = -(a*p_Fmax*p_mu*(p_c1*math.tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-(c1 + p_theta_opt)**2/p_w**2) - c0*p_L_load*p_m_load - c0*p_l*p_m + omega*p_B3 + p_B1*math.tanh(omega*p_B2) - p_k1*(c1 + p_k3)*math.exp(-p_k2*theta) - p_tau_d)/(p_J + p_L_load**2*p_m_load)
-    out[2] = -(a - u_in)/p_Ta
+    return (omega, -inv0*(a*p_Fmax*p_mu*(p_c1*math.tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-inv1**2*(c1 + p_theta_opt)**2) - c0*p_L_load*p_m_load - c0*p_l*p_m + omega*p_B3 + p_B1*math.tanh(omega*p_B2) - p_k1*(c1 + p_k3)*math.exp(-p_k2*theta) - p_tau_d), -inv2*(a - u_in),)
+
+
+@numba.njit(cache=True)
+def fjac3(theta, omega, a, u_in, p):
+    p_J = p[0]
+    p_m = p[1]
+    p_l = p[2]
+    p_k1 = p[3]
+    p_k2 = p[4]
+    p_k3 = p[5]
+    p_B1 = p[6]
+    p_B2 = p[7]
+    p_B3 = p[8]
+    p_Fmax = p[9]
+    p_theta_opt = p[10]
+    p_w = p[11]
+    p_Ta = p[12]
+    p_r0 = p[13]
+    p_r1 = p[14]
+    p_r2 = p[15]
+    p_c1 = p[16]
+    p_c2 = p[17]
+    p_g = p[18]
+    p_m_load = p[19]
+    p_L_load = p[20]
+    p_tau_d = p[21]
+    p_mu = p[22]
+    inv0 = 1/(p_J + p_L_load**2*p_m_load)
+    inv1 = 1/p_w
+    inv2 = 1/p_Ta
+    c0 = p_g*math.cos(theta)
+    c1 = p_L_load*p_m_load
+    c2 = p_l*p_m
+    c3 = math.tanh(omega*p_B2)
+    c4 = -theta
+    c5 = p_k1*math.exp(-p_k2*theta)
+    c6 = c5*(c4 + p_k3)
+    c7 = math.tanh(omega*p_c2)
+    c8 = c7*p_c1 + 1
+    c9 = p_r0 + p_r1*theta + p_r2*theta**2
+    c10 = inv1**2
+    c11 = c4 + p_theta_opt
+    c12 = math.exp(-c10*c11**2)
+    c13 = p_g*math.sin(theta)
+    c14 = a*c12*c8*p_Fmax*p_mu
+    c15 = c12*c9*p_Fmax*p_mu
+    return (omega, -inv0*(a*c12*c8*c9*p_Fmax*p_mu - c0*c1 - c0*c2 + c3*p_B1 - c6 + omega*p_B3 - p_tau_d), -inv2*(a - u_in), 0.0, 1.0, 0.0, -inv0*(c1*c13 + 2*c10*c11*c14*c9 + c13*c2 + c14*(p_r1 + 2*p_r2*theta) + c5 + c6*p_k2), -inv0*(-a*c15*p_c1*p_c2*(c7**2 - 1) - p_B1*p_B2*(c3**2 - 1) + p_B3), -c15*c8*inv0, 0.0, 0.0, -inv2, 0.0, 0.0, inv2,)
+
+
+@numba.njit(cache=True)
+def rhs3(x, u, p, out):
+    r = f3(x[0], x[1], x[2], u, p)
+    for i in range(3):
+        out[i] = r[i]
 
 
 @numba.njit(cache=True)
 def rhs_jac3(x, u, p, out, A, B):
-    theta = x[0]
-    omega = x[1]
-    a = x[2]
-    u_in = u
+    r = fjac3(x[0], x[1], x[2], u, p)
+    for i in range(3):
+        out[i] = r[i]
+        B[i] = r[12 + i]
+        for j in range(3):
+            A[i, j] = r[3 + 3 * i + j]
+
+
+@numba.njit(cache=True)
+def f4(theta, omega, a, mu, u_in, p):
     p_J = p[0]
     p_m = p[1]
     p_l = p[2]
@@ -75,160 +132,85 @@ def rhs_jac3(x, u, p, out, A, B):
     p_m_load = p[19]
     p_L_load = p[20]
     p_tau_d = p[21]
-    p_mu = p[22]
-    c0 = 1/(p_J + p_L_load**2*p_m_load)
-    c1 = p_g*math.cos(theta)
-    c2 = p_L_load*p_m_load
-    c3 = p_l*p_m
-    c4 = math.tanh(omega*p_B2)
-    c5 = -theta
-    c6 = p_k1*math.exp(-p_k2*theta)
-    c7 = c6*(c5 + p_k3)
-    c8 = math.tanh(omega*p_c2)
-    c9 = c8*p_c1 + 1
-    c10 = p_r0 + p_r1*theta + p_r2*theta**2
-    c11 = p_w**(-2)
-    c12 = c5 + p_theta_opt
-    c13 = math.exp(-c11*c12**2)
-    c14 = 1/p_Ta
-    c15 = p_g*math.sin(theta)
-    c16 = a*c13*c9*p_Fmax*p_mu
-    c17 = c10*c13*p_Fmax*p_mu
-    out[0] = omega
-    out[1] = -c0*(a*c10*c13*c9*p_Fmax*p_mu - c1*c2 - c1*c3 + c4*p_B1 - c7 + omega*p_B3 - p_tau_d)
-    out[2] = -c14*(a - u_in)
-    A[0, 0] = 0
-    A[0, 1] = 1
-    A[0, 2] = 0
-    A[1, 0] = -c0*(2*c10*c11*c12*c16 + c15*c2 + c15*c3 + c16*(p_r1 + 2*p_r2*theta) + c6 + c7*p_k2)
-    A[1, 1] = -c0*(-a*c17*p_c1*p_c2*(c8**2 - 1) - p_B1*p_B2*(c4**2 - 1) + p_B3)
-    A[1, 2] = -c0*c17*c9
-    A[2, 0] = 0
-    A[2, 1] = 0
-    A[2, 2] = -c14
-    B[0] = 0
-    B[1] = 0
-    B[2] = c14
+    p_mu_min = p[23]
+    p_fat_rate = p[24]
+    p_rec_rate = p[25]
+    inv0 = 1/(p_J + p_L_load**2*p_m_load)
+    inv1 = 1/p_w
+    inv2 = 1/p_Ta
+    c0 = p_g*math.cos(theta)
+    c1 = -theta
+    return (omega, -inv0*(a*mu*p_Fmax*(p_c1*math.tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-inv1**2*(c1 + p_theta_opt)**2) - c0*p_L_load*p_m_load - c0*p_l*p_m + omega*p_B3 + p_B1*math.tanh(omega*p_B2) - p_k1*(c1 + p_k3)*math.exp(-p_k2*theta) - p_tau_d), -inv2*(a - u_in), -a*p_fat_rate*(mu - p_mu_min) + p_rec_rate*(a - 1)*(mu - 1),)
+
+
+@numba.njit(cache=True)
+def fjac4(theta, omega, a, mu, u_in, p):
+    p_J = p[0]
+    p_m = p[1]
+    p_l = p[2]
+    p_k1 = p[3]
+    p_k2 = p[4]
+    p_k3 = p[5]
+    p_B1 = p[6]
+    p_B2 = p[7]
+    p_B3 = p[8]
+    p_Fmax = p[9]
+    p_theta_opt = p[10]
+    p_w = p[11]
+    p_Ta = p[12]
+    p_r0 = p[13]
+    p_r1 = p[14]
+    p_r2 = p[15]
+    p_c1 = p[16]
+    p_c2 = p[17]
+    p_g = p[18]
+    p_m_load = p[19]
+    p_L_load = p[20]
+    p_tau_d = p[21]
+    p_mu_min = p[23]
+    p_fat_rate = p[24]
+    p_rec_rate = p[25]
+    inv0 = 1/(p_J + p_L_load**2*p_m_load)
+    inv1 = 1/p_w
+    inv2 = 1/p_Ta
+    c0 = p_g*math.cos(theta)
+    c1 = p_L_load*p_m_load
+    c2 = p_l*p_m
+    c3 = math.tanh(omega*p_B2)
+    c4 = -theta
+    c5 = p_k1*math.exp(-p_k2*theta)
+    c6 = c5*(c4 + p_k3)
+    c7 = math.tanh(omega*p_c2)
+    c8 = c7*p_c1 + 1
+    c9 = p_r0 + p_r1*theta + p_r2*theta**2
+    c10 = inv1**2
+    c11 = c4 + p_theta_opt
+    c12 = math.exp(-c10*c11**2)
+    c13 = p_fat_rate*(mu - p_mu_min)
+    c14 = a - 1
+    c15 = mu - 1
+    c16 = p_g*math.sin(theta)
+    c17 = a*c12*c8*mu*p_Fmax
+    c18 = c12*c9*mu*p_Fmax
+    c19 = c8*inv0
+    return (omega, -inv0*(a*c12*c8*c9*mu*p_Fmax - c0*c1 - c0*c2 + c3*p_B1 - c6 + omega*p_B3 - p_tau_d), -inv2*(a - u_in), -a*c13 + c14*c15*p_rec_rate, 0.0, 1.0, 0.0, 0.0, -inv0*(c1*c16 + 2*c10*c11*c17*c9 + c16*c2 + c17*(p_r1 + 2*p_r2*theta) + c5 + c6*p_k2), -inv0*(-a*c18*p_c1*p_c2*(c7**2 - 1) - p_B1*p_B2*(c3**2 - 1) + p_B3), -c18*c19, -a*c12*c19*c9*p_Fmax, 0.0, 0.0, -inv2, 0.0, 0.0, 0.0, -c13 + c15*p_rec_rate, -a*p_fat_rate + c14*p_rec_rate, 0.0, 0.0, inv2, 0.0,)
 
 
 @numba.njit(cache=True)
 def rhs4(x, u, p, out):
-    theta = x[0]
-    omega = x[1]
-    a = x[2]
-    mu = x[3]
-    u_in = u
-    p_J = p[0]
-    p_m = p[1]
-    p_l = p[2]
-    p_k1 = p[3]
-    p_k2 = p[4]
-    p_k3 = p[5]
-    p_B1 = p[6]
-    p_B2 = p[7]
-    p_B3 = p[8]
-    p_Fmax = p[9]
-    p_theta_opt = p[10]
-    p_w = p[11]
-    p_Ta = p[12]
-    p_r0 = p[13]
-    p_r1 = p[14]
-    p_r2 = p[15]
-    p_c1 = p[16]
-    p_c2 = p[17]
-    p_g = p[18]
-    p_m_load = p[19]
-    p_L_load = p[20]
-    p_tau_d = p[21]
-    p_mu_min = p[23]
-    p_fat_rate = p[24]
-    p_rec_rate = p[25]
-    c0 = p_g*math.cos(theta)
-    c1 = -theta
-    out[0] = omega
-    out[1] = -(a*mu*p_Fmax*(p_c1*math.tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-(c1 + p_theta_opt)**2/p_w**2) - c0*p_L_load*p_m_load - c0*p_l*p_m + omega*p_B3 + p_B1*math.tanh(omega*p_B2) - p_k1*(c1 + p_k3)*math.exp(-p_k2*theta) - p_tau_d)/(p_J + p_L_load**2*p_m_load)
-    out[2] = -(a - u_in)/p_Ta
-    out[3] = -a*p_fat_rate*(mu - p_mu_min) + p_rec_rate*(a - 1)*(mu - 1)
+    r = f4(x[0], x[1], x[2], x[3], u, p)
+    for i in range(4):
+        out[i] = r[i]
 
 
 @numba.njit(cache=True)
 def rhs_jac4(x, u, p, out, A, B):
-    theta = x[0]
-    omega = x[1]
-    a = x[2]
-    mu = x[3]
-    u_in = u
-    p_J = p[0]
-    p_m = p[1]
-    p_l = p[2]
-    p_k1 = p[3]
-    p_k2 = p[4]
-    p_k3 = p[5]
-    p_B1 = p[6]
-    p_B2 = p[7]
-    p_B3 = p[8]
-    p_Fmax = p[9]
-    p_theta_opt = p[10]
-    p_w = p[11]
-    p_Ta = p[12]
-    p_r0 = p[13]
-    p_r1 = p[14]
-    p_r2 = p[15]
-    p_c1 = p[16]
-    p_c2 = p[17]
-    p_g = p[18]
-    p_m_load = p[19]
-    p_L_load = p[20]
-    p_tau_d = p[21]
-    p_mu_min = p[23]
-    p_fat_rate = p[24]
-    p_rec_rate = p[25]
-    c0 = 1/(p_J + p_L_load**2*p_m_load)
-    c1 = p_g*math.cos(theta)
-    c2 = p_L_load*p_m_load
-    c3 = p_l*p_m
-    c4 = math.tanh(omega*p_B2)
-    c5 = -theta
-    c6 = p_k1*math.exp(-p_k2*theta)
-    c7 = c6*(c5 + p_k3)
-    c8 = math.tanh(omega*p_c2)
-    c9 = c8*p_c1 + 1
-    c10 = p_r0 + p_r1*theta + p_r2*theta**2
-    c11 = p_w**(-2)
-    c12 = c5 + p_theta_opt
-    c13 = math.exp(-c11*c12**2)
-    c14 = 1/p_Ta
-    c15 = p_fat_rate*(mu - p_mu_min)
-    c16 = a - 1
-    c17 = mu - 1
-    c18 = p_g*math.sin(theta)
-    c19 = a*c13*c9*mu*p_Fmax
-    c20 = c10*c13*mu*p_Fmax
-    c21 = c0*c9
-    out[0] = omega
-    out[1] = -c0*(a*c10*c13*c9*mu*p_Fmax - c1*c2 - c1*c3 + c4*p_B1 - c7 + omega*p_B3 - p_tau_d)
-    out[2] = -c14*(a - u_in)
-    out[3] = -a*c15 + c16*c17*p_rec_rate
-    A[0, 0] = 0
-    A[0, 1] = 1
-    A[0, 2] = 0
-    A[0, 3] = 0
-    A[1, 0] = -c0*(2*c10*c11*c12*c19 + c18*c2 + c18*c3 + c19*(p_r1 + 2*p_r2*theta) + c6 + c7*p_k2)
-    A[1, 1] = -c0*(-a*c20*p_c1*p_c2*(c8**2 - 1) - p_B1*p_B2*(c4**2 - 1) + p_B3)
-    A[1, 2] = -c20*c21
-    A[1, 3] = -a*c10*c13*c21*p_Fmax
-    A[2, 0] = 0
-    A[2, 1] = 0
-    A[2, 2] = -c14
-    A[2, 3] = 0
-    A[3, 0] = 0
-    A[3, 1] = 0
-    A[3, 2] = -c15 + c17*p_rec_rate
-    A[3, 3] = -a*p_fat_rate + c16*p_rec_rate
-    B[0] = 0
-    B[1] = 0
-    B[2] = c14
-    B[3] = 0
+    r = fjac4(x[0], x[1], x[2], x[3], u, p)
+    for i in range(4):
+        out[i] = r[i]
+        B[i] = r[20 + i]
+        for j in range(4):
+            A[i, j] = r[4 + 4 * i + j]
 
 
 @numba.njit(cache=True)

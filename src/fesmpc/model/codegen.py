@@ -9,6 +9,10 @@ decorated with ``numba.njit(cache=True)``. The module for the built-in Hill mode
 
 Every generated module defines:
 
+``f3(theta, omega, a, u, p)`` / ``f4(theta, omega, a, mu, u, p)``
+    ``f(x, u)`` as a tuple of scalars (the solver's hot loops use these: no arrays, no views).
+``fjac3(...)`` / ``fjac4``
+    ``f``, then ``df/dx`` row by row, then ``df/du``, as one tuple, sharing the transcendental evaluations.
 ``rhs3(x, u, p, out)`` / ``rhs4``
     ``out[:] = f(x, u)`` for the 3-state model (fitness ``mu`` a parameter) / 4-state model (fatigue state).
 ``rhs_jac3(x, u, p, out, A, B)`` / ``rhs_jac4``
@@ -47,52 +51,90 @@ N_PARAMS = {n_params}
 '''
 
 
-def _prologue(model: SymbolicModel, used: set[sp.Symbol], n_states: int) -> list[str]:
-    lines = []
-    for i, s in enumerate(model.states[:n_states]):
-        if s in used:
-            lines.append(f"    {s.name} = x[{i}]")
-    if model.u in used:
-        lines.append("    u_in = u")
-    for i, s in enumerate(model.params):
-        if s in used:
-            lines.append(f"    {s.name} = p[{i}]")
-    return lines
-
-
 def _print(expr: sp.Expr, u: sp.Symbol) -> str:
     return pycode(expr.subs(u, sp.Symbol("u_in")), fully_qualified_modules=True)
 
 
-def _function(name: str, args: str, model: SymbolicModel, outputs: list[tuple[str, sp.Expr]]) -> str:
-    exprs = [e for _, e in outputs]
+def _hoist_parameter_reciprocals(
+    exprs: list[sp.Expr], params: tuple[sp.Symbol, ...]
+) -> tuple[list[tuple[sp.Symbol, sp.Expr]], list[sp.Expr]]:
+    """Replace ``1/(parameter expression)`` by a symbol computed up front, so that the evaluation divides
+    only by parameters (off the critical path) and multiplies on it."""
+    pset = set(params)
+    recips: dict[sp.Expr, sp.Symbol] = {}
+    names = sp.numbered_symbols("inv")
+
+    def visit(e: sp.Expr) -> None:
+        if isinstance(e, sp.Pow) and e.exp.is_negative and e.exp.is_Integer and e.base.free_symbols <= pset:
+            if e.base not in recips:
+                recips[e.base] = next(names)
+        for arg in e.args:
+            visit(arg)
+
+    for e in exprs:
+        visit(e)
+
+    def repl(e: sp.Expr) -> sp.Expr:
+        return e.replace(
+            lambda z: isinstance(z, sp.Pow) and z.exp.is_negative and z.exp.is_Integer and z.base in recips,
+            lambda z: recips[z.base] ** (-z.exp),
+        )
+
+    return [(sym, 1 / base) for base, sym in recips.items()], [repl(e) for e in exprs]
+
+
+def _scalar_function(name: str, model: SymbolicModel, exprs: list[sp.Expr]) -> str:
+    """``name(<states>, u, p) -> tuple`` of ``exprs`` (no arrays: nothing to allocate or view)."""
+    hoisted, exprs = _hoist_parameter_reciprocals(exprs, model.params)
     replacements, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("c"), optimizations="basic")
+    replacements = hoisted + replacements
     used: set[sp.Symbol] = set()
     for _, e in replacements:
         used |= e.free_symbols
     for e in reduced:
         used |= e.free_symbols
-    body = [f"@numba.njit(cache=True)", f"def {name}({args}):"]
-    body += _prologue(model, used, len(model.states))
+    args = ", ".join(s.name for s in model.states)
+    body = ["@numba.njit(cache=True)", f"def {name}({args}, u_in, p):"]
+    for i, s in enumerate(model.params):
+        if s in used:
+            body.append(f"    {s.name} = p[{i}]")
     for sym, e in replacements:
         body.append(f"    {sym.name} = {_print(e, model.u)}")
-    for (target, _), e in zip(outputs, reduced):
-        body.append(f"    {target} = {_print(e, model.u)}")
-    if not outputs:
-        body.append("    pass")
+    # numbers printed as floats so the tuple is homogeneous (indexable by a runtime index in numba)
+    outs = ", ".join(repr(float(e)) if e.is_Number else _print(e, model.u) for e in reduced)
+    body.append(f"    return ({outs},)")
     return "\n".join(body) + "\n"
 
 
 def _state_functions(model: SymbolicModel, suffix: str) -> str:
     n = len(model.states)
-    rhs_out = [(f"out[{i}]", model.f[i]) for i in range(n)]
-    jac_out = list(rhs_out)
-    jac_out += [(f"A[{i}, {j}]", model.A[i, j]) for i in range(n) for j in range(n)]
-    jac_out += [(f"B[{i}]", model.B[i, 0]) for i in range(n)]
-    return (
-        _function(f"rhs{suffix}", "x, u, p, out", model, rhs_out)
-        + "\n\n"
-        + _function(f"rhs_jac{suffix}", "x, u, p, out, A, B", model, jac_out)
+    f = [model.f[i] for i in range(n)]
+    jac = f + [model.A[i, j] for i in range(n) for j in range(n)] + [model.B[i, 0] for i in range(n)]
+    states = ", ".join(f"x[{i}]" for i in range(n))
+    rhs = [
+        "@numba.njit(cache=True)",
+        f"def rhs{suffix}(x, u, p, out):",
+        f"    r = f{suffix}({states}, u, p)",
+        f"    for i in range({n}):",
+        "        out[i] = r[i]",
+    ]
+    rhs_jac = [
+        "@numba.njit(cache=True)",
+        f"def rhs_jac{suffix}(x, u, p, out, A, B):",
+        f"    r = fjac{suffix}({states}, u, p)",
+        f"    for i in range({n}):",
+        "        out[i] = r[i]",
+        f"        B[i] = r[{n * n + n} + i]",
+        f"        for j in range({n}):",
+        f"            A[i, j] = r[{n} + {n} * i + j]",
+    ]
+    return "\n\n".join(
+        [
+            _scalar_function(f"f{suffix}", model, f),
+            _scalar_function(f"fjac{suffix}", model, jac),
+            "\n".join(rhs) + "\n",
+            "\n".join(rhs_jac) + "\n",
+        ]
     )
 
 

@@ -1,0 +1,201 @@
+"""The NMPC benchmark: time per control step and closed-loop cost, against CasADi + IPOPT in the same run.
+
+Problem: P1 nonlinear model, N = 50, dt = 10 ms, closed loop of 1200 control steps from rest through
+references 40 / 20 / 60 / 40 deg (3 s each); the plant is the controller's own model integrated with RK4 at
+1 kHz. For each step rule (adaptive line search, Barzilai-Borwein) and 1, 2, 5, 10 gradient iterations per
+step it measures the time of ``NMPC.step`` (median, 99th percentile) and the closed-loop cost
+``sum_k dt * l(x_k, u_k)`` relative to the closed loop of the converged solver (IPOPT, warm started).
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from .control.gpm import GradientProjection
+from .control.nmpc import NMPC
+from .control.reference import ReferenceSchedule, ReferenceTrajectory
+from .model import KneeModel, load_participant
+from .plant import SimulatedLeg
+
+__all__ = ["BenchConfig", "run_benchmark", "closed_loop", "format_table"]
+
+ITERATIONS = (1, 2, 5, 10)
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """Benchmark settings.
+
+    Attributes
+    ----------
+    participant : str
+        Participant name.
+    steps : int
+        Closed-loop control steps.
+    horizon : int
+        Stages N.
+    ipopt : bool
+        Also run CasADi + IPOPT (needs the ``bench`` extra).
+    repeats : int
+        Closed loops per configuration; timings are pooled over repeats (the first, which may compile, is
+        discarded).
+    """
+
+    participant: str = "P1"
+    steps: int = 1200
+    horizon: int = 50
+    ipopt: bool = True
+    repeats: int = 2
+
+
+def _problem(cfg: BenchConfig) -> tuple[Any, KneeModel, ReferenceTrajectory]:
+    part = load_participant(cfg.participant)
+    model = KneeModel(part.params)
+    seg = cfg.steps * 0.01 / 4
+    sched = ReferenceSchedule.from_degrees([(0.0, 40), (seg, 20), (2 * seg, 60), (3 * seg, 40)])
+    return part, model, ReferenceTrajectory(model, sched, 0.01, cfg.steps, cfg.horizon)
+
+
+def closed_loop(
+    step: Callable[[np.ndarray, int], float], part: Any, ref: ReferenceTrajectory, steps: int
+) -> dict[str, Any]:
+    """Run ``step(x, k) -> u`` against the RK4 plant from rest; return timings [ns], inputs and the cost."""
+    leg = SimulatedLeg(part.params)
+    xs = np.zeros((steps, 3))
+    us = np.zeros(steps)
+    ts = np.zeros(steps)
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for k in range(steps):
+            x = leg.x[:3].copy()
+            t0 = time.perf_counter_ns()
+            u = step(x, k)
+            ts[k] = time.perf_counter_ns() - t0
+            leg.write(u)
+            xs[k] = x
+            us[k] = u
+    finally:
+        if gc_was:
+            gc.enable()
+    e = xs - ref.xdes[:steps]
+    cost = 0.01 * float(np.sum(np.einsum("ki,ij,kj->k", e, part.Q, e) + part.R * (us - ref.udes[:steps]) ** 2))
+    return {"t_ns": ts, "u": us, "x": xs, "cost": cost}
+
+
+def _stats(t_ns: np.ndarray) -> tuple[float, float]:
+    return float(np.median(t_ns) / 1e3), float(np.percentile(t_ns, 99) / 1e3)
+
+
+def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTrajectory) -> dict[str, Any]:
+    from .control.reference_nlp import IpoptOCP
+
+    P = model.terminal_weight(math.radians(40), part.Q, part.R)
+    nlp = IpoptOCP(model, N=cfg.horizon, dt=0.01, Q=part.Q, R=part.R, P=P, u_min=0.0, u_max=1.0, tol=1e-10)
+    N = cfg.horizon
+    state = {"u": None}
+
+    def step(x: np.ndarray, k: int) -> float:
+        xd, ud = ref.window(k)
+        prev = state["u"]
+        u_init = None if prev is None else np.r_[prev[1:], prev[-1]]
+        sol = nlp.solve(x, xd, ud, u_init)
+        state["u"] = sol.u
+        return float(np.clip(sol.u[0], 0.0, 1.0))
+
+    # one cold solve outside the timed loop (building the NLP), then the warm-started loop
+    nlp.solve(np.array([model.rest_angle, 0.0, 0.0]), *ref.window(0))
+    out = closed_loop(step, part, ref, cfg.steps)
+    out["N"] = N
+    return out
+
+
+def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run the benchmark and return the figures (the JSON of ``fesmpc bench --json``)."""
+    part, model, ref = _problem(cfg)
+    say = progress or (lambda s: None)
+    result: dict[str, Any] = {"problem": {"participant": cfg.participant, "N": cfg.horizon, "dt_s": 0.01,
+                                          "steps": cfg.steps, "references_deg": [40, 20, 60, 40]}}
+    loops: dict[str, dict[int, dict[str, Any]]] = {}
+    for rule in ("adaptive", "bb"):
+        loops[rule] = {}
+        for it in ITERATIONS:
+            say(f"gradient projection, {rule} step, {it} iteration(s)")
+            times = []
+            for rep in range(cfg.repeats + 1):
+                ctrl = NMPC.for_participant(part, model=model, iterations=it, step=rule, horizon=cfg.horizon)
+                ctrl.set_reference(ref)
+                run = closed_loop(ctrl.step, part, ref, cfg.steps)
+                if rep > 0:
+                    times.append(run["t_ns"])
+            run["t_ns"] = np.concatenate(times)
+            loops[rule][it] = run
+    converged_cost = None
+    if cfg.ipopt:
+        try:
+            say("CasADi + IPOPT, warm started")
+            ip = _ipopt_loop(cfg, part, model, ref)
+            med, p99 = _stats(ip["t_ns"])
+            result["ipopt"] = {"median_us": med, "p99_us": p99, "cost": ip["cost"]}
+            converged_cost = ip["cost"]
+        except ImportError as err:
+            result["ipopt"] = {"skipped": str(err)}
+    if converged_cost is None:
+        say("converged closed loop (gradient projection to tol 1e-8)")
+        ctrl = NMPC(model, NMPC.for_participant(part, model=model).ocp.cost, horizon=cfg.horizon,
+                    method=GradientProjection(max_iter=5000, tol=1e-8, step="bb"))
+        ctrl.set_reference(ref)
+        converged_cost = closed_loop(ctrl.step, part, ref, cfg.steps)["cost"]
+    result["converged_cost"] = converged_cost
+    for rule, runs in loops.items():
+        result[rule] = {}
+        for it, run in runs.items():
+            med, p99 = _stats(run["t_ns"])
+            result[rule][str(it)] = {
+                "median_us": med,
+                "p99_us": p99,
+                "cost": run["cost"],
+                "cost_rel": run["cost"] / converged_cost - 1.0,
+                "upper_bound_active_frac": float(np.mean(run["u"] >= 1.0 - 1e-9)),
+                "lower_bound_active_frac": float(np.mean(run["u"] <= 1e-9)),
+            }
+    if "median_us" in result.get("ipopt", {}):
+        result["speedup_vs_ipopt"] = {
+            str(it): result["ipopt"]["median_us"] / result["adaptive"][str(it)]["median_us"] for it in (2, 5)
+        }
+        result["speedup_vs_ipopt_bb"] = {
+            str(it): result["ipopt"]["median_us"] / result["bb"][str(it)]["median_us"] for it in (2, 5)
+        }
+    return result
+
+
+def format_table(res: dict[str, Any]) -> str:
+    """Human-readable table of :func:`run_benchmark`'s figures."""
+    lines = [
+        f"P1 nonlinear, N = {res['problem']['N']}, {res['problem']['steps']} closed-loop steps "
+        "through 40/20/60/40 deg",
+        f"{'step rule':<10} {'iter':>4} {'median [us]':>12} {'p99 [us]':>10} {'p99/med':>8} {'cost rel.':>10}",
+    ]
+    for rule in ("adaptive", "bb"):
+        for it, r in res[rule].items():
+            lines.append(
+                f"{rule:<10} {it:>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
+                f"{r['p99_us'] / r['median_us']:>8.2f} {r['cost_rel']:>+10.2%}"
+            )
+    ip = res.get("ipopt", {})
+    if "median_us" in ip:
+        lines.append(f"{'IPOPT':<10} {'':>4} {ip['median_us']:>12.1f} {ip['p99_us']:>10.1f}")
+        s = res["speedup_vs_ipopt"]
+        lines.append(f"speed-up vs IPOPT (adaptive): {s['2']:.0f}x at 2 iterations, {s['5']:.0f}x at 5")
+        s = res["speedup_vs_ipopt_bb"]
+        lines.append(f"speed-up vs IPOPT (BB):       {s['2']:.0f}x at 2 iterations, {s['5']:.0f}x at 5")
+    elif ip:
+        lines.append(f"IPOPT: {ip['skipped']}")
+    lines.append("chapter (Simulink, 2014): 2.0 ms average per step")
+    return "\n".join(lines)

@@ -1,0 +1,77 @@
+"""The interface shared by every controller (NMPC, LQR, PID)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from .reference import ReferenceTrajectory
+
+__all__ = ["Controller", "StepInfo", "InvalidEstimateError", "check_estimate"]
+
+
+class InvalidEstimateError(ValueError):
+    """The state estimate given to a controller is not finite or has the wrong shape."""
+
+
+def check_estimate(x: np.ndarray) -> None:
+    """Raise :class:`InvalidEstimateError` unless ``x`` is a finite state ``[theta, omega, a]``."""
+    if len(x) != 3:
+        raise InvalidEstimateError(f"state estimate must have 3 entries [theta, omega, a], got {len(x)}")
+    if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])):
+        raise InvalidEstimateError(
+            f"state estimate must be finite, got theta={x[0]!r} rad, omega={x[1]!r} rad/s, a={x[2]!r}"
+        )
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """Diagnostics of one control step.
+
+    Attributes
+    ----------
+    J : float
+        Cost of the applied input trajectory (NaN for controllers without one).
+    iterations : int
+        Solver iterations.
+    grad_norm : float
+        Projected-gradient norm (NaN if not applicable).
+    step_size : float
+        Last step size of the solver (NaN if not applicable).
+    solve_time_s : float
+        Time spent in the controller's step [s].
+    """
+
+    J: float = math.nan
+    iterations: int = 0
+    grad_norm: float = math.nan
+    step_size: float = math.nan
+    solve_time_s: float = 0.0
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A feedback law ``u = step(x_est, k)`` on normalised stimulation ``u`` in [0, 1].
+
+    ``k`` is the index of the control sample (time ``k dt``); the reference comes from the trajectory set
+    with :meth:`set_reference`, which may be replaced at any time without rebuilding the controller.
+    Controllers return 0 where the reference is inactive (regulation off).
+    """
+
+    name: str
+    dt: float
+
+    def reset(self) -> None:
+        """Forget all internal state (warm starts, integrators)."""
+
+    def set_reference(self, reference: ReferenceTrajectory) -> None:
+        """Use ``reference`` from now on."""
+
+    def step(self, x_est: np.ndarray, k: int) -> float:
+        """Normalised stimulation for state estimate ``x_est = [theta, omega, a]`` at sample ``k``."""
+
+    def info(self) -> StepInfo:
+        """Diagnostics of the last step."""

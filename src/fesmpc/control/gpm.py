@@ -1,0 +1,285 @@
+"""The gradient-projection solver of the OCP (GRAMPC-style), compiled with numba.
+
+``GPMSolver(ocp, method)`` allocates its workspace once; ``solve`` runs the iterations on a warm start with no
+allocation inside the kernels. ``solve_ocp`` is the functional entry point (in the spirit of ``solve_ivp``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+from types import ModuleType
+from typing import Literal
+
+import numpy as np
+
+from ..model.kernels import bind
+from .ocp import OCP, OCPDefinitionError
+
+__all__ = ["GradientProjection", "SolveStatus", "OCPSolution", "GPMSolver", "solve_ocp", "METHODS"]
+
+
+@dataclass(frozen=True)
+class GradientProjection:
+    """Options of the gradient-projection method (change them with ``dataclasses.replace``).
+
+    Parameters
+    ----------
+    max_iter : int
+        Gradient iterations per call: exactly this many in real-time mode (``tol=None``), at most this many
+        in offline mode.
+    tol : float or None
+        Offline mode: stop when the norm of the projected gradient (per unit time, GRAMPC's ``dH/du``
+        scaling) is at most ``tol``. ``None``: real-time mode.
+    step : {"adaptive", "bb"}
+        Step-size rule: GRAMPC's adaptive line search (three trial steps, quadratic fit, interval adapted
+        across iterations and control steps) or the Barzilai-Borwein step.
+    ls_init : float
+        Middle trial step of the initial line-search interval [-].
+    ls_interval : float
+        Half-width of the trial interval relative to its middle: trials at ``mid*(1-f), mid, mid*(1+f)``.
+    ls_adapt : float
+        Factor by which the interval moves when the fitted step lies at its edge.
+    ls_tol : float
+        Fraction of the interval width that counts as "at the edge".
+    ls_min, ls_max : float
+        Limits of the trial steps.
+    bb_init, bb_min, bb_max : float
+        First Barzilai-Borwein step and its limits.
+    """
+
+    max_iter: int = 2
+    tol: float | None = None
+    step: Literal["adaptive", "bb"] = "adaptive"
+    ls_init: float = 1e-2
+    ls_interval: float = 0.85
+    ls_adapt: float = 1.5
+    ls_tol: float = 0.1
+    ls_min: float = 1e-10
+    ls_max: float = 1.0
+    bb_init: float = 1e-2
+    bb_min: float = 1e-10
+    bb_max: float = 1.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 1:
+            raise OCPDefinitionError(f"`max_iter` must be an integer >= 1, got {self.max_iter!r}")
+        if self.tol is not None and not (np.isfinite(self.tol) and self.tol > 0):
+            raise OCPDefinitionError(f"`tol` must be None or a number > 0, got {self.tol!r}")
+        if self.step not in ("adaptive", "bb"):
+            raise OCPDefinitionError(f"`step` must be 'adaptive' or 'bb', got {self.step!r}")
+        if not 0 < self.ls_interval < 1:
+            raise OCPDefinitionError(f"`ls_interval` must be in (0, 1), got {self.ls_interval!r}")
+        if not self.ls_adapt > 1:
+            raise OCPDefinitionError(f"`ls_adapt` must be > 1, got {self.ls_adapt!r}")
+        if not 0 < self.ls_tol < 0.5:
+            raise OCPDefinitionError(f"`ls_tol` must be in (0, 0.5), got {self.ls_tol!r}")
+        for lo, mid, hi, name in ((self.ls_min, self.ls_init, self.ls_max, "ls"), (self.bb_min, self.bb_init, self.bb_max, "bb")):
+            if not 0 < lo <= mid <= hi:
+                raise OCPDefinitionError(f"need 0 < {name}_min <= {name}_init <= {name}_max, got {lo}, {mid}, {hi}")
+
+
+class SolveStatus(Enum):
+    """Outcome of a solve; each value says what to do about it."""
+
+    CONVERGED = "converged: projected gradient norm below tol"
+    FIXED_ITERATIONS = "real-time mode: ran the fixed number of iterations"
+    MAX_ITER = "hit max_iter before tol; increase max_iter or warm-start"
+
+
+@dataclass(frozen=True)
+class OCPSolution:
+    """Result of one solve.
+
+    Attributes
+    ----------
+    u : ndarray, shape (N,)
+        Optimised normalised stimulation over the horizon [-].
+    x : ndarray, shape (N+1, 3)
+        Predicted states under ``u``.
+    J : float
+        The cost of ``u``: exactly the discrete J that is minimised.
+    J_initial : float
+        Cost of the (projected) warm start.
+    iterations : int
+        Gradient iterations done.
+    grad_norm : float
+        Projected-gradient norm (per unit time) at the last iterate whose gradient was computed.
+    step : float
+        Last step size.
+    status : SolveStatus
+        Outcome.
+    solve_time_s : float
+        Wall time of the solve [s].
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    J: float
+    J_initial: float
+    iterations: int
+    grad_norm: float
+    step: float
+    status: SolveStatus
+    solve_time_s: float
+
+
+class GPMSolver:
+    """Gradient-projection solver bound to one OCP, with a preallocated workspace.
+
+    Parameters
+    ----------
+    ocp : OCP
+        The problem.
+    method : GradientProjection
+        Options.
+    """
+
+    def __init__(self, ocp: OCP, method: GradientProjection | None = None) -> None:
+        self.ocp = ocp
+        self.method = method or GradientProjection()
+        self._k: ModuleType = bind("fesmpc.control._gpm_kernels", ocp.model.muscle)
+        k = self._k
+        N = ocp.N
+        self._ws_flat = np.zeros(k.workspace_size(N))
+        self._ws = k.workspace_views(self._ws_flat, N)
+        self._S = np.zeros(k.N_S)
+        self._x0 = self._S[k.S_X0 : k.S_OPT]
+        self._opt = self._S[k.S_OPT : k.S_LSS]
+        self._lss = self._S[k.S_LSS : k.S_DIAG]
+        self._diag = self._S[k.S_DIAG : k.N_S]
+        self._X = np.zeros((N + 1, 3))
+        self.p = np.ascontiguousarray(ocp.model.p, dtype=np.float64)
+        self._Q = np.array(ocp.cost.Q, dtype=np.float64, order="C")
+        self._P = np.array(ocp.cost.P, dtype=np.float64, order="C")  # own copy: replaceable per reference
+        self.set_method(self.method)
+        self.reset_line_search()
+
+    def set_method(self, method: GradientProjection) -> None:
+        """Change the options (no rebuilding)."""
+        k, m, o = self._k, method, self._opt
+        self.method = m
+        o[k.O_DT], o[k.O_UMIN], o[k.O_UMAX] = self.ocp.dt, self.ocp.bounds.lower, self.ocp.bounds.upper
+        o[k.O_R], o[k.O_MAXIT] = self.ocp.cost.R, m.max_iter
+        o[k.O_TOL] = -1.0 if m.tol is None else m.tol
+        o[k.O_METHOD] = 0 if m.step == "adaptive" else 1
+        o[k.O_LS_MIN], o[k.O_LS_MAX], o[k.O_LS_ADAPT], o[k.O_LS_TOL] = m.ls_min, m.ls_max, m.ls_adapt, m.ls_tol
+        o[k.O_BB_MIN], o[k.O_BB_MAX] = m.bb_min, m.bb_max
+
+    def set_terminal_weight(self, P: np.ndarray) -> None:
+        """Replace the terminal weight in place (e.g. P re-linearised at a new reference)."""
+        self._P[...] = P
+
+    def reset_line_search(self) -> None:
+        """Forget the adapted step-size interval and the last Barzilai-Borwein step."""
+        k, m, s = self._k, self.method, self._lss
+        s[k.S_LO], s[k.S_MID], s[k.S_HI] = m.ls_init * (1 - m.ls_interval), m.ls_init, m.ls_init * (1 + m.ls_interval)
+        s[k.S_FIT] = m.ls_init
+        s[k.S_BB] = m.bb_init
+        V = self._ws[4]
+        V[3][:] = 0.0  # previous iterate and direction of the Barzilai-Borwein pair
+        V[4][:] = 0.0
+
+    @property
+    def line_search_state(self) -> np.ndarray:
+        """Copy of the persistent step-size state ``[low, mid, high, last fit, last BB step]``."""
+        return self._lss.copy()
+
+    def _check_x0(self, x0: np.ndarray) -> np.ndarray:
+        x0 = np.ascontiguousarray(x0, dtype=np.float64)
+        if x0.shape != (3,):
+            raise OCPDefinitionError(f"`x0` must have shape (3,), got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            raise OCPDefinitionError(f"`x0` must be finite, got {x0.tolist()}")
+        return x0
+
+    @property
+    def x0_buffer(self) -> np.ndarray:
+        """The solver's initial-state buffer (3,): the controller writes the estimate here before
+        :meth:`solve_inplace` (saves a copy per step)."""
+        return self._x0
+
+    def solve_inplace(self, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray, shift: bool = False) -> np.ndarray:
+        """Fast path for the controller: iterate on ``u`` (contiguous float64, shape (N,)) in place, from the
+        state in :attr:`x0_buffer`.
+
+        Inputs must already be validated contiguous float64 arrays. With ``shift`` the warm start is first
+        shifted by one sample (last input held). Returns the diagnostics vector (indices ``D_*`` of the kernel
+        module); it is overwritten by the next call.
+        """
+        self._k.gpm_solve(self._S, u, xdes, udes, self.p, self._Q, self._P, self._ws_flat, shift)
+        return self._diag
+
+    def solve(
+        self, x0: np.ndarray, xdes: np.ndarray, udes: np.ndarray, u_init: np.ndarray | float | None = None
+    ) -> OCPSolution:
+        """Solve from ``x0`` with references ``xdes (N+1, 3)``, ``udes (N+1,)`` starting at ``u_init``.
+
+        ``u_init`` defaults to ``udes[:-1]`` (the equilibrium input); a scalar is held over the horizon.
+        """
+        x0 = self._check_x0(x0)
+        xdes, udes = self.ocp.check_references(xdes, udes)
+        N = self.ocp.N
+        if u_init is None:
+            u = udes[:-1].copy()
+        else:
+            u = np.array(np.broadcast_to(np.asarray(u_init, dtype=np.float64), (N,)), dtype=np.float64)
+            if not np.all(np.isfinite(u)):
+                raise OCPDefinitionError("`u_init` must be finite")
+        t0 = time.perf_counter()
+        self._x0[:] = x0
+        d = self.solve_inplace(xdes, udes, u)
+        elapsed = time.perf_counter() - t0
+        k = self._k
+        self._k.simulate(x0, u, self.p, self.ocp.dt, self._X)
+        iters = int(d[k.D_ITER])
+        if d[k.D_CONV]:
+            status = SolveStatus.CONVERGED
+        elif self.method.tol is None:
+            status = SolveStatus.FIXED_ITERATIONS
+        else:
+            status = SolveStatus.MAX_ITER
+        return OCPSolution(
+            u=u, x=self._X.copy(), J=float(d[k.D_J]), J_initial=float(d[k.D_J0]), iterations=iters,
+            grad_norm=float(d[k.D_GNORM]), step=float(d[k.D_STEP]), status=status, solve_time_s=elapsed,
+        )
+
+    def cost_and_gradient(self, x0: np.ndarray, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray) -> tuple[float, np.ndarray]:
+        """The discrete J at ``u`` and its exact gradient ``dJ/du`` (adjoint of the Heun map)."""
+        x0 = self._check_x0(x0)
+        xdes, udes = self.ocp.check_references(xdes, udes)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if u.shape != (self.ocp.N,):
+            raise OCPDefinitionError(f"`u` must have shape ({self.ocp.N},), got {u.shape}")
+        g = np.empty(self.ocp.N)
+        X, _, J1, J2, _ = self._ws
+        J = self._k.gradient(x0, u, xdes, udes, self.p, self._Q, self._P, self.ocp.cost.R, self.ocp.dt, X, J1, J2, g)
+        return float(J), g
+
+    def predict(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States (N+1, 3) predicted by the controller's Heun model under ``u``."""
+        X = np.empty((self.ocp.N + 1, 3))
+        self._k.simulate(self._check_x0(x0), np.ascontiguousarray(u, dtype=np.float64), self.p, self.ocp.dt, X)
+        return X
+
+
+#: Solvers by name for :func:`solve_ocp` (any class taking ``(ocp, method)`` with a ``solve`` may be added).
+METHODS: dict[str, type] = {"gpm": GPMSolver}
+
+
+def solve_ocp(
+    ocp: OCP,
+    x0: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    *,
+    method: str | type = "gpm",
+    options: GradientProjection | None = None,
+    warm_start: np.ndarray | float | None = None,
+) -> OCPSolution:
+    """Solve one OCP (offline use). ``method`` is a name in :data:`METHODS` or a solver class."""
+    cls = METHODS.get(method) if isinstance(method, str) else method
+    if cls is None:
+        raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    return cls(ocp, options or GradientProjection(max_iter=5000, tol=1e-8)).solve(x0, xdes, udes, warm_start)

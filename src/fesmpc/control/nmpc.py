@@ -1,0 +1,173 @@
+"""The NMPC controller: the gradient-projection solver applied in a receding horizon."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+
+from ..model import KneeModel, Participant
+from .base import StepInfo, check_estimate
+from .gpm import GPMSolver, GradientProjection
+from .ocp import OCP, InputBox, OCPDefinitionError, QuadraticCost
+from .reference import ReferenceTrajectory
+
+__all__ = ["NMPC"]
+
+
+class NMPC:
+    """Gradient-projection NMPC of the knee angle.
+
+    Parameters
+    ----------
+    model : KneeModel
+        The controller's model.
+    cost : QuadraticCost
+        ``Q``, ``R`` and the terminal weight ``P``.
+    bounds : InputBox
+        Bounds on the normalised stimulation (the upper bound is the participant's current limit).
+    horizon : int
+        Stages N (0.5 s at 100 Hz: 50).
+    dt : float
+        Control period [s].
+    method : GradientProjection
+        Solver options; ``max_iter`` gradient iterations per control step in real-time mode.
+    terminal : {"fixed", "per_reference"}
+        ``"fixed"``: the given ``P`` for every reference (the chapter: P of 40 deg). ``"per_reference"``:
+        P recomputed from the CARE at the reference angle of the last stage of the horizon.
+    """
+
+    name = "nmpc"
+
+    def __init__(
+        self,
+        model: KneeModel,
+        cost: QuadraticCost,
+        bounds: InputBox | None = None,
+        horizon: int = 50,
+        dt: float = 0.01,
+        method: GradientProjection | None = None,
+        terminal: Literal["fixed", "per_reference"] = "fixed",
+    ) -> None:
+        if terminal not in ("fixed", "per_reference"):
+            raise OCPDefinitionError(f"`terminal` must be 'fixed' or 'per_reference', got {terminal!r}")
+        self.ocp = OCP(model, cost, bounds or InputBox(), horizon, dt)
+        self.model = model
+        self.dt = float(dt)
+        self.terminal = terminal
+        self.solver = GPMSolver(self.ocp, method)
+        self._x0 = self.solver.x0_buffer
+        self._u = np.zeros(self.ocp.N)
+        self._P_cache: dict[float, np.ndarray] = {}
+        self._P_angle = math.nan
+        self._reference: ReferenceTrajectory | None = None
+        self._warm = False
+        self._t_solve = 0.0
+        self._diag = np.full(self.solver._k.N_DIAG, math.nan)
+
+    @classmethod
+    def for_participant(
+        cls,
+        participant: Participant,
+        *,
+        model: KneeModel | None = None,
+        terminal_angle: float = math.radians(40.0),
+        iterations: int = 2,
+        step: Literal["adaptive", "bb"] = "adaptive",
+        horizon: int = 50,
+        dt: float = 0.01,
+        terminal: Literal["fixed", "per_reference"] = "fixed",
+    ) -> "NMPC":
+        """The chapter's NMPC for ``participant``: its Q, R, P of ``terminal_angle`` [rad], bounds from its
+        current limit, ``iterations`` gradient iterations per step."""
+        model = model or KneeModel(participant.params)
+        P = model.terminal_weight(terminal_angle, participant.Q, participant.R)
+        cost = QuadraticCost(participant.Q, participant.R, P)
+        bounds = InputBox(0.0, min(1.0, participant.stimulation.u_max))
+        method = GradientProjection(max_iter=iterations, step=step)
+        return cls(model, cost, bounds, horizon, dt, method, terminal)
+
+    # ------------------------------------------------------------------ Controller interface
+    def reset(self) -> None:
+        """Forget the warm start and the adapted step sizes."""
+        self._warm = False
+        self.solver.reset_line_search()
+
+    def set_reference(self, reference: ReferenceTrajectory) -> None:
+        """Use ``reference`` from now on (no rebuilding; the warm start is kept)."""
+        if reference.horizon < self.ocp.N:
+            raise OCPDefinitionError(f"reference provides {reference.horizon} horizon stages, NMPC needs {self.ocp.N}")
+        if abs(reference.dt - self.dt) > 1e-12:
+            raise OCPDefinitionError(f"reference sampled at dt = {reference.dt} s, NMPC runs at {self.dt} s")
+        self._reference = reference
+
+    def set_method(self, method: GradientProjection) -> None:
+        """Change the solver options (e.g. the number of iterations) at run time."""
+        self.solver.set_method(method)
+
+    def _update_terminal(self, theta_N: float) -> None:
+        if theta_N == self._P_angle:
+            return
+        P = self._P_cache.get(theta_N)
+        if P is None:
+            cost = self.ocp.cost
+            P = self.model.terminal_weight(theta_N, cost.Q, cost.R)
+            self._P_cache[theta_N] = P
+        self.solver.set_terminal_weight(P)
+        self._P_angle = theta_N
+
+    def step(self, x_est: np.ndarray, k: int) -> float:
+        """Normalised stimulation for the state estimate ``x_est = [theta, omega, a]`` at sample ``k``."""
+        t0 = time.perf_counter()
+        ref = self._reference
+        if ref is None:
+            raise OCPDefinitionError("NMPC has no reference: call set_reference() first")
+        check_estimate(x_est)
+        if not ref.active[k]:
+            self._warm = False
+            self._diag[:] = math.nan
+            self._t_solve = time.perf_counter() - t0
+            return 0.0
+        x0 = self._x0
+        x0[0] = x_est[0]
+        x0[1] = x_est[1]
+        x0[2] = x_est[2]
+        N = self.ocp.N
+        xdes = ref.xdes[k : k + N + 1]
+        udes = ref.udes[k : k + N + 1]
+        if self.terminal == "per_reference":
+            self._update_terminal(float(xdes[N, 0]))
+        u = self._u
+        if self._warm:
+            self._diag = self.solver.solve_inplace(xdes, udes, u, True)
+        else:
+            u[:] = udes[:N]
+            self._diag = self.solver.solve_inplace(xdes, udes, u, False)
+            self._warm = True
+        u0 = float(u[0])
+        self._t_solve = time.perf_counter() - t0
+        return u0
+
+    def info(self) -> StepInfo:
+        """Diagnostics of the last step."""
+        k, d = self.solver._k, self._diag
+        return StepInfo(
+            J=float(d[k.D_J]),
+            iterations=0 if math.isnan(d[k.D_ITER]) else int(d[k.D_ITER]),
+            grad_norm=float(d[k.D_GNORM]),
+            step_size=float(d[k.D_STEP]),
+            solve_time_s=self._t_solve,
+        )
+
+    @property
+    def predicted_inputs(self) -> np.ndarray:
+        """Copy of the current input trajectory over the horizon."""
+        return self._u.copy()
+
+    def with_iterations(self, iterations: int) -> "NMPC":
+        """Set the number of gradient iterations per step (returns self)."""
+        self.set_method(replace(self.solver.method, max_iter=iterations))
+        return self

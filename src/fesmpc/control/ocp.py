@@ -1,0 +1,122 @@
+"""The optimal control problem of the NMPC (spec/nmpc.md): model, weights, bounds, horizon."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..model import KneeModel
+
+__all__ = ["QuadraticCost", "InputBox", "OCP", "OCPDefinitionError"]
+
+
+class OCPDefinitionError(ValueError):
+    """The OCP's horizon, sampling time, weights or bounds make no sense."""
+
+
+def _matrix(name: str, value: np.ndarray, nx: int) -> np.ndarray:
+    m = np.asarray(value, dtype=float)
+    if m.shape == (nx,):
+        m = np.diag(m)
+    if m.shape != (nx, nx):
+        raise OCPDefinitionError(f"`{name}` must have shape ({nx}, {nx}) or ({nx},), got {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise OCPDefinitionError(f"`{name}` must be finite")
+    if not np.allclose(m, m.T, rtol=0, atol=1e-12 * max(1.0, np.abs(m).max())):
+        raise OCPDefinitionError(f"`{name}` must be symmetric")
+    if np.linalg.eigvalsh(m).min() < -1e-10 * max(1.0, np.abs(m).max()):
+        raise OCPDefinitionError(f"`{name}` must be positive semidefinite")
+    m = np.ascontiguousarray(m)
+    m.setflags(write=False)
+    return m
+
+
+@dataclass(frozen=True)
+class QuadraticCost:
+    """Stage weight ``Q`` (3x3 or its diagonal), input weight ``R`` > 0, terminal weight ``P`` (3x3)."""
+
+    Q: np.ndarray
+    R: float
+    P: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "Q", _matrix("Q", self.Q, 3))
+        object.__setattr__(self, "P", _matrix("P", self.P, 3))
+        if not (np.isfinite(self.R) and float(self.R) > 0):
+            raise OCPDefinitionError(f"`R` must be a finite number > 0, got {self.R!r}")
+        object.__setattr__(self, "R", float(self.R))
+
+
+@dataclass(frozen=True)
+class InputBox:
+    """Bounds on the normalised stimulation, ``lower <= u <= upper`` with ``0 <= lower < upper <= 1``."""
+
+    lower: float = 0.0
+    upper: float = 1.0
+
+    def __post_init__(self) -> None:
+        lo, hi = float(self.lower), float(self.upper)
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 <= lo < hi <= 1.0):
+            raise OCPDefinitionError(f"input bounds must satisfy 0 <= lower < upper <= 1, got [{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class OCP:
+    """The discrete OCP solved at every control step.
+
+    Parameters
+    ----------
+    model : KneeModel
+        The controller's model.
+    cost : QuadraticCost
+        Weights.
+    bounds : InputBox
+        Input bounds.
+    horizon : int
+        Number of stages N (the chapter: 50).
+    dt : float
+        Stage length = control period [s] (the chapter: 0.01).
+    """
+
+    model: KneeModel
+    cost: QuadraticCost
+    bounds: InputBox = field(default_factory=InputBox)
+    horizon: int = 50
+    dt: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, KneeModel):
+            raise OCPDefinitionError(f"`model` must be a KneeModel, got {type(self.model).__name__}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or not 2 <= self.horizon <= 10_000:
+            raise OCPDefinitionError(f"`horizon` must be an integer in [2, 10000] stages, got {self.horizon!r}")
+        if not (np.isfinite(self.dt) and 1e-5 <= self.dt <= 1.0):
+            raise OCPDefinitionError(f"`dt` must be in [1e-5, 1] s, got {self.dt!r}")
+        # Heun is only stable for dt well below the fastest time constant of the model
+        if self.dt > 0.5 * self.model.params.Ta:
+            raise OCPDefinitionError(
+                f"`dt` = {self.dt} s is too long for the activation time constant Ta = {self.model.params.Ta} s "
+                f"(need dt <= Ta/2 = {self.model.params.Ta / 2:g} s)"
+            )
+
+    @property
+    def N(self) -> int:
+        """Number of stages."""
+        return int(self.horizon)
+
+    @property
+    def T(self) -> float:
+        """Horizon length [s]."""
+        return self.N * self.dt
+
+    def check_references(self, xdes: np.ndarray, udes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Validate per-stage references ``xdes (N+1, 3)`` and ``udes (N+1,)``; return contiguous float arrays."""
+        xdes = np.ascontiguousarray(xdes, dtype=np.float64)
+        udes = np.ascontiguousarray(udes, dtype=np.float64)
+        if xdes.shape != (self.N + 1, 3):
+            raise OCPDefinitionError(f"`xdes` must have shape ({self.N + 1}, 3), got {xdes.shape}")
+        if udes.shape != (self.N + 1,):
+            raise OCPDefinitionError(f"`udes` must have shape ({self.N + 1},), got {udes.shape}")
+        if not (np.all(np.isfinite(xdes)) and np.all(np.isfinite(udes))):
+            raise OCPDefinitionError("references `xdes`, `udes` must be finite")
+        return xdes, udes

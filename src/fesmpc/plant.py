@@ -1,0 +1,280 @@
+"""The simulated leg (plant): what a rig would be, in software.
+
+The 4-state model (angle, velocity, activation, fitness) is integrated with RK4 at ``substeps`` per control
+period (1 kHz by default), the stimulation held between samples and delayed by the electromechanical delay;
+disturbance torques are half-sine pulses; the encoder quantises the angle and may add noise and tremor.
+Two kinds: ``exact`` (the controller's own model, ideal sensor) and ``virtual`` (the participant's mismatch
+profile: seeded parameter errors, delay, quantisation, slow fatigue; see :func:`virtual_params`).
+The plant returns only what a rig would: the measured angle, and the load-cell torque.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal, Sequence
+
+import numpy as np
+
+from .model import KneeModel, KneeParams, Participant
+from .model.kernels import bind
+from .model.params import PARAM_INDEX
+from .model.symbolic import HILL, MuscleModel
+
+__all__ = ["PlantConfig", "Reading", "SimulatedLeg", "virtual_params", "make_plant", "Disturbance", "PERTURBED"]
+
+#: Parameters that the virtual participant perturbs (relative errors drawn per seed).
+PERTURBED: tuple[str, ...] = ("J", "m", "l", "k1", "k2", "B1", "B3", "Fmax", "w", "Ta", "c1")
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """A half-sine torque pulse on the machine arm (positive = toward flexion).
+
+    Attributes
+    ----------
+    t_s : float
+        Start [s].
+    duration_s : float
+        Length [s] (a tap: tens of ms).
+    peak_Nm : float
+        Peak torque [N m].
+    """
+
+    t_s: float
+    duration_s: float
+    peak_Nm: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.t_s) and self.t_s >= 0):
+            raise ValueError(f"disturbance start must be >= 0 s, got {self.t_s}")
+        if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= 10):
+            raise ValueError(f"disturbance duration must be in (0, 10] s, got {self.duration_s}")
+        if not (math.isfinite(self.peak_Nm) and abs(self.peak_Nm) <= 200):
+            raise ValueError(f"disturbance peak must be within +-200 N m, got {self.peak_Nm}")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Sensor and actuator imperfections of the simulated leg.
+
+    Attributes
+    ----------
+    substeps : int
+        RK4 substeps per control period (10 at 100 Hz = 1 kHz).
+    delay_s : float
+        Electromechanical delay of the stimulation [s].
+    encoder_counts : int or None
+        Encoder resolution [counts/rev]; None = ideal angle sensor.
+    noise_deg : float
+        Standard deviation of white angle-measurement noise [deg].
+    tremor_deg, tremor_Hz : float
+        Amplitude [deg] and frequency [Hz] of a sinusoidal tremor on the measured angle.
+    fatigue : bool
+        Whether the fitness state evolves.
+    seed : int
+        Seed of the measurement noise.
+    """
+
+    substeps: int = 10
+    delay_s: float = 0.0
+    encoder_counts: int | None = None
+    noise_deg: float = 0.0
+    tremor_deg: float = 0.0
+    tremor_Hz: float = 6.0
+    fatigue: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.substeps <= 1000:
+            raise ValueError(f"`substeps` must be in [1, 1000], got {self.substeps}")
+        if not 0 <= self.delay_s <= 0.5:
+            raise ValueError(f"`delay_s` must be in [0, 0.5] s, got {self.delay_s}")
+        if self.encoder_counts is not None and self.encoder_counts < 16:
+            raise ValueError(f"`encoder_counts` must be >= 16 counts/rev, got {self.encoder_counts}")
+        if self.noise_deg < 0 or self.tremor_deg < 0 or self.tremor_Hz <= 0:
+            raise ValueError("noise and tremor amplitudes must be >= 0 and the tremor frequency > 0")
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What the rig's sensors report at one sample.
+
+    Attributes
+    ----------
+    t : float
+        Time of the sample [s].
+    angle_rad : float
+        Measured knee flexion angle [rad] (quantised, noisy).
+    torque_Nm : float
+        Load-cell torque [N m]: the muscle's extension torque in an isometric test, otherwise the external
+        torque applied to the arm (a tap).
+    """
+
+    t: float
+    angle_rad: float
+    torque_Nm: float
+
+
+def virtual_params(participant: Participant, seed: int) -> KneeParams:
+    """The virtual participant's true leg: the model parameters with the participant's fixed errors
+    (``[virtual] param_scale``) and seeded random relative errors of standard deviation ``param_spread``
+    (truncated at 2 sigma) on :data:`PERTURBED`, and ``theta_opt`` shifted by up to 5 deg."""
+    prof = participant.virtual
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E6]))
+    p = participant.params
+    changes: dict[str, float] = {}
+    for name in PERTURBED:
+        z = float(np.clip(rng.standard_normal(), -2.0, 2.0))
+        changes[name] = getattr(p, name) * (1.0 + prof.param_spread * z) * prof.param_scale.get(name, 1.0)
+    dz = float(np.clip(rng.standard_normal(), -2.0, 2.0))
+    changes["theta_opt"] = p.theta_opt * prof.param_scale.get("theta_opt", 1.0) + math.radians(2.5) * dz
+    changes["c1"] = min(changes["c1"], 0.95)
+    return replace(p, **changes)
+
+
+class SimulatedLeg:
+    """A leg on the leg-extension machine, simulated.
+
+    Parameters
+    ----------
+    params : KneeParams
+        The true leg (including any added load).
+    dt : float
+        Control period: each :meth:`write` advances the leg by ``dt`` [s].
+    config : PlantConfig
+        Sensor and actuator imperfections.
+    disturbances : sequence of Disturbance
+        Torque pulses on the arm.
+    x0 : array-like, optional
+        Initial ``[theta, omega, a, mu]``; default: at rest (passive equilibrium), fresh muscle.
+    locked_angle : float, optional
+        Isometric test: the arm is locked at this angle [rad].
+    muscle : MuscleModel
+        Muscle model of the true leg.
+    fatigue_slow : float
+        Factor (<= 1) on the fatigue rate (the virtual participant's "slow fatigue" in every protocol).
+    """
+
+    def __init__(
+        self,
+        params: KneeParams,
+        dt: float = 0.01,
+        config: PlantConfig | None = None,
+        disturbances: Sequence[Disturbance] = (),
+        x0: Sequence[float] | None = None,
+        locked_angle: float | None = None,
+        muscle: MuscleModel = HILL,
+        fatigue_slow: float = 1.0,
+    ) -> None:
+        self.params = params
+        self.dt = float(dt)
+        self.config = config or PlantConfig()
+        self.muscle = muscle
+        self._k = bind("fesmpc._plant_kernels", muscle)
+        self._model = KneeModel(params, muscle) if muscle.extra_params == () else None
+        p = params.vector(fatigue=self.config.fatigue)
+        if self.config.fatigue:
+            p[PARAM_INDEX["fat_rate"]] *= fatigue_slow
+        self._p = p
+        self._pulses = np.array([[d.t_s, d.duration_s, d.peak_Nm] for d in disturbances], dtype=float).reshape(-1, 3)
+        self.h = self.dt / self.config.substeps
+        self._delay_sub = int(round(self.config.delay_s / self.h))
+        self._ring = np.zeros(self._delay_sub + self.config.substeps + 1)
+        self._work = np.zeros((5, 4))
+        self._rng = np.random.default_rng(self.config.seed)
+        self.locked_angle = locked_angle
+        self._x0_user = None if x0 is None else np.asarray(x0, dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the initial state at t = 0 (noise generator re-seeded)."""
+        if self._x0_user is not None:
+            x = self._x0_user.copy()
+        else:
+            rest = KneeModel(self.params).rest_angle
+            x = np.array([rest, 0.0, 0.0, 1.0])
+        if self.locked_angle is not None:
+            x[0], x[1] = self.locked_angle, 0.0
+        if x.shape != (4,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"`x0` must be 4 finite numbers [theta, omega, a, mu], got {x}")
+        self.x = x
+        self.t = 0.0
+        self._head = 0
+        self._ring[:] = 0.0
+        self._rng = np.random.default_rng(self.config.seed)
+        self._last_u = 0.0
+
+    @property
+    def state(self) -> np.ndarray:
+        """True state ``[theta, omega, a, mu]`` (not available on a real rig; for analysis only)."""
+        return self.x.copy()
+
+    def torque(self) -> float:
+        """Load-cell torque [N m] now."""
+        if self.locked_angle is not None:
+            return float(self._k.isometric_torque(self.x, self._p))
+        return float(self._k.disturbance(self.t, self._pulses))
+
+    def read(self) -> Reading:
+        """Sensor reading at the current time."""
+        c = self.config
+        theta = self.x[0]
+        if c.tremor_deg:
+            theta += math.radians(c.tremor_deg) * math.sin(2 * math.pi * c.tremor_Hz * self.t)
+        if c.noise_deg:
+            theta += math.radians(c.noise_deg) * self._rng.standard_normal()
+        if c.encoder_counts:
+            q = 2 * math.pi / c.encoder_counts
+            theta = round(theta / q) * q
+        return Reading(self.t, float(theta), self.torque())
+
+    def write(self, u: float) -> None:
+        """Apply normalised stimulation ``u`` in [0, 1] for one control period (advances time by ``dt``)."""
+        u = float(u)
+        if not (0.0 <= u <= 1.0):  # the supervisor guarantees this; a plant never extrapolates
+            raise ValueError(f"stimulation must be in [0, 1], got {u!r}")
+        w = self._work
+        self._head = self._k.advance(
+            self.x, self._p, u, self.t, self.h, self.config.substeps, self._delay_sub, self._ring, self._head,
+            self._pulses, self.locked_angle is not None, w[0], w[1], w[2], w[3], w[4],
+        )
+        self.t += self.dt
+        self._last_u = u
+
+    def close(self) -> None:
+        """Nothing to release for a simulation (stimulation is simply no longer applied)."""
+
+
+def make_plant(
+    participant: Participant,
+    kind: Literal["exact", "virtual"],
+    *,
+    dt: float = 0.01,
+    seed: int = 0,
+    m_load: float = 0.0,
+    fatigue: bool = False,
+    disturbances: Sequence[Disturbance] = (),
+    locked_angle: float | None = None,
+    x0: Sequence[float] | None = None,
+) -> SimulatedLeg:
+    """The plant of a protocol: ``exact`` (the controller's model, ideal sensor) or ``virtual``.
+
+    ``fatigue`` turns the fatigue state on at the full rate (the fatigue protocol); the virtual participant
+    also fatigues slowly (a quarter of the rate) in every other protocol if its profile says so.
+    """
+    if kind == "exact":
+        params = participant.params.with_load(m_load)
+        config = PlantConfig(fatigue=fatigue, seed=seed)
+        slow = 1.0
+    elif kind == "virtual":
+        prof = participant.virtual
+        params = virtual_params(participant, seed).with_load(m_load)
+        config = PlantConfig(
+            delay_s=prof.delay_s, encoder_counts=prof.encoder_counts, noise_deg=prof.noise_deg,
+            tremor_deg=prof.tremor_deg, tremor_Hz=prof.tremor_Hz, fatigue=fatigue or prof.fatigue, seed=seed,
+        )
+        slow = 1.0 if fatigue else 0.25
+    else:
+        raise ValueError(f"plant kind must be 'exact' or 'virtual', got {kind!r}")
+    return SimulatedLeg(params, dt, config, disturbances, x0=x0, locked_angle=locked_angle, fatigue_slow=slow)

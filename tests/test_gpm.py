@@ -1,0 +1,188 @@
+"""The gradient-projection solver: exact gradient, optimality against IPOPT, projection, monotonicity."""
+
+import math
+
+import numpy as np
+import pytest
+
+from fesmpc.control.gpm import GPMSolver, GradientProjection, SolveStatus, solve_ocp
+from fesmpc.control.ocp import OCP, InputBox, OCPDefinitionError, QuadraticCost
+from fesmpc.model import KneeModel, check_derivative, load_participant
+
+DEG = math.pi / 180
+
+
+def _ocp(part, theta_ref=40 * DEG, bounds=InputBox(), N=50, dt=0.01):
+    model = KneeModel(part.params)
+    P = model.terminal_weight(theta_ref, part.Q, part.R)
+    return OCP(model, QuadraticCost(part.Q, part.R, P), bounds, N, dt)
+
+
+def _refs(model, theta_ref, N, varying=False):
+    angles = np.full(N + 1, theta_ref)
+    if varying:  # per-stage references: a step in the middle of the horizon
+        angles[N // 2:] = theta_ref - 10 * DEG
+    a = np.array([model.equilibrium(t)[0] for t in angles])
+    return np.column_stack([angles, np.zeros(N + 1), a]), a
+
+
+def _numpy_cost(model, x0, u, xdes, udes, Q, R, P, dt):
+    """Independent evaluation of the discrete J of spec/nmpc.md."""
+    x = np.array(x0, dtype=float)
+    J = 0.0
+    l = lambda x, u, k: (x - xdes[k]) @ Q @ (x - xdes[k]) + R * (u - udes[k]) ** 2  # noqa: E731
+    for k, uk in enumerate(u):
+        f1 = model.rhs(x, uk)
+        xn = x + dt / 2 * (f1 + model.rhs(x + dt * f1, uk))
+        J += dt / 2 * (l(x, uk, k) + l(xn, uk, k + 1))
+        x = xn
+    return J + (x - xdes[-1]) @ P @ (x - xdes[-1])
+
+
+@pytest.mark.parametrize("varying", [False, True])
+def test_gradient_matches_finite_differences(participant, rng, varying):
+    ocp = _ocp(participant)
+    solver = GPMSolver(ocp)
+    xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N, varying)
+    for _ in range(3):
+        x0 = np.array([rng.uniform(0.3, 1.5), rng.uniform(-1, 1), rng.uniform(0, 0.6)])
+        u = rng.uniform(0, 1, ocp.N)
+        J, g = solver.cost_and_gradient(x0, xdes, udes, u)
+        assert J == pytest.approx(_numpy_cost(ocp.model, x0, u, xdes, udes, ocp.cost.Q, ocp.cost.R, ocp.cost.P, ocp.dt), rel=1e-12)
+        chk = check_derivative(lambda v: solver.cost_and_gradient(x0, xdes, udes, v)[0], g, u, step=1e-4)
+        assert chk.max_rel_error < 1e-6, chk.max_rel_error
+
+
+CASES = [
+    # (theta0 [deg], omega0, a0, reference [deg], upper bound)  -> bound active / inactive
+    (89.7, 0.0, 0.0, 40, 1.0),    # from rest: saturates at the lower bound later in the horizon
+    (89.7, 0.0, 0.0, 40, 0.3),    # upper bound active for many stages
+    (43.0, 0.2, 0.21, 40, 1.0),   # near the reference: interior
+    (30.0, -0.5, 0.5, 60, 1.0),   # letting the leg fall: lower bound active
+]
+
+
+@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("step", ["bb", "adaptive"])
+def test_converged_solution_equals_ipopt(p1, case, step):
+    from fesmpc.control.reference_nlp import IpoptOCP
+
+    th0, om0, a0, ref, umax = case
+    ocp = _ocp(p1, ref * DEG, InputBox(0.0, umax))
+    xdes, udes = _refs(ocp.model, ref * DEG, ocp.N)
+    x0 = np.array([th0 * DEG, om0, a0])
+    ip = IpoptOCP(ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0, u_max=umax)
+    ref_sol = ip.solve(x0, xdes, udes)
+    assert ref_sol.success
+    max_iter = 3000 if step == "bb" else 40000
+    sol = solve_ocp(ocp, x0, xdes, udes, options=GradientProjection(max_iter=max_iter, tol=1e-9, step=step))
+    assert sol.J == pytest.approx(ref_sol.J, rel=1e-6)
+    assert np.abs(sol.u - ref_sol.u).max() < 1e-4
+    # the reported J is the J of the returned inputs
+    assert sol.J == pytest.approx(ip.cost(x0, xdes, udes, sol.u), rel=1e-12)
+    if step == "bb":
+        assert sol.status is SolveStatus.CONVERGED
+
+
+def test_bounds_active_in_cases(p1):
+    """The cases above really exercise active and inactive bounds."""
+    from fesmpc.control.reference_nlp import IpoptOCP
+
+    active = []
+    for th0, om0, a0, ref, umax in CASES:
+        ocp = _ocp(p1, ref * DEG, InputBox(0.0, umax))
+        xdes, udes = _refs(ocp.model, ref * DEG, ocp.N)
+        sol = solve_ocp(ocp, np.array([th0 * DEG, om0, a0]), xdes, udes,
+                        options=GradientProjection(max_iter=3000, tol=1e-9, step="bb"))
+        active.append(bool(np.any((sol.u <= 1e-9) | (sol.u >= umax - 1e-9))))
+    assert active == [True, True, False, True]
+
+
+def test_projection_keeps_inputs_in_bounds(p1, rng):
+    ocp = _ocp(p1, bounds=InputBox(0.05, 0.6))
+    solver = GPMSolver(ocp, GradientProjection(max_iter=3, step="bb", bb_init=1.0, bb_max=1.0))
+    xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N)
+    for _ in range(10):
+        x0 = np.array([rng.uniform(0.2, 1.5), rng.uniform(-3, 3), rng.uniform(0, 1)])
+        sol = solver.solve(x0, xdes, udes, rng.uniform(-5, 5, ocp.N))  # a wild warm start is projected too
+        assert np.all(sol.u >= 0.05) and np.all(sol.u <= 0.6)
+
+
+def test_adaptive_line_search_never_increases_cost(participant, rng):
+    ocp = _ocp(participant)
+    solver = GPMSolver(ocp, GradientProjection(max_iter=1, step="adaptive"))
+    xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N)
+    x0 = np.array([participant.params.theta_opt + 0.3, 0.0, 0.0])
+    u = rng.uniform(0, 1, ocp.N)
+    J_prev = solver.cost_and_gradient(x0, xdes, udes, u)[0]
+    decreased = 0
+    for _ in range(200):
+        sol = solver.solve(x0, xdes, udes, u)
+        assert sol.J <= J_prev * (1 + 1e-14) + 1e-15
+        assert sol.J == pytest.approx(solver.cost_and_gradient(x0, xdes, udes, sol.u)[0], rel=1e-13)
+        decreased += sol.J < J_prev
+        J_prev, u = sol.J, sol.u
+    assert decreased > 150  # it made progress, not just stayed put
+
+
+def test_heun_is_second_order(model_p1):
+    """The controller's prediction (Heun, input held) converges with order 2 in dt."""
+    from fesmpc.control.gpm import GPMSolver
+
+    x0 = np.array([80 * DEG, 0.0, 0.1])
+    T = 0.4
+    errs, dts = [], [0.02, 0.01, 0.005, 0.0025]
+    fine = None
+    part = load_participant("P1")
+    for dt in dts + [0.0003125]:
+        N = int(round(T / dt))
+        ocp = OCP(model_p1, QuadraticCost(part.Q, part.R, np.eye(3)), InputBox(), N, dt)
+        X = GPMSolver(ocp).predict(x0, np.full(N, 0.4))
+        if dt == 0.0003125:
+            fine = X[-1]
+        else:
+            errs.append(X[-1])
+    e = [np.linalg.norm(x - fine) for x in errs]
+    slope = np.polyfit(np.log(dts), np.log(e), 1)[0]
+    assert slope == pytest.approx(2.0, abs=0.15)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(horizon=1), r"`horizon` must be an integer in \[2, 10000\] stages, got 1"),
+        (dict(horizon=2.5), r"`horizon` must be an integer"),
+        (dict(dt=0.0), r"`dt` must be in \[1e-5, 1\] s, got 0.0"),
+        (dict(dt=float("nan")), r"`dt` must be in"),
+        (dict(dt=0.1), r"too long for the activation time constant"),
+    ],
+)
+def test_bad_horizon_or_dt(p1, kwargs, match):
+    model = KneeModel(p1.params)
+    with pytest.raises(OCPDefinitionError, match=match):
+        OCP(model, QuadraticCost(p1.Q, p1.R, np.eye(3)), **kwargs)
+
+
+def test_bad_weights_and_bounds(p1):
+    with pytest.raises(OCPDefinitionError, match="`R` must be a finite number > 0"):
+        QuadraticCost(p1.Q, 0.0, np.eye(3))
+    with pytest.raises(OCPDefinitionError, match="`P` must be positive semidefinite"):
+        QuadraticCost(p1.Q, 1.0, -np.eye(3))
+    with pytest.raises(OCPDefinitionError, match=r"0 <= lower < upper <= 1, got \[0.5, 0.2\]"):
+        InputBox(0.5, 0.2)
+    with pytest.raises(OCPDefinitionError, match="`step` must be 'adaptive' or 'bb'"):
+        GradientProjection(step="newton")
+    with pytest.raises(OCPDefinitionError, match="`max_iter` must be an integer >= 1"):
+        GradientProjection(max_iter=0)
+
+
+def test_bad_solver_inputs(p1):
+    ocp = _ocp(p1)
+    solver = GPMSolver(ocp)
+    xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N)
+    with pytest.raises(OCPDefinitionError, match=r"`x0` must be finite"):
+        solver.solve(np.array([np.nan, 0, 0]), xdes, udes)
+    with pytest.raises(OCPDefinitionError, match=r"`xdes` must have shape \(51, 3\), got \(50, 3\)"):
+        solver.solve(np.zeros(3), xdes[:-1], udes)
+    with pytest.raises(OCPDefinitionError, match=r"references `xdes`, `udes` must be finite"):
+        solver.solve(np.zeros(3), xdes, np.full(51, np.inf))
