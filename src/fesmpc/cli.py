@@ -150,6 +150,56 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------------- run / reproduce
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .experiments.run import RunConfig, run
+    from .results import prepare_output_dir
+
+    cfg = RunConfig(
+        protocol=args.protocol, participant=args.participant, plant=args.plant, controller=args.controller,
+        iterations=args.iterations, step=args.step, terminal=args.terminal, seed=args.seed,
+        preview=args.preview,
+    )
+    out = prepare_output_dir(args.out, overwrite=args.overwrite) if args.out else None
+    result = run(cfg)
+    metrics = result.metrics.to_dict()
+    if out is not None:
+        result.save(out, overwrite=True)
+        from .analysis.figures import plot_trial, save_figure
+
+        save_figure(plot_trial(result), out / "figure")
+    if args.json:
+        print(_dump(metrics))
+    else:
+        m = result.metrics
+        print(f"{cfg.protocol} | participant {cfg.participant} | plant {cfg.plant} | controller {cfg.controller}")
+        print("transient RMS [deg]:", ", ".join(f"{v:.3f}" for v in m.transient_rms_deg) or "-")
+        print("steady-state RMS [deg]:", ", ".join(f"{v:.3f}" for v in m.ssrms_deg) or "-")
+        print(f"RMS current [mA]: {m.rms_current_mA:.2f}")
+        if m.ntt_s is not None:
+            print(f"peak isometric torque [N m]: {m.peak_torque_Nm:.2f}   NT-T integral [s]: {m.ntt_s:.2f}")
+        st = m.step_time_us
+        print(f"controller time per step [us]: mean {st['mean']:.1f}, median {st['median']:.1f}, "
+              f"p99 {st['p99']:.1f}, max {st['max']:.1f} (chapter: 2000 us average)")
+        if out is not None:
+            print(f"results written to {out}")
+    _report_compilation()
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from .experiments.reproduce import ReproduceConfig, reproduce
+
+    cfg = ReproduceConfig(
+        participants=tuple(args.participants.split(",")), iterations=args.iterations, seed=args.seed,
+        overwrite=args.overwrite,
+    )
+    paths = reproduce(args.out, cfg, progress=not args.no_progress)
+    print(f"report: {paths['report_md']}\n        {paths['report_html']}")
+    _report_compilation()
+    return 0
+
+
 # ----------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fesmpc`` (angles in degrees)."""
@@ -191,6 +241,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT comparison")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("run", help="run one protocol in simulation and print its metrics")
+    p.add_argument("protocol", help="built-in protocol (regulation, steps, disturbance, fatigue) or a .toml file")
+    p.add_argument("--participant", default="P1", help="built-in name or path to a .toml file")
+    p.add_argument("--plant", choices=("exact", "virtual"), default="exact", help="simulated leg")
+    p.add_argument("--controller", choices=("nmpc", "pid", "lqr"), default="nmpc", help="feedback law")
+    p.add_argument("--iterations", type=int, default=5, help="NMPC gradient iterations per step (default 5)")
+    p.add_argument("--step", choices=("adaptive", "bb"), default="adaptive", help="NMPC step-size rule")
+    p.add_argument("--terminal", choices=("fixed", "per_reference"), default="fixed",
+                   help="NMPC terminal weight: the protocol's angle (40 deg) or re-linearised per reference")
+    p.add_argument("--preview", action="store_true", help="NMPC sees reference changes over its horizon")
+    p.add_argument("--seed", type=int, default=0, help="seed of the virtual participant")
+    p.add_argument("--out", default=None, help="write time series, metadata, summary and figure here")
+    p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("reproduce", help="run the chapter's experiments and write report.md / report.html")
+    p.add_argument("--out", default="results", help="output folder (default: results)")
+    p.add_argument("--participants", default="P1,P2,P3", help="comma-separated participants (default P1,P2,P3)")
+    p.add_argument("--iterations", type=int, default=5, help="NMPC gradient iterations per step (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the virtual participants")
+    p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_reproduce)
 
     for register in _EXTRA_COMMANDS:
         register(sub)

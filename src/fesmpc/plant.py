@@ -11,6 +11,7 @@ The plant returns only what a rig would: the measured angle, and the load-cell t
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, replace
 from typing import Literal, Sequence
 
@@ -23,8 +24,11 @@ from .model.symbolic import HILL, MuscleModel
 
 __all__ = ["PlantConfig", "Reading", "SimulatedLeg", "virtual_params", "make_plant", "Disturbance", "PERTURBED"]
 
-#: Parameters that the virtual participant perturbs (relative errors drawn per seed).
-PERTURBED: tuple[str, ...] = ("J", "m", "l", "k1", "k2", "B1", "B3", "Fmax", "w", "Ta", "c1")
+#: Parameters of the dynamics that the virtual participant perturbs by ``param_spread`` (about 10 %).
+PERTURBED: tuple[str, ...] = ("J", "k2", "B1", "B3", "w", "Ta", "c1")
+#: Parameters of the static torque balance, perturbed by ``static_spread`` (a few %): identification from
+#: static and isometric tests pins these down better than the dynamics.
+PERTURBED_STATIC: tuple[str, ...] = ("m", "l", "k1", "Fmax")
 
 
 @dataclass(frozen=True)
@@ -118,17 +122,20 @@ class Reading:
 
 def virtual_params(participant: Participant, seed: int) -> KneeParams:
     """The virtual participant's true leg: the model parameters with the participant's fixed errors
-    (``[virtual] param_scale``) and seeded random relative errors of standard deviation ``param_spread``
-    (truncated at 2 sigma) on :data:`PERTURBED`, and ``theta_opt`` shifted by up to 5 deg."""
+    (``[virtual] param_scale``) and seeded random relative errors (normal, truncated at 2 sigma) of standard
+    deviation ``param_spread`` on the dynamics (:data:`PERTURBED`) and ``static_spread`` on the static torque
+    balance (:data:`PERTURBED_STATIC`), and ``theta_opt`` shifted by ``static_spread`` rad per sigma.
+    Deterministic given ``seed`` and the participant's name."""
     prof = participant.virtual
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E6]))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(participant.name.encode())]))
     p = participant.params
     changes: dict[str, float] = {}
-    for name in PERTURBED:
-        z = float(np.clip(rng.standard_normal(), -2.0, 2.0))
-        changes[name] = getattr(p, name) * (1.0 + prof.param_spread * z) * prof.param_scale.get(name, 1.0)
+    for names, spread in ((PERTURBED, prof.param_spread), (PERTURBED_STATIC, prof.static_spread)):
+        for name in names:
+            z = float(np.clip(rng.standard_normal(), -2.0, 2.0))
+            changes[name] = getattr(p, name) * (1.0 + spread * z) * prof.param_scale.get(name, 1.0)
     dz = float(np.clip(rng.standard_normal(), -2.0, 2.0))
-    changes["theta_opt"] = p.theta_opt * prof.param_scale.get("theta_opt", 1.0) + math.radians(2.5) * dz
+    changes["theta_opt"] = p.theta_opt * prof.param_scale.get("theta_opt", 1.0) + prof.static_spread * dz
     changes["c1"] = min(changes["c1"], 0.95)
     return replace(p, **changes)
 
@@ -199,11 +206,28 @@ class SimulatedLeg:
         if x.shape != (4,) or not np.all(np.isfinite(x)):
             raise ValueError(f"`x0` must be 4 finite numbers [theta, omega, a, mu], got {x}")
         self.x = x
-        self.t = 0.0
+        self._step = 0
         self._head = 0
         self._ring[:] = 0.0
         self._rng = np.random.default_rng(self.config.seed)
         self._last_u = 0.0
+
+    @property
+    def t(self) -> float:
+        """Simulated time [s] (an integer number of control periods, so no drift)."""
+        return self._step * self.dt
+
+    def lock(self, angle: float) -> None:
+        """Lock the arm at ``angle`` [rad] (isometric test); activation and fitness carry on."""
+        if not (math.isfinite(angle) and 0.0 <= angle <= math.pi):
+            raise ValueError(f"lock angle must be in [0, 180] deg, got {math.degrees(angle)!r} deg")
+        self.locked_angle = float(angle)
+        self.x[0], self.x[1] = self.locked_angle, 0.0
+
+    def unlock(self) -> None:
+        """Release the arm (it starts from rest at the locked angle)."""
+        self.locked_angle = None
+        self.x[1] = 0.0
 
     @property
     def state(self) -> np.ndarray:
@@ -239,7 +263,7 @@ class SimulatedLeg:
             self.x, self._p, u, self.t, self.h, self.config.substeps, self._delay_sub, self._ring, self._head,
             self._pulses, self.locked_angle is not None, w[0], w[1], w[2], w[3], w[4],
         )
-        self.t += self.dt
+        self._step += 1
         self._last_u = u
 
     def close(self) -> None:

@@ -38,6 +38,10 @@ class NMPC:
     terminal : {"fixed", "per_reference"}
         ``"fixed"``: the given ``P`` for every reference (the chapter: P of 40 deg). ``"per_reference"``:
         P recomputed from the CARE at the reference angle of the last stage of the horizon.
+    preview : bool
+        True: the reference is evaluated at every stage of the horizon (the controller sees reference
+        changes up to a horizon ahead). False (the chapter's and GRAMPC's setting): the reference at the
+        current time is held constant over the horizon.
     """
 
     name = "nmpc"
@@ -51,6 +55,7 @@ class NMPC:
         dt: float = 0.01,
         method: GradientProjection | None = None,
         terminal: Literal["fixed", "per_reference"] = "fixed",
+        preview: bool = False,
     ) -> None:
         if terminal not in ("fixed", "per_reference"):
             raise OCPDefinitionError(f"`terminal` must be 'fixed' or 'per_reference', got {terminal!r}")
@@ -58,7 +63,12 @@ class NMPC:
         self.model = model
         self.dt = float(dt)
         self.terminal = terminal
+        self.preview = bool(preview)
         self.solver = GPMSolver(self.ocp, method)
+        N = self.ocp.N
+        self._xhold = np.zeros((N + 1, 3))  # the current reference held over the horizon (preview off)
+        self._uhold = np.zeros(N + 1)
+        self._held_k = -1
         self._x0 = self.solver.x0_buffer
         self._u = np.zeros(self.ocp.N)
         self._P_cache: dict[float, np.ndarray] = {}
@@ -80,6 +90,7 @@ class NMPC:
         horizon: int = 50,
         dt: float = 0.01,
         terminal: Literal["fixed", "per_reference"] = "fixed",
+        preview: bool = False,
     ) -> "NMPC":
         """The chapter's NMPC for ``participant``: its Q, R, P of ``terminal_angle`` [rad], bounds from its
         current limit, ``iterations`` gradient iterations per step."""
@@ -88,7 +99,7 @@ class NMPC:
         cost = QuadraticCost(participant.Q, participant.R, P)
         bounds = InputBox(0.0, min(1.0, participant.stimulation.u_max))
         method = GradientProjection(max_iter=iterations, step=step)
-        return cls(model, cost, bounds, horizon, dt, method, terminal)
+        return cls(model, cost, bounds, horizon, dt, method, terminal, preview)
 
     # ------------------------------------------------------------------ Controller interface
     def reset(self) -> None:
@@ -103,6 +114,7 @@ class NMPC:
         if abs(reference.dt - self.dt) > 1e-12:
             raise OCPDefinitionError(f"reference sampled at dt = {reference.dt} s, NMPC runs at {self.dt} s")
         self._reference = reference
+        self._held_k = -1
 
     def set_method(self, method: GradientProjection) -> None:
         """Change the solver options (e.g. the number of iterations) at run time."""
@@ -136,8 +148,16 @@ class NMPC:
         x0[1] = x_est[1]
         x0[2] = x_est[2]
         N = self.ocp.N
-        xdes = ref.xdes[k : k + N + 1]
-        udes = ref.udes[k : k + N + 1]
+        if self.preview:
+            xdes = ref.xdes[k : k + N + 1]
+            udes = ref.udes[k : k + N + 1]
+        else:
+            xdes, udes = self._xhold, self._uhold
+            held = self._held_k
+            if held < 0 or ref.xdes[held, 0] != ref.xdes[k, 0] or ref.udes[held] != ref.udes[k]:
+                xdes[:] = ref.xdes[k]
+                udes[:] = ref.udes[k]
+                self._held_k = k
         if self.terminal == "per_reference":
             self._update_terminal(float(xdes[N, 0]))
         u = self._u

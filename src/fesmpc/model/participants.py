@@ -136,6 +136,7 @@ class _PIDSection(_Strict):
 class _VirtualSection(_Strict):
     param_scale: dict[str, float] = Field(default_factory=dict)
     param_spread: float = Field(default=0.10, ge=0, lt=0.5, allow_inf_nan=False)
+    static_spread: float = Field(default=0.03, ge=0, lt=0.5, allow_inf_nan=False)
     delay_s: float = Field(default=0.03, ge=0, le=0.2, allow_inf_nan=False)
     encoder_counts: int = Field(default=4000, ge=16)
     noise_deg: float = Field(default=0.0, ge=0, allow_inf_nan=False)
@@ -228,7 +229,9 @@ class VirtualProfile:
     param_scale : dict
         Fixed multiplicative errors per model parameter (applied before the random spread).
     param_spread : float
-        Relative standard deviation of the seeded random parameter errors [-].
+        Relative standard deviation of the seeded random errors of the dynamic parameters [-].
+    static_spread : float
+        Relative standard deviation of the errors of the static torque balance (mass, lever, strength) [-].
     delay_s : float
         Electromechanical delay [s].
     encoder_counts : int
@@ -243,6 +246,7 @@ class VirtualProfile:
 
     param_scale: dict[str, float] = field(default_factory=dict)
     param_spread: float = 0.10
+    static_spread: float = 0.03
     delay_s: float = 0.03
     encoder_counts: int = 4000
     noise_deg: float = 0.0

@@ -1,0 +1,80 @@
+"""The chapter's metrics: RMS angle errors over windows, RMS current, NT-T integral, peak torque, step times."""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from ..results import Metrics, TimeSeries
+
+__all__ = ["rms_error_deg", "rms_current_mA", "ntt_integral_s", "peak_torque_Nm", "step_time_stats_us",
+           "compute_metrics"]
+
+
+def rms_error_deg(series: TimeSeries, window: tuple[float, float]) -> float:
+    """RMS of measured angle minus reference over samples with ``t0 <= t < t1`` [deg] (NaN if none)."""
+    m = series.window(*window) & np.isfinite(series.theta_ref)
+    if not m.any():
+        return math.nan
+    e = np.rad2deg(series.theta[m] - series.theta_ref[m])
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def rms_current_mA(series: TimeSeries, window: tuple[float, float]) -> float:
+    """RMS stimulation current over the window [mA] (NaN if no samples)."""
+    m = series.window(*window)
+    if not m.any():
+        return math.nan
+    return float(np.sqrt(np.mean(series.current_mA[m] ** 2)))
+
+
+def peak_torque_Nm(test: TimeSeries) -> float:
+    """Peak load-cell torque of an isometric test [N m]."""
+    return float(np.max(test.torque)) if len(test) else math.nan
+
+
+def ntt_integral_s(test: TimeSeries, peak: float, dt: float) -> float:
+    """Normalised torque-time integral: ``sum(torque / peak) * dt`` over the test [s] (rectangle rule on
+    the samples, each held for one period ``dt``)."""
+    if not (math.isfinite(peak) and peak > 0):
+        raise ValueError(f"peak torque for normalisation must be > 0 N m, got {peak!r}")
+    return float(np.sum(test.torque / peak) * dt)
+
+
+def step_time_stats_us(series: TimeSeries) -> dict[str, float]:
+    """Controller time per step where regulation is on: ``mean``, ``median``, ``p99``, ``max`` [us]."""
+    m = np.isfinite(series.theta_ref)
+    st = series.step_time[m] * 1e6 if m.any() else series.step_time * 1e6
+    if len(st) == 0:
+        return {"mean": math.nan, "median": math.nan, "p99": math.nan, "max": math.nan}
+    return {
+        "mean": float(np.mean(st)),
+        "median": float(np.median(st)),
+        "p99": float(np.percentile(st, 99)),
+        "max": float(np.max(st)),
+    }
+
+
+def compute_metrics(
+    series: TimeSeries,
+    transient_windows: Sequence[tuple[float, float]],
+    steady_windows: Sequence[tuple[float, float]],
+    current_window: tuple[float, float],
+    *,
+    pre: TimeSeries | None = None,
+    post: TimeSeries | None = None,
+    dt: float = 0.01,
+) -> Metrics:
+    """All metrics of a trial (windows in seconds of the regulation phase)."""
+    peak = peak_torque_Nm(pre) if pre is not None else None
+    ntt = ntt_integral_s(post, peak, dt) if (post is not None and peak is not None) else None
+    return Metrics(
+        transient_rms_deg=[rms_error_deg(series, w) for w in transient_windows],
+        ssrms_deg=[rms_error_deg(series, w) for w in steady_windows],
+        rms_current_mA=rms_current_mA(series, current_window),
+        step_time_us=step_time_stats_us(series),
+        ntt_s=ntt,
+        peak_torque_Nm=peak,
+    )

@@ -1,0 +1,36 @@
+"""Constant stimulation (the isometric contraction tests)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import StepInfo
+from .reference import ReferenceTrajectory
+
+__all__ = ["ConstantStimulation"]
+
+
+class ConstantStimulation:
+    """Apply the same normalised stimulation ``u`` [-] at every sample (an isometric test)."""
+
+    name = "constant"
+
+    def __init__(self, u: float, dt: float = 0.01) -> None:
+        if not 0.0 <= float(u) <= 1.0:
+            raise ValueError(f"constant stimulation must be in [0, 1], got {u!r}")
+        self.u = float(u)
+        self.dt = float(dt)
+
+    def reset(self) -> None:
+        """Stateless."""
+
+    def set_reference(self, reference: ReferenceTrajectory) -> None:
+        """The reference is ignored."""
+
+    def step(self, x_est: np.ndarray, k: int) -> float:
+        """Return the constant stimulation."""
+        return self.u
+
+    def info(self) -> StepInfo:
+        """No diagnostics."""
+        return StepInfo()

@@ -1,0 +1,106 @@
+"""``fesmpc reproduce``: all four protocols for every participant, exact and virtual, with figures and report."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..results import TrialResult, prepare_output_dir
+from .run import run_protocol
+
+__all__ = ["ReproduceConfig", "reproduce", "jobs"]
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """What ``fesmpc reproduce`` runs.
+
+    Attributes
+    ----------
+    participants : tuple of str
+        Participants (built-in names or files).
+    protocols : tuple of str
+        Protocols; ``fatigue`` runs the NMPC and the PID, the others the NMPC.
+    plants : tuple of str
+        ``exact`` and/or ``virtual``.
+    iterations : int
+        NMPC gradient iterations per step.
+    seed : int
+        Seed of the virtual participants.
+    overwrite : bool
+        Allow a non-empty output folder.
+    """
+
+    participants: tuple[str, ...] = ("P1", "P2", "P3")
+    protocols: tuple[str, ...] = ("regulation", "steps", "disturbance", "fatigue")
+    plants: tuple[str, ...] = ("exact", "virtual")
+    iterations: int = 5
+    seed: int = 0
+    overwrite: bool = False
+
+
+def jobs(cfg: ReproduceConfig) -> list[dict[str, Any]]:
+    """The trials to run, in order."""
+    out = []
+    for proto in cfg.protocols:
+        controllers = ("nmpc", "pid") if proto == "fatigue" else ("nmpc",)
+        for part in cfg.participants:
+            for plant in cfg.plants:
+                for ctrl in controllers:
+                    out.append({"protocol": proto, "participant": part, "plant": plant, "controller": ctrl})
+    return out
+
+
+def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True) -> dict[str, Path]:
+    """Run :func:`jobs`, save every trial under ``runs/``, the figures under ``figures/``, and the report.
+
+    Returns the paths of ``report.md`` and ``report.html``.
+    """
+    from tqdm import tqdm
+
+    from ..analysis.figures import plot_comparison, plot_fatigue, save_figure
+    from ..analysis.report import write_report
+
+    out = prepare_output_dir(out_dir, overwrite=cfg.overwrite)
+    todo = jobs(cfg)
+    results: list[TrialResult] = []
+    t0 = time.perf_counter()
+    bar = tqdm(todo, desc="fesmpc reproduce", unit="trial", disable=not progress)
+    for job in bar:
+        bar.set_postfix_str(f"{job['protocol']} {job['participant']} {job['plant']} {job['controller']}")
+        res = run_protocol(job["protocol"], job["participant"], plant=job["plant"], controller=job["controller"],
+                           iterations=cfg.iterations, seed=cfg.seed)
+        name = f"{job['protocol']}_{res.metadata['participant']}_{job['plant']}_{job['controller']}"
+        res.save(out / "runs" / name, overwrite=True)
+        results.append(res)
+    figures: dict[str, list[Path]] = {}
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    by = {(r.metadata["protocol"], r.metadata["participant"], r.metadata["plant"], r.metadata["controller"]): r
+          for r in results}
+    names = {"regulation": "Fig. 4.2", "steps": "Fig. 4.3", "disturbance": "Fig. 4.4", "fatigue": "Fig. 4.5"}
+    participants = sorted({r.metadata["participant"] for r in results}, key=lambda s: (len(s), s))
+    for proto in cfg.protocols:
+        for part in participants:
+            if proto == "fatigue":
+                for plant in cfg.plants:
+                    n, p = by.get((proto, part, plant, "nmpc")), by.get((proto, part, plant, "pid"))
+                    if n is not None and p is not None:
+                        key = f"{names[proto]} ({proto}, {part}, {plant})"
+                        figures[key] = save_figure(plot_fatigue(n, p), fig_dir / f"{proto}_{part}_{plant}")
+            else:
+                runs = [by[(proto, part, plant, "nmpc")] for plant in cfg.plants if (proto, part, plant, "nmpc") in by]
+                if runs:
+                    key = f"{names[proto]} ({proto}, {part})"
+                    figures[key] = save_figure(
+                        plot_comparison(runs, title=f"{proto}: participant {part}"), fig_dir / f"{proto}_{part}")
+    md, html = write_report(out, results, figures=figures)
+    elapsed = time.perf_counter() - t0
+    (out / "README.txt").write_text(
+        f"fesmpc reproduce: {len(results)} trials in {elapsed:.1f} s.\n"
+        "runs/<protocol>_<participant>_<plant>_<controller>/ hold time series, metadata and metrics;\n"
+        "figures/ the figures (PNG and SVG); report.md and report.html the tables.\n"
+    )
+    return {"report_md": md, "report_html": html, "out": out}

@@ -1,0 +1,191 @@
+"""Running a protocol: one call, one :class:`~fesmpc.results.TrialResult` (in the spirit of ``solve_ivp``)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import platform
+from dataclasses import asdict, dataclass, replace
+from typing import Literal
+
+import numpy as np
+
+from .._version import __version__
+from ..analysis.metrics import compute_metrics
+from ..control.constant import ConstantStimulation
+from ..control.lqr import LQR
+from ..control.nmpc import NMPC
+from ..control.pid import PID
+from ..control.reference import ReferenceSchedule, ReferenceTrajectory
+from ..estimation import StateEstimator
+from ..model import KneeModel, Participant, load_participant
+from ..plant import make_plant
+from ..results import TrialResult
+from ..runtime.loop import run_session
+from ..runtime.rig import SimulatedRig
+from .protocols import Protocol, load_protocol
+
+__all__ = ["RunConfig", "run", "run_protocol", "CONTROLLERS", "PLANTS"]
+
+CONTROLLERS = ("nmpc", "pid", "lqr")
+PLANTS = ("exact", "virtual")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Settings of one trial (what ``fesmpc run`` parses into).
+
+    Attributes
+    ----------
+    protocol : str
+        Built-in protocol name or path to a protocol file.
+    participant : str
+        Built-in participant name or path to a participant file.
+    plant : {"exact", "virtual"}
+        The controller's own model with an ideal sensor, or the virtual participant.
+    controller : {"nmpc", "pid", "lqr"}
+        Feedback law.
+    iterations : int
+        NMPC gradient iterations per step.
+    step : {"adaptive", "bb"}
+        NMPC step-size rule.
+    terminal : {"fixed", "per_reference"}
+        NMPC terminal weight: the protocol's terminal angle (the chapter: 40 deg), or per reference.
+    preview : bool
+        NMPC sees the reference schedule over its horizon (False: the current reference held, the chapter).
+    seed : int
+        Seed of the virtual participant (parameter errors, noise).
+    velocity_filter_s : float or None
+        Low-pass time constant of the velocity estimate [s] (None: plain discrete derivative).
+    """
+
+    protocol: str = "regulation"
+    participant: str = "P1"
+    plant: Literal["exact", "virtual"] = "exact"
+    controller: Literal["nmpc", "pid", "lqr"] = "nmpc"
+    iterations: int = 5
+    step: Literal["adaptive", "bb"] = "adaptive"
+    terminal: Literal["fixed", "per_reference"] = "fixed"
+    seed: int = 0
+    velocity_filter_s: float | None = 0.02
+    preview: bool = False
+
+    def __post_init__(self) -> None:
+        if self.plant not in PLANTS:
+            raise ValueError(f"`plant` must be one of {', '.join(PLANTS)}, got {self.plant!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"`controller` must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or not 1 <= self.iterations <= 1000:
+            raise ValueError(f"`iterations` must be an integer in [1, 1000], got {self.iterations!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"`seed` must be a non-negative integer, got {self.seed!r}")
+
+
+def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: Protocol, dt: float):
+    if cfg.controller == "nmpc":
+        return NMPC.for_participant(part, model=model, terminal_angle=protocol.terminal_angle,
+                                    iterations=cfg.iterations, step=cfg.step, dt=dt, terminal=cfg.terminal,
+                                    preview=cfg.preview)
+    if cfg.controller == "pid":
+        return PID.for_participant(part, dt=dt)
+    return LQR.for_participant(part, model=model, dt=dt)
+
+
+def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol) -> dict:
+    import numba
+    import scipy
+
+    settings = {"iterations": cfg.iterations, "step": cfg.step, "terminal": cfg.terminal, "preview": cfg.preview,
+                "terminal_angle_deg": math.degrees(protocol.terminal_angle), "horizon": 50, "dt_s": 0.01}
+    if cfg.controller == "pid":
+        settings = asdict(part.pid)
+    elif cfg.controller == "lqr":
+        settings = {"gain_angle_deg": 40.0}
+    return {
+        "participant": part.name,
+        "participant_source": part.source,
+        "protocol": protocol.name,
+        "protocol_source": protocol.source,
+        "plant": cfg.plant,
+        "controller": cfg.controller,
+        "controller_settings": settings,
+        "estimator": {"velocity": "backward difference", "velocity_filter_s": cfg.velocity_filter_s,
+                      "activation": "activation equation integrated with the stimulation sent"},
+        "seed": cfg.seed,
+        "load_kg": protocol.load_kg,
+        "fatigue_in_plant": protocol.fatigue,
+        "stimulation": asdict(part.stimulation),
+        "versions": {"fesmpc": __version__, "python": platform.python_version(), "numpy": np.__version__,
+                     "scipy": scipy.__version__, "numba": numba.__version__},
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def run_protocol(
+    protocol: str | Protocol,
+    participant: str | Participant,
+    *,
+    plant: Literal["exact", "virtual"] = "exact",
+    controller: Literal["nmpc", "pid", "lqr"] = "nmpc",
+    iterations: int = 5,
+    step: Literal["adaptive", "bb"] = "adaptive",
+    terminal: Literal["fixed", "per_reference"] = "fixed",
+    seed: int = 0,
+    velocity_filter_s: float | None = 0.02,
+    preview: bool = False,
+) -> TrialResult:
+    """Run one protocol in simulation and return its :class:`~fesmpc.results.TrialResult`.
+
+    Parameters are those of :class:`RunConfig`; ``protocol`` and ``participant`` may also be objects.
+    """
+    proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
+    part = participant if isinstance(participant, Participant) else load_participant(participant)
+    cfg = RunConfig(proto.name, part.name, plant, controller, iterations, step, terminal, seed, velocity_filter_s,
+                    preview)
+    return _run(cfg, part, proto)
+
+
+def run(cfg: RunConfig) -> TrialResult:
+    """Run the trial described by ``cfg``."""
+    return _run(cfg, load_participant(cfg.participant), load_protocol(cfg.protocol))
+
+
+def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
+    proto.check_for(part)
+    dt = 0.01
+    model = KneeModel(part.params.with_load(proto.load_kg))
+    n = int(round(proto.duration_s / dt))
+    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, 50)
+    leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
+                     disturbances=proto.disturbances)
+    rig = SimulatedRig(leg)
+    estimator = StateEstimator(model.params.Ta, dt, cfg.velocity_filter_s)
+    ctrl = _controller(cfg, part, model, proto, dt)
+    events = []
+    pre = post = None
+    t_reg = 0.0
+    if proto.isometric is not None:
+        iso = proto.isometric
+        off = ReferenceTrajectory(model, ReferenceSchedule(((0.0, None),)), dt, int(round(max(iso.pre_s, iso.post_s) / dt)), 50)
+        leg.lock(iso.angle)
+        rec = run_session(rig, estimator, ConstantStimulation(iso.stimulation, dt), off,
+                          int(round(iso.pre_s / dt)), part.stimulation)
+        pre, events = rec.series, events + rec.events
+        leg.unlock()
+        t_reg = leg.t
+    rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation)
+    series = rec.series
+    events += rec.events
+    if proto.isometric is not None:
+        iso = proto.isometric
+        leg.lock(iso.angle)
+        rec2 = run_session(rig, estimator, ConstantStimulation(iso.stimulation, dt), off,
+                           int(round(iso.post_s / dt)), part.stimulation)
+        post, events = rec2.series, events + rec2.events
+    metrics = compute_metrics(series, proto.transient_windows, proto.steady_windows, proto.current_window,
+                              pre=pre, post=post, dt=dt)
+    meta = _metadata(cfg, part, proto)
+    if proto.isometric is not None:
+        meta["isometric"] = asdict(proto.isometric) | {"angle_deg": math.degrees(proto.isometric.angle)}
+        meta["regulation_starts_after_s"] = t_reg
+    return TrialResult(series, metrics, meta, pre, post, [e.to_dict() for e in events])

@@ -1,0 +1,60 @@
+"""Rigs: what the session loop reads sensors from and sends stimulation to."""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ..plant import Reading, SimulatedLeg
+
+__all__ = ["Rig", "SimulatedRig"]
+
+
+@runtime_checkable
+class Rig(Protocol):
+    """A leg-extension rig: sensors in, stimulation out.
+
+    ``read()`` returns the sample of the current period, ``write(u)`` sends normalised stimulation for the
+    next one, ``stop_stimulation()`` sets the stimulation to zero at once, ``close()`` releases the rig
+    (stimulation off). ``true_state()`` returns ``[theta, omega, a, mu]`` for a simulation, None for hardware.
+    """
+
+    def read(self) -> Reading: ...
+
+    def write(self, u: float) -> None: ...
+
+    def stop_stimulation(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def true_state(self) -> np.ndarray | None: ...
+
+
+class SimulatedRig:
+    """The in-process simulated leg as a rig (each ``write`` advances the simulation by one period)."""
+
+    def __init__(self, leg: SimulatedLeg) -> None:
+        self.leg = leg
+        self.stimulating = False
+
+    def read(self) -> Reading:
+        """Sensor reading now."""
+        return self.leg.read()
+
+    def write(self, u: float) -> None:
+        """Apply ``u`` for one control period."""
+        self.stimulating = u > 0.0
+        self.leg.write(u)
+
+    def stop_stimulation(self) -> None:
+        """Stimulation off (the simulation does not advance)."""
+        self.stimulating = False
+
+    def close(self) -> None:
+        """Stimulation off."""
+        self.stop_stimulation()
+
+    def true_state(self) -> np.ndarray:
+        """True ``[theta, omega, a, mu]`` of the simulated leg (the live array; do not modify)."""
+        return self.leg.x

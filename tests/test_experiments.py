@@ -1,0 +1,118 @@
+"""The chapter's protocols end to end: properties of the metrics that could fail."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fesmpc.experiments.run import RunConfig, run, run_protocol
+from fesmpc.results import OutputFolderError, TrialResult
+
+PARTICIPANTS = ("P1", "P2", "P3")
+
+
+@pytest.mark.parametrize("name", PARTICIPANTS)
+@pytest.mark.parametrize("protocol", ["regulation", "steps"])
+def test_exact_plant_ssrms_below_0_1_deg(name, protocol):
+    r = run_protocol(protocol, name, plant="exact")
+    assert len(r.metrics.ssrms_deg) == (1 if protocol == "regulation" else 3)
+    assert max(r.metrics.ssrms_deg) < 0.1, r.metrics.ssrms_deg
+    # the transient from rest to 40 deg is of the chapter's size (14.4 / 13.5 / 13.4 deg)
+    assert 10.0 < r.metrics.transient_rms_deg[0] < 18.0
+    s = r.series
+    assert np.all(s.u[s.t < 5.0] == 0.0)  # stimulation off before regulation
+    assert np.all((s.u >= 0.0) & (s.u <= 1.0))
+
+
+@pytest.mark.parametrize("name", PARTICIPANTS)
+def test_virtual_participant_errors_of_the_chapters_order(name):
+    r = run_protocol("regulation", name, plant="virtual", seed=0)
+    assert 0.1 < r.metrics.ssrms_deg[0] < 5.0
+    assert 8.0 < r.metrics.transient_rms_deg[0] < 20.0
+    exact = run_protocol("regulation", name, plant="exact")
+    assert r.metrics.ssrms_deg[0] > 3 * exact.metrics.ssrms_deg[0]  # mismatch costs accuracy
+
+
+def test_virtual_participant_reproducible_and_seed_dependent():
+    a = run_protocol("regulation", "P2", plant="virtual", seed=7)
+    b = run_protocol("regulation", "P2", plant="virtual", seed=7)
+    c = run_protocol("regulation", "P2", plant="virtual", seed=8)
+    assert np.array_equal(a.series.theta, b.series.theta) and np.array_equal(a.series.u, b.series.u)
+    assert not np.allclose(a.series.theta, c.series.theta)
+
+
+def test_disturbance_shows_two_impulses():
+    r = run_protocol("disturbance", "P1", plant="exact")
+    s = r.series
+    err = np.abs(np.rad2deg(s.theta - s.theta_ref))
+    quiet = err[(s.t >= 12) & (s.t < 14.9)].max()
+    first = err[(s.t >= 15) & (s.t < 17)].max()
+    second = err[(s.t >= 25) & (s.t < 27)].max()
+    assert first > 0.5 and second > 0.5 and quiet < 0.05
+    # the load cell saw the taps, about 10 N m
+    assert s.torque.max() == pytest.approx(10.0, rel=0.1)
+    assert np.all(s.torque[(s.t > 15.1) & (s.t < 24.9)] == 0.0)
+    # and the controller rejected them
+    assert err[(s.t >= 22) & (s.t < 24.9)].max() < 0.1
+
+
+@pytest.mark.parametrize("name", PARTICIPANTS)
+def test_fatigue_findings(name):
+    nmpc = run_protocol("fatigue", name, plant="exact", controller="nmpc")
+    pid = run_protocol("fatigue", name, plant="exact", controller="pid")
+    n, p = nmpc.metrics, pid.metrics
+    assert p.ssrms_deg[0] < n.ssrms_deg[0]  # PID keeps the angle better...
+    assert p.rms_current_mA > n.rms_current_mA  # ...by raising the current...
+    assert n.ntt_s > p.ntt_s  # ...and leaves the muscle more fatigued
+    assert n.peak_torque_Nm == pytest.approx(p.peak_torque_Nm)  # fresh muscle on both "days"
+    # the NMPC's error grows as fatigue sets in (after about 30 s)
+    s = nmpc.series
+    e = np.rad2deg(s.theta - s.theta_ref)
+    early = np.sqrt(np.mean(e[(s.t >= 10) & (s.t < 30)] ** 2))
+    late = np.sqrt(np.mean(e[(s.t >= 30) & (s.t < 60)] ** 2))
+    assert late > 1.5 * early
+    assert s.mu_true[-1] < 0.9 and pid.series.mu_true[-1] < s.mu_true[-1]
+    assert len(nmpc.isometric_pre) == 200 and len(nmpc.isometric_post) == 3000
+    assert 0 < n.ntt_s < 30.0
+
+
+def test_result_folder_round_trip_and_no_silent_overwrite(tmp_path):
+    r = run(RunConfig(protocol="regulation", participant="P3", controller="lqr"))
+    out = r.save(tmp_path / "run")
+    back = TrialResult.load(out)
+    assert np.allclose(back.series.theta, r.series.theta, rtol=1e-9)
+    assert back.metrics.ssrms_deg == pytest.approx(r.metrics.ssrms_deg, rel=1e-12)
+    assert back.metadata["participant"] == "P3" and back.metadata["controller"] == "lqr"
+    header = (out / "timeseries.csv").read_text().splitlines()[0]
+    assert "theta_meas_deg" in header and "current_mA" in header and "t_s" in header
+    with pytest.raises(OutputFolderError, match="exists and is not empty"):
+        r.save(out)
+
+
+def test_cli_run_json(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "run", "steps", "--participant", "P1", "--plant", "exact",
+                        "--controller", "nmpc", "--iterations", "2", "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert len(d["transient_rms_deg"]) == 3 and len(d["ssrms_deg"]) == 3
+    assert set(d["step_time_us"]) == {"mean", "median", "p99", "max"}
+    assert "ntt_s" not in d and d["rms_current_mA"] > 15
+
+
+def test_cli_run_refuses_non_empty_out(tmp_path):
+    (tmp_path / "x").write_text("keep me")
+    r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "run", "regulation", "--out", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "exists and is not empty" in r.stderr and "Traceback" not in r.stderr
+    assert (tmp_path / "x").read_text() == "keep me"
+
+
+def test_cli_run_bad_protocol_file(tmp_path):
+    bad = tmp_path / "p.toml"
+    bad.write_text('name = "x"\nduration_s = 10.0\nreference = [[1.0, 100.0]]\n')
+    r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "run", str(bad)], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "field `reference[0]`" in r.stderr and "cannot hold 100.000 deg" in r.stderr
