@@ -21,6 +21,26 @@ _EXPORTS = {
     "MuscleModel": "fesmpc.model",
     "HILL": "fesmpc.model",
     "SIGMOID": "fesmpc.model",
+    # control
+    "NMPC": "fesmpc.control.nmpc",
+    "LQR": "fesmpc.control.lqr",
+    "PID": "fesmpc.control.pid",
+    "OCP": "fesmpc.control.ocp",
+    "QuadraticCost": "fesmpc.control.ocp",
+    "InputBox": "fesmpc.control.ocp",
+    "GradientProjection": "fesmpc.control.gpm",
+    "GPMSolver": "fesmpc.control.gpm",
+    "solve_ocp": "fesmpc.control.gpm",
+    "ReferenceSchedule": "fesmpc.control.reference",
+    "ReferenceTrajectory": "fesmpc.control.reference",
+    # experiments
+    "run_protocol": "fesmpc.experiments.run",
+    "RunConfig": "fesmpc.experiments.run",
+    "load_protocol": "fesmpc.experiments.protocols",
+    "TrialResult": "fesmpc.results",
+    "SimulatedLeg": "fesmpc.plant",
+    "make_plant": "fesmpc.plant",
+    "StateEstimator": "fesmpc.estimation",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -113,11 +113,17 @@ class Reading:
     torque_Nm : float
         Load-cell torque [N m]: the muscle's extension torque in an isometric test, otherwise the external
         torque applied to the arm (a tap).
+    seq : int
+        Sample number assigned by the rig (-1 if the rig does not number its samples).
+    fresh : bool
+        False when the rig had no new sample (the values are the last ones received): a stale reading.
     """
 
     t: float
     angle_rad: float
     torque_Nm: float
+    seq: int = -1
+    fresh: bool = True
 
 
 def virtual_params(participant: Participant, seed: int) -> KneeParams:
@@ -224,10 +230,13 @@ class SimulatedLeg:
         self.locked_angle = float(angle)
         self.x[0], self.x[1] = self.locked_angle, 0.0
 
-    def unlock(self) -> None:
-        """Release the arm (it starts from rest at the locked angle)."""
+    def unlock(self, *, to_rest: bool = True) -> None:
+        """Release the arm. With ``to_rest`` the leg is lowered to its passive rest angle (as the
+        experimenter does between tests); otherwise it starts, at rest, from the locked angle."""
         self.locked_angle = None
         self.x[1] = 0.0
+        if to_rest:
+            self.x[0] = KneeModel(self.params).rest_angle
 
     @property
     def state(self) -> np.ndarray:
@@ -251,7 +260,7 @@ class SimulatedLeg:
         if c.encoder_counts:
             q = 2 * math.pi / c.encoder_counts
             theta = round(theta / q) * q
-        return Reading(self.t, float(theta), self.torque())
+        return Reading(self.t, float(theta), self.torque(), self._step, True)
 
     def write(self, u: float) -> None:
         """Apply normalised stimulation ``u`` in [0, 1] for one control period (advances time by ``dt``)."""
