@@ -70,6 +70,16 @@ class StateEstimator:
         return x
 
 
+    def invalidate(self, u_sent: float) -> np.ndarray:
+        """No valid angle this sample: keep integrating the activation, hold the angle, and restart the
+        velocity derivative at the next valid reading (velocity 0 until then)."""
+        x = self.x
+        x[1] = 0.0
+        x[2] = u_sent + (x[2] - u_sent) * self._decay
+        self._theta_prev = math.nan
+        return x
+
+
 class FullStateFeedback:
     """Pass-through estimator for simulations that feed the true state (keeps the loop uniform)."""
 

@@ -34,6 +34,8 @@ COLUMNS: tuple[tuple[str, str, float], ...] = (
     ("step_time", "step_time_us", 1e6),
     ("cost", "nmpc_cost_J", 1.0),
     ("iterations", "iterations", 1.0),
+    ("lateness", "lateness_us", 1e6),
+    ("latency", "read_to_write_us", 1e6),
 )
 
 
@@ -70,6 +72,8 @@ class TimeSeries:
     step_time : time spent in the controller's step [s]
     cost : NMPC cost J of the step (NaN for other controllers)
     iterations : solver iterations of the step
+    lateness : how late the sample started after its deadline [s] (0 when not paced in real time)
+    latency : time from reading the sensors to sending the stimulation [s]
     """
 
     t: np.ndarray
@@ -87,11 +91,14 @@ class TimeSeries:
     step_time: np.ndarray
     cost: np.ndarray
     iterations: np.ndarray
+    lateness: np.ndarray | None = None
+    latency: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.t)
         for f in fields(self):
-            a = np.asarray(getattr(self, f.name), dtype=float)
+            value = getattr(self, f.name)
+            a = np.full(n, np.nan) if value is None else np.asarray(value, dtype=float)
             if a.shape != (n,):
                 raise ValueError(f"TimeSeries.{f.name} must have shape ({n},), got {a.shape}")
             object.__setattr__(self, f.name, a)
@@ -136,7 +143,7 @@ class TimeSeries:
             rows = list(csv.reader(fh))
         header, data = rows[0], np.array(rows[1:], dtype=float).reshape(-1, len(rows[0]))
         by_col = {c: data[:, i] for i, c in enumerate(header)}
-        return cls(**{name: by_col[col] / scale for name, col, scale in COLUMNS})
+        return cls(**{name: by_col[col] / scale for name, col, scale in COLUMNS if col in by_col})
 
 
 @dataclass(frozen=True)

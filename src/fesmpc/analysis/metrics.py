@@ -14,8 +14,10 @@ __all__ = ["rms_error_deg", "rms_current_mA", "ntt_integral_s", "peak_torque_Nm"
 
 
 def rms_error_deg(series: TimeSeries, window: tuple[float, float]) -> float:
-    """RMS of measured angle minus reference over samples with ``t0 <= t < t1`` [deg] (NaN if none)."""
-    m = series.window(*window) & np.isfinite(series.theta_ref)
+    """RMS of measured angle minus reference over samples with ``t0 <= t < t1`` [deg] (NaN if none).
+
+    Samples without a valid reading (a sensor fault recorded as NaN) or without a reference are left out."""
+    m = series.window(*window) & np.isfinite(series.theta_ref) & np.isfinite(series.theta)
     if not m.any():
         return math.nan
     e = np.rad2deg(series.theta[m] - series.theta_ref[m])

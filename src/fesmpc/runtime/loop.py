@@ -1,14 +1,19 @@
-"""The session loop: one loop for every protocol, controller and rig.
+"""The session loop: one loop for every protocol, controller and rig, in simulation or in real time.
 
-Every sample: read the rig, estimate the state, ask the controller, pass the command through the safety
-supervisor, write the rig, record. Stimulation is set to zero on every way out of the loop (``finally``).
+Every sample: wait for the deadline (real time only), read the rig, check the reading (safety supervisor),
+estimate the state, ask the controller (or the fallback), check and limit the command, write the rig, record
+and log. Stimulation is set to zero on every way out of the loop (``finally``): normal end, supervisor abort,
+Ctrl-C, SIGTERM, a stop file, or any exception.
 """
 
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -18,10 +23,42 @@ from ..control.reference import ReferenceTrajectory
 from ..estimation import StateEstimator
 from ..model import Stimulation
 from ..results import TimeSeries
+from .clock import Clock, LoopTimer, OverrunPolicy
+from .log import COLUMNS, SessionLog
 from .rig import Rig
-from .safety import Event, Supervisor
+from .safety import Event, SessionAbort, Supervisor, SupervisorConfig
 
-__all__ = ["SessionRecord", "run_session"]
+__all__ = ["SessionRecord", "SessionOptions", "EmergencyStop", "run_session"]
+
+
+class EmergencyStop(Exception):
+    """The operator stopped the session (SIGTERM or a stop file); stimulation is off."""
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """How the loop is paced and stopped.
+
+    Attributes
+    ----------
+    realtime : bool
+        Pace on absolute deadlines ``t0 + k dt`` (False: as fast as possible, for simulation).
+    clock : Clock or None
+        Time source for real time (default: the monotonic clock); tests inject a fake clock.
+    overrun : OverrunPolicy
+        Handling of missed deadlines.
+    stop_file : Path or None
+        The session stops (stimulation off) as soon as this file exists.
+    handle_signals : bool
+        Turn SIGTERM into an emergency stop while the loop runs (main thread only). Ctrl-C (SIGINT) always
+        stops the loop.
+    """
+
+    realtime: bool = False
+    clock: Clock | None = None
+    overrun: OverrunPolicy = field(default_factory=OverrunPolicy)
+    stop_file: Path | None = None
+    handle_signals: bool = True
 
 
 @dataclass
@@ -31,27 +68,26 @@ class SessionRecord:
     Attributes
     ----------
     series : TimeSeries
-        One row per completed sample.
+        One row per executed sample.
     events : list of Event
         Supervisor interventions and other incidents.
     completed : bool
-        Whether all samples ran (False if the loop was stopped early).
+        Whether all samples ran.
+    stop_reason : str
+        ``"completed"`` or why the session stopped early.
+    timing : dict
+        Jitter and overrun summary of the loop timer.
     """
 
     series: TimeSeries
     events: list[Event] = field(default_factory=list)
     completed: bool = True
+    stop_reason: str = "completed"
+    timing: dict[str, float] = field(default_factory=dict)
 
 
-class _Recorder:
-    """Preallocated columns, filled sample by sample."""
-
-    def __init__(self, n: int) -> None:
-        self.n = 0
-        self.cols = {name: np.full(n, np.nan) for name in TimeSeries.__dataclass_fields__}
-
-    def series(self) -> TimeSeries:
-        return TimeSeries(**{k: v[: self.n].copy() for k, v in self.cols.items()})
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise EmergencyStop("SIGTERM received")
 
 
 def run_session(
@@ -63,6 +99,9 @@ def run_session(
     stimulation: Stimulation,
     *,
     supervisor: Supervisor | None = None,
+    fallback: Controller | None = None,
+    log: SessionLog | None = None,
+    options: SessionOptions | None = None,
     t_offset: float = 0.0,
     on_sample: Callable[[int, dict[str, float]], None] | None = None,
 ) -> SessionRecord:
@@ -71,7 +110,7 @@ def run_session(
     Parameters
     ----------
     rig : Rig
-        Sensors and stimulator (simulated or real).
+        Sensors and stimulator (simulated, or a real rig over the network).
     estimator : StateEstimator
         Velocity and activation estimation from the measured angle and the stimulation sent.
     controller : Controller
@@ -81,73 +120,142 @@ def run_session(
     n_steps : int
         Number of samples.
     stimulation : Stimulation
-        The participant's stimulator settings (current conversion).
+        The participant's stimulator settings (current conversion, hard limit).
     supervisor : Supervisor, optional
-        Safety checks (a default current-limit supervisor from ``stimulation`` if omitted).
+        Safety checks (default: the default limits with the participant's current limit).
+    fallback : Controller, optional
+        Takes over if the controller fails (otherwise a failure stops the session).
+    log : SessionLog, optional
+        Crash-safe log receiving every sample and event as it happens.
+    options : SessionOptions, optional
+        Pacing and stopping.
     t_offset : float
         Added to the recorded times [s] (phases of a sequence).
     on_sample : callable, optional
-        Called after every sample with ``(k, row)`` (logging, progress).
-    """
-    from .safety import SupervisorConfig
+        Called after every sample with ``(k, row)``.
 
-    sup = supervisor or Supervisor(SupervisorConfig(u_max=min(1.0, stimulation.u_max)))
+    Raises
+    ------
+    KeyboardInterrupt, EmergencyStop
+        After stimulation was set to zero and the log closed.
+    """
+    opts = options or SessionOptions()
+    dt = reference.dt
+    sup = supervisor or Supervisor(SupervisorConfig(u_max=min(1.0, stimulation.u_max)), dt=dt)
+    sup.reset()
+    timer = LoopTimer(dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
+    clock = timer.clock
     controller.set_reference(reference)
     controller.reset()
+    if fallback is not None:
+        fallback.set_reference(reference)
+        fallback.reset()
     estimator.reset()
-    rec = _Recorder(n_steps)
-    c = rec.cols
-    dt = reference.dt
+    cols = {name: np.full(n_steps, np.nan) for name in COLUMNS}
+    n = 0
     u_prev = 0.0
     thr, span = stimulation.I_thr_mA, stimulation.I_sat_mA - stimulation.I_thr_mA
+    logged_events = 0
+    stop_reason = "completed"
     completed = False
+    using_fallback = False
     perf = time.perf_counter
+    old_handler = None
+    if opts.handle_signals and threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        for k in range(n_steps):
+        timer.start()
+        k = 0
+        while k < n_steps:
+            if opts.stop_file is not None and opts.stop_file.exists():
+                raise EmergencyStop(f"stop file {opts.stop_file} found")
+            late = timer.wait(k)
+            started = clock.now()
             r = rig.read()
             t = t_offset + k * dt
-            try:
-                x = estimator.update(r.angle_rad, u_prev)
-            except ValueError as err:
-                sup.event(k, t, "sensor_error", str(err))
-                raise
-            t0 = perf()
-            try:
-                u_cmd = controller.step(x, k)
-            except Exception as err:  # noqa: BLE001 - any controller failure means stimulation off
-                u_cmd = math.nan
-                u = sup.controller_failed(k, t, err)
-            else:
-                u = sup.step(u_cmd, k, t)
-            step_time = perf() - t0
+            ok = sup.check_reading(r, k, t)
+            x = estimator.update(r.angle_rad, u_prev) if ok else estimator.invalidate(u_prev)
+            if sup.using_fallback and not using_fallback:
+                using_fallback = True
+                assert fallback is not None
+                fallback.reset()
+            active = fallback if using_fallback else controller
+            u = 0.0
+            u_cmd = math.nan
+            step_time = math.nan
+            if ok and sup.may_control():
+                t0 = perf()
+                try:
+                    u_cmd = active.step(x, k)
+                except Exception as err:  # noqa: BLE001 - any controller failure: stimulation off
+                    step_time = perf() - t0
+                    sup.controller_failed(k, t, f"controller raised {type(err).__name__}: {err}", fallback is not None)
+                else:
+                    step_time = perf() - t0
+                    v = sup.command(u_cmd, k, t)
+                    if v is None:
+                        sup.controller_failed(k, t, f"controller returned {u_cmd!r}, outside [0, 1]", fallback is not None)
+                    else:
+                        u = v
+            u = sup.applied(u)
             rig.write(u)
-            info = controller.info() if controller.name == "nmpc" else None
+            written = clock.now()
             truth = rig.true_state()
-            i = rec.n
-            c["t"][i] = t
-            c["theta"][i] = r.angle_rad
-            c["theta_ref"][i] = reference.theta[k] if reference.active[k] else math.nan
-            c["omega_est"][i] = x[1]
-            c["a_est"][i] = x[2]
-            if truth is not None:
-                c["theta_true"][i] = truth[0]
-                c["a_true"][i] = truth[2]
-                c["mu_true"][i] = truth[3]
-            c["u_cmd"][i] = u_cmd
-            c["u"][i] = u
-            c["current_mA"][i] = thr + u * span if u > 0.0 else 0.0
-            c["torque"][i] = r.torque_Nm
-            c["step_time"][i] = step_time
-            if info is not None:
-                c["cost"][i] = info.J
-                c["iterations"][i] = info.iterations
-            else:
-                c["iterations"][i] = 0
-            rec.n += 1
+            info = active.info() if active.name == "nmpc" else None
+            row = (
+                t, r.angle_rad, truth[0] if truth is not None else math.nan,
+                reference.theta[k] if reference.active[k] else math.nan, x[1], x[2],
+                truth[2] if truth is not None else math.nan, truth[3] if truth is not None else math.nan,
+                u_cmd, u, thr + u * span if u > 0.0 else 0.0, r.torque_Nm, step_time,
+                info.J if info is not None else math.nan, info.iterations if info is not None else 0.0,
+                late, written - started,
+            )
+            for name, v in zip(COLUMNS, row):
+                cols[name][n] = v
+            n += 1
             u_prev = u
+            if log is not None:
+                log.sample(row)
+            while logged_events < len(sup.events):
+                if log is not None:
+                    log.event(sup.events[logged_events].to_dict())
+                logged_events += 1
             if on_sample is not None:
-                on_sample(k, {name: col[i] for name, col in c.items()})
+                on_sample(k, dict(zip(COLUMNS, row)))
+            nxt, too_many = timer.finish(k, started)
+            if nxt > k + 1:
+                sup.event(k, t, "deadline_missed", f"sample {k} overran; skipped {nxt - k - 1} sample(s)")
+            elif timer.consecutive:
+                sup.event(k, t, "deadline_missed", f"sample {k} overran the next deadline")
+            if too_many:
+                timer.consecutive = 0
+                sup.controller_failed(k, t, f"{opts.overrun.max_consecutive} deadlines missed in a row", fallback is not None)
+            k = nxt
         completed = True
+    except SessionAbort as err:
+        stop_reason = f"stopped by the supervisor: {err}"
+    except EmergencyStop as err:
+        stop_reason = f"emergency stop: {err}"
+        sup.event(n, t_offset + n * dt, "emergency_stop", str(err))
+        raise
+    except KeyboardInterrupt:
+        stop_reason = "emergency stop: keyboard interrupt"
+        sup.event(n, t_offset + n * dt, "emergency_stop", "keyboard interrupt (Ctrl-C)")
+        raise
+    except BaseException as err:
+        stop_reason = f"error: {type(err).__name__}: {err}"
+        sup.event(n, t_offset + n * dt, "error", stop_reason)
+        raise
     finally:
-        rig.stop_stimulation()
-    return SessionRecord(rec.series(), list(sup.events), completed)
+        try:
+            rig.stop_stimulation()
+        finally:
+            if old_handler is not None:
+                signal.signal(signal.SIGTERM, old_handler)
+            timing = timer.summary()
+            if log is not None:
+                for e in sup.events[logged_events:]:
+                    log.event(e.to_dict())
+                log.close({"stop_reason": stop_reason, "completed": completed, "samples": n, "timing": timing})
+    series = TimeSeries(**{name: col[:n].copy() for name, col in cols.items()})
+    return SessionRecord(series, list(sup.events), completed, stop_reason, timing)

@@ -1,0 +1,289 @@
+"""The session loop's pacing, safety supervisor and crash-safe log (in process, with a fake clock)."""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fesmpc.control.constant import ConstantStimulation
+from fesmpc.control.nmpc import NMPC
+from fesmpc.control.pid import PID
+from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
+from fesmpc.estimation import StateEstimator
+from fesmpc.model import KneeModel
+from fesmpc.plant import Reading, SimulatedLeg
+from fesmpc.runtime.clock import FakeClock, LoopTimer, OverrunPolicy
+from fesmpc.runtime.log import SessionLog, log_to_result, read_log
+from fesmpc.runtime.loop import EmergencyStop, SessionOptions, run_session
+from fesmpc.runtime.rig import SimulatedRig
+from fesmpc.runtime.safety import Supervisor, SupervisorConfig
+
+DEG = math.pi / 180
+
+
+class FaultyRig(SimulatedRig):
+    """The simulated leg with injected sensor faults at given samples; records every command."""
+
+    def __init__(self, leg, faults=None):
+        super().__init__(leg)
+        self.faults = faults or {}
+        self.k = 0
+        self.sent = []
+        self.last = None
+
+    def read(self):
+        r = self.leg.read()
+        kind = self.faults.get(self.k)
+        if kind == "nan":
+            r = replace(r, angle_rad=math.nan)
+        elif kind == "spike":
+            r = replace(r, angle_rad=r.angle_rad + 0.8)
+        elif kind == "stale":
+            r = replace(self.last, fresh=False)
+        elif kind == "frozen":
+            r = replace(self.last)
+        self.last = r if kind is None else self.last
+        self.k += 1
+        return r
+
+    def write(self, u):
+        self.sent.append(u)
+        super().write(u)
+
+
+class Raising:
+    name = "raising"
+    dt = 0.01
+
+    def __init__(self, at, value=None):
+        self.at, self.value = at, value
+
+    def reset(self): ...
+
+    def set_reference(self, ref): ...
+
+    def info(self): ...
+
+    def step(self, x, k):
+        if k >= self.at:
+            if self.value is None:
+                raise RuntimeError("solver blew up")
+            return self.value
+        return 0.3
+
+
+class Slow(Raising):
+    def __init__(self, clock, at, extra_s):
+        super().__init__(at)
+        self.clock, self.extra = clock, extra_s
+
+    def step(self, x, k):
+        if k >= self.at:
+            self.clock.advance(self.extra)
+        return 0.3
+
+
+def _setup(p1, n=300, start=0.0):
+    model = KneeModel(p1.params)
+    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0, None), (start, 40)] if start else [(0, 40)]),
+                              0.01, n, 50)
+    return model, ref, StateEstimator(p1.params.Ta, 0.01, 0.02)
+
+
+@pytest.mark.parametrize("fault", ["nan", "spike", "stale", "frozen"])
+def test_bad_reading_turns_stimulation_off_within_one_sample(p1, fault):
+    model, ref, est = _setup(p1)
+    rig = FaultyRig(SimulatedLeg(p1.params), {100: fault, 101: fault})
+    rec = run_session(rig, est, ConstantStimulation(0.3), ref, 200, p1.stimulation)
+    assert rec.completed
+    assert rig.sent[99] == pytest.approx(0.3) and rig.sent[100] == 0.0 and rig.sent[101] == 0.0
+    # control resumes only after the recovery samples
+    assert all(u == 0.0 for u in rig.sent[102:107]) and rig.sent[107] > 0
+    kinds = {"nan": "sensor_invalid", "spike": "sensor_implausible", "stale": "sensor_stale", "frozen": "sensor_frozen"}
+    ev = [e for e in rec.events if e.kind == kinds[fault]]
+    assert ev and ev[0].k == 100 and "stimulation off" in ev[0].detail
+
+
+def test_persistent_sensor_loss_stops_the_session(p1):
+    model, ref, est = _setup(p1)
+    rig = FaultyRig(SimulatedLeg(p1.params), {k: "nan" for k in range(50, 300)})
+    rec = run_session(rig, est, ConstantStimulation(0.3), ref, 300, p1.stimulation)
+    assert not rec.completed and "bad sensor readings in a row" in rec.stop_reason
+    assert len(rig.sent) == 99 and rig.stimulating is False  # the 50th bad reading (k = 99) stops it
+    assert rec.events[-1].kind == "abort"
+
+
+@pytest.mark.parametrize("value, reason", [(None, "raised RuntimeError: solver blew up"), (math.nan, "returned nan"),
+                                           (1.5, "returned 1.5, outside [0, 1]"), (-0.2, "outside [0, 1]")])
+def test_controller_failure_stops_or_falls_back(p1, value, reason):
+    model, ref, est = _setup(p1)
+    rig = FaultyRig(SimulatedLeg(p1.params))
+    rec = run_session(rig, est, Raising(at=50, value=value), ref, 200, p1.stimulation)
+    assert not rec.completed and len(rig.sent) == 50 and rig.stimulating is False  # stopped at k = 50
+    assert any(e.kind == "controller_failure" and reason in e.detail for e in rec.events)
+    # with a fallback the session goes on under the PID
+    rig = FaultyRig(SimulatedLeg(p1.params))
+    rec = run_session(rig, est, Raising(at=50, value=value), ref, 200, p1.stimulation, fallback=PID.for_participant(p1))
+    assert rec.completed and rig.sent[50] == 0.0 and max(rig.sent[60:]) > 0.0
+    assert any("switching to the fallback" in e.detail for e in rec.events)
+
+
+def test_current_limit_and_slew(p1):
+    model, ref, est = _setup(p1)
+    rig = FaultyRig(SimulatedLeg(p1.params))
+    sup = Supervisor(SupervisorConfig(u_max=0.5, max_rise_per_s=20.0), dt=0.01)
+    rec = run_session(rig, est, ConstantStimulation(0.9), ref, 50, p1.stimulation, supervisor=sup)
+    sent = np.array(rig.sent)
+    assert sent.max() == 0.5
+    assert np.all(np.diff(np.r_[0.0, sent]) <= 0.2 + 1e-12)  # 20/s at 100 Hz
+    assert sent[0] == pytest.approx(0.2)
+    assert p1.current_mA(sent).max() <= p1.current_mA(0.5) + 1e-9
+    assert any(e.kind == "current_limit" for e in rec.events)
+
+
+def test_angle_guard(p1):
+    model, ref, est = _setup(p1)
+    leg = SimulatedLeg(p1.params)
+    rig = FaultyRig(leg)
+    sup = Supervisor(SupervisorConfig(angle_min_deg=60.0), dt=0.01)
+    rec = run_session(rig, est, ConstantStimulation(0.6), ref, 300, p1.stimulation, supervisor=sup)
+    theta = np.rad2deg(rec.series.theta)
+    assert theta.min() < 60.0  # the leg crossed the guard (activation and momentum carry it on)...
+    off = np.array(rig.sent)[theta < 60.0]
+    assert len(off) > 0 and np.all(off == 0.0)  # ...with the stimulation off on every such sample
+    assert any(e.kind == "angle_guard" for e in rec.events)
+    assert any(e.kind == "angle_guard_cleared" for e in rec.events)  # and falls back into the range
+
+
+def test_absolute_deadlines_do_not_drift_and_overrun_policy(p1):
+    clock = FakeClock(100.0)
+    timer = LoopTimer(0.01, clock)
+    timer.start()
+    for k in range(1000):
+        assert timer.wait(k) == 0.0
+        clock.advance(0.003)  # work
+        nxt, _ = timer.finish(k, clock.now() - 0.003)
+        assert nxt == k + 1
+    assert clock.now() == pytest.approx(100.0 + 999 * 0.01 + 0.003, abs=1e-9)
+    # an overrunning controller: skipped samples under "skip", a stop after K in a row
+    model, ref, est = _setup(p1)
+    clock = FakeClock()
+    rig = FaultyRig(SimulatedLeg(p1.params))
+    rec = run_session(rig, est, Slow(clock, at=20, extra_s=0.025), ref, 200, p1.stimulation,
+                      options=SessionOptions(realtime=True, clock=clock, overrun=OverrunPolicy("skip", 3)))
+    assert not rec.completed and "deadlines missed in a row" in rec.stop_reason
+    assert rec.timing["overruns"] == 3 and rec.timing["skipped_samples"] >= 6
+    assert rig.stimulating is False  # stop_stimulation() on the way out
+    ks = np.round(rec.series.t / 0.01).astype(int)
+    assert ks[20:].tolist() == [20, 23, 26]  # the slots whose deadlines passed were skipped
+
+
+def test_stop_file(p1, tmp_path):
+    model, ref, est = _setup(p1)
+    stop = tmp_path / "STOP"
+    rig = FaultyRig(SimulatedLeg(p1.params))
+
+    def on_sample(k, row):
+        if k == 30:
+            stop.write_text("")
+
+    with pytest.raises(EmergencyStop, match="stop file"):
+        run_session(rig, est, ConstantStimulation(0.3), ref, 200, p1.stimulation,
+                    options=SessionOptions(stop_file=stop), on_sample=on_sample)
+    assert len(rig.sent) == 31 and rig.stimulating is False
+
+
+def test_log_streams_every_sample_and_converts(p1, tmp_path):
+    model, ref, est = _setup(p1, n=400, start=1.0)
+    path = tmp_path / "s.log"
+    log = SessionLog(path, {"participant": "P1", "protocol": "regulation",
+                            "windows": {"transient": [[1, 2]], "steady": [[2, 4]]}})
+    rig = FaultyRig(SimulatedLeg(p1.params), {200: "nan"})
+    ctrl = NMPC.for_participant(p1, model=model, iterations=2)
+    rec = run_session(rig, est, ctrl, ref, 400, p1.stimulation, log=log)
+    back = read_log(path)
+    assert back.complete and len(back.series) == 400
+    assert np.array_equal(back.series.u, rec.series.u)
+    assert [e["kind"] for e in back.events] == ["sensor_invalid"]
+    res = log_to_result(path, tmp_path / "result")
+    assert (tmp_path / "result" / "timeseries.csv").exists()
+    assert res.metrics.ssrms_deg[0] == pytest.approx(
+        np.sqrt(np.nanmean(np.rad2deg(rec.series.theta - rec.series.theta_ref)[(rec.series.t >= 2) & (rec.series.t < 4)] ** 2)))
+    assert np.isfinite(res.metrics.ssrms_deg[0])  # the faulty sample is left out
+    with pytest.raises(FileExistsError):
+        SessionLog(path, {})
+
+
+SCRIPT = r"""
+import sys, time, math
+from fesmpc.model import load_participant, KneeModel
+from fesmpc.control.nmpc import NMPC
+from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
+from fesmpc.estimation import StateEstimator
+from fesmpc.plant import SimulatedLeg
+from fesmpc.runtime.rig import SimulatedRig
+from fesmpc.runtime.log import SessionLog
+from fesmpc.runtime.loop import run_session, SessionOptions
+
+class ReportingRig(SimulatedRig):
+    def write(self, u):
+        super().write(u)
+        print("u", u, flush=True)
+    def stop_stimulation(self):
+        super().stop_stimulation()
+        print("stopped", flush=True)
+
+p1 = load_participant("P1"); model = KneeModel(p1.params)
+ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0, 40)]), 0.01, 6000, 50)
+ctrl = NMPC.for_participant(p1, model=model, iterations=2)
+ctrl.set_reference(ref); ctrl.step([1.5, 0.0, 0.0], 0)  # compile before announcing
+log = SessionLog(sys.argv[1], {"participant": "P1"})
+print("ready", flush=True)
+run_session(ReportingRig(SimulatedLeg(p1.params)), StateEstimator(p1.params.Ta, 0.01), ctrl, ref, 6000,
+            p1.stimulation, log=log, options=SessionOptions(realtime=True))
+"""
+
+
+def _start(tmp_path):
+    script = tmp_path / "session.py"
+    script.write_text(SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "s.log")], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    lines = [proc.stdout.readline() for _ in range(50)]  # half a second of real-time control
+    assert all(l.startswith("u ") for l in lines)
+    return proc
+
+
+def test_sigterm_stops_stimulation_and_closes_the_log(tmp_path):
+    proc = _start(tmp_path)
+    try:
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=10)
+    finally:
+        proc.kill()
+    assert rest.strip().splitlines()[-1] == "stopped"
+    log = read_log(tmp_path / "s.log")
+    assert log.complete and "SIGTERM" in log.summary["stop_reason"]
+    assert log.events[-1]["kind"] == "emergency_stop"
+    assert len(log.series) >= 45  # the samples before the signal (it may land between write and record)
+
+
+def test_sigkill_leaves_a_readable_log_up_to_the_last_flush(tmp_path):
+    proc = _start(tmp_path)
+    try:
+        time.sleep(0.3)
+        proc.kill()
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    log = read_log(tmp_path / "s.log")
+    assert not log.complete
+    # flushed at least every 100 ms: at most ~10 samples of the ~0.8 s run are missing
+    assert len(log.series) >= 60
+    assert np.all(np.diff(log.series.t) > 0)
