@@ -158,10 +158,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = RunConfig(
         protocol=args.protocol, participant=args.participant, plant=args.plant, controller=args.controller,
         iterations=args.iterations, step=args.step, terminal=args.terminal, seed=args.seed,
-        preview=args.preview,
+        preview=args.preview, rig=args.rig, realtime=args.realtime, log=args.log, stop_file=args.stop_file,
+        fallback=args.fallback,
     )
+    if args.rig is not None:
+        from .runtime.udp import parse_rig_url
+
+        parse_rig_url(args.rig)
     out = prepare_output_dir(args.out, overwrite=args.overwrite) if args.out else None
-    result = run(cfg)
+    from .runtime.loop import EmergencyStop
+
+    try:
+        result = run(cfg)
+    except EmergencyStop as err:
+        print(f"fesmpc run: emergency stop ({err}); stimulation is off", file=sys.stderr)
+        return 143
     metrics = result.metrics.to_dict()
     if out is not None:
         result.save(out, overwrite=True)
@@ -183,8 +194,36 @@ def _cmd_run(args: argparse.Namespace) -> int:
               f"p99 {st['p99']:.1f}, max {st['max']:.1f} (chapter: 2000 us average)")
         if out is not None:
             print(f"results written to {out}")
+        timing = result.metadata.get("timing", {})
+        if result.metadata.get("realtime"):
+            print(f"real time: {int(timing.get('overruns', 0))} missed deadlines, lateness p99 "
+                  f"{timing.get('lateness_p99_ms', float('nan')):.3f} ms")
+        if result.metadata.get("stop_reason", "completed") != "completed":
+            print(f"session stopped early: {result.metadata['stop_reason']}")
     _report_compilation()
+    return 0 if result.metadata.get("stop_reason", "completed") == "completed" else 3
+
+
+def _cmd_log(args: argparse.Namespace) -> int:
+    from .runtime.log import log_to_result, read_log
+
+    if args.log_command == "show":
+        info = read_log(args.path).overview()
+        if args.json:
+            print(_dump(info))
+        else:
+            for k, v in info.items():
+                print(f"{k:>12}: {v}")
+        return 0
+    log_to_result(args.path, args.out, overwrite=args.overwrite)
+    print(f"result folder written to {args.out}")
     return 0
+
+
+def _cmd_rig_sim(args: argparse.Namespace) -> int:
+    from .runtime.udp import rig_sim_main
+
+    return rig_sim_main(args.rest)
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
@@ -256,7 +295,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="write time series, metadata, summary and figure here")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--rig", default=None, help="drive a network rig, udp://HOST:PORT (e.g. fesmpc rig-sim)")
+    p.add_argument("--realtime", action="store_true", help="pace the loop at 100 Hz in real time")
+    p.add_argument("--log", default=None, help="crash-safe session log (JSON lines) at this path")
+    p.add_argument("--stop-file", default=None, help="stop (stimulation off) as soon as this file exists")
+    p.add_argument("--fallback", choices=("none", "pid"), default="none",
+                   help="controller taking over if the main one fails (default: stop the session)")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("log", help="inspect or convert a session log")
+    logsub = p.add_subparsers(dest="log_command", metavar="ACTION", required=True)
+    q = logsub.add_parser("show", help="summarise a log: samples, duration, events, overruns")
+    q.add_argument("path", help="log file")
+    q.add_argument("--json", action="store_true", help="print JSON (keys samples, duration_s, events, overruns)")
+    q.set_defaults(func=_cmd_log)
+    q = logsub.add_parser("convert", help="write the result folder (time series, metadata, metrics) of a log")
+    q.add_argument("path", help="log file")
+    q.add_argument("--out", required=True, help="result folder")
+    q.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
+    q.set_defaults(func=_cmd_log)
+
+    p = sub.add_parser("rig-sim", help="the simulated leg in its own process, behind the UDP rig protocol",
+                       add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the rig simulator (--listen HOST:PORT ...)")
+    p.set_defaults(func=_cmd_rig_sim)
 
     p = sub.add_parser("reproduce", help="run the chapter's experiments and write report.md / report.html")
     p.add_argument("--out", default="results", help="output folder (default: results)")
@@ -278,6 +340,11 @@ _EXTRA_COMMANDS: list[Callable[[Any], None]] = []
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fesmpc`` command."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["rig-sim"]:  # its own option parser (a separate program in spirit)
+        from .runtime.udp import rig_sim_main
+
+        return rig_sim_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -291,8 +358,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:  # invalid user input: participant/protocol files, unreachable angles, ...
         print(f"fesmpc {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except (FileExistsError, FileNotFoundError, ConnectionError) as err:
+        print(f"fesmpc {args.command}: error: {err}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print(f"fesmpc {args.command}: interrupted", file=sys.stderr)
+        print(f"fesmpc {args.command}: interrupted; stimulation is off", file=sys.stderr)
         return 130
 
 

@@ -275,6 +275,16 @@ class SimulatedLeg:
         self._step += 1
         self._last_u = u
 
+    def warmup(self) -> None:
+        """Load the compiled kernels on scratch copies (no effect on the leg), before a real-time run."""
+        w = np.zeros((5, 4))
+        x = self.x.copy()
+        ring = np.zeros_like(self._ring)
+        self._k.advance(x, self._p.copy(), 0.0, 0.0, self.h, 1, self._delay_sub, ring, 0, self._pulses,
+                        self.locked_angle is not None, w[0], w[1], w[2], w[3], w[4])
+        self._k.isometric_torque(x, self._p)
+        self._k.disturbance(0.0, self._pulses)
+
     def close(self) -> None:
         """Nothing to release for a simulation (stimulation is simply no longer applied)."""
 

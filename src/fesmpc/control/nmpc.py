@@ -116,6 +116,16 @@ class NMPC:
         self._reference = reference
         self._held_k = -1
 
+    def warmup(self) -> None:
+        """Run the solver once (loading the compiled kernels), so that the first real-time step is not late."""
+        N = self.ocp.N
+        theta = self.model.rest_angle
+        a, _ = self.model.equilibrium(theta * 0.5)
+        xdes = np.tile([theta * 0.5, 0.0, a], (N + 1, 1))
+        self.solver.solve(np.array([theta, 0.0, 0.0]), xdes, np.full(N + 1, a))
+        self.solver.reset_line_search()
+        self._warm = False
+
     def set_method(self, method: GradientProjection) -> None:
         """Change the solver options (e.g. the number of iterations) at run time."""
         self.solver.set_method(method)

@@ -53,6 +53,16 @@ class RunConfig:
         NMPC terminal weight: the protocol's terminal angle (the chapter: 40 deg), or per reference.
     preview : bool
         NMPC sees the reference schedule over its horizon (False: the current reference held, the chapter).
+    rig : str or None
+        ``udp://HOST:PORT``: drive a network rig (e.g. ``fesmpc rig-sim``) instead of the in-process leg.
+    realtime : bool
+        Pace the loop at 100 Hz in real time (always on with a network rig).
+    log : str or None
+        Crash-safe session log of the regulation phase.
+    stop_file : str or None
+        The session stops, stimulation off, when this file appears.
+    fallback : {"none", "pid"}
+        Controller that takes over if the main one fails (none: the session stops).
     seed : int
         Seed of the virtual participant (parameter errors, noise).
     velocity_filter_s : float or None
@@ -69,8 +79,15 @@ class RunConfig:
     seed: int = 0
     velocity_filter_s: float | None = 0.02
     preview: bool = False
+    rig: str | None = None
+    realtime: bool = False
+    log: str | None = None
+    stop_file: str | None = None
+    fallback: Literal["none", "pid"] = "none"
 
     def __post_init__(self) -> None:
+        if self.fallback not in ("none", "pid"):
+            raise ValueError(f"`fallback` must be 'none' or 'pid', got {self.fallback!r}")
         if self.plant not in PLANTS:
             raise ValueError(f"`plant` must be one of {', '.join(PLANTS)}, got {self.plant!r}")
         if self.controller not in CONTROLLERS:
@@ -106,7 +123,9 @@ def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol) -> dict:
         "participant_source": part.source,
         "protocol": protocol.name,
         "protocol_source": protocol.source,
-        "plant": cfg.plant,
+        "plant": cfg.plant if cfg.rig is None else "rig",
+        "rig": cfg.rig or "in-process simulated leg",
+        "realtime": bool(cfg.realtime or cfg.rig),
         "controller": cfg.controller,
         "controller_settings": settings,
         "estimator": {"velocity": "backward difference", "velocity_filter_s": cfg.velocity_filter_s,
@@ -146,8 +165,17 @@ def run_protocol(
 
 
 def run(cfg: RunConfig) -> TrialResult:
-    """Run the trial described by ``cfg``."""
+    """Run the trial described by ``cfg`` (on the in-process leg, or on a network rig)."""
     return _run(cfg, load_participant(cfg.participant), load_protocol(cfg.protocol))
+
+
+def _session_options(cfg: RunConfig, networked: bool):
+    from pathlib import Path
+
+    from ..runtime.loop import SessionOptions
+
+    return SessionOptions(realtime=cfg.realtime or networked, sync_to_rig=networked,
+                          stop_file=Path(cfg.stop_file) if cfg.stop_file else None)
 
 
 def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
@@ -156,9 +184,21 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
     model = KneeModel(part.params.with_load(proto.load_kg))
     n = int(round(proto.duration_s / dt))
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, 50)
-    leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
-                     disturbances=proto.disturbances)
-    rig = SimulatedRig(leg)
+    networked = cfg.rig is not None
+    if networked:
+        from ..runtime.udp import UdpRig
+
+        if proto.isometric is not None:
+            raise ValueError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
+                             "leg (locking the arm); run its regulation part as a protocol of its own on the rig")
+        rig = UdpRig(cfg.rig, dt=dt)
+        leg = None
+    else:
+        leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
+                         disturbances=proto.disturbances)
+        rig = SimulatedRig(leg)
+    options = _session_options(cfg, networked)
+    fallback = PID.for_participant(part, dt=dt) if cfg.fallback == "pid" else None
     estimator = StateEstimator(model.params.Ta, dt, cfg.velocity_filter_s)
     ctrl = _controller(cfg, part, model, proto, dt)
     events = []
@@ -173,9 +213,24 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
         pre, events = rec.series, events + rec.events
         leg.unlock()
         t_reg = leg.t
-    rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation)
+    meta = _metadata(cfg, part, proto)
+    log = None
+    if cfg.log:
+        from ..runtime.log import SessionLog
+
+        log = SessionLog(cfg.log, meta | {"windows": {"transient": proto.transient_windows,
+                                                      "steady": proto.steady_windows,
+                                                      "current": proto.current_window}})
+    try:
+        rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation, fallback=fallback, log=log,
+                          options=options)
+    finally:
+        if networked:
+            rig.close()
     series = rec.series
     events += rec.events
+    meta["stop_reason"] = rec.stop_reason
+    meta["timing"] = rec.timing
     if proto.isometric is not None:
         iso = proto.isometric
         leg.lock(iso.angle)
@@ -184,7 +239,6 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
         post, events = rec2.series, events + rec2.events
     metrics = compute_metrics(series, proto.transient_windows, proto.steady_windows, proto.current_window,
                               pre=pre, post=post, dt=dt)
-    meta = _metadata(cfg, part, proto)
     if proto.isometric is not None:
         meta["isometric"] = asdict(proto.isometric) | {"angle_deg": math.degrees(proto.isometric.angle)}
         meta["regulation_starts_after_s"] = t_reg

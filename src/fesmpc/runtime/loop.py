@@ -52,6 +52,11 @@ class SessionOptions:
     handle_signals : bool
         Turn SIGTERM into an emergency stop while the loop runs (main thread only). Ctrl-C (SIGINT) always
         stops the loop.
+    sync_to_rig : bool
+        The rig is the clock master (a network rig streaming samples): the schedule starts at the first
+        reading, with the deadlines ``rig_phase_s`` after the expected arrival of each sample.
+    rig_phase_s : float
+        Margin after a sample's expected arrival at which the loop wakes to read it [s].
     """
 
     realtime: bool = False
@@ -59,6 +64,8 @@ class SessionOptions:
     overrun: OverrunPolicy = field(default_factory=OverrunPolicy)
     stop_file: Path | None = None
     handle_signals: bool = True
+    sync_to_rig: bool = False
+    rig_phase_s: float = 0.0005
 
 
 @dataclass
@@ -110,7 +117,8 @@ def run_session(
     Parameters
     ----------
     rig : Rig
-        Sensors and stimulator (simulated, or a real rig over the network).
+        Sensors and stimulator (simulated, or a real rig over the network). Events the rig reports in an
+        ``events`` list (e.g. malformed datagrams) are copied into the supervisor's events and the log.
     estimator : StateEstimator
         Velocity and activation estimation from the measured angle and the stimulation sent.
     controller : Controller
@@ -146,6 +154,10 @@ def run_session(
     timer = LoopTimer(dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
     clock = timer.clock
     controller.set_reference(reference)
+    if opts.realtime:  # compiled code loaded before the first deadline
+        for part in (controller, fallback, rig):
+            if part is not None and hasattr(part, "warmup"):
+                part.warmup()
     controller.reset()
     if fallback is not None:
         fallback.set_reference(reference)
@@ -164,14 +176,22 @@ def run_session(
     if opts.handle_signals and threading.current_thread() is threading.main_thread():
         old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        timer.start()
+        pending = None
+        if opts.sync_to_rig:
+            pending = rig.read()
+            timer.start(clock.now() + opts.rig_phase_s)
+        else:
+            timer.start()
         k = 0
         while k < n_steps:
             if opts.stop_file is not None and opts.stop_file.exists():
                 raise EmergencyStop(f"stop file {opts.stop_file} found")
-            late = timer.wait(k)
+            late = 0.0 if pending is not None else timer.wait(k)
             started = clock.now()
-            r = rig.read()
+            if pending is not None:
+                r, pending = pending, None
+            else:
+                r = rig.read()
             t = t_offset + k * dt
             ok = sup.check_reading(r, k, t)
             x = estimator.update(r.angle_rad, u_prev) if ok else estimator.invalidate(u_prev)
@@ -216,6 +236,11 @@ def run_session(
             u_prev = u
             if log is not None:
                 log.sample(row)
+            rig_events = getattr(rig, "events", None)
+            if rig_events:
+                while rig_events:
+                    e = rig_events.pop(0)
+                    sup.event(k, t, f"rig_{e.get('kind', 'event')}", str(e.get("detail", "")))
             while logged_events < len(sup.events):
                 if log is not None:
                     log.event(sup.events[logged_events].to_dict())

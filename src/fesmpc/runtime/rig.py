@@ -55,6 +55,10 @@ class SimulatedRig:
         """Stimulation off."""
         self.stop_stimulation()
 
+    def warmup(self) -> None:
+        """Load the simulation's compiled kernels before a real-time run."""
+        self.leg.warmup()
+
     def true_state(self) -> np.ndarray:
         """True ``[theta, omega, a, mu]`` of the simulated leg (the live array; do not modify)."""
         return self.leg.x
