@@ -131,7 +131,14 @@ def virtual_params(participant: Participant, seed: int) -> KneeParams:
     (``[virtual] param_scale``) and seeded random relative errors (normal, truncated at 2 sigma) of standard
     deviation ``param_spread`` on the dynamics (:data:`PERTURBED`) and ``static_spread`` on the static torque
     balance (:data:`PERTURBED_STATIC`), and ``theta_opt`` shifted by ``static_spread`` rad per sigma.
-    Deterministic given ``seed`` and the participant's name."""
+
+    Parameters
+    ----------
+    participant : Participant
+        The controller's participant (its parameters and ``[virtual]`` profile).
+    seed : int
+        Seed; the errors are deterministic given it and the participant's name.
+    """
     prof = participant.virtual
     rng = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(participant.name.encode())]))
     p = participant.params
@@ -303,8 +310,28 @@ def make_plant(
 ) -> SimulatedLeg:
     """The plant of a protocol: ``exact`` (the controller's model, ideal sensor) or ``virtual``.
 
-    ``fatigue`` turns the fatigue state on at the full rate (the fatigue protocol); the virtual participant
-    also fatigues slowly (a quarter of the rate) in every other protocol if its profile says so.
+    Parameters
+    ----------
+    participant : Participant
+        Whose leg.
+    kind : {"exact", "virtual"}
+        The controller's own model with an ideal sensor, or the virtual participant (see
+        :func:`virtual_params` and the participant's ``[virtual]`` profile).
+    dt : float
+        Control period [s].
+    seed : int
+        Seed of the virtual participant and of the measurement noise.
+    m_load : float
+        Mass added to the arm [kg].
+    fatigue : bool
+        Fatigue state on at the full rate (the fatigue protocol); the virtual participant also fatigues
+        slowly (a quarter of the rate) in every other protocol if its profile says so.
+    disturbances : sequence of Disturbance
+        Taps on the arm.
+    locked_angle : float, optional
+        Start locked at this angle [rad] (isometric test).
+    x0 : sequence, optional
+        Initial ``[theta, omega, a, mu]`` (default: at rest, fresh).
     """
     if kind == "exact":
         params = participant.params.with_load(m_load)

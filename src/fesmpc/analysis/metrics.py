@@ -14,9 +14,16 @@ __all__ = ["rms_error_deg", "rms_current_mA", "ntt_integral_s", "peak_torque_Nm"
 
 
 def rms_error_deg(series: TimeSeries, window: tuple[float, float]) -> float:
-    """RMS of measured angle minus reference over samples with ``t0 <= t < t1`` [deg] (NaN if none).
+    """RMS of the measured angle minus the reference over a window [deg] (NaN if no samples).
 
-    Samples without a valid reading (a sensor fault recorded as NaN) or without a reference are left out."""
+    Parameters
+    ----------
+    series : TimeSeries
+        The trial.
+    window : (float, float)
+        ``(t0, t1)`` [s]; samples with ``t0 <= t < t1``. Samples without a valid reading (a sensor fault
+        recorded as NaN) or without a reference are left out.
+    """
     m = series.window(*window) & np.isfinite(series.theta_ref) & np.isfinite(series.theta)
     if not m.any():
         return math.nan
@@ -25,7 +32,15 @@ def rms_error_deg(series: TimeSeries, window: tuple[float, float]) -> float:
 
 
 def rms_current_mA(series: TimeSeries, window: tuple[float, float]) -> float:
-    """RMS stimulation current over the window [mA] (NaN if no samples)."""
+    """RMS stimulation current over a window [mA] (NaN if no samples).
+
+    Parameters
+    ----------
+    series : TimeSeries
+        The trial.
+    window : (float, float)
+        ``(t0, t1)`` [s].
+    """
     m = series.window(*window)
     if not m.any():
         return math.nan
@@ -39,14 +54,30 @@ def peak_torque_Nm(test: TimeSeries) -> float:
 
 def ntt_integral_s(test: TimeSeries, peak: float, dt: float) -> float:
     """Normalised torque-time integral: ``sum(torque / peak) * dt`` over the test [s] (rectangle rule on
-    the samples, each held for one period ``dt``)."""
+    the samples, each held for one period).
+
+    Parameters
+    ----------
+    test : TimeSeries
+        The isometric test.
+    peak : float
+        Peak torque of the first test, for normalisation [N m].
+    dt : float
+        Sampling period [s].
+    """
     if not (math.isfinite(peak) and peak > 0):
         raise ValueError(f"peak torque for normalisation must be > 0 N m, got {peak!r}")
     return float(np.sum(test.torque / peak) * dt)
 
 
 def step_time_stats_us(series: TimeSeries) -> dict[str, float]:
-    """Controller time per step where regulation is on: ``mean``, ``median``, ``p99``, ``max`` [us]."""
+    """Controller time per step where regulation is on: ``mean``, ``median``, ``p99``, ``max`` [us].
+
+    Parameters
+    ----------
+    series : TimeSeries
+        The trial (its ``step_time`` column).
+    """
     m = np.isfinite(series.theta_ref)
     st = series.step_time[m] * 1e6 if m.any() else series.step_time * 1e6
     if len(st) == 0:
@@ -69,7 +100,21 @@ def compute_metrics(
     post: TimeSeries | None = None,
     dt: float = 0.01,
 ) -> Metrics:
-    """All metrics of a trial (windows in seconds of the regulation phase)."""
+    """All metrics of a trial.
+
+    Parameters
+    ----------
+    series : TimeSeries
+        The regulation phase.
+    transient_windows, steady_windows : sequence of (float, float)
+        Windows of the transient and steady-state RMS errors [s].
+    current_window : (float, float)
+        Window of the RMS current [s].
+    pre, post : TimeSeries, optional
+        Isometric tests before (peak torque) and after (NT-T integral) the regulation.
+    dt : float
+        Sampling period [s].
+    """
     peak = peak_torque_Nm(pre) if pre is not None else None
     ntt = ntt_integral_s(post, peak, dt) if (post is not None and peak is not None) else None
     return Metrics(

@@ -278,7 +278,25 @@ def solve_ocp(
     options: GradientProjection | None = None,
     warm_start: np.ndarray | float | None = None,
 ) -> OCPSolution:
-    """Solve one OCP (offline use). ``method`` is a name in :data:`METHODS` or a solver class."""
+    """Solve one OCP (offline use), in the spirit of ``scipy.integrate.solve_ivp``.
+
+    Parameters
+    ----------
+    ocp : OCP
+        The problem.
+    x0 : ndarray, shape (3,)
+        Initial state ``[theta, omega, a]`` [rad, rad/s, -].
+    xdes : ndarray, shape (N+1, 3)
+        State reference per stage.
+    udes : ndarray, shape (N+1,)
+        Input reference per stage.
+    method : str or type
+        A name in :data:`METHODS` or a solver class taking ``(ocp, options)``.
+    options : GradientProjection, optional
+        Solver options (default: offline mode, tol 1e-8).
+    warm_start : ndarray or float, optional
+        Initial inputs (default: ``udes``).
+    """
     cls = METHODS.get(method) if isinstance(method, str) else method
     if cls is None:
         raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")

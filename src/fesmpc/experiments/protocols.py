@@ -157,7 +157,33 @@ class IsometricTest:
 
 @dataclass(frozen=True)
 class Protocol:
-    """A protocol (SI units; see the module docstring for the file format)."""
+    """A protocol (SI units; see the module docstring for the file format).
+
+    Attributes
+    ----------
+    name, description : str
+        Identifier and free text.
+    duration_s : float
+        Length of the regulation phase [s].
+    reference : tuple of (float, float)
+        ``(start [s], angle [rad])``; no regulation before the first start.
+    load_kg : float
+        Mass added to the arm [kg] (the controller's model is told).
+    fatigue : bool
+        Fatigue state on in the plant.
+    terminal_angle : float
+        Angle of the NMPC's CARE terminal weight [rad].
+    disturbances : tuple of Disturbance
+        Taps on the arm.
+    transient_windows, steady_windows : tuple of (float, float)
+        Metric windows [s].
+    current_window : (float, float)
+        RMS-current window [s].
+    isometric : IsometricTest or None
+        Isometric tests around the regulation (fatigue sequence).
+    source : str
+        Where it was read from.
+    """
 
     name: str
     description: str
@@ -242,7 +268,13 @@ def builtin_protocols() -> list[str]:
 
 
 def load_protocol(name_or_path: str | os.PathLike[str]) -> Protocol:
-    """Load a built-in protocol by name (``"regulation"``) or a protocol file by path."""
+    """Load a protocol.
+
+    Parameters
+    ----------
+    name_or_path : str or path
+        A built-in name (``"regulation"``, ``"steps"``, ``"disturbance"``, ``"fatigue"``) or a path.
+    """
     text = str(name_or_path)
     path = Path(text)
     if text in builtin_protocols() and not path.is_file():

@@ -155,7 +155,28 @@ def run_protocol(
 ) -> TrialResult:
     """Run one protocol in simulation and return its :class:`~fesmpc.results.TrialResult`.
 
-    Parameters are those of :class:`RunConfig`; ``protocol`` and ``participant`` may also be objects.
+    Parameters
+    ----------
+    protocol : str or Protocol
+        Built-in name, path to a protocol file, or a :class:`Protocol`.
+    participant : str or Participant
+        Built-in name, path to a participant file, or a :class:`Participant`.
+    plant : {"exact", "virtual"}
+        The controller's own model with an ideal sensor, or the virtual participant.
+    controller : {"nmpc", "pid", "lqr"}
+        Feedback law.
+    iterations : int
+        NMPC gradient iterations per 10 ms step.
+    step : {"adaptive", "bb"}
+        NMPC step-size rule.
+    terminal : {"fixed", "per_reference"}
+        NMPC terminal weight: the protocol's terminal angle, or re-linearised per reference.
+    seed : int
+        Seed of the virtual participant.
+    velocity_filter_s : float or None
+        Low-pass time constant of the velocity estimate [s].
+    preview : bool
+        Let the NMPC see reference changes over its horizon.
     """
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
     part = participant if isinstance(participant, Participant) else load_participant(participant)

@@ -11,6 +11,13 @@ import numba
 N_PARAMS = 26
 
 
+@numba.njit(cache=True, inline="always")
+def _tanh(x):
+    """tanh(x) from expm1: within about 1 ulp of math.tanh, and faster than libm's tanh in these kernels."""
+    e = math.expm1(-2.0 * abs(x))
+    return math.copysign(-e / (2.0 + e), x)
+
+
 @numba.njit(cache=True)
 def f3(theta, omega, a, u_in, p):
     p_J = p[0]
@@ -41,7 +48,7 @@ def f3(theta, omega, a, u_in, p):
     inv2 = 1/p_Ta
     c0 = p_g*math.cos(theta)
     c1 = -theta
-    return (omega, -inv0*(a*p_Fmax*p_mu*(p_c1*math.tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-inv1**2*(c1 + p_theta_opt)**2) - c0*p_L_load*p_m_load - c0*p_l*p_m + omega*p_B3 + p_B1*math.tanh(omega*p_B2) - p_k1*(c1 + p_k3)*math.exp(-p_k2*theta) - p_tau_d), -inv2*(a - u_in),)
+    return (omega, -inv0*(a*p_Fmax*p_mu*(p_c1*_tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-inv1**2*(c1 + p_theta_opt)**2) - c0*p_L_load*p_m_load - c0*p_l*p_m + omega*p_B3 + p_B1*_tanh(omega*p_B2) - p_k1*(c1 + p_k3)*math.exp(-p_k2*theta) - p_tau_d), -inv2*(a - u_in),)
 
 
 @numba.njit(cache=True)
@@ -75,11 +82,11 @@ def fjac3(theta, omega, a, u_in, p):
     c0 = p_g*math.cos(theta)
     c1 = p_L_load*p_m_load
     c2 = p_l*p_m
-    c3 = math.tanh(omega*p_B2)
+    c3 = _tanh(omega*p_B2)
     c4 = -theta
     c5 = p_k1*math.exp(-p_k2*theta)
     c6 = c5*(c4 + p_k3)
-    c7 = math.tanh(omega*p_c2)
+    c7 = _tanh(omega*p_c2)
     c8 = c7*p_c1 + 1
     c9 = p_r0 + p_r1*theta + p_r2*theta**2
     c10 = inv1**2
@@ -140,7 +147,7 @@ def f4(theta, omega, a, mu, u_in, p):
     inv2 = 1/p_Ta
     c0 = p_g*math.cos(theta)
     c1 = -theta
-    return (omega, -inv0*(a*mu*p_Fmax*(p_c1*math.tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-inv1**2*(c1 + p_theta_opt)**2) - c0*p_L_load*p_m_load - c0*p_l*p_m + omega*p_B3 + p_B1*math.tanh(omega*p_B2) - p_k1*(c1 + p_k3)*math.exp(-p_k2*theta) - p_tau_d), -inv2*(a - u_in), -a*p_fat_rate*(mu - p_mu_min) + p_rec_rate*(a - 1)*(mu - 1),)
+    return (omega, -inv0*(a*mu*p_Fmax*(p_c1*_tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-inv1**2*(c1 + p_theta_opt)**2) - c0*p_L_load*p_m_load - c0*p_l*p_m + omega*p_B3 + p_B1*_tanh(omega*p_B2) - p_k1*(c1 + p_k3)*math.exp(-p_k2*theta) - p_tau_d), -inv2*(a - u_in), -a*p_fat_rate*(mu - p_mu_min) + p_rec_rate*(a - 1)*(mu - 1),)
 
 
 @numba.njit(cache=True)
@@ -176,11 +183,11 @@ def fjac4(theta, omega, a, mu, u_in, p):
     c0 = p_g*math.cos(theta)
     c1 = p_L_load*p_m_load
     c2 = p_l*p_m
-    c3 = math.tanh(omega*p_B2)
+    c3 = _tanh(omega*p_B2)
     c4 = -theta
     c5 = p_k1*math.exp(-p_k2*theta)
     c6 = c5*(c4 + p_k3)
-    c7 = math.tanh(omega*p_c2)
+    c7 = _tanh(omega*p_c2)
     c8 = c7*p_c1 + 1
     c9 = p_r0 + p_r1*theta + p_r2*theta**2
     c10 = inv1**2
@@ -223,4 +230,4 @@ def muscle_torque(theta, omega, a, p):
     p_r2 = p[15]
     p_c1 = p[16]
     p_c2 = p[17]
-    return a*p_Fmax*(p_c1*math.tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-(-p_theta_opt + theta)**2/p_w**2)
+    return a*p_Fmax*(p_c1*_tanh(omega*p_c2) + 1)*(p_r0 + p_r1*theta + p_r2*theta**2)*math.exp(-(-p_theta_opt + theta)**2/p_w**2)

@@ -48,11 +48,19 @@ import math
 import numba
 
 N_PARAMS = {n_params}
+
+
+@numba.njit(cache=True, inline="always")
+def _tanh(x):
+    """tanh(x) from expm1: within about 1 ulp of math.tanh, and faster than libm's tanh in these kernels."""
+    e = math.expm1(-2.0 * abs(x))
+    return math.copysign(-e / (2.0 + e), x)
 '''
 
 
 def _print(expr: sp.Expr, u: sp.Symbol) -> str:
-    return pycode(expr.subs(u, sp.Symbol("u_in")), fully_qualified_modules=True)
+    text = pycode(expr.subs(u, sp.Symbol("u_in")), fully_qualified_modules=True)
+    return text.replace("math.tanh(", "_tanh(")
 
 
 def _hoist_parameter_reciprocals(
@@ -149,7 +157,7 @@ def generate_source(muscle: MuscleModel = HILL) -> str:
     for i, s in enumerate(m3.params):
         if s in used:
             lines.append(f"    {s.name} = p[{i}]")
-    lines.append(f"    return {pycode(torque, fully_qualified_modules=True)}")
+    lines.append(f"    return {pycode(torque, fully_qualified_modules=True).replace('math.tanh(', '_tanh(')}")
     parts = [
         _HEADER.format(name=muscle.name, n_params=len(m3.params)),
         _state_functions(m3, "3"),

@@ -257,7 +257,29 @@ class VirtualProfile:
 
 @dataclass(frozen=True)
 class Participant:
-    """One participant: model parameters, stimulator settings, NMPC weights, PID gains, mismatch profile."""
+    """One participant: model parameters, stimulator settings, NMPC weights, PID gains, mismatch profile.
+
+    Attributes
+    ----------
+    name : str
+        Identifier (``P1``).
+    params : KneeParams
+        Parameters of the knee model (SI units).
+    stimulation : Stimulation
+        Stimulator settings and the hard current limit.
+    Q : ndarray, shape (3, 3)
+        NMPC state weight (on ``[theta, omega, a]`` in rad, rad/s, -).
+    R : float
+        NMPC input weight.
+    pid : PIDGains
+        Gains of the comparison PID.
+    virtual : VirtualProfile
+        Mismatch profile of the virtual participant.
+    description : str
+        Free text.
+    source : str
+        ``built-in`` or the file it was read from.
+    """
 
     name: str
     params: KneeParams
@@ -366,7 +388,13 @@ def list_participants(extra_dirs: list[Path] | None = None) -> list[Participant]
 
 
 def load_participant(name_or_path: str | os.PathLike[str]) -> Participant:
-    """Load a participant by built-in name (``"P1"``), by name from a user folder, or from a file path."""
+    """Load a participant.
+
+    Parameters
+    ----------
+    name_or_path : str or path
+        A built-in name (``"P1"``), the name of a file in ``$FESMPC_PARTICIPANTS``, or a path to a file.
+    """
     text = str(name_or_path)
     path = Path(text)
     if path.suffix == ".toml" or os.sep in text or path.is_file():

@@ -68,7 +68,23 @@ SIGMOID = MuscleModel("sigmoid", _sigmoid_torque, extra_params=("s_k", "s_a"))
 
 @dataclass(frozen=True)
 class SymbolicModel:
-    """Symbolic right-hand side ``f(x, u; p)`` and its Jacobians."""
+    """Symbolic right-hand side ``f(x, u; p)`` and its Jacobians.
+
+    Attributes
+    ----------
+    states : tuple of Symbol
+        ``theta, omega, a`` (and ``mu`` with the fatigue state).
+    u : Symbol
+        Normalised stimulation.
+    params : tuple of Symbol
+        Parameter symbols in the order of the parameter vector.
+    f : Matrix
+        Right-hand side.
+    A, B : Matrix
+        ``df/dx`` and ``df/du``.
+    muscle_torque : Expr
+        The muscle model's torque.
+    """
 
     states: tuple[sp.Symbol, ...]
     u: sp.Symbol

@@ -51,7 +51,13 @@ class MonotonicClock:
 
 
 class FakeClock:
-    """A clock for tests: time advances only when waited on or advanced explicitly."""
+    """A clock for tests: time advances only when waited on or advanced explicitly.
+
+    Parameters
+    ----------
+    t0 : float
+        Initial time [s].
+    """
 
     def __init__(self, t0: float = 0.0) -> None:
         self.t = float(t0)

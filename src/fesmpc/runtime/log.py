@@ -134,7 +134,13 @@ class LogContents:
 
 
 def read_log(path: str | Path) -> LogContents:
-    """Read a log, tolerating a torn last line (a process killed mid-write)."""
+    """Read a log, tolerating a torn last line (a process killed mid-write).
+
+    Parameters
+    ----------
+    path : str or Path
+        The log file.
+    """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"log file {p} does not exist")
@@ -173,7 +179,17 @@ def read_log(path: str | Path) -> LogContents:
 
 
 def log_to_result(path: str | Path, out_dir: str | Path | None = None, *, overwrite: bool = False) -> TrialResult:
-    """Convert a log to a :class:`TrialResult` (and write its folder if ``out_dir`` is given)."""
+    """Convert a log to a :class:`TrialResult` (metrics over the windows stored in its metadata).
+
+    Parameters
+    ----------
+    path : str or Path
+        The log file.
+    out_dir : str or Path, optional
+        Write the result folder here.
+    overwrite : bool
+        Allow a non-empty ``out_dir``.
+    """
     from ..analysis.metrics import compute_metrics
 
     log = read_log(path)

@@ -96,6 +96,8 @@ class Supervisor:
         Limits.
     dt : float
         Sampling period [s] (for the slew and jump limits).
+    events : list of Event
+        Interventions so far (cleared by :meth:`reset`).
     """
 
     config: SupervisorConfig = field(default_factory=SupervisorConfig)
