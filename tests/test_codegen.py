@@ -47,3 +47,14 @@ def test_muscle_name_validated(p1):
     bad = MuscleModel("Bad Name!", HILL.torque)
     with pytest.raises(ValueError, match="MuscleModel.name"):
         KneeModel(p1.params, bad)
+
+
+def test_generated_tanh_matches_libm():
+    import math
+
+    from fesmpc.model._kernels_hill import _tanh
+
+    xs = np.r_[0.0, np.logspace(-300, 3, 4000), -np.logspace(-300, 3, 4000), np.linspace(-5, 5, 2001)]
+    for x in xs:
+        want = math.tanh(x)
+        assert abs(_tanh(x) - want) <= 4e-16 * max(abs(want), 1e-300), x
