@@ -212,7 +212,7 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
         if proto.isometric is not None:
             raise ValueError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
                              "leg (locking the arm); run its regulation part as a protocol of its own on the rig")
-        rig = UdpRig(cfg.rig, dt=dt)
+        rig = UdpRig(cfg.rig, dt=dt, read_timeout_s=1.5 * dt)  # the rig paces the loop: wait for its next sample
         leg = None
     else:
         leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,

@@ -163,6 +163,20 @@ class LoopTimer:
         self.consecutive = 0
         return k + 1, False
 
+    def record_external(self, late: float, busy: float, overran: bool) -> bool:
+        """Account for a sample paced by someone else (a rig streaming samples): its lateness [s], its busy
+        time [s] and whether it overran; returns whether the overrun limit was reached."""
+        if math.isfinite(late):
+            self._lateness.append(late)
+        self._busy.append(busy)
+        if overran:
+            self.overruns += 1
+            self.consecutive += 1
+            self.max_consecutive_seen = max(self.max_consecutive_seen, self.consecutive)
+            return self.consecutive >= self.policy.max_consecutive
+        self.consecutive = 0
+        return False
+
     def summary(self) -> dict[str, float]:
         """Jitter and overruns: lateness median/p99/max [ms], busy time median/p99 [ms], counts."""
         late = np.asarray(self._lateness) * 1e3

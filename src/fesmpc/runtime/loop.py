@@ -53,10 +53,10 @@ class SessionOptions:
         Turn SIGTERM into an emergency stop while the loop runs (main thread only). Ctrl-C (SIGINT) always
         stops the loop.
     sync_to_rig : bool
-        The rig is the clock master (a network rig streaming samples): the schedule starts at the first
-        reading, with the deadlines ``rig_phase_s`` after the expected arrival of each sample.
-    rig_phase_s : float
-        Margin after a sample's expected arrival at which the loop wakes to read it [s].
+        The rig is the clock master (a network rig streaming one sample per period): the loop runs on the
+        rig's samples (``read`` waits for the next one) and takes the sample number from the rig, so two
+        clocks never drift apart. Lateness is the arrival of a sample after the time the rig's own clock
+        says it was due; an overrun is a sample finished after the next one was due.
     """
 
     realtime: bool = False
@@ -65,7 +65,6 @@ class SessionOptions:
     stop_file: Path | None = None
     handle_signals: bool = True
     sync_to_rig: bool = False
-    rig_phase_s: float = 0.0005
 
 
 @dataclass
@@ -175,22 +174,36 @@ def run_session(
     old_handler = None
     if opts.handle_signals and threading.current_thread() is threading.main_thread():
         old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
+    rig_paced = opts.sync_to_rig
     try:
         pending = None
-        if opts.sync_to_rig:
+        seq0, t_first, rig_t0 = 0, 0.0, 0.0
+        if rig_paced:
             pending = rig.read()
-            timer.start(clock.now() + opts.rig_phase_s)
+            if not pending.fresh or pending.seq < 0:
+                raise SessionAbort("the rig sent no numbered sample to start the session on")
+            seq0, t_first, rig_t0 = pending.seq, clock.now(), pending.t
+            timer.start(t_first)
         else:
             timer.start()
         k = 0
         while k < n_steps:
             if opts.stop_file is not None and opts.stop_file.exists():
                 raise EmergencyStop(f"stop file {opts.stop_file} found")
-            late = 0.0 if pending is not None else timer.wait(k)
-            started = clock.now()
-            if pending is not None:
-                r, pending = pending, None
+            if rig_paced:
+                if pending is not None:
+                    r, pending = pending, None
+                else:
+                    r = rig.read()
+                started = clock.now()
+                if r.fresh:
+                    k = r.seq - seq0
+                    if k >= n_steps:
+                        break
+                late = started - (t_first + (r.t - rig_t0)) if r.fresh else math.nan
             else:
+                late = timer.wait(k)
+                started = clock.now()
                 r = rig.read()
             t = t_offset + k * dt
             ok = sup.check_reading(r, k, t)
@@ -247,11 +260,19 @@ def run_session(
                 logged_events += 1
             if on_sample is not None:
                 on_sample(k, dict(zip(COLUMNS, row)))
-            nxt, too_many = timer.finish(k, started)
-            if nxt > k + 1:
-                sup.event(k, t, "deadline_missed", f"sample {k} overran; skipped {nxt - k - 1} sample(s)")
-            elif timer.consecutive:
-                sup.event(k, t, "deadline_missed", f"sample {k} overran the next deadline")
+            if rig_paced:
+                done = clock.now()
+                overran = done > t_first + (r.t - rig_t0) + dt if r.fresh else False
+                too_many = timer.record_external(late, done - started, overran)
+                if overran:
+                    sup.event(k, t, "deadline_missed", f"sample {k} finished after the next sample was due")
+                nxt = k + 1
+            else:
+                nxt, too_many = timer.finish(k, started)
+                if nxt > k + 1:
+                    sup.event(k, t, "deadline_missed", f"sample {k} overran; skipped {nxt - k - 1} sample(s)")
+                elif timer.consecutive:
+                    sup.event(k, t, "deadline_missed", f"sample {k} overran the next deadline")
             if too_many:
                 timer.consecutive = 0
                 sup.controller_failed(k, t, f"{opts.overrun.max_consecutive} deadlines missed in a row", fallback is not None)
