@@ -23,6 +23,7 @@ from ..plant import make_plant
 from ..results import TrialResult
 from ..runtime.loop import run_session
 from ..runtime.rig import SimulatedRig
+from ..runtime.safety import Supervisor, SupervisorConfig
 from .protocols import Protocol, load_protocol
 
 __all__ = ["RunConfig", "run", "run_protocol", "CONTROLLERS", "PLANTS"]
@@ -214,12 +215,18 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
                              "leg (locking the arm); run its regulation part as a protocol of its own on the rig")
         rig = UdpRig(cfg.rig, dt=dt, read_timeout_s=1.5 * dt)  # the rig paces the loop: wait for its next sample
         leg = None
+        if rig.participant_name and rig.participant_name != part.name:
+            rig.close()
+            raise ValueError(f"the rig at {cfg.rig} is set up for participant {rig.participant_name!r}, "
+                             f"but this session is for {part.name!r}")
     else:
         leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
                          disturbances=proto.disturbances)
         rig = SimulatedRig(leg)
     options = _session_options(cfg, networked)
     fallback = PID.for_participant(part, dt=dt) if cfg.fallback == "pid" else None
+    u_limit = min(1.0, part.stimulation.u_max, getattr(rig, "u_max", 1.0))  # the stricter of file and rig
+    supervisor = Supervisor(SupervisorConfig(u_max=u_limit), dt=dt)
     estimator = StateEstimator(model.params.Ta, dt, cfg.velocity_filter_s)
     ctrl = _controller(cfg, part, model, proto, dt)
     events = []
@@ -243,8 +250,8 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
                                                       "steady": proto.steady_windows,
                                                       "current": proto.current_window}})
     try:
-        rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation, fallback=fallback, log=log,
-                          options=options)
+        rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation, supervisor=supervisor,
+                          fallback=fallback, log=log, options=options)
     finally:
         if networked:
             rig.close()
