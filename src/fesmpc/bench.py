@@ -5,6 +5,8 @@ references 40 / 20 / 60 / 40 deg (3 s each); the plant is the controller's own m
 1 kHz. For each step rule (adaptive line search, Barzilai-Borwein) and 1, 2, 5, 10 gradient iterations per
 step it measures the time of ``NMPC.step`` (median, 99th percentile) and the closed-loop cost
 ``sum_k dt * l(x_k, u_k)`` relative to the closed loop of the converged solver (IPOPT, warm started).
+Every controller here sees the reference over its horizon (``preview=True``), so that the gradient projection
+and IPOPT solve the same OCP at every step.
 """
 
 from __future__ import annotations
@@ -129,7 +131,8 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
             say(f"gradient projection, {rule} step, {it} iteration(s)")
             times = []
             for rep in range(cfg.repeats + 1):
-                ctrl = NMPC.for_participant(part, model=model, iterations=it, step=rule, horizon=cfg.horizon)
+                ctrl = NMPC.for_participant(part, model=model, iterations=it, step=rule, horizon=cfg.horizon,
+                                            preview=True)
                 ctrl.set_reference(ref)
                 run = closed_loop(ctrl.step, part, ref, cfg.steps)
                 if rep > 0:
@@ -149,7 +152,7 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
     if converged_cost is None:
         say("converged closed loop (gradient projection to tol 1e-8)")
         ctrl = NMPC(model, NMPC.for_participant(part, model=model).ocp.cost, horizon=cfg.horizon,
-                    method=GradientProjection(max_iter=5000, tol=1e-8, step="bb"))
+                    method=GradientProjection(max_iter=5000, tol=1e-8, step="bb"), preview=True)
         ctrl.set_reference(ref)
         converged_cost = closed_loop(ctrl.step, part, ref, cfg.steps)["cost"]
     result["converged_cost"] = converged_cost
