@@ -287,3 +287,38 @@ def test_sigkill_leaves_a_readable_log_up_to_the_last_flush(tmp_path):
     # flushed at least every 100 ms: at most ~10 samples of the ~0.8 s run are missing
     assert len(log.series) >= 60
     assert np.all(np.diff(log.series.t) > 0)
+
+
+class StreamingRig(SimulatedRig):
+    """A rig that is the clock master: sample k is stamped k dt by the rig and arrives ``transit(k)`` later on
+    the controller's (fake) clock, as a network rig's datagrams do."""
+
+    def __init__(self, leg, clock, transit):
+        super().__init__(leg)
+        self.clock, self.transit, self.k = clock, transit, 0
+
+    def read(self):
+        arrival = 50.0 + self.k * 0.01 + self.transit(self.k)
+        if self.clock.now() < arrival:
+            self.clock.sleep_until(arrival)
+        r = replace(self.leg.read(), t=self.k * 0.01, seq=self.k + 1)
+        self.k += 1
+        return r
+
+
+def test_rig_paced_lateness_is_measured_from_the_quickest_arrival(p1):
+    # the first sample arrives 3 ms after its stamp, the usual one 0.2 ms, sample 60 2.2 ms: lateness is 2 ms
+    # at sample 60 and 0 elsewhere (not -2.8 ms, as it would be measured from a first sample that came late)
+    model, ref, est = _setup(p1, n=120)
+    clock = FakeClock(40.0)
+    transit = lambda k: 3e-3 if k == 0 else (2.2e-3 if k == 60 else 2e-4)  # noqa: E731
+    slow = Slow(clock, at=90, extra_s=0.0)
+    slow.step = lambda x, k: (clock.advance(0.012) if k == 90 else None) or 0.3
+    rec = run_session(StreamingRig(SimulatedLeg(p1.params), clock, transit), est, slow, ref, 120, p1.stimulation,
+                      options=SessionOptions(sync_to_rig=True, clock=clock, handle_signals=False))
+    late = rec.series.lateness
+    assert late[0] == 0.0 and np.all(np.abs(late[1:60]) < 1e-9) and np.all(np.abs(late[61:91]) < 1e-9)
+    assert late[60] == pytest.approx(2e-3, abs=1e-9)
+    assert late[91] == pytest.approx(2e-3, abs=1e-9)  # sample 91 was read 2 ms late: sample 90 took 12 ms
+    assert rec.timing["overruns"] == 1
+    assert [e.k for e in rec.events if e.kind == "deadline_missed"] == [90]

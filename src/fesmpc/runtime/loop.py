@@ -55,8 +55,9 @@ class SessionOptions:
     sync_to_rig : bool
         The rig is the clock master (a network rig streaming one sample per period): the loop runs on the
         rig's samples (``read`` waits for the next one) and takes the sample number from the rig, so two
-        clocks never drift apart. Lateness is the arrival of a sample after the time the rig's own clock
-        says it was due; an overrun is a sample finished after the next one was due.
+        clocks never drift apart. Lateness is how much later a sample arrived, relative to the rig's stamp
+        on it, than the quickest sample so far (arrival minus stamp is the clock offset plus the transit;
+        its running minimum is the baseline); an overrun is a sample finished after the next one was due.
     """
 
     realtime: bool = False
@@ -177,12 +178,15 @@ def run_session(
     rig_paced = opts.sync_to_rig
     try:
         pending = None
-        seq0, t_first, rig_t0 = 0, 0.0, 0.0
+        seq0, t_first, offset = 0, 0.0, math.inf
         if rig_paced:
             pending = rig.read()
             if not pending.fresh or pending.seq < 0:
                 raise SessionAbort("the rig sent no numbered sample to start the session on")
-            seq0, t_first, rig_t0 = pending.seq, clock.now(), pending.t
+            seq0, t_first = pending.seq, clock.now()
+            # arrival time minus the rig's stamp: clock offset plus transit; its smallest value so far is the
+            # baseline of the lateness (a first sample that happened to arrive late must not bias it)
+            offset = t_first - pending.t
             timer.start(t_first)
         else:
             timer.start()
@@ -200,7 +204,11 @@ def run_session(
                     k = r.seq - seq0
                     if k >= n_steps:
                         break
-                late = started - (t_first + (r.t - rig_t0)) if r.fresh else math.nan
+                if r.fresh:
+                    offset = min(offset, started - r.t)
+                    late = started - (r.t + offset)
+                else:
+                    late = math.nan
             else:
                 late = timer.wait(k)
                 started = clock.now()
@@ -262,7 +270,7 @@ def run_session(
                 on_sample(k, dict(zip(COLUMNS, row)))
             if rig_paced:
                 done = clock.now()
-                overran = done > t_first + (r.t - rig_t0) + dt if r.fresh else False
+                overran = done > r.t + offset + dt if r.fresh else False
                 too_many = timer.record_external(late, done - started, overran)
                 if overran:
                     sup.event(k, t, "deadline_missed", f"sample {k} finished after the next sample was due")
