@@ -322,3 +322,26 @@ def test_rig_paced_lateness_is_measured_from_the_quickest_arrival(p1):
     assert late[91] == pytest.approx(2e-3, abs=1e-9)  # sample 91 was read 2 ms late: sample 90 took 12 ms
     assert rec.timing["overruns"] == 1
     assert [e.k for e in rec.events if e.kind == "deadline_missed"] == [90]
+
+
+def test_paced_loop_pauses_the_garbage_collector_and_restores_it(p1):
+    import gc
+
+    seen = []
+
+    class Probe(Raising):
+        def step(self, x, k):
+            seen.append(gc.isenabled())
+            if k == 30:
+                raise RuntimeError("boom")  # the way out through a controller failure restores it too
+            return 0.2
+
+    model, ref, est = _setup(p1, n=60)
+    assert gc.isenabled()
+    rec = run_session(FaultyRig(SimulatedLeg(p1.params)), est, Probe(0), ref, 60, p1.stimulation,
+                      options=SessionOptions(realtime=True, clock=FakeClock(), handle_signals=False))
+    assert not rec.completed and seen and not any(seen)
+    assert gc.isenabled()
+    seen.clear()
+    run_session(FaultyRig(SimulatedLeg(p1.params)), est, Probe(99), ref, 20, p1.stimulation)  # not paced
+    assert all(seen)

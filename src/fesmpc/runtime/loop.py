@@ -8,6 +8,7 @@ Ctrl-C, SIGTERM, a stop file, or any exception.
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import threading
@@ -42,7 +43,9 @@ class SessionOptions:
     Attributes
     ----------
     realtime : bool
-        Pace on absolute deadlines ``t0 + k dt`` (False: as fast as possible, for simulation).
+        Pace on absolute deadlines ``t0 + k dt`` (False: as fast as possible, for simulation). A paced loop
+        (this or ``sync_to_rig``) runs with Python's cyclic garbage collector paused (re-enabled on the way
+        out): a full collection takes tens of milliseconds.
     clock : Clock or None
         Time source for real time (default: the monotonic clock); tests inject a fake clock.
     overrun : OverrunPolicy
@@ -176,6 +179,13 @@ def run_session(
     if opts.handle_signals and threading.current_thread() is threading.main_thread():
         old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
     rig_paced = opts.sync_to_rig
+    # a paced loop runs with the cyclic garbage collector off (one collection first): a full collection of
+    # this process's objects takes tens of milliseconds, several missed deadlines; reference counting still
+    # frees everything the loop allocates
+    gc_paused = (opts.realtime or rig_paced) and gc.isenabled()
+    if gc_paused:
+        gc.collect()
+        gc.disable()
     try:
         pending = None
         seq0, t_first, offset = 0, 0.0, math.inf
@@ -304,6 +314,8 @@ def run_session(
         try:
             rig.stop_stimulation()
         finally:
+            if gc_paused:
+                gc.enable()
             if old_handler is not None:
                 signal.signal(signal.SIGTERM, old_handler)
             timing = timer.summary()
