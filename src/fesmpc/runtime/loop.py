@@ -179,12 +179,11 @@ def run_session(
     if opts.handle_signals and threading.current_thread() is threading.main_thread():
         old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
     rig_paced = opts.sync_to_rig
-    # a paced loop runs with the cyclic garbage collector off (one collection first): a full collection of
-    # this process's objects takes tens of milliseconds, several missed deadlines; reference counting still
-    # frees everything the loop allocates
+    # a paced loop runs with the cyclic garbage collector off: a full collection of this process's objects
+    # takes tens of milliseconds, several missed deadlines (so no collection here either: a network rig is
+    # already streaming); reference counting still frees everything the loop allocates
     gc_paused = (opts.realtime or rig_paced) and gc.isenabled()
     if gc_paused:
-        gc.collect()
         gc.disable()
     try:
         pending = None
