@@ -56,6 +56,9 @@ class RunConfig:
         NMPC sees the reference schedule over its horizon (False: the current reference held, the chapter).
     rig : str or None
         ``udp://HOST:PORT``: drive a network rig (e.g. ``fesmpc rig-sim``) instead of the in-process leg.
+    rig_spin_ms : float
+        With a network rig: spin instead of sleeping this long either side of each sample's expected arrival
+        [ms] (0: always sleep; see :class:`~fesmpc.runtime.udp.UdpRig`).
     realtime : bool
         Pace the loop at 100 Hz in real time (always on with a network rig).
     log : str or None
@@ -81,6 +84,7 @@ class RunConfig:
     velocity_filter_s: float | None = 0.02
     preview: bool = False
     rig: str | None = None
+    rig_spin_ms: float = 0.8
     realtime: bool = False
     log: str | None = None
     stop_file: str | None = None
@@ -95,6 +99,8 @@ class RunConfig:
             raise ValueError(f"`controller` must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or not 1 <= self.iterations <= 1000:
             raise ValueError(f"`iterations` must be an integer in [1, 1000], got {self.iterations!r}")
+        if not (isinstance(self.rig_spin_ms, (int, float)) and 0.0 <= self.rig_spin_ms <= 5.0):
+            raise ValueError(f"`rig_spin_ms` must be in [0, 5] ms, got {self.rig_spin_ms!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"`seed` must be a non-negative integer, got {self.seed!r}")
 
@@ -213,7 +219,8 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
         if proto.isometric is not None:
             raise ValueError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
                              "leg (locking the arm); run its regulation part as a protocol of its own on the rig")
-        rig = UdpRig(cfg.rig, dt=dt, read_timeout_s=1.5 * dt)  # the rig paces the loop: wait for its next sample
+        # the rig paces the loop: read waits for its next sample
+        rig = UdpRig(cfg.rig, dt=dt, read_timeout_s=1.5 * dt, spin_s=cfg.rig_spin_ms * 1e-3)
         leg = None
         if rig.participant_name and rig.participant_name != part.name:
             rig.close()

@@ -805,6 +805,11 @@ class UdpRig:
         Keep the last this many SENSOR messages received in :attr:`sensors` (0: none), for logging.
     max_events : int
         At most this many entries in :attr:`events` (the counters in :meth:`stats` go on).
+    spin_s : float
+        :meth:`read` spins (polls the socket without sleeping) from this long before the next sample is
+        expected (the last arrival plus ``dt``) to as long after it [s]; outside that window it sleeps in
+        ``select``. A process woken from sleep by the kernel starts late and on cold caches (a few hundred
+        microseconds); 0 never spins.
     """
 
     def __init__(
@@ -819,10 +824,11 @@ class UdpRig:
         connect: bool = True,
         keep_sensors: int = 0,
         max_events: int = 1000,
+        spin_s: float = 0.0008,
     ) -> None:
         self.host, self.port = _rig_address(address)
         for name, v in (("timeout_s", timeout_s), ("read_timeout_s", read_timeout_s), ("dt", dt),
-                        ("watchdog_s", watchdog_s)):
+                        ("watchdog_s", watchdog_s), ("spin_s", spin_s)):
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
         if timeout_s <= 0 or attempts < 1:
@@ -833,6 +839,7 @@ class UdpRig:
         self.requested_watchdog_s = float(watchdog_s)
         self.attempts = int(attempts)
         self.max_events = int(max_events)
+        self.spin_s = float(spin_s)
         #: Incidents for the controller's log: dicts with ``kind``, ``detail``, ``t`` (``time.monotonic()``
         #: [s]) and ``sample`` (the newest sample index, -1 before any).
         self.events: list[dict[str, Any]] = []
@@ -848,6 +855,7 @@ class UdpRig:
         self._tx = _SeqCounter()
         self._newest: Sensor | None = None
         self._newest_index = -1  # unwrapped sample index of _newest
+        self._newest_arrival = -math.inf  # time.monotonic() when _newest arrived [s]
         self._returned: int | None = None  # unwrapped index of the sample last returned by read()
         self._last_send = 0.0
         self._unreachable = False
@@ -890,6 +898,7 @@ class UdpRig:
             raise RigConnectionError(f"cannot reach {url}: {err}") from None
         self._sock = sock
         self._newest, self._newest_index, self._returned = None, -1, None
+        self._newest_arrival = -math.inf
         self._ring_cmd_seq[:], self._ring_cmd_sample[:], self._ring_answered[:] = 0, -1, -1
         refused = False
         ack: HelloAck | None = None
@@ -982,9 +991,18 @@ class UdpRig:
         self._drain()
         if not self._has_new():
             end = now + self.read_timeout_s
+            expected = self._newest_arrival + (self.dt if math.isfinite(self.dt) else 0.0)
+            spin = self.spin_s
             while not self._has_new():
-                remaining = end - time.monotonic()
-                if remaining <= 0 or not self._wait_readable(remaining):
+                t = time.monotonic()
+                remaining = end - t
+                if remaining <= 0:
+                    break
+                if spin > 0.0 and expected - spin <= t <= expected + spin:
+                    self._drain()  # non-blocking poll: spinning around the expected arrival
+                    continue
+                wait = remaining if t > expected else min(remaining, expected - spin - t)
+                if not self._wait_readable(wait) and wait >= remaining:
                     break
                 self._drain()
         s = self._newest
@@ -1186,6 +1204,7 @@ class UdpRig:
             if msg.rejected and not prev.rejected:
                 self._event("rig_rejected", "the rig rejected a command; stimulation off")
         self._newest = msg
+        self._newest_arrival = time.monotonic()
         # was the interval ending here driven by the command answering the previous sample?
         prev_index = self._newest_index - 1
         if prev_index >= 0 and self._ring_answered[prev_index & 255] == prev_index:
