@@ -323,3 +323,17 @@ def test_save_figure_closes_pyplot_figures(tmp_path):
     assert fig.number in plt.get_fignums()
     save_figure(fig, tmp_path / "fig")
     assert fig.number not in plt.get_fignums()
+
+
+def test_step_time_stats_leave_out_samples_without_a_controller_step():
+    from fesmpc.analysis.metrics import step_time_stats_us
+
+    s = series()
+    st = np.linspace(1e-5, 1e-4, len(s.t))
+    on = np.isfinite(s.theta_ref)
+    st[np.flatnonzero(on)[[3, 40]]] = np.nan  # two samples with a sensor fault: the controller did not run
+    fields = {name: getattr(s, name) for name in s.__dataclass_fields__} | {"step_time": st}
+    stats = step_time_stats_us(TimeSeries(**fields))
+    kept = st[on & np.isfinite(st)] * 1e6
+    assert stats == pytest.approx({"mean": kept.mean(), "median": np.median(kept),
+                                   "p99": np.percentile(kept, 99), "max": kept.max()})

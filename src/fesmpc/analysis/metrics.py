@@ -73,6 +73,9 @@ def ntt_integral_s(test: TimeSeries, peak: float, dt: float) -> float:
 def step_time_stats_us(series: TimeSeries) -> dict[str, float]:
     """Controller time per step where regulation is on: ``mean``, ``median``, ``p99``, ``max`` [us].
 
+    Samples in which the controller did not run (its time is NaN: a sensor fault, the supervisor holding
+    stimulation off) are left out.
+
     Parameters
     ----------
     series : TimeSeries
@@ -80,6 +83,7 @@ def step_time_stats_us(series: TimeSeries) -> dict[str, float]:
     """
     m = np.isfinite(series.theta_ref)
     st = series.step_time[m] * 1e6 if m.any() else series.step_time * 1e6
+    st = st[np.isfinite(st)]
     if len(st) == 0:
         return {"mean": math.nan, "median": math.nan, "p99": math.nan, "max": math.nan}
     return {
