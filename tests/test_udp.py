@@ -605,3 +605,57 @@ def test_killed_rig_gives_stale_readings_not_errors():
             rig.stop_stimulation()
         finally:
             rig.close()
+
+
+def test_spinning_read_is_bounded_and_returns_a_sample_as_it_arrives():
+    with pytest.raises(ValueError, match="`spin_s` must be finite and >= 0"):
+        UdpRig(("127.0.0.1", 9), spin_s=-1.0, connect=False)
+    fake = FakeRig()
+    rig = None
+    try:
+        rig = UdpRig(fake.addr, read_timeout_s=0.03, spin_s=0.002)
+        assert rig.read().fresh  # the first sample, received during the handshake
+        # nothing new: read gives up after read_timeout_s (spinning only around the expected arrival)
+        t0 = time.monotonic()
+        r = rig.read()
+        assert not r.fresh and 0.025 < time.monotonic() - t0 < 0.06
+        # a sample arriving while read waits (before, inside and after the spin window) is returned at once
+        for delay in (0.004, 0.0105, 0.02):
+            seq = rig.read().seq  # stale: the last sample
+            sample = seq + 1
+            timer = threading.Timer(delay, fake.send, (encode_sensor(sample + 2, sample, 1.0, 1.4, 0.0, 0, 0),))
+            t0 = time.monotonic()
+            timer.start()
+            r = rig.read()
+            waited = time.monotonic() - t0
+            timer.join()
+            assert r.fresh and r.seq == sample and r.angle_rad == 1.4
+            assert delay - 1e-3 < waited < delay + 0.01, (delay, waited)
+    finally:
+        if rig is not None:
+            rig.close()
+        fake.close()
+
+
+def test_rig_sim_takes_arrival_times_from_the_kernel_not_from_when_it_reads():
+    from fesmpc.runtime.udp import RigSimServer
+
+    server = RigSimServer("P1")
+    try:
+        if not server._rx_stamps:
+            pytest.skip("no kernel receive time stamps on this platform (the server waits on its socket)")
+        seen = []
+        server._handle = lambda data, addr, now: seen.append((data, now))
+        with raw_socket() as client:
+            t_sent = time.monotonic_ns()
+            client.sendto(b"first", server.address)
+            time.sleep(0.03)
+            client.sendto(b"second", server.address)
+            time.sleep(0.01)
+            server._drain()  # read 10 and 40 ms after the datagrams arrived
+        assert [d for d, _ in seen] == [b"first", b"second"]
+        (_, first), (_, second) = seen
+        assert abs(first - t_sent) < 3e6, (first - t_sent) / 1e6  # within 3 ms of sending, not 40 ms later
+        assert 0.025e9 < second - first < 0.04e9
+    finally:
+        server.close()

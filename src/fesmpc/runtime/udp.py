@@ -428,12 +428,51 @@ def _percentiles_us(values_ns: array) -> dict[str, float | None]:
 
 
 # ------------------------------------------------------------------------------------------ rig simulator
+# kernel receive time stamps (Linux SO_TIMESTAMPNS: a struct timespec of CLOCK_REALTIME per datagram)
+_SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@ll")
+_CMSG_STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def _enable_rx_timestamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp received datagrams; whether it will (Linux on the common architectures)."""
+    import platform
+
+    if sys.platform != "linux" or not _CMSG_STAMP_SPACE or platform.machine() not in (
+            "x86_64", "aarch64", "i686", "i386", "armv7l", "armv6l", "riscv64", "ppc64le", "s390x"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def _rx_stamp_ns(ancillary: list[tuple[int, int, bytes]]) -> int:
+    """The kernel's CLOCK_REALTIME receive time [ns] from ``recvmsg`` ancillary data (0 if absent)."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return 0
+
+
+def _sleep_until_ns(t_ns: int) -> None:
+    """Sleep until ``time.monotonic_ns()`` reaches ``t_ns``."""
+    remaining = t_ns - time.monotonic_ns()
+    if remaining > 0:
+        time.sleep(remaining / 1e9)
+
+
 class RigSimServer:
     """A simulated rig behind the UDP protocol: the clock master, ticking in real time.
 
     Waits for a HELLO, answers HELLO_ACK, then every ``dt`` (absolute deadlines from the session start;
     sleeps until ``spin_s`` before the deadline, then spins) takes the newest command, advances the leg by one
-    period with it and sends SENSOR. The leg starts at t = 0 at the first session and keeps running (with
+    period with it and sends SENSOR. Where the kernel time-stamps received datagrams (Linux), the ticking
+    server sleeps instead of waiting on its socket and reads what arrived just before each tick, with each
+    datagram's arrival time from the kernel: a controller on the same machine then does not pay for waking
+    it (tens of microseconds per COMMAND on a virtual machine). The leg starts at t = 0 at the first session and keeps running (with
     stimulation 0) between sessions. See ``docs/rig-protocol.md`` for the rules it enforces.
 
     Parameters
@@ -516,6 +555,7 @@ class RigSimServer:
             self._sock.close()
             raise
         self._sock.setblocking(False)
+        self._rx_stamps = _enable_rx_timestamps(self._sock)
         self._tx = _SeqCounter()
         self._stopping = False
         # session
@@ -574,7 +614,10 @@ class RigSimServer:
                     self._wait(now + idle_ns if end is None else min(now + idle_ns, end), until_started=True)
                     continue
                 deadline = self._t0_ns + self._j * self._dt_ns
-                self._wait(deadline - spin_ns)
+                if self._rx_stamps:
+                    _sleep_until_ns(deadline - spin_ns)
+                else:
+                    self._wait(deadline - spin_ns)
                 if self._stopping:
                     break
                 while time.monotonic_ns() < deadline:
@@ -626,15 +669,21 @@ class RigSimServer:
         self._send(encode_error(self._tx.next(), code, message), addr)
 
     def _drain(self, limit: int = 256) -> None:
+        stamps = self._rx_stamps
+        to_mono = time.monotonic_ns() - time.time_ns() if stamps else 0  # kernel stamps are wall-clock
         for _ in range(limit):
             try:
-                data, addr = self._sock.recvfrom(2048)
+                if stamps:
+                    data, anc, _, addr = self._sock.recvmsg(2048, _CMSG_STAMP_SPACE)
+                else:
+                    data, addr = self._sock.recvfrom(2048)
             except BlockingIOError:
                 return
             except OSError:
                 self._c["recv_errors"] += 1
                 continue
-            self._handle(data, addr, time.monotonic_ns())
+            arrived = _rx_stamp_ns(anc) + to_mono if stamps else 0
+            self._handle(data, addr, arrived if arrived > 0 else time.monotonic_ns())
 
     def _handle(self, data: bytes, addr: Any, now: int) -> None:
         try:
@@ -780,6 +829,8 @@ class RigSimServer:
 
 
 # ------------------------------------------------------------------------------------------ client
+_SPIN_LEAD_S = 1e-4  # UdpRig.read starts spinning this long before a sample's earliest expected arrival [s]
+
 class UdpRig:
     """The rig at ``udp://HOST:PORT`` as a :class:`~fesmpc.runtime.rig.Rig` of the session loop.
 
@@ -806,10 +857,11 @@ class UdpRig:
     max_events : int
         At most this many entries in :attr:`events` (the counters in :meth:`stats` go on).
     spin_s : float
-        :meth:`read` spins (polls the socket without sleeping) from this long before the next sample is
-        expected (the last arrival plus ``dt``) to as long after it [s]; outside that window it sleeps in
-        ``select``. A process woken from sleep by the kernel starts late and on cold caches (a few hundred
-        microseconds); 0 never spins.
+        :meth:`read` spins (polls the socket without sleeping) for up to this long [s] from 0.1 ms before the
+        next sample's earliest expected arrival (the rig's time stamp of the newest sample plus ``dt`` plus
+        the quickest transit seen), and sleeps in ``select`` otherwise: a process woken by the kernel starts
+        late and on cold caches (a few hundred microseconds). The window starts after the rig sent its sample,
+        so on a machine shared with the rig the two processes do not spin at the same time. 0 never spins.
     """
 
     def __init__(
@@ -855,7 +907,9 @@ class UdpRig:
         self._tx = _SeqCounter()
         self._newest: Sensor | None = None
         self._newest_index = -1  # unwrapped sample index of _newest
-        self._newest_arrival = -math.inf  # time.monotonic() when _newest arrived [s]
+        # smallest arrival time (time.monotonic()) minus the rig's stamp t_s seen, creeping up 1 us per sample
+        # to follow a drift between the two clocks [s]
+        self._arrival_offset = math.inf
         self._returned: int | None = None  # unwrapped index of the sample last returned by read()
         self._last_send = 0.0
         self._unreachable = False
@@ -898,7 +952,7 @@ class UdpRig:
             raise RigConnectionError(f"cannot reach {url}: {err}") from None
         self._sock = sock
         self._newest, self._newest_index, self._returned = None, -1, None
-        self._newest_arrival = -math.inf
+        self._arrival_offset = math.inf
         self._ring_cmd_seq[:], self._ring_cmd_sample[:], self._ring_answered[:] = 0, -1, -1
         refused = False
         ack: HelloAck | None = None
@@ -991,17 +1045,18 @@ class UdpRig:
         self._drain()
         if not self._has_new():
             end = now + self.read_timeout_s
-            expected = self._newest_arrival + (self.dt if math.isfinite(self.dt) else 0.0)
             spin = self.spin_s
+            start = (self._newest.t_s + self.dt + self._arrival_offset - _SPIN_LEAD_S
+                     if self._newest is not None and math.isfinite(self.dt) else math.inf)
             while not self._has_new():
                 t = time.monotonic()
                 remaining = end - t
                 if remaining <= 0:
                     break
-                if spin > 0.0 and expected - spin <= t <= expected + spin:
-                    self._drain()  # non-blocking poll: spinning around the expected arrival
+                if spin > 0.0 and start <= t <= start + _SPIN_LEAD_S + spin:
+                    self._drain()  # non-blocking poll: spinning while the sample is due
                     continue
-                wait = remaining if t > expected else min(remaining, expected - spin - t)
+                wait = min(remaining, start - t) if spin > 0.0 and t < start else remaining
                 if not self._wait_readable(wait) and wait >= remaining:
                     break
                 self._drain()
@@ -1204,7 +1259,7 @@ class UdpRig:
             if msg.rejected and not prev.rejected:
                 self._event("rig_rejected", "the rig rejected a command; stimulation off")
         self._newest = msg
-        self._newest_arrival = time.monotonic()
+        self._arrival_offset = min(self._arrival_offset + 1e-6, time.monotonic() - msg.t_s)
         # was the interval ending here driven by the command answering the previous sample?
         prev_index = self._newest_index - 1
         if prev_index >= 0 and self._ring_answered[prev_index & 255] == prev_index:
