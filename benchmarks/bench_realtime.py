@@ -61,13 +61,14 @@ if __name__ == "__main__":
     with tempfile.TemporaryDirectory() as tmp:
         proto = _protocol(Path(tmp), args.seconds)
         udp, rig_stats = _against_rig_sim(proto, spin_ms=0.8)
-        udp_sleep, _ = _against_rig_sim(proto, spin_ms=0.0)
+        udp_sleep, rig_stats_sleep = _against_rig_sim(proto, spin_ms=0.0)
         local = run(RunConfig(protocol=proto, participant="P1", realtime=True))
     res = {"udp_rig_sim": _figures(udp), "udp_rig_sim_no_spin": _figures(udp_sleep),
            "in_process_realtime": _figures(local),
            "rig_side": {"tick_lateness_us": rig_stats["tick_lateness_us"],
                         "sensor_to_command_us": rig_stats["command_latency_us"],
-                        "commands_late": rig_stats["commands_late"], "watchdog_trips": rig_stats["watchdog_trips"]}}
+                        "commands_late": rig_stats["commands_late"], "watchdog_trips": rig_stats["watchdog_trips"],
+                        "ticks_skipped": rig_stats["skipped"], "ticks_skipped_no_spin": rig_stats_sleep["skipped"]}}
     if args.json:
         print(json.dumps(res, indent=2))
     else:
@@ -81,5 +82,6 @@ if __name__ == "__main__":
         print(f"rig side: tick lateness median {r['tick_lateness_us']['median']:.0f} us, p99 "
               f"{r['tick_lateness_us']['p99']:.0f} us; SENSOR sent -> COMMAND received median "
               f"{r['sensor_to_command_us']['median']:.0f} us, p99 {r['sensor_to_command_us']['p99']:.0f} us; "
-              f"late commands {r['commands_late']}")
+              f"late commands {r['commands_late']}; ticks the rig-sim itself skipped (no SENSOR sent): "
+              f"{r['ticks_skipped']} (no-spin run: {r['ticks_skipped_no_spin']})")
         print("targets: 0 missed deadlines, lateness p99 < 1 ms, read-to-write p99 < 0.5 ms")
