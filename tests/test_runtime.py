@@ -293,15 +293,15 @@ class StreamingRig(SimulatedRig):
     """A rig that is the clock master: sample k is stamped k dt by the rig and arrives ``transit(k)`` later on
     the controller's (fake) clock, as a network rig's datagrams do."""
 
-    def __init__(self, leg, clock, transit):
+    def __init__(self, leg, clock, transit, glitch=None):
         super().__init__(leg)
-        self.clock, self.transit, self.k = clock, transit, 0
+        self.clock, self.transit, self.k, self.glitch = clock, transit, 0, glitch or {}
 
     def read(self):
         arrival = 50.0 + self.k * 0.01 + self.transit(self.k)
         if self.clock.now() < arrival:
             self.clock.sleep_until(arrival)
-        r = replace(self.leg.read(), t=self.k * 0.01, seq=self.k + 1)
+        r = replace(self.leg.read(), t=self.glitch.get(self.k, self.k * 0.01), seq=self.k + 1)
         self.k += 1
         return r
 
@@ -314,12 +314,17 @@ def test_rig_paced_lateness_is_measured_from_the_quickest_arrival(p1):
     transit = lambda k: 3e-3 if k == 0 else (2.2e-3 if k == 60 else 2e-4)  # noqa: E731
     slow = Slow(clock, at=90, extra_s=0.0)
     slow.step = lambda x, k: (clock.advance(0.012) if k == 90 else None) or 0.3
-    rec = run_session(StreamingRig(SimulatedLeg(p1.params), clock, transit), est, slow, ref, 120, p1.stimulation,
+    # stamps that cannot be right (0.5 s in the future, NaN) must not move the baseline
+    rig = StreamingRig(SimulatedLeg(p1.params), clock, transit, glitch={75: 0.75 + 0.5, 80: math.nan})
+    rec = run_session(rig, est, slow, ref, 120, p1.stimulation,
                       options=SessionOptions(sync_to_rig=True, clock=clock, handle_signals=False))
     late = rec.series.lateness
-    assert late[0] == 0.0 and np.all(np.abs(late[1:60]) < 1e-9) and np.all(np.abs(late[61:91]) < 1e-9)
-    assert late[60] == pytest.approx(2e-3, abs=1e-9)
-    assert late[91] == pytest.approx(2e-3, abs=1e-9)  # sample 91 was read 2 ms late: sample 90 took 12 ms
+    normal = np.r_[1:60, 61:75, 76:80, 81:91]
+    assert late[0] == 0.0 and np.all(np.abs(late[normal]) < 1e-9)
+    # (the baseline creeps up 1e-4 dt = 1 us per sample to follow a clock drift: 1 us less at sample 60)
+    assert late[60] == pytest.approx(2e-3 - 1e-6, abs=1e-9)
+    assert late[75] == pytest.approx(-0.5, abs=1e-3) and np.isnan(late[80])
+    assert late[91] == pytest.approx(2e-3 - 1e-6, abs=1e-9)  # sample 91 was read 2 ms late: sample 90 took 12 ms
     assert rec.timing["overruns"] == 1
     assert [e.k for e in rec.events if e.kind == "deadline_missed"] == [90]
 

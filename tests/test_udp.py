@@ -610,6 +610,8 @@ def test_killed_rig_gives_stale_readings_not_errors():
 def test_spinning_read_is_bounded_and_returns_a_sample_as_it_arrives():
     with pytest.raises(ValueError, match="`spin_s` must be finite and >= 0"):
         UdpRig(("127.0.0.1", 9), spin_s=-1.0, connect=False)
+    with pytest.raises(ValueError, match=r"`spin_s` must be in \[0, dt/2\) = \[0, 0.005\) s, got 0.006"):
+        UdpRig(("127.0.0.1", 9), spin_s=0.006, connect=False)
     fake = FakeRig()
     rig = None
     try:
@@ -657,5 +659,73 @@ def test_rig_sim_takes_arrival_times_from_the_kernel_not_from_when_it_reads():
         (_, first), (_, second) = seen
         assert abs(first - t_sent) < 3e6, (first - t_sent) / 1e6  # within 3 ms of sending, not 40 ms later
         assert 0.025e9 < second - first < 0.04e9
+    finally:
+        server.close()
+
+
+def test_spin_baseline_restarts_after_a_glitched_or_restarted_rig_clock():
+    fake = FakeRig(first=encode_sensor(2, 100, 1.0, 1.5, 0.0, 0, 0))
+    rig = None
+    try:
+        rig = UdpRig(fake.addr, read_timeout_s=0.02)
+        rig.read()
+        normal = rig._arrival_offset
+        for seq, sample, t_s in ((3, 101, 1.01 + 1e6), (4, 102, 1.02), (5, 103, math.inf), (6, 104, 1.04)):
+            fake.send(encode_sensor(seq, sample, t_s, 1.5, 0.0, 0, 0))
+            assert rig.read().seq == sample
+            if sample == 101:
+                assert rig._arrival_offset < normal - 1e5  # followed the jump at once ...
+            else:  # ... and came back at the next sample; an infinite stamp is ignored
+                assert abs(rig._arrival_offset - normal) < 0.05
+    finally:
+        if rig is not None:
+            rig.close()
+        fake.close()
+
+
+def test_rig_sim_answers_a_hello_between_sessions_even_at_a_slow_tick():
+    from fesmpc.runtime.udp import CommandFlag, HelloAck, RigSimServer, encode_command, encode_hello
+
+    server = RigSimServer("P1", dt=0.5, watchdog_s=1.0)
+    thread = threading.Thread(target=server.serve, kwargs={"duration_s": 6.0}, daemon=True)
+    thread.start()
+    try:
+        for session in range(3):  # after the first, each HELLO comes at some point between two ticks 0.5 s apart
+            with raw_socket(timeout=1.0) as ctl:
+                t0 = time.monotonic()
+                ctl.sendto(encode_hello(1, 0.5, 0.0), server.address)
+                while True:
+                    msg = decode(ctl.recvfrom(2048)[0])
+                    if isinstance(msg, HelloAck):
+                        break
+                assert time.monotonic() - t0 < 0.1, (session, time.monotonic() - t0)
+                time.sleep(0.2 + 0.15 * session)
+                ctl.sendto(encode_command(2, 0, 0.0, int(CommandFlag.STOP | CommandFlag.RELEASE)), server.address)
+                time.sleep(0.6)  # the release is read at the next tick
+    finally:
+        server.stop()
+        thread.join(5)
+        server.close()
+
+
+def test_rig_sim_arrival_times_survive_a_wall_clock_step(monkeypatch):
+    from fesmpc.runtime.udp import RigSimServer
+
+    server = RigSimServer("P1")
+    try:
+        if not server._rx_stamps:
+            pytest.skip("no kernel receive time stamps on this platform")
+        seen = []
+        server._handle = lambda data, addr, now: seen.append(now)
+        with raw_socket() as client:
+            client.sendto(b"x", server.address)
+            time.sleep(0.01)
+            real = time.time_ns
+            monkeypatch.setattr(time, "time_ns", lambda: real() - 5_000_000_000)  # the wall clock stepped back
+            before = time.monotonic_ns()
+            server._drain()
+            monkeypatch.undo()
+        # converted naively the arrival would lie 5 s in the future (blinding the watchdog for 5 s)
+        assert before <= seen[0] <= time.monotonic_ns()
     finally:
         server.close()

@@ -163,12 +163,15 @@ class LoopTimer:
         self.consecutive = 0
         return k + 1, False
 
-    def record_external(self, late: float, busy: float, overran: bool) -> bool:
+    def record_external(self, late: float, busy: float, overran: bool | None) -> bool:
         """Account for a sample paced by someone else (a rig streaming samples): its lateness [s], its busy
-        time [s] and whether it overran; returns whether the overrun limit was reached."""
+        time [s] and whether it overran (None: unknown, e.g. no new sample came; the count of overruns in a
+        row is then left as it is); returns whether the overrun limit was reached."""
         if math.isfinite(late):
             self._lateness.append(late)
         self._busy.append(busy)
+        if overran is None:
+            return False
         if overran:
             self.overruns += 1
             self.consecutive += 1

@@ -176,16 +176,16 @@ def run_session(
     using_fallback = False
     perf = time.perf_counter
     old_handler = None
-    if opts.handle_signals and threading.current_thread() is threading.main_thread():
-        old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
     rig_paced = opts.sync_to_rig
     # a paced loop runs with the cyclic garbage collector off: a full collection of this process's objects
     # takes tens of milliseconds, several missed deadlines (so no collection here either: a network rig is
     # already streaming); reference counting still frees everything the loop allocates
     gc_paused = (opts.realtime or rig_paced) and gc.isenabled()
-    if gc_paused:
-        gc.disable()
-    try:
+    try:  # everything that changes process state is undone in the finally, even a SIGTERM right here
+        if opts.handle_signals and threading.current_thread() is threading.main_thread():
+            old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
+        if gc_paused:
+            gc.disable()
         pending = None
         seq0, t_first, offset = 0, 0.0, math.inf
         if rig_paced:
@@ -195,7 +195,7 @@ def run_session(
             seq0, t_first = pending.seq, clock.now()
             # arrival time minus the rig's stamp: clock offset plus transit; its smallest value so far is the
             # baseline of the lateness (a first sample that happened to arrive late must not bias it)
-            offset = t_first - pending.t
+            offset = t_first - pending.t if math.isfinite(pending.t) else math.inf
             timer.start(t_first)
         else:
             timer.start()
@@ -213,8 +213,14 @@ def run_session(
                     k = r.seq - seq0
                     if k >= n_steps:
                         break
-                if r.fresh:
-                    offset = min(offset, started - r.t)
+                if r.fresh and math.isfinite(r.t):
+                    seen = started - r.t
+                    # the baseline creeps up 1e-4 dt per sample to follow a drift of the two clocks (100 ppm);
+                    # a sample stamped more than dt in the future (a glitch) does not move it
+                    if not math.isfinite(offset):
+                        offset = seen
+                    elif seen >= offset - dt:
+                        offset = min(offset + 1e-4 * dt, seen)
                     late = started - (r.t + offset)
                 else:
                     late = math.nan
@@ -279,7 +285,8 @@ def run_session(
                 on_sample(k, dict(zip(COLUMNS, row)))
             if rig_paced:
                 done = clock.now()
-                overran = done > r.t + offset + dt if r.fresh else False
+                # unknown for a stale reading (no sample to be late for): the overrun count is left as it is
+                overran = done > r.t + offset + dt if r.fresh and math.isfinite(late) else None
                 too_many = timer.record_external(late, done - started, overran)
                 if overran:
                     sup.event(k, t, "deadline_missed", f"sample {k} finished after the next sample was due")

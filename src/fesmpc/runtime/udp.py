@@ -469,11 +469,12 @@ class RigSimServer:
 
     Waits for a HELLO, answers HELLO_ACK, then every ``dt`` (absolute deadlines from the session start;
     sleeps until ``spin_s`` before the deadline, then spins) takes the newest command, advances the leg by one
-    period with it and sends SENSOR. Where the kernel time-stamps received datagrams (Linux), the ticking
-    server sleeps instead of waiting on its socket and reads what arrived just before each tick, with each
-    datagram's arrival time from the kernel: a controller on the same machine then does not pay for waking
-    it (tens of microseconds per COMMAND on a virtual machine). The leg starts at t = 0 at the first session and keeps running (with
-    stimulation 0) between sessions. See ``docs/rig-protocol.md`` for the rules it enforces.
+    period with it and sends SENSOR. Where the kernel time-stamps received datagrams (Linux), the server
+    sleeps during a session instead of waiting on its socket and reads what arrived just before each tick,
+    with each datagram's arrival time from the kernel: a controller on the same machine then does not pay
+    for waking it (tens of microseconds per COMMAND on a virtual machine); without a session it answers at
+    once. The leg starts at t = 0 at the first session and keeps running (with stimulation 0) between
+    sessions. See ``docs/rig-protocol.md`` for the rules it enforces.
 
     Parameters
     ----------
@@ -556,6 +557,7 @@ class RigSimServer:
             raise
         self._sock.setblocking(False)
         self._rx_stamps = _enable_rx_timestamps(self._sock)
+        self._last_drain_ns = 0
         self._tx = _SeqCounter()
         self._stopping = False
         # session
@@ -614,7 +616,7 @@ class RigSimServer:
                     self._wait(now + idle_ns if end is None else min(now + idle_ns, end), until_started=True)
                     continue
                 deadline = self._t0_ns + self._j * self._dt_ns
-                if self._rx_stamps:
+                if self._rx_stamps and self._peer is not None:  # in a session: read at the ticks
                     _sleep_until_ns(deadline - spin_ns)
                 else:
                     self._wait(deadline - spin_ns)
@@ -670,7 +672,12 @@ class RigSimServer:
 
     def _drain(self, limit: int = 256) -> None:
         stamps = self._rx_stamps
-        to_mono = time.monotonic_ns() - time.time_ns() if stamps else 0  # kernel stamps are wall-clock
+        now = time.monotonic_ns()
+        to_mono = now - time.time_ns() if stamps else 0  # kernel stamps are wall-clock
+        # a stamp converted to before the previous drain or after now means the wall clock stepped (NTP, a
+        # resumed VM): the time of this drain is used instead, so the watchdog never sees a future arrival
+        earliest = self._last_drain_ns - 1_000_000
+        self._last_drain_ns = now
         for _ in range(limit):
             try:
                 if stamps:
@@ -683,7 +690,7 @@ class RigSimServer:
                 self._c["recv_errors"] += 1
                 continue
             arrived = _rx_stamp_ns(anc) + to_mono if stamps else 0
-            self._handle(data, addr, arrived if arrived > 0 else time.monotonic_ns())
+            self._handle(data, addr, arrived if earliest <= arrived <= now else time.monotonic_ns())
 
     def _handle(self, data: bytes, addr: Any, now: int) -> None:
         try:
@@ -857,11 +864,12 @@ class UdpRig:
     max_events : int
         At most this many entries in :attr:`events` (the counters in :meth:`stats` go on).
     spin_s : float
-        :meth:`read` spins (polls the socket without sleeping) for up to this long [s] from 0.1 ms before the
-        next sample's earliest expected arrival (the rig's time stamp of the newest sample plus ``dt`` plus
-        the quickest transit seen), and sleeps in ``select`` otherwise: a process woken by the kernel starts
-        late and on cold caches (a few hundred microseconds). The window starts after the rig sent its sample,
-        so on a machine shared with the rig the two processes do not spin at the same time. 0 never spins.
+        :meth:`read` spins (polls the socket without sleeping) from 0.1 ms before the next sample's earliest
+        expected arrival (the rig's time stamp of the newest sample plus ``dt`` plus the quickest transit
+        seen) until up to ``spin_s`` after it [s], and sleeps in ``select`` otherwise: a process woken by the
+        kernel starts late and on cold caches (a few hundred microseconds). The window opens about when the
+        rig sends, so on a machine shared with the rig the two processes spin at the same time for at most
+        0.1 ms. In [0, dt/2); 0 never spins.
     """
 
     def __init__(
@@ -885,6 +893,9 @@ class UdpRig:
                 raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
         if timeout_s <= 0 or attempts < 1:
             raise ValueError("`timeout_s` must be > 0 and `attempts` >= 1")
+        half = 0.5 * (dt if dt > 0 else 0.01)
+        if not spin_s < half:
+            raise ValueError(f"`spin_s` must be in [0, dt/2) = [0, {half:g}) s, got {spin_s!r}")
         self.timeout_s = float(timeout_s)
         self.read_timeout_s = float(read_timeout_s)
         self.requested_dt = float(dt)
@@ -908,7 +919,7 @@ class UdpRig:
         self._newest: Sensor | None = None
         self._newest_index = -1  # unwrapped sample index of _newest
         # smallest arrival time (time.monotonic()) minus the rig's stamp t_s seen, creeping up 1 us per sample
-        # to follow a drift between the two clocks [s]
+        # to follow a drift between the two clocks, restarted on a jump of more than dt [s]
         self._arrival_offset = math.inf
         self._returned: int | None = None  # unwrapped index of the sample last returned by read()
         self._last_send = 0.0
@@ -1259,7 +1270,12 @@ class UdpRig:
             if msg.rejected and not prev.rejected:
                 self._event("rig_rejected", "the rig rejected a command; stimulation off")
         self._newest = msg
-        self._arrival_offset = min(self._arrival_offset + 1e-6, time.monotonic() - msg.t_s)
+        seen = time.monotonic() - msg.t_s
+        if math.isfinite(seen):  # a rig that restarted its clock, or a glitch: start again from this sample
+            if not abs(seen - self._arrival_offset) <= self.dt:
+                self._arrival_offset = seen
+            else:
+                self._arrival_offset = min(self._arrival_offset + 1e-6, seen)
         # was the interval ending here driven by the command answering the previous sample?
         prev_index = self._newest_index - 1
         if prev_index >= 0 and self._ring_answered[prev_index & 255] == prev_index:
