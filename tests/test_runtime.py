@@ -350,3 +350,33 @@ def test_paced_loop_pauses_the_garbage_collector_and_restores_it(p1):
     seen.clear()
     run_session(FaultyRig(SimulatedLeg(p1.params)), est, Probe(99), ref, 20, p1.stimulation)  # not paced
     assert all(seen)
+
+
+class LateSampleRig(StreamingRig):
+    """Sample ``late_k`` comes only after the controller's read for it timed out (a stale reading first)."""
+
+    def __init__(self, *args, late_k, **kw):
+        super().__init__(*args, **kw)
+        self.late_k, self.last, self.stalled = late_k, None, False
+
+    def read(self):
+        if self.k == self.late_k and not self.stalled:
+            self.stalled = True
+            self.clock.advance(0.015)  # the read timeout
+            return replace(self.last, fresh=False)
+        self.last = super().read()
+        return self.last
+
+
+def test_a_sample_arriving_after_its_read_timed_out_is_recorded_again_not_a_crash(p1):
+    model, ref, est = _setup(p1, n=120)
+    clock = FakeClock(40.0)
+    rig = LateSampleRig(SimulatedLeg(p1.params), clock, lambda k: 2e-4, late_k=50)
+    rec = run_session(rig, est, ConstantStimulation(0.3), ref, 120, p1.stimulation,
+                      options=SessionOptions(sync_to_rig=True, clock=clock, handle_signals=False))
+    assert rec.completed, rec.stop_reason
+    s = rec.series
+    k = np.round(s.t / 0.01).astype(int)
+    assert len(s) == 121 and k.tolist() == list(range(51)) + list(range(50, 120))
+    assert s.u[50] == 0.0 and np.isnan(s.lateness[50])  # the stale row: no stimulation
+    assert [e.kind for e in rec.events if e.k == 50][:1] == ["sensor_stale"]

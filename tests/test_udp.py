@@ -649,6 +649,9 @@ def test_rig_sim_takes_arrival_times_from_the_kernel_not_from_when_it_reads():
         seen = []
         server._handle = lambda data, addr, now: seen.append((data, now))
         with raw_socket() as client:
+            # Linux switches receive time-stamping on a little after the first socket asks (deferred work):
+            # until then datagrams are stamped when read. A server asks at start, long before a session.
+            time.sleep(0.05)
             t_sent = time.monotonic_ns()
             client.sendto(b"first", server.address)
             time.sleep(0.03)
@@ -718,6 +721,7 @@ def test_rig_sim_arrival_times_survive_a_wall_clock_step(monkeypatch):
         seen = []
         server._handle = lambda data, addr, now: seen.append(now)
         with raw_socket() as client:
+            time.sleep(0.05)  # time-stamping switched on (see the test above)
             client.sendto(b"x", server.address)
             time.sleep(0.01)
             real = time.time_ns

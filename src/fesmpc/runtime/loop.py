@@ -266,6 +266,10 @@ def run_session(
                 info.J if info is not None else math.nan, info.iterations if info is not None else 0.0,
                 late, written - started,
             )
+            if n == len(cols["t"]):
+                # more rows than samples: against a rig, a sample that arrived after its read timed out (a
+                # stale row was recorded for it) is recorded again when it comes
+                cols = {name: np.concatenate([c, np.full(max(len(c), 16), np.nan)]) for name, c in cols.items()}
             for name, v in zip(COLUMNS, row):
                 cols[name][n] = v
             n += 1
