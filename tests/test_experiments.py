@@ -116,3 +116,18 @@ def test_cli_run_bad_protocol_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "run", str(bad)], capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "field `reference[0]`" in r.stderr and "cannot hold 100.000 deg" in r.stderr
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("iterations", 0, r"`iterations` must be an integer in \[1, 1000\], got 0"),
+    ("iterations", True, r"`iterations` must be an integer"),
+    ("seed", -1, r"`seed` must be a non-negative integer, got -1"),
+    ("plant", "rigid", r"`plant` must be one of exact, virtual, got 'rigid'"),
+    ("controller", "mpc", r"`controller` must be one of .*got 'mpc'"),
+    ("fallback", "lqr", r"`fallback` must be 'none' or 'pid', got 'lqr'"),
+    ("rig_spin_ms", 5.0, r"`rig_spin_ms` must be in \[0, 5\) ms .*got 5.0"),
+    ("rig_spin_ms", float("nan"), r"`rig_spin_ms` must be in \[0, 5\) ms"),
+])
+def test_run_config_names_the_bad_field(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        RunConfig(**{field: value})

@@ -158,8 +158,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = RunConfig(
         protocol=args.protocol, participant=args.participant, plant=args.plant, controller=args.controller,
         iterations=args.iterations, step=args.step, terminal=args.terminal, seed=args.seed,
-        preview=args.preview, rig=args.rig, rig_spin_ms=args.rig_spin_ms, realtime=args.realtime, log=args.log, stop_file=args.stop_file,
-        fallback=args.fallback,
+        preview=args.preview, rig=args.rig, rig_spin_ms=args.rig_spin_ms, realtime=args.realtime, log=args.log,
+        stop_file=args.stop_file, fallback=args.fallback,
     )
     if args.rig is not None:
         from .runtime.udp import parse_rig_url
@@ -297,8 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--rig", default=None, help="drive a network rig, udp://HOST:PORT (e.g. fesmpc rig-sim)")
     p.add_argument("--rig-spin-ms", type=float, default=0.8,
-                   help="with --rig: poll instead of sleeping this long either side of each expected sample "
-                        "[ms] (default 0.8; 0: always sleep)")
+                   help="with --rig: poll the socket instead of sleeping for up to this long after each "
+                        "sample is due [ms] (default 0.8; 0: always sleep)")
     p.add_argument("--realtime", action="store_true", help="pace the loop at 100 Hz in real time")
     p.add_argument("--log", default=None, help="crash-safe session log (JSON lines) at this path")
     p.add_argument("--stop-file", default=None, help="stop (stimulation off) as soon as this file exists")

@@ -57,8 +57,8 @@ class RunConfig:
     rig : str or None
         ``udp://HOST:PORT``: drive a network rig (e.g. ``fesmpc rig-sim``) instead of the in-process leg.
     rig_spin_ms : float
-        With a network rig: spin instead of sleeping this long either side of each sample's expected arrival
-        [ms] (0: always sleep; see :class:`~fesmpc.runtime.udp.UdpRig`).
+        With a network rig: poll the socket instead of sleeping for up to this long after each sample is due
+        [ms], in [0, 5) (0: always sleep; see ``spin_s`` of :class:`~fesmpc.runtime.udp.UdpRig`).
     realtime : bool
         Pace the loop at 100 Hz in real time (always on with a network rig).
     log : str or None
@@ -99,8 +99,8 @@ class RunConfig:
             raise ValueError(f"`controller` must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or not 1 <= self.iterations <= 1000:
             raise ValueError(f"`iterations` must be an integer in [1, 1000], got {self.iterations!r}")
-        if not (isinstance(self.rig_spin_ms, (int, float)) and 0.0 <= self.rig_spin_ms <= 5.0):
-            raise ValueError(f"`rig_spin_ms` must be in [0, 5] ms, got {self.rig_spin_ms!r}")
+        if not (isinstance(self.rig_spin_ms, (int, float)) and 0.0 <= self.rig_spin_ms < 5.0):
+            raise ValueError(f"`rig_spin_ms` must be in [0, 5) ms (below half the 10 ms period), got {self.rig_spin_ms!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"`seed` must be a non-negative integer, got {self.seed!r}")
 

@@ -838,6 +838,7 @@ class RigSimServer:
 # ------------------------------------------------------------------------------------------ client
 _SPIN_LEAD_S = 1e-4  # UdpRig.read starts spinning this long before a sample's earliest expected arrival [s]
 
+
 class UdpRig:
     """The rig at ``udp://HOST:PORT`` as a :class:`~fesmpc.runtime.rig.Rig` of the session loop.
 
