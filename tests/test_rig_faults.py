@@ -112,7 +112,7 @@ class FaultProxy:
                 if kind == "drop":
                     continue
                 if kind == "delay":
-                    threading.Timer(0.05, self.sock.sendto, (data, self.client)).start()
+                    threading.Timer(0.05, self._send_late, (data, self.client)).start()
                     continue
                 if kind in ("nan", "spike"):
                     angle = struct.unpack_from("<d", data, HEADER.size + 12)[0]
@@ -126,6 +126,12 @@ class FaultProxy:
                     data = data[:4] + bytes([2]) + data[5:]
                 self.last_sensor = data
             self.sock.sendto(data, self.client)
+
+    def _send_late(self, data, addr):
+        try:
+            self.sock.sendto(data, addr)
+        except OSError:  # the proxy was closed meanwhile (the session ended): the datagram is lost
+            pass
 
     def close(self):
         self.done = True
