@@ -326,7 +326,7 @@ def test_save_figure_closes_pyplot_figures(tmp_path):
 
 
 def test_step_time_stats_leave_out_samples_without_a_controller_step():
-    from fesmpc.analysis.metrics import step_time_stats_us
+    from fesmpc.results.metrics import step_time_stats_us
 
     s = series()
     st = np.linspace(1e-5, 1e-4, len(s.t))

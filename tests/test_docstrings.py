@@ -3,17 +3,37 @@
 import enum
 import importlib
 import inspect
+import pkgutil
 import re
 
 import pytest
 
-MODULES = [
-    "fesmpc.model.params", "fesmpc.model.knee", "fesmpc.model.check", "fesmpc.model.participants",
-    "fesmpc.model.symbolic", "fesmpc.control.ocp", "fesmpc.control.gpm", "fesmpc.control.nmpc",
-    "fesmpc.control.lqr", "fesmpc.control.pid", "fesmpc.control.reference", "fesmpc.estimation", "fesmpc.plant",
-    "fesmpc.runtime.clock", "fesmpc.runtime.safety", "fesmpc.runtime.loop", "fesmpc.runtime.log",
-    "fesmpc.experiments.run", "fesmpc.experiments.protocols", "fesmpc.analysis.metrics", "fesmpc.results",
-]
+import fesmpc
+
+
+def _modules() -> list[str]:
+    """Every public module of the package (none of whose dotted parts starts with ``_``: the compiled kernels
+    and the version are private), found by walking the package, so a new module cannot be left out."""
+    found = [m.name for m in pkgutil.walk_packages(fesmpc.__path__, "fesmpc.")]
+    return sorted(n for n in found if not any(part.startswith("_") for part in n.split(".")))
+
+
+MODULES = _modules()
+
+
+def test_discovery_finds_every_layer():
+    for expected in ("fesmpc.cli", "fesmpc.bench", "fesmpc.runtime.udp", "fesmpc.workflows.reproduce",
+                     "fesmpc.control.constant", "fesmpc.results.metrics", "fesmpc.plant.leg"):
+        assert expected in MODULES
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_module_declares_its_public_names(name):
+    mod = importlib.import_module(name)
+    assert (mod.__doc__ or "").strip(), f"{name} has no module docstring"
+    assert hasattr(mod, "__all__"), f"{name} has no __all__"
+    for attr in mod.__all__:
+        assert hasattr(mod, attr), f"{name}.__all__ names {attr!r}, which the module does not define"
 
 
 def _public():

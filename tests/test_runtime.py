@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from fesmpc.control.base import StepInfo
 from fesmpc.control.constant import ConstantStimulation
 from fesmpc.control.nmpc import NMPC
 from fesmpc.control.pid import PID
@@ -68,7 +69,10 @@ class Raising:
 
     def set_reference(self, ref): ...
 
-    def info(self): ...
+    def warmup(self): ...
+
+    def info(self):
+        return StepInfo()
 
     def step(self, x, k):
         if k >= self.at:
@@ -147,6 +151,37 @@ def test_current_limit_and_slew(p1):
     assert any(e.kind == "current_limit" for e in rec.events)
 
 
+class Steps:
+    """Commands 0.9 for samples [0, 30), 0 for [30, 40), then 0.9 again: two slew-limited ramps."""
+
+    name = "steps"
+    dt = 0.01
+
+    def reset(self): ...
+
+    def warmup(self): ...
+
+    def set_reference(self, ref): ...
+
+    def info(self):
+        return StepInfo()
+
+    def step(self, x, k):
+        return 0.0 if 30 <= k < 40 else 0.9
+
+
+def test_slew_limit_is_reported_once_per_ramp(p1):
+    model, ref, est = _setup(p1)
+    rig = FaultyRig(SimulatedLeg(p1.params))
+    sup = Supervisor(SupervisorConfig(max_rise_per_s=2.0), dt=0.01)  # 0 to 0.9 takes 45 samples
+    rec = run_session(rig, est, Steps(), ref, 60, p1.stimulation, supervisor=sup)
+    sent = np.array(rig.sent)
+    assert np.all(np.diff(np.r_[0.0, sent]) <= 0.02 + 1e-12)
+    slew = [e for e in rec.events if e.kind == "slew_limit"]
+    assert [e.k for e in slew] == [0, 40]  # 30 limited samples are one event; the second ramp is another
+    assert "2/s" in slew[0].detail and "0.0200" in slew[0].detail
+
+
 def test_angle_guard(p1):
     model, ref, est = _setup(p1)
     leg = SimulatedLeg(p1.params)
@@ -210,7 +245,9 @@ def test_log_streams_every_sample_and_converts(p1, tmp_path):
     back = read_log(path)
     assert back.complete and len(back.series) == 400
     assert np.array_equal(back.series.u, rec.series.u)
-    assert [e["kind"] for e in back.events] == ["sensor_invalid"]
+    kinds = [e["kind"] for e in back.events]
+    # the NMPC's first command rises faster than the slew limit: reported (once) in the log too
+    assert kinds[0] == "slew_limit" and [k for k in kinds if k != "slew_limit"] == ["sensor_invalid"]
     res = log_to_result(path, tmp_path / "result")
     assert (tmp_path / "result" / "timeseries.csv").exists()
     assert res.metrics.ssrms_deg[0] == pytest.approx(

@@ -11,10 +11,12 @@ import math
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = ["StateEstimator", "FullStateFeedback", "InvalidMeasurementError"]
 
 
-class InvalidMeasurementError(ValueError):
+class InvalidMeasurementError(InputError):
     """A sensor reading is not a finite number."""
 
 
@@ -34,11 +36,11 @@ class StateEstimator:
 
     def __init__(self, Ta: float, dt: float, velocity_filter_s: float | None = None) -> None:
         if not (math.isfinite(Ta) and Ta > 0):
-            raise ValueError(f"`Ta` must be > 0 s, got {Ta!r}")
+            raise InputError(f"`Ta` must be > 0 s, got {Ta!r}")
         if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"`dt` must be > 0 s, got {dt!r}")
+            raise InputError(f"`dt` must be > 0 s, got {dt!r}")
         if velocity_filter_s is not None and not (math.isfinite(velocity_filter_s) and velocity_filter_s > 0):
-            raise ValueError(f"`velocity_filter_s` must be None or > 0 s, got {velocity_filter_s!r}")
+            raise InputError(f"`velocity_filter_s` must be None or > 0 s, got {velocity_filter_s!r}")
         self.Ta = float(Ta)
         self.dt = float(dt)
         self.velocity_filter_s = velocity_filter_s

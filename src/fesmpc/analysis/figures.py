@@ -19,6 +19,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure, FigureBase
 
+from ..errors import InputError
 from ..results import TimeSeries, TrialResult
 
 __all__ = ["PLANT_LABELS", "plot_trial", "plot_comparison", "plot_fatigue", "save_figure"]
@@ -48,11 +49,11 @@ def _three_axes(ax: Sequence[Axes] | None, *, figsize: tuple[float, float]) -> t
         axes = fig.subplots(3, 1, sharex=True)
         return fig, (axes[0], axes[1], axes[2])
     if isinstance(ax, Axes):
-        raise ValueError("`ax` must be a sequence of 3 Axes (the angle, current and activation panels), got one Axes")
+        raise InputError("`ax` must be a sequence of 3 Axes (the angle, current and activation panels), got one Axes")
     axes = tuple(ax)
     if len(axes) != 3 or not all(isinstance(a, Axes) for a in axes):
         kinds = [type(a).__name__ for a in axes]
-        raise ValueError(f"`ax` must be a sequence of 3 Axes, got {len(axes)} item(s): {kinds}")
+        raise InputError(f"`ax` must be a sequence of 3 Axes, got {len(axes)} item(s): {kinds}")
     return _root_figure(axes[0].figure), (axes[0], axes[1], axes[2])
 
 
@@ -156,7 +157,7 @@ def _peak_torque(result: TrialResult, pre: TimeSeries) -> float:
     if peak is None:
         peak = float(np.nanmax(pre.torque)) if len(pre) else math.nan
     if not (math.isfinite(peak) and peak > 0):
-        raise ValueError(f"the peak torque of the pre-regulation isometric test must be positive, got {peak!r} N m")
+        raise InputError(f"the peak torque of the pre-regulation isometric test must be positive, got {peak!r} N m")
     return float(peak)
 
 
@@ -234,12 +235,12 @@ def plot_comparison(results: Sequence[TrialResult], labels: Sequence[str] | None
     """
     results = list(results)
     if not results:
-        raise ValueError("plot_comparison needs at least one result, got none")
+        raise InputError("plot_comparison needs at least one result, got none")
     if labels is None:
         labels = _default_labels(results)
     labels = [str(lab) for lab in labels]
     if len(labels) != len(results):
-        raise ValueError(f"`labels` must have one entry per result ({len(results)}), got {len(labels)}")
+        raise InputError(f"`labels` must have one entry per result ({len(results)}), got {len(labels)}")
     same_reference = _same_reference(results)
     fig, axes = _three_axes(None, figsize=(7.5, 8.0))
     for i, (result, label) in enumerate(zip(results, labels)):
@@ -291,7 +292,7 @@ def plot_fatigue(nmpc: TrialResult, pid: TrialResult) -> Figure:
         pre, post = result.isometric_pre, result.isometric_post
         if pre is None or post is None:
             missing = " and ".join(n for n, s in (("isometric_pre", pre), ("isometric_post", post)) if s is None)
-            raise ValueError(f"plot_fatigue needs both isometric tests; the {label} result has no {missing}")
+            raise InputError(f"plot_fatigue needs both isometric tests; the {label} result has no {missing}")
         peak = _peak_torque(result, pre)
         a_pre.plot(pre.t, pre.torque / peak, color=color, label=f"{label} (peak {peak:.1f} N m)")
         a_reg.plot(result.series.t, result.series.theta * _DEG_PER_RAD, color=color, label=label)

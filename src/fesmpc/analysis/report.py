@@ -26,6 +26,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from ..errors import InputError, PathNotFoundError
 from ..experiments.chapter import CHAPTER
 from ..results import TrialResult
 from .figures import PLANT_LABELS
@@ -87,7 +88,7 @@ def _meta(result: TrialResult, key: str) -> Any:
     try:
         return result.metadata[key]
     except KeyError:
-        raise ValueError(f"result metadata lacks {key!r}; it has {sorted(result.metadata)}") from None
+        raise InputError(f"result metadata lacks {key!r}; it has {sorted(result.metadata)}") from None
 
 
 def _matching(results: Iterable[TrialResult], **want: str) -> list[TrialResult]:
@@ -107,7 +108,7 @@ def _ordered(values: Iterable[Any], preferred: Sequence[str] = ()) -> list[str]:
 def _mean_lists(lists: list[list[float]], what: str) -> list[float]:
     lengths = {len(v) for v in lists}
     if len(lengths) != 1:
-        raise ValueError(f"runs of one table cell have {what} of different lengths: {sorted(lengths)}")
+        raise InputError(f"runs of one table cell have {what} of different lengths: {sorted(lengths)}")
     return [float(np.mean([v[i] for v in lists])) for i in range(lengths.pop())]
 
 
@@ -184,7 +185,7 @@ def _computation_time(results: list[TrialResult], timing: Mapping[str, Any] | No
     if timing is not None:
         missing = [k for k in _STEP_STATS if k not in timing]
         if missing:
-            raise ValueError(f"`timing` must have the keys mean, median, p99, max [us]; missing {missing}, "
+            raise InputError(f"`timing` must have the keys mean, median, p99, max [us]; missing {missing}, "
                              f"got {sorted(timing)}")
         summary: dict[str, float] | None = {k: float(timing[k]) for k in _STEP_STATS}
         source = str(timing.get("source", "the timing given to the report"))
@@ -326,9 +327,9 @@ class _Table:
 
     def __post_init__(self) -> None:
         if any(len(row) != len(self.columns) for row in self.rows):
-            raise ValueError(f"table {self.caption!r}: every row needs {len(self.columns)} cells")
+            raise InputError(f"table {self.caption!r}: every row needs {len(self.columns)} cells")
         if self.groups and sum(span for _, span in self.groups) != len(self.columns):
-            raise ValueError(f"table {self.caption!r}: column groups must span {len(self.columns)} columns")
+            raise InputError(f"table {self.caption!r}: column groups must span {len(self.columns)} columns")
 
     def flat_columns(self) -> list[str]:
         """Column names with their group prefixed (for formats without grouped headers)."""
@@ -359,10 +360,10 @@ def _figure_url(path: str | Path, out_dir: Path) -> str:
         if (out_dir / p).exists():
             return quote(p.as_posix())
         if not p.exists():
-            raise FileNotFoundError(f"figure {str(path)!r} not found (looked in {out_dir} and {Path.cwd()})")
+            raise PathNotFoundError(f"figure {str(path)!r} not found (looked in {out_dir} and {Path.cwd()})")
         p = p.resolve()
     elif not p.exists():
-        raise FileNotFoundError(f"figure {str(path)!r} not found")
+        raise PathNotFoundError(f"figure {str(path)!r} not found")
     try:
         rel = os.path.relpath(p, out_dir.resolve())
     except ValueError:  # another drive (Windows): no relative path exists

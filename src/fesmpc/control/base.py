@@ -8,12 +8,13 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import InputError
 from .reference import ReferenceTrajectory
 
 __all__ = ["Controller", "StepInfo", "InvalidEstimateError", "check_estimate"]
 
 
-class InvalidEstimateError(ValueError):
+class InvalidEstimateError(InputError):
     """The state estimate given to a controller is not finite or has the wrong shape."""
 
 
@@ -67,6 +68,10 @@ class Controller(Protocol):
     def reset(self) -> None:
         """Forget all internal state (warm starts, integrators)."""
 
+    def warmup(self) -> None:
+        """Load compiled code (and anything else slow on first use) before the first timed step; leaves the
+        controller as :meth:`reset` does. A no-op for controllers with nothing to load."""
+
     def set_reference(self, reference: ReferenceTrajectory) -> None:
         """Use ``reference`` from now on."""
 
@@ -74,4 +79,5 @@ class Controller(Protocol):
         """Normalised stimulation for state estimate ``x_est = [theta, omega, a]`` at sample ``k``."""
 
     def info(self) -> StepInfo:
-        """Diagnostics of the last step."""
+        """Diagnostics of the last step (the session loop records ``J`` and ``iterations`` of every
+        controller; those without them return the :class:`StepInfo` defaults)."""

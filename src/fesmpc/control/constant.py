@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import InputError
 from .base import StepInfo
 from .reference import ReferenceTrajectory
 
@@ -17,7 +18,7 @@ class ConstantStimulation:
 
     def __init__(self, u: float, dt: float = 0.01) -> None:
         if not 0.0 <= float(u) <= 1.0:
-            raise ValueError(f"constant stimulation must be in [0, 1], got {u!r}")
+            raise InputError(f"constant stimulation must be in [0, 1], got {u!r}")
         self.u = float(u)
         self.dt = float(dt)
 
@@ -30,6 +31,9 @@ class ConstantStimulation:
     def step(self, x_est: np.ndarray, k: int) -> float:
         """Return the constant stimulation."""
         return self.u
+
+    def warmup(self) -> None:
+        """Nothing to load (plain Python)."""
 
     def info(self) -> StepInfo:
         """No diagnostics."""

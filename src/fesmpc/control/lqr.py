@@ -6,8 +6,8 @@ import math
 import time
 
 import numpy as np
-import scipy.linalg
 
+from ..errors import InputError
 from ..model import KneeModel, Participant
 from .base import StepInfo, check_estimate
 from .ocp import InputBox
@@ -67,7 +67,7 @@ class LQR:
         K = self._K.get(key)
         if K is None:
             lin = self.model.linearize(key)
-            P = scipy.linalg.solve_continuous_are(lin.A, lin.B, self.Q, np.array([[self.R]]))
+            P = self.model.terminal_weight(key, self.Q, self.R)
             K = (lin.B.T @ P / self.R).ravel()
             self._K[key] = K
         return K
@@ -85,7 +85,7 @@ class LQR:
         check_estimate(x_est)
         ref = self._reference
         if ref is None:
-            raise ValueError("LQR has no reference: call set_reference() first")
+            raise InputError("LQR has no reference: call set_reference() first")
         if not ref.active[k]:
             self._t = time.perf_counter() - t0
             return 0.0
@@ -95,6 +95,9 @@ class LQR:
         u = min(max(u, self.bounds.lower), self.bounds.upper)
         self._t = time.perf_counter() - t0
         return u
+
+    def warmup(self) -> None:
+        """Nothing to load (plain Python)."""
 
     def info(self) -> StepInfo:
         """Diagnostics of the last step."""

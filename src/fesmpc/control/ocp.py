@@ -6,12 +6,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import InputError
 from ..model import KneeModel
 
 __all__ = ["QuadraticCost", "InputBox", "OCP", "OCPDefinitionError"]
 
 
-class OCPDefinitionError(ValueError):
+class OCPDefinitionError(InputError):
     """The OCP's horizon, sampling time, weights or bounds make no sense."""
 
 

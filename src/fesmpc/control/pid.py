@@ -6,7 +6,8 @@ import time
 
 import numpy as np
 
-from ..model import PIDGains, Participant
+from ..errors import InputError
+from ..model import Participant, PIDGains
 from .base import StepInfo, check_estimate
 from .ocp import InputBox
 from .reference import ReferenceTrajectory
@@ -65,7 +66,7 @@ class PID:
         check_estimate(x_est)
         ref = self._reference
         if ref is None:
-            raise ValueError("PID has no reference: call set_reference() first")
+            raise InputError("PID has no reference: call set_reference() first")
         if not ref.active[k]:
             self._integral = 0.0
             self._t = time.perf_counter() - t0
@@ -82,6 +83,9 @@ class PID:
         u = min(max(u, lo), hi)
         self._t = time.perf_counter() - t0
         return u
+
+    def warmup(self) -> None:
+        """Nothing to load (plain Python)."""
 
     def info(self) -> StepInfo:
         """Diagnostics of the last step."""

@@ -12,6 +12,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from ..errors import InputError
 from ..model import KneeModel
 
 __all__ = ["ReferenceSchedule", "ReferenceTrajectory"]
@@ -33,15 +34,15 @@ class ReferenceSchedule:
     def __post_init__(self) -> None:
         segs = tuple((float(t), None if a is None else float(a)) for t, a in self.segments)
         if not segs:
-            raise ValueError("a reference schedule needs at least one segment")
+            raise InputError("a reference schedule needs at least one segment")
         if segs[0][0] != 0.0:
-            raise ValueError(f"the first reference segment must start at t = 0 s, got {segs[0][0]}")
+            raise InputError(f"the first reference segment must start at t = 0 s, got {segs[0][0]}")
         for (t0, _), (t1, _) in zip(segs, segs[1:]):
             if not t1 > t0:
-                raise ValueError(f"reference segment start times must increase, got {t0} then {t1}")
+                raise InputError(f"reference segment start times must increase, got {t0} then {t1}")
         for t, a in segs:
             if a is not None and not math.isfinite(a):
-                raise ValueError(f"reference angle at t = {t} s must be finite")
+                raise InputError(f"reference angle at t = {t} s must be finite")
         object.__setattr__(self, "segments", segs)
 
     @classmethod

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 import sympy as sp
 
+from ..errors import InputError
 from ..model.symbolic import knee_dynamics
 
 try:  # optional dependency
@@ -114,7 +115,7 @@ def casadi_rhs(model: "KneeModel") -> Callable[[Any, Any], Any]:
     sm = knee_dynamics(model.muscle, fatigue_state=False)
     p_values = np.asarray(model.p, dtype=float)
     if p_values.shape != (len(sm.params),):
-        raise ValueError(
+        raise InputError(
             f"model.p has {p_values.size} entries but the symbolic model of muscle {model.muscle.name!r} "
             f"has {len(sm.params)} parameters"
         )
@@ -135,9 +136,9 @@ def casadi_rhs(model: "KneeModel") -> Callable[[Any, Any], Any]:
 def _as_matrix(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != shape:
-        raise ValueError(f"`{name}` must have shape {shape}, got {arr.shape}")
+        raise InputError(f"`{name}` must have shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"`{name}` must be finite")
+        raise InputError(f"`{name}` must be finite")
     return arr
 
 
@@ -214,18 +215,18 @@ class IpoptOCP:
     ) -> None:
         _require_casadi()
         if formulation not in ("single", "multiple"):
-            raise ValueError(f"`formulation` must be 'single' or 'multiple' (shooting), got {formulation!r}")
+            raise InputError(f"`formulation` must be 'single' or 'multiple' (shooting), got {formulation!r}")
         if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 1:
-            raise ValueError(f"`N` must be a positive integer, got {N!r}")
+            raise InputError(f"`N` must be a positive integer, got {N!r}")
         dt = float(dt)
         if not (np.isfinite(dt) and dt > 0.0):
-            raise ValueError(f"`dt` must be a positive finite number of seconds, got {dt!r}")
+            raise InputError(f"`dt` must be a positive finite number of seconds, got {dt!r}")
         u_min, u_max = float(u_min), float(u_max)
         if not (np.isfinite(u_min) and np.isfinite(u_max) and u_min < u_max):
-            raise ValueError(f"the bounds must be finite with u_min < u_max, got u_min={u_min}, u_max={u_max}")
+            raise InputError(f"the bounds must be finite with u_min < u_max, got u_min={u_min}, u_max={u_max}")
         R_arr = np.asarray(R, dtype=float)
         if R_arr.size != 1 or not np.isfinite(R_arr).all():
-            raise ValueError(f"`R` must be a finite scalar, got shape {R_arr.shape}")
+            raise InputError(f"`R` must be a finite scalar, got shape {R_arr.shape}")
         self.model = model
         self.N = int(N)
         self.dt = dt

@@ -26,23 +26,23 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
-from ..model import KneeModel, LB_TO_KG, Participant, UnreachableAngleError
+from ..errors import InputError
+from ..model import LB_TO_KG, KneeModel, Participant, UnreachableAngleError
+from ..model.validation import StrictModel, format_validation_errors
 from ..plant import Disturbance
 
 __all__ = ["Protocol", "IsometricTest", "ProtocolFileError", "load_protocol", "builtin_protocols"]
 
 
-class ProtocolFileError(ValueError):
+class ProtocolFileError(InputError):
     """A protocol file is invalid or does not fit a participant; the message names the field."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
-class _Disturbance(_Strict):
+class _Disturbance(StrictModel):
     t_s: float = Field(ge=0, allow_inf_nan=False)
     duration_s: float = Field(gt=0, le=10, allow_inf_nan=False)
     peak_Nm: float = Field(ge=-200, le=200, allow_inf_nan=False)
@@ -51,11 +51,11 @@ class _Disturbance(_Strict):
 def _pairs(v: list[list[float]], what: str) -> list[list[float]]:
     for i, pair in enumerate(v):
         if len(pair) != 2:
-            raise ValueError(f"entry {i} must be a pair {what} (got {pair})")
+            raise InputError(f"entry {i} must be a pair {what} (got {pair})")
     return v
 
 
-class _Windows(_Strict):
+class _Windows(StrictModel):
     transient: list[list[float]] = Field(default_factory=list)
     steady: list[list[float]] = Field(default_factory=list)
     current: list[float] | None = None
@@ -64,7 +64,7 @@ class _Windows(_Strict):
     @classmethod
     def _current(cls, v: list[float] | None) -> list[float] | None:
         if v is not None and len(v) != 2:
-            raise ValueError(f"must be a pair [start_s, end_s] (got {v})")
+            raise InputError(f"must be a pair [start_s, end_s] (got {v})")
         return v
 
     @field_validator("transient", "steady")
@@ -73,22 +73,22 @@ class _Windows(_Strict):
         _pairs(v, "[start_s, end_s]")
         for i, (a, b) in enumerate(v):
             if not (math.isfinite(a) and math.isfinite(b) and 0 <= a < b):
-                raise ValueError(f"window {i} must satisfy 0 <= start < end (got [{a}, {b}])")
+                raise InputError(f"window {i} must satisfy 0 <= start < end (got [{a}, {b}])")
         spans = sorted(tuple(w) for w in v)
         for (a0, b0), (a1, b1) in zip(spans, spans[1:]):
             if a1 < b0:
-                raise ValueError(f"windows [{a0}, {b0}] and [{a1}, {b1}] overlap")
+                raise InputError(f"windows [{a0}, {b0}] and [{a1}, {b1}] overlap")
         return v
 
 
-class _Isometric(_Strict):
+class _Isometric(StrictModel):
     angle_deg: float = Field(default=40.0, ge=0, le=120, allow_inf_nan=False)
     stimulation: float = Field(default=0.6, gt=0, le=1, allow_inf_nan=False)
     pre_s: float = Field(default=2.0, gt=0, le=60, allow_inf_nan=False)
     post_s: float = Field(default=30.0, gt=0, le=600, allow_inf_nan=False)
 
 
-class _ProtocolFile(_Strict):
+class _ProtocolFile(StrictModel):
     name: str = Field(min_length=1)
     description: str = ""
     duration_s: float = Field(gt=0, le=3600, allow_inf_nan=False)
@@ -107,11 +107,11 @@ class _ProtocolFile(_Strict):
         prev = -math.inf
         for i, (t, a) in enumerate(v):
             if not (math.isfinite(t) and t >= 0):
-                raise ValueError(f"entry {i}: start time must be >= 0 s (got {t})")
+                raise InputError(f"entry {i}: start time must be >= 0 s (got {t})")
             if not t > prev:
-                raise ValueError(f"entry {i}: start times must increase (got {t} after {prev})")
+                raise InputError(f"entry {i}: start times must increase (got {t} after {prev})")
             if not (math.isfinite(a) and 0 <= a <= 120):
-                raise ValueError(f"entry {i}: angle must be in [0, 120] deg (got {a})")
+                raise InputError(f"entry {i}: angle must be in [0, 120] deg (got {a})")
             prev = t
         return v
 
@@ -120,18 +120,18 @@ class _ProtocolFile(_Strict):
         T = self.duration_s
         for i, (t, _) in enumerate(self.reference):
             if t >= T:
-                raise ValueError(f"reference entry {i} starts at {t} s, not before duration_s = {T} s")
+                raise InputError(f"reference entry {i} starts at {t} s, not before duration_s = {T} s")
         for kind in ("transient", "steady"):
             for i, (a, b) in enumerate(getattr(self.windows, kind)):
                 if b > T + 1e-9:
-                    raise ValueError(f"windows.{kind}[{i}] = [{a}, {b}] ends after duration_s = {T} s")
+                    raise InputError(f"windows.{kind}[{i}] = [{a}, {b}] ends after duration_s = {T} s")
         if self.windows.current is not None:
             a, b = self.windows.current
             if not 0 <= a < b <= T + 1e-9:
-                raise ValueError(f"windows.current = [{a}, {b}] must satisfy 0 <= start < end <= duration_s = {T}")
+                raise InputError(f"windows.current = [{a}, {b}] must satisfy 0 <= start < end <= duration_s = {T}")
         for i, d in enumerate(self.disturbance):
             if d.t_s + d.duration_s > T:
-                raise ValueError(f"disturbance[{i}] at {d.t_s} s lasting {d.duration_s} s ends after duration_s = {T} s")
+                raise InputError(f"disturbance[{i}] at {d.t_s} s lasting {d.duration_s} s ends after duration_s = {T} s")
         return self
 
 
@@ -230,14 +230,7 @@ def protocol_from_dict(data: dict[str, Any], source: str = "<dict>") -> Protocol
     try:
         f = _ProtocolFile.model_validate(data)
     except ValidationError as err:
-        lines = []
-        for e in err.errors():
-            loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-            msg = "unknown key (not part of the protocol format)" if e["type"] == "extra_forbidden" else e["msg"]
-            if e["type"] == "missing":
-                msg = "missing required field"
-            lines.append(f"  field `{loc}`: {msg}")
-        raise ProtocolFileError(f"invalid protocol file {source}:\n" + "\n".join(lines)) from None
+        raise ProtocolFileError(format_validation_errors("protocol", source, err)) from None
     start = f.reference[0][0]
     current = tuple(f.windows.current) if f.windows.current else (start, f.duration_s)
     iso = None

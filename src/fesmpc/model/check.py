@@ -7,6 +7,8 @@ from typing import Callable
 
 import numpy as np
 
+from ..errors import InputError
+
 __all__ = ["DerivativeCheck", "check_derivative"]
 
 
@@ -58,7 +60,7 @@ def check_derivative(
     """
     x = np.asarray(x, dtype=float)
     if x.ndim != 1:
-        raise ValueError(f"`x` must be 1-D, got shape {x.shape}")
+        raise InputError(f"`x` must be 1-D, got shape {x.shape}")
     h = np.full(x.shape, 1e-4) * np.maximum(1.0, np.abs(x)) if step is None else np.broadcast_to(step, x.shape)
     f0 = np.atleast_1d(np.asarray(fun(x), dtype=float))
     numeric = np.empty((f0.size, x.size))

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+from ..errors import InputError
 from .symbolic import HILL, MuscleModel
 
 __all__ = ["load_kernels", "bind", "cache_dir"]
@@ -58,7 +59,7 @@ def load_kernels(muscle: MuscleModel = HILL) -> ModuleType:
     if muscle is HILL:
         return importlib.import_module("fesmpc.model._kernels_hill")
     if not _NAME.match(muscle.name):
-        raise ValueError(f"MuscleModel.name must match [a-z_][a-z0-9_]*, got {muscle.name!r}")
+        raise InputError(f"MuscleModel.name must match [a-z_][a-z0-9_]*, got {muscle.name!r}")
     from .codegen import generate_source
 
     source = generate_source(muscle)

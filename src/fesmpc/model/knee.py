@@ -13,6 +13,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from ..errors import InputError
 from .kernels import load_kernels
 from .params import KneeParams
 from .symbolic import HILL, MuscleModel
@@ -20,11 +21,11 @@ from .symbolic import HILL, MuscleModel
 __all__ = ["KneeModel", "Linearization", "UnreachableAngleError", "ModelDimensionError"]
 
 
-class UnreachableAngleError(ValueError):
+class UnreachableAngleError(InputError):
     """The muscle cannot hold the requested angle (equilibrium activation outside [0, 1])."""
 
 
-class ModelDimensionError(ValueError):
+class ModelDimensionError(InputError):
     """An array passed to the model has the wrong shape."""
 
 
@@ -92,12 +93,12 @@ class KneeModel:
         missing = set(muscle.extra_params) - set(extra)
         unknown = set(extra) - set(muscle.extra_params)
         if missing or unknown:
-            raise ValueError(
+            raise InputError(
                 f"muscle model {muscle.name!r} needs extra parameters {sorted(muscle.extra_params)}; "
                 f"missing {sorted(missing)}, unknown {sorted(unknown)}"
             )
         if not 0.0 < mu <= 1.0:
-            raise ValueError(f"`mu` must be in (0, 1], got {mu!r}")
+            raise InputError(f"`mu` must be in (0, 1], got {mu!r}")
         self.params = params
         self.muscle = muscle
         self.extra = extra

@@ -12,6 +12,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from ..errors import InputError
+
 __all__ = ["PARAM_NAMES", "PARAM_INDEX", "KneeParams", "LB_TO_KG", "G_EARTH"]
 
 G_EARTH = 9.81
@@ -97,18 +99,18 @@ class KneeParams:
         for f in fields(self):
             value = getattr(self, f.name)
             if not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"KneeParams.{f.name} must be a finite number, got {value!r}")
+                raise InputError(f"KneeParams.{f.name} must be a finite number, got {value!r}")
         positive = ("J", "m", "l", "k2", "Fmax", "w", "Ta", "g", "L_load", "T_fat", "T_rec")
         for name in positive:
             if getattr(self, name) <= 0:
-                raise ValueError(f"KneeParams.{name} must be > 0, got {getattr(self, name)!r}")
+                raise InputError(f"KneeParams.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("k1", "B1", "B2", "B3", "m_load", "c2"):
             if getattr(self, name) < 0:
-                raise ValueError(f"KneeParams.{name} must be >= 0, got {getattr(self, name)!r}")
+                raise InputError(f"KneeParams.{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.c1 < 1.0:
-            raise ValueError(f"KneeParams.c1 must be in [0, 1), got {self.c1!r}")
+            raise InputError(f"KneeParams.c1 must be in [0, 1), got {self.c1!r}")
         if not 0.0 < self.mu_min <= 1.0:
-            raise ValueError(f"KneeParams.mu_min must be in (0, 1], got {self.mu_min!r}")
+            raise InputError(f"KneeParams.mu_min must be in (0, 1], got {self.mu_min!r}")
 
     @property
     def inertia_total(self) -> float:

@@ -18,9 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
+from ..errors import InputError
 from .params import KneeParams
+from .validation import StrictModel, format_validation_errors
 
 __all__ = [
     "Participant",
@@ -34,13 +36,11 @@ __all__ = [
 ]
 
 
-class ParticipantFileError(ValueError):
+class ParticipantFileError(InputError):
     """A participant file is missing, unreadable or invalid. The message names the file and the field."""
 
 
 # ----------------------------------------------------------------------------------- file schema
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
 def _pos() -> Any:
@@ -51,7 +51,7 @@ def _nonneg() -> Any:
     return Field(ge=0, allow_inf_nan=False)
 
 
-class _ModelSection(_Strict):
+class _ModelSection(StrictModel):
     J: float = _pos()
     m: float = _pos()
     l: float = _pos()
@@ -74,7 +74,7 @@ class _ModelSection(_Strict):
     L_load: float = Field(default=0.35, gt=0, allow_inf_nan=False)
 
 
-class _StimulationSection(_Strict):
+class _StimulationSection(StrictModel):
     I_thr_mA: float = _pos()
     I_sat_mA: float = _pos()
     I_max_mA: float | None = Field(default=None, gt=0, allow_inf_nan=False)
@@ -84,15 +84,15 @@ class _StimulationSection(_Strict):
     @model_validator(mode="after")
     def _order(self) -> "_StimulationSection":
         if self.I_sat_mA <= self.I_thr_mA:
-            raise ValueError(
+            raise InputError(
                 f"I_sat_mA must be greater than I_thr_mA (got I_thr_mA={self.I_thr_mA}, I_sat_mA={self.I_sat_mA})"
             )
         if self.I_max_mA is not None and not self.I_thr_mA < self.I_max_mA <= self.I_sat_mA:
-            raise ValueError(f"I_max_mA must be in (I_thr_mA, I_sat_mA] = ({self.I_thr_mA}, {self.I_sat_mA}]")
+            raise InputError(f"I_max_mA must be in (I_thr_mA, I_sat_mA] = ({self.I_thr_mA}, {self.I_sat_mA}]")
         return self
 
 
-class _WeightsSection(_Strict):
+class _WeightsSection(StrictModel):
     Q: list[float] | list[list[float]] = Field(default_factory=lambda: [10.0, 5.0, 1.0])
     R: float = Field(default=1.0, allow_inf_nan=False)
 
@@ -100,7 +100,7 @@ class _WeightsSection(_Strict):
     @classmethod
     def _r_positive(cls, v: float) -> float:
         if not v > 0:
-            raise ValueError(f"R must be > 0 (got {v})")
+            raise InputError(f"R must be > 0 (got {v})")
         return v
 
     @field_validator("Q")
@@ -110,30 +110,30 @@ class _WeightsSection(_Strict):
         if q.shape == (3,):
             q = np.diag(q)
         if q.shape != (3, 3):
-            raise ValueError(f"Q must be 3 diagonal entries or a 3x3 matrix (got shape {q.shape})")
+            raise InputError(f"Q must be 3 diagonal entries or a 3x3 matrix (got shape {q.shape})")
         if not np.all(np.isfinite(q)):
-            raise ValueError("Q must be finite")
+            raise InputError("Q must be finite")
         if not np.allclose(q, q.T, rtol=0, atol=1e-12):
-            raise ValueError("Q must be symmetric")
+            raise InputError("Q must be symmetric")
         lam = np.linalg.eigvalsh(q)
         if lam.min() < -1e-12 * max(1.0, abs(lam).max()):
-            raise ValueError(f"Q must be positive semidefinite (smallest eigenvalue {lam.min():.4g})")
+            raise InputError(f"Q must be positive semidefinite (smallest eigenvalue {lam.min():.4g})")
         return v
 
 
-class _FatigueSection(_Strict):
+class _FatigueSection(StrictModel):
     mu_min: float = Field(default=0.2, gt=0, le=1, allow_inf_nan=False)
     T_fat_s: float = Field(default=90.0, gt=0, allow_inf_nan=False)
     T_rec_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
 
 
-class _PIDSection(_Strict):
+class _PIDSection(StrictModel):
     kp: float = Field(default=2.0, ge=0, allow_inf_nan=False)
     ki: float = Field(default=4.0, ge=0, allow_inf_nan=False)
     kd: float = Field(default=0.15, ge=0, allow_inf_nan=False)
 
 
-class _VirtualSection(_Strict):
+class _VirtualSection(StrictModel):
     param_scale: dict[str, float] = Field(default_factory=dict)
     param_spread: float = Field(default=0.10, ge=0, lt=0.5, allow_inf_nan=False)
     static_spread: float = Field(default=0.03, ge=0, lt=0.5, allow_inf_nan=False)
@@ -150,13 +150,13 @@ class _VirtualSection(_Strict):
         allowed = set(_ModelSection.model_fields) - {"theta_opt_deg"} | {"theta_opt"}
         for k, s in v.items():
             if k not in allowed:
-                raise ValueError(f"unknown model parameter {k!r} (allowed: {', '.join(sorted(allowed))})")
+                raise InputError(f"unknown model parameter {k!r} (allowed: {', '.join(sorted(allowed))})")
             if not (math.isfinite(s) and 0.5 <= s <= 2.0):
-                raise ValueError(f"scale of {k!r} must be in [0.5, 2.0] (got {s})")
+                raise InputError(f"scale of {k!r} must be in [0.5, 2.0] (got {s})")
         return v
 
 
-class _ParticipantFile(_Strict):
+class _ParticipantFile(StrictModel):
     name: str = Field(min_length=1)
     description: str = ""
     model: _ModelSection
@@ -296,26 +296,12 @@ class Participant:
         return self.stimulation.current_mA(u)
 
 
-def _format_errors(path: str, err: ValidationError) -> str:
-    lines = []
-    for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key (not part of the participant format)"
-        elif e["type"] == "missing":
-            msg = "missing required field"
-        got = "" if e["type"] in ("missing",) else f" (got {e.get('input')!r})"
-        lines.append(f"  field `{loc}`: {msg}{got}")
-    return f"invalid participant file {path}:\n" + "\n".join(lines)
-
-
 def participant_from_dict(data: dict[str, Any], source: str = "<dict>") -> Participant:
     """Validate a parsed participant file and build the :class:`Participant`."""
     try:
         f = _ParticipantFile.model_validate(data)
     except ValidationError as err:
-        raise ParticipantFileError(_format_errors(source, err)) from None
+        raise ParticipantFileError(format_validation_errors("participant", source, err)) from None
     m = f.model
     model_kw = m.model_dump(exclude={"theta_opt_deg"})
     params = KneeParams(

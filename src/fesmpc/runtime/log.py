@@ -15,16 +15,20 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 
+from ..errors import InputError, PathExistsError, PathNotFoundError
 from ..results import Metrics, TimeSeries, TrialResult
+from ..results.metrics import compute_metrics
+from ..results.series import FIELDS
 
 __all__ = ["SessionLog", "LogContents", "read_log", "log_to_result", "LOG_FORMAT"]
 
 LOG_FORMAT = "fesmpc-log-1"
-COLUMNS: tuple[str, ...] = tuple(TimeSeries.__dataclass_fields__)
+#: The sample records' columns: the :class:`~fesmpc.results.TimeSeries` fields, in their order.
+COLUMNS: tuple[str, ...] = FIELDS
 
 
 class SessionLog:
@@ -44,7 +48,7 @@ class SessionLog:
                  overwrite: bool = False) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
-            raise FileExistsError(f"log file {self.path} exists; choose another path")
+            raise PathExistsError(f"log file {self.path} exists; choose another path")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.flush_interval_s = float(flush_interval_s)
         self._fh = open(self.path, "w", buffering=1 << 16)
@@ -59,9 +63,15 @@ class SessionLog:
         self._fh.flush()
         self._last_flush = time.monotonic()
 
-    def sample(self, values: Sequence[float]) -> None:
-        """Append one sample (values in :data:`COLUMNS` order)."""
-        self._fh.write('{"type":"sample","v":' + json.dumps([float(v) for v in values]) + "}\n")
+    def sample(self, row: Mapping[str, float]) -> None:
+        """Append one sample.
+
+        Parameters
+        ----------
+        row : mapping of str to float
+            The sample's value of every :data:`COLUMNS` field, by name (units of :class:`TimeSeries`).
+        """
+        self._fh.write('{"type":"sample","v":' + json.dumps([float(row[c]) for c in COLUMNS]) + "}\n")
         self.samples += 1
         if time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()
@@ -143,7 +153,7 @@ def read_log(path: str | Path) -> LogContents:
     """
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"log file {p} does not exist")
+        raise PathNotFoundError(f"log file {p} does not exist")
     meta: dict[str, Any] | None = None
     rows: list[list[float]] = []
     events: list[dict[str, Any]] = []
@@ -158,11 +168,11 @@ def read_log(path: str | Path) -> LogContents:
         except json.JSONDecodeError:
             if i >= len(lines) - 2:  # torn last line
                 break
-            raise ValueError(f"log file {p}: line {i + 1} is not valid JSON") from None
+            raise InputError(f"log file {p}: line {i + 1} is not valid JSON") from None
         kind = rec.get("type")
         if kind == "metadata":
             if rec.get("format") != LOG_FORMAT:
-                raise ValueError(f"log file {p}: format {rec.get('format')!r}, expected {LOG_FORMAT!r}")
+                raise InputError(f"log file {p}: format {rec.get('format')!r}, expected {LOG_FORMAT!r}")
             meta = rec
         elif kind == "sample":
             rows.append(rec["v"])
@@ -171,7 +181,7 @@ def read_log(path: str | Path) -> LogContents:
         elif kind == "summary":
             summary = {k: v for k, v in rec.items() if k != "type"}
     if meta is None:
-        raise ValueError(f"log file {p} has no metadata record (not a fesmpc log?)")
+        raise InputError(f"log file {p} has no metadata record (not a fesmpc log?)")
     cols = meta["columns"]
     data = np.array(rows, dtype=float).reshape(-1, len(cols))
     series = TimeSeries(**{c: data[:, i] for i, c in enumerate(cols) if c in COLUMNS})
@@ -190,8 +200,6 @@ def log_to_result(path: str | Path, out_dir: str | Path | None = None, *, overwr
     overwrite : bool
         Allow a non-empty ``out_dir``.
     """
-    from ..analysis.metrics import compute_metrics
-
     log = read_log(path)
     meta = dict(log.metadata)
     windows = meta.get("windows", {})

@@ -15,17 +15,19 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..control.base import Controller
+from ..control.base import Controller, StepInfo
 from ..control.reference import ReferenceTrajectory
 from ..estimation import StateEstimator
 from ..model import Stimulation
+from ..plant import Reading
 from ..results import TimeSeries
+from ..results.series import FIELDS
 from .clock import Clock, LoopTimer, OverrunPolicy
-from .log import COLUMNS, SessionLog
+from .log import SessionLog
 from .rig import Rig
 from .safety import Event, SessionAbort, Supervisor, SupervisorConfig
 
@@ -100,6 +102,176 @@ def _on_sigterm(signum: int, frame: Any) -> None:
     raise EmergencyStop("SIGTERM received")
 
 
+@dataclass
+class _Sample:
+    """One acquired sample: its index ``k``, the reading, when the loop started on it [s] and how late [s]."""
+
+    k: int
+    reading: Reading
+    started: float
+    late: float
+
+
+class _TimerPacing:
+    """The host's clock paces the loop: wait for the deadline ``t0 + k dt``, then read the rig."""
+
+    def __init__(self, rig: Rig, timer: LoopTimer) -> None:
+        self.rig, self.timer, self.clock = rig, timer, timer.clock
+
+    def start(self) -> None:
+        """Start the clock."""
+        self.timer.start()
+
+    def acquire(self, k: int) -> _Sample:
+        """Wait for sample ``k``'s deadline and read the rig."""
+        late = self.timer.wait(k)
+        started = self.clock.now()
+        return _Sample(k, self.rig.read(), started, late)
+
+    def finish(self, s: _Sample, sup: Supervisor, t: float) -> tuple[int, bool]:
+        """The next sample to run and whether too many deadlines were missed in a row."""
+        k = s.k
+        nxt, too_many = self.timer.finish(k, s.started)
+        if nxt > k + 1:
+            sup.event(k, t, "deadline_missed", f"sample {k} overran; skipped {nxt - k - 1} sample(s)")
+        elif self.timer.consecutive:
+            sup.event(k, t, "deadline_missed", f"sample {k} overran the next deadline")
+        return nxt, too_many
+
+
+class _RigPacing:
+    """The rig is the clock master: the loop runs on its samples (``read`` waits for the next one) and takes
+    the sample number from the rig, so two clocks never drift apart.
+
+    Lateness is how much later a sample arrived, relative to the rig's stamp on it, than the quickest sample
+    so far: arrival minus stamp is the clock offset plus the transit, and its running minimum is the baseline
+    (a first sample that happened to arrive late must not bias it). The baseline creeps up 1e-4 dt per
+    sample to follow a drift of the two clocks (100 ppm); a sample stamped more than dt in the future (a
+    glitch) does not move it.
+    """
+
+    def __init__(self, rig: Rig, timer: LoopTimer, dt: float) -> None:
+        self.rig, self.timer, self.clock, self.dt = rig, timer, timer.clock, dt
+        self.seq0 = 0
+        self.offset = math.inf
+        self.pending: Reading | None = None
+
+    def start(self) -> None:
+        """Wait for the rig's first numbered sample and start on it."""
+        first = self.rig.read()
+        if not first.fresh or first.seq < 0:
+            raise SessionAbort("the rig sent no numbered sample to start the session on")
+        t_first = self.clock.now()
+        self.seq0, self.pending = first.seq, first
+        self.offset = t_first - first.t if math.isfinite(first.t) else math.inf
+        self.timer.start(t_first)
+
+    def acquire(self, k: int) -> _Sample:
+        """The rig's next sample (a stale reading keeps ``k``)."""
+        if self.pending is not None:
+            r, self.pending = self.pending, None
+        else:
+            r = self.rig.read()
+        started = self.clock.now()
+        if r.fresh:
+            k = r.seq - self.seq0
+        late = math.nan
+        if r.fresh and math.isfinite(r.t):
+            seen = started - r.t
+            if not math.isfinite(self.offset):
+                self.offset = seen
+            elif seen >= self.offset - self.dt:
+                self.offset = min(self.offset + 1e-4 * self.dt, seen)
+            late = started - (r.t + self.offset)
+        return _Sample(k, r, started, late)
+
+    def finish(self, s: _Sample, sup: Supervisor, t: float) -> tuple[int, bool]:
+        """The next sample and whether too many deadlines were missed in a row. An overrun is a sample
+        finished after the next one was due; unknown for a stale reading (no sample to be late for), which
+        leaves the overrun count as it is."""
+        done = self.clock.now()
+        r = s.reading
+        overran = done > r.t + self.offset + self.dt if r.fresh and math.isfinite(s.late) else None
+        too_many = self.timer.record_external(s.late, done - s.started, overran)
+        if overran:
+            sup.event(s.k, t, "deadline_missed", f"sample {s.k} finished after the next sample was due")
+        return s.k + 1, too_many
+
+
+class _Recorder:
+    """The session's time series, recorded by field name, and the log it streams to."""
+
+    def __init__(self, n_steps: int, log: SessionLog | None) -> None:
+        self.cols = {name: np.full(n_steps, np.nan) for name in FIELDS}
+        self.n = 0
+        self.log = log
+        self.logged_events = 0
+
+    def add(self, row: Mapping[str, float]) -> None:
+        """Record one sample; ``row`` maps every :class:`TimeSeries` field to its value."""
+        if self.n == len(self.cols["t"]):
+            # more rows than samples: against a rig, a sample that arrived after its read timed out (a
+            # stale row was recorded for it) is recorded again when it comes
+            self.cols = {name: np.concatenate([c, np.full(max(len(c), 16), np.nan)]) for name, c in self.cols.items()}
+        for name in FIELDS:
+            self.cols[name][self.n] = row[name]
+        self.n += 1
+        if self.log is not None:
+            self.log.sample(row)
+
+    def events(self, events: list[Event]) -> None:
+        """Log the events not logged yet."""
+        while self.logged_events < len(events):
+            if self.log is not None:
+                self.log.event(events[self.logged_events].to_dict())
+            self.logged_events += 1
+
+    def series(self) -> TimeSeries:
+        """The samples recorded so far."""
+        return TimeSeries(**{name: col[: self.n].copy() for name, col in self.cols.items()})
+
+
+def _supervised_step(sup: Supervisor, active: Controller, x: np.ndarray, k: int, t: float, ok: bool,
+                     have_fallback: bool) -> tuple[float, float, float]:
+    """Ask the active controller for a command where the supervisor allows it, and check the command.
+
+    Returns ``(u_cmd, u, step_time)``: the controller's output (NaN if it did not run), the stimulation the
+    supervisor allows [-] (0 on any failure), and the controller's time [s] (NaN if it did not run). A
+    controller that raises or returns a value outside [0, 1] is a controller failure (the supervisor switches
+    to the fallback or stops the session).
+    """
+    if not (ok and sup.may_control()):
+        return math.nan, 0.0, math.nan
+    t0 = time.perf_counter()
+    try:
+        u_cmd = active.step(x, k)
+    except Exception as err:  # noqa: BLE001 - any controller failure: stimulation off
+        step_time = time.perf_counter() - t0
+        sup.controller_failed(k, t, f"controller raised {type(err).__name__}: {err}", have_fallback)
+        return math.nan, 0.0, step_time
+    step_time = time.perf_counter() - t0
+    v = sup.command(u_cmd, k, t)
+    if v is None:
+        sup.controller_failed(k, t, f"controller returned {u_cmd!r}, outside [0, 1]", have_fallback)
+        return u_cmd, 0.0, step_time
+    return u_cmd, v, step_time
+
+
+def _prepare(controller: Controller, fallback: Controller | None, rig: Rig, estimator: StateEstimator,
+             reference: ReferenceTrajectory) -> None:
+    """Set the reference, load the compiled code before the first sample (so that no control step pays for
+    it), and reset every role."""
+    for ctrl in (controller, fallback):
+        if ctrl is not None:
+            ctrl.set_reference(reference)
+            ctrl.warmup()
+            ctrl.reset()
+    warmup = getattr(rig, "warmup", None)  # optional: rigs with compiled code (the simulated leg)
+    if warmup is not None:
+        warmup()
+    estimator.reset()
+
+
 def run_session(
     rig: Rig,
     estimator: StateEstimator,
@@ -143,7 +315,7 @@ def run_session(
     t_offset : float
         Added to the recorded times [s] (phases of a sequence).
     on_sample : callable, optional
-        Called after every sample with ``(k, row)``.
+        Called after every sample with ``(k, row)``, ``row`` a dict of the :class:`TimeSeries` fields.
 
     Raises
     ------
@@ -156,151 +328,52 @@ def run_session(
     sup.reset()
     timer = LoopTimer(dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
     clock = timer.clock
-    controller.set_reference(reference)
-    if opts.realtime:  # compiled code loaded before the first deadline
-        for part in (controller, fallback, rig):
-            if part is not None and hasattr(part, "warmup"):
-                part.warmup()
-    controller.reset()
-    if fallback is not None:
-        fallback.set_reference(reference)
-        fallback.reset()
-    estimator.reset()
-    cols = {name: np.full(n_steps, np.nan) for name in COLUMNS}
-    n = 0
-    u_prev = 0.0
+    _prepare(controller, fallback, rig, estimator, reference)
+    pacing = _RigPacing(rig, timer, dt) if opts.sync_to_rig else _TimerPacing(rig, timer)
+    rec = _Recorder(n_steps, log)
     thr, span = stimulation.I_thr_mA, stimulation.I_sat_mA - stimulation.I_thr_mA
-    logged_events = 0
-    stop_reason = "completed"
-    completed = False
-    using_fallback = False
-    perf = time.perf_counter
+    u_prev = 0.0
+    stop_reason, completed, using_fallback = "completed", False, False
     old_handler = None
-    rig_paced = opts.sync_to_rig
     # a paced loop runs with the cyclic garbage collector off: a full collection of this process's objects
     # takes tens of milliseconds, several missed deadlines (so no collection here either: a network rig is
     # already streaming); reference counting still frees everything the loop allocates
-    gc_paused = (opts.realtime or rig_paced) and gc.isenabled()
+    gc_paused = (opts.realtime or opts.sync_to_rig) and gc.isenabled()
     try:  # everything that changes process state is undone in the finally, even a SIGTERM right here
         if opts.handle_signals and threading.current_thread() is threading.main_thread():
             old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
         if gc_paused:
             gc.disable()
-        pending = None
-        seq0, t_first, offset = 0, 0.0, math.inf
-        if rig_paced:
-            pending = rig.read()
-            if not pending.fresh or pending.seq < 0:
-                raise SessionAbort("the rig sent no numbered sample to start the session on")
-            seq0, t_first = pending.seq, clock.now()
-            # arrival time minus the rig's stamp: clock offset plus transit; its smallest value so far is the
-            # baseline of the lateness (a first sample that happened to arrive late must not bias it)
-            offset = t_first - pending.t if math.isfinite(pending.t) else math.inf
-            timer.start(t_first)
-        else:
-            timer.start()
+        pacing.start()
         k = 0
         while k < n_steps:
             if opts.stop_file is not None and opts.stop_file.exists():
                 raise EmergencyStop(f"stop file {opts.stop_file} found")
-            if rig_paced:
-                if pending is not None:
-                    r, pending = pending, None
-                else:
-                    r = rig.read()
-                started = clock.now()
-                if r.fresh:
-                    k = r.seq - seq0
-                    if k >= n_steps:
-                        break
-                if r.fresh and math.isfinite(r.t):
-                    seen = started - r.t
-                    # the baseline creeps up 1e-4 dt per sample to follow a drift of the two clocks (100 ppm);
-                    # a sample stamped more than dt in the future (a glitch) does not move it
-                    if not math.isfinite(offset):
-                        offset = seen
-                    elif seen >= offset - dt:
-                        offset = min(offset + 1e-4 * dt, seen)
-                    late = started - (r.t + offset)
-                else:
-                    late = math.nan
-            else:
-                late = timer.wait(k)
-                started = clock.now()
-                r = rig.read()
+            s = pacing.acquire(k)
+            if s.k >= n_steps:
+                break
+            k, r = s.k, s.reading
             t = t_offset + k * dt
             ok = sup.check_reading(r, k, t)
             x = estimator.update(r.angle_rad, u_prev) if ok else estimator.invalidate(u_prev)
             if sup.using_fallback and not using_fallback:
                 using_fallback = True
-                assert fallback is not None
+                assert fallback is not None  # the supervisor switches only when a fallback was given
                 fallback.reset()
             active = fallback if using_fallback else controller
-            u = 0.0
-            u_cmd = math.nan
-            step_time = math.nan
-            if ok and sup.may_control():
-                t0 = perf()
-                try:
-                    u_cmd = active.step(x, k)
-                except Exception as err:  # noqa: BLE001 - any controller failure: stimulation off
-                    step_time = perf() - t0
-                    sup.controller_failed(k, t, f"controller raised {type(err).__name__}: {err}", fallback is not None)
-                else:
-                    step_time = perf() - t0
-                    v = sup.command(u_cmd, k, t)
-                    if v is None:
-                        sup.controller_failed(k, t, f"controller returned {u_cmd!r}, outside [0, 1]", fallback is not None)
-                    else:
-                        u = v
+            u_cmd, u, step_time = _supervised_step(sup, active, x, k, t, ok, fallback is not None)
             u = sup.applied(u)
             rig.write(u)
             written = clock.now()
-            truth = rig.true_state()
-            info = active.info() if active.name == "nmpc" else None
-            row = (
-                t, r.angle_rad, truth[0] if truth is not None else math.nan,
-                reference.theta[k] if reference.active[k] else math.nan, x[1], x[2],
-                truth[2] if truth is not None else math.nan, truth[3] if truth is not None else math.nan,
-                u_cmd, u, thr + u * span if u > 0.0 else 0.0, r.torque_Nm, step_time,
-                info.J if info is not None else math.nan, info.iterations if info is not None else 0.0,
-                late, written - started,
-            )
-            if n == len(cols["t"]):
-                # more rows than samples: against a rig, a sample that arrived after its read timed out (a
-                # stale row was recorded for it) is recorded again when it comes
-                cols = {name: np.concatenate([c, np.full(max(len(c), 16), np.nan)]) for name, c in cols.items()}
-            for name, v in zip(COLUMNS, row):
-                cols[name][n] = v
-            n += 1
+            row = _row(t, r, x, u_cmd, u, thr + u * span if u > 0.0 else 0.0, step_time, active.info(), s.late,
+                       written - s.started, reference, k, rig.true_state())
+            rec.add(row)
             u_prev = u
-            if log is not None:
-                log.sample(row)
-            rig_events = getattr(rig, "events", None)
-            if rig_events:
-                while rig_events:
-                    e = rig_events.pop(0)
-                    sup.event(k, t, f"rig_{e.get('kind', 'event')}", str(e.get("detail", "")))
-            while logged_events < len(sup.events):
-                if log is not None:
-                    log.event(sup.events[logged_events].to_dict())
-                logged_events += 1
+            _collect_rig_events(rig, sup, k, t)
+            rec.events(sup.events)
             if on_sample is not None:
-                on_sample(k, dict(zip(COLUMNS, row)))
-            if rig_paced:
-                done = clock.now()
-                # unknown for a stale reading (no sample to be late for): the overrun count is left as it is
-                overran = done > r.t + offset + dt if r.fresh and math.isfinite(late) else None
-                too_many = timer.record_external(late, done - started, overran)
-                if overran:
-                    sup.event(k, t, "deadline_missed", f"sample {k} finished after the next sample was due")
-                nxt = k + 1
-            else:
-                nxt, too_many = timer.finish(k, started)
-                if nxt > k + 1:
-                    sup.event(k, t, "deadline_missed", f"sample {k} overran; skipped {nxt - k - 1} sample(s)")
-                elif timer.consecutive:
-                    sup.event(k, t, "deadline_missed", f"sample {k} overran the next deadline")
+                on_sample(k, row)
+            nxt, too_many = pacing.finish(s, sup, t)
             if too_many:
                 timer.consecutive = 0
                 sup.controller_failed(k, t, f"{opts.overrun.max_consecutive} deadlines missed in a row", fallback is not None)
@@ -310,15 +383,15 @@ def run_session(
         stop_reason = f"stopped by the supervisor: {err}"
     except EmergencyStop as err:
         stop_reason = f"emergency stop: {err}"
-        sup.event(n, t_offset + n * dt, "emergency_stop", str(err))
+        sup.event(rec.n, t_offset + rec.n * dt, "emergency_stop", str(err))
         raise
     except KeyboardInterrupt:
         stop_reason = "emergency stop: keyboard interrupt"
-        sup.event(n, t_offset + n * dt, "emergency_stop", "keyboard interrupt (Ctrl-C)")
+        sup.event(rec.n, t_offset + rec.n * dt, "emergency_stop", "keyboard interrupt (Ctrl-C)")
         raise
     except BaseException as err:
         stop_reason = f"error: {type(err).__name__}: {err}"
-        sup.event(n, t_offset + n * dt, "error", stop_reason)
+        sup.event(rec.n, t_offset + rec.n * dt, "error", stop_reason)
         raise
     finally:
         try:
@@ -330,8 +403,28 @@ def run_session(
                 signal.signal(signal.SIGTERM, old_handler)
             timing = timer.summary()
             if log is not None:
-                for e in sup.events[logged_events:]:
-                    log.event(e.to_dict())
-                log.close({"stop_reason": stop_reason, "completed": completed, "samples": n, "timing": timing})
-    series = TimeSeries(**{name: col[:n].copy() for name, col in cols.items()})
-    return SessionRecord(series, list(sup.events), completed, stop_reason, timing)
+                rec.events(sup.events)
+                log.close({"stop_reason": stop_reason, "completed": completed, "samples": rec.n, "timing": timing})
+    return SessionRecord(rec.series(), list(sup.events), completed, stop_reason, timing)
+
+
+def _row(t: float, r: Reading, x: np.ndarray, u_cmd: float, u: float, current_mA: float, step_time: float,
+         info: StepInfo, late: float, latency: float, reference: ReferenceTrajectory, k: int,
+         truth: np.ndarray | None) -> dict[str, float]:
+    """One sample's values by :class:`TimeSeries` field name."""
+    nan = math.nan
+    return {
+        "t": t, "theta": r.angle_rad, "theta_true": truth[0] if truth is not None else nan,
+        "theta_ref": reference.theta[k] if reference.active[k] else nan, "omega_est": x[1], "a_est": x[2],
+        "a_true": truth[2] if truth is not None else nan, "mu_true": truth[3] if truth is not None else nan,
+        "u_cmd": u_cmd, "u": u, "current_mA": current_mA, "torque": r.torque_Nm, "step_time": step_time,
+        "cost": info.J, "iterations": float(info.iterations), "lateness": late, "latency": latency,
+    }
+
+
+def _collect_rig_events(rig: Rig, sup: Supervisor, k: int, t: float) -> None:
+    """Copy the events a rig reports in its ``events`` list (e.g. malformed datagrams) to the supervisor."""
+    rig_events = getattr(rig, "events", None)
+    while rig_events:
+        e = rig_events.pop(0)
+        sup.event(k, t, f"rig_{e.get('kind', 'event')}", str(e.get("detail", "")))

@@ -11,7 +11,8 @@ Policy (documented choices):
 - outside the safe angle range stimulation is off (the leg falls back toward rest, inside the range);
 - a controller failure switches, for the rest of the session, to the fallback controller if one is given,
   otherwise it stops the session; either way the sample that failed gets no stimulation;
-- the slew limit applies to increases only: stimulation can always drop at once.
+- the slew limit applies to increases only: stimulation can always drop at once. A run of samples limited
+  by it is one ``slew_limit`` event (at its first sample), so a long ramp is not a thousand events.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..errors import InputError
 from ..plant import Reading
 
 __all__ = ["SupervisorConfig", "Supervisor", "Event", "SessionAbort"]
@@ -59,17 +61,17 @@ class SupervisorConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 < self.u_max <= 1.0:
-            raise ValueError(f"`u_max` must be in (0, 1], got {self.u_max!r}")
+            raise InputError(f"`u_max` must be in (0, 1], got {self.u_max!r}")
         if not self.max_rise_per_s > 0:
-            raise ValueError(f"`max_rise_per_s` must be > 0 1/s, got {self.max_rise_per_s!r}")
+            raise InputError(f"`max_rise_per_s` must be > 0 1/s, got {self.max_rise_per_s!r}")
         if not -10.0 <= self.angle_min_deg < self.angle_max_deg <= 180.0:
-            raise ValueError(
+            raise InputError(
                 f"safe angle range must satisfy -10 <= min < max <= 180 deg, got [{self.angle_min_deg}, {self.angle_max_deg}]"
             )
         if not self.max_speed_deg_s > 0:
-            raise ValueError(f"`max_speed_deg_s` must be > 0, got {self.max_speed_deg_s!r}")
+            raise InputError(f"`max_speed_deg_s` must be > 0, got {self.max_speed_deg_s!r}")
         if self.recovery_samples < 0 or self.abort_after < 1:
-            raise ValueError("`recovery_samples` must be >= 0 and `abort_after` >= 1")
+            raise InputError("`recovery_samples` must be >= 0 and `abort_after` >= 1")
 
 
 @dataclass
@@ -118,6 +120,8 @@ class Supervisor:
         self.failed = False
         self.using_fallback = False
         self._out_of_range = False
+        self._slewing = False  # the previous sample was slew-limited
+        self._slew_limited = False  # this sample was
         self._last_k = -1
 
     def event(self, k: int, t: float, kind: str, detail: str) -> None:
@@ -185,12 +189,25 @@ class Supervisor:
             u = c.u_max
         rise = c.max_rise_per_s * self.dt
         if u > self.last_u + rise:
+            if not self._slewing:  # one event per episode: a long ramp is one event, not one per sample
+                self.event(k, t, "slew_limit", f"command {u:.4f} rises faster than {c.max_rise_per_s:g}/s; "
+                                               f"limited to {self.last_u + rise:.4f} (and until the command "
+                                               "falls within the limit again)")
+            self._slew_limited = True
             u = self.last_u + rise
         return u
 
     def applied(self, u: float) -> float:
-        """Record what was sent (for the slew limit) and return it."""
+        """Record what was sent (for the slew limit) and return it.
+
+        Parameters
+        ----------
+        u : float
+            The normalised stimulation sent this sample [-].
+        """
         self.last_u = u
+        # a slew-limit episode lasts while consecutive samples are limited; any other sample ends it
+        self._slewing, self._slew_limited = self._slew_limited, False
         return u
 
     def controller_failed(self, k: int, t: float, reason: str, have_fallback: bool) -> None:

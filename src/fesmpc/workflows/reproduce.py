@@ -7,8 +7,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
+from ..analysis.figures import plot_comparison, plot_fatigue, save_figure
+from ..analysis.report import write_report
+from ..experiments.run import run_protocol
 from ..results import TrialResult, prepare_output_dir
-from .run import run_protocol
 
 __all__ = ["ReproduceConfig", "reproduce", "jobs"]
 
@@ -58,11 +62,6 @@ def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, 
 
     Returns the paths of ``report.md`` and ``report.html``.
     """
-    from tqdm import tqdm
-
-    from ..analysis.figures import plot_comparison, plot_fatigue, save_figure
-    from ..analysis.report import write_report
-
     out = prepare_output_dir(out_dir, overwrite=cfg.overwrite)
     todo = jobs(cfg)
     results: list[TrialResult] = []

@@ -17,10 +17,11 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from .model import KneeModel, KneeParams, Participant
-from .model.kernels import bind
-from .model.params import PARAM_INDEX
-from .model.symbolic import HILL, MuscleModel
+from ..errors import InputError
+from ..model import KneeModel, KneeParams, Participant
+from ..model.kernels import bind
+from ..model.params import PARAM_INDEX
+from ..model.symbolic import HILL, MuscleModel
 
 __all__ = ["PlantConfig", "Reading", "SimulatedLeg", "virtual_params", "make_plant", "Disturbance", "PERTURBED"]
 
@@ -51,11 +52,11 @@ class Disturbance:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_s) and self.t_s >= 0):
-            raise ValueError(f"disturbance start must be >= 0 s, got {self.t_s}")
+            raise InputError(f"disturbance start must be >= 0 s, got {self.t_s}")
         if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= 10):
-            raise ValueError(f"disturbance duration must be in (0, 10] s, got {self.duration_s}")
+            raise InputError(f"disturbance duration must be in (0, 10] s, got {self.duration_s}")
         if not (math.isfinite(self.peak_Nm) and abs(self.peak_Nm) <= 200):
-            raise ValueError(f"disturbance peak must be within +-200 N m, got {self.peak_Nm}")
+            raise InputError(f"disturbance peak must be within +-200 N m, got {self.peak_Nm}")
 
 
 @dataclass(frozen=True)
@@ -91,13 +92,13 @@ class PlantConfig:
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 1000:
-            raise ValueError(f"`substeps` must be in [1, 1000], got {self.substeps}")
+            raise InputError(f"`substeps` must be in [1, 1000], got {self.substeps}")
         if not 0 <= self.delay_s <= 0.5:
-            raise ValueError(f"`delay_s` must be in [0, 0.5] s, got {self.delay_s}")
+            raise InputError(f"`delay_s` must be in [0, 0.5] s, got {self.delay_s}")
         if self.encoder_counts is not None and self.encoder_counts < 16:
-            raise ValueError(f"`encoder_counts` must be >= 16 counts/rev, got {self.encoder_counts}")
+            raise InputError(f"`encoder_counts` must be >= 16 counts/rev, got {self.encoder_counts}")
         if self.noise_deg < 0 or self.tremor_deg < 0 or self.tremor_Hz <= 0:
-            raise ValueError("noise and tremor amplitudes must be >= 0 and the tremor frequency > 0")
+            raise InputError("noise and tremor amplitudes must be >= 0 and the tremor frequency > 0")
 
 
 @dataclass(frozen=True)
@@ -191,8 +192,7 @@ class SimulatedLeg:
         self.dt = float(dt)
         self.config = config or PlantConfig()
         self.muscle = muscle
-        self._k = bind("fesmpc._plant_kernels", muscle)
-        self._model = KneeModel(params, muscle) if muscle.extra_params == () else None
+        self._k = bind("fesmpc.plant._kernels", muscle)
         p = params.vector(fatigue=self.config.fatigue)
         if self.config.fatigue:
             p[PARAM_INDEX["fat_rate"]] *= fatigue_slow
@@ -217,7 +217,7 @@ class SimulatedLeg:
         if self.locked_angle is not None:
             x[0], x[1] = self.locked_angle, 0.0
         if x.shape != (4,) or not np.all(np.isfinite(x)):
-            raise ValueError(f"`x0` must be 4 finite numbers [theta, omega, a, mu], got {x}")
+            raise InputError(f"`x0` must be 4 finite numbers [theta, omega, a, mu], got {x}")
         self.x = x
         self._step = 0
         self._head = 0
@@ -233,7 +233,7 @@ class SimulatedLeg:
     def lock(self, angle: float) -> None:
         """Lock the arm at ``angle`` [rad] (isometric test); activation and fitness carry on."""
         if not (math.isfinite(angle) and 0.0 <= angle <= math.pi):
-            raise ValueError(f"lock angle must be in [0, 180] deg, got {math.degrees(angle)!r} deg")
+            raise InputError(f"lock angle must be in [0, 180] deg, got {math.degrees(angle)!r} deg")
         self.locked_angle = float(angle)
         self.x[0], self.x[1] = self.locked_angle, 0.0
 
@@ -273,7 +273,7 @@ class SimulatedLeg:
         """Apply normalised stimulation ``u`` in [0, 1] for one control period (advances time by ``dt``)."""
         u = float(u)
         if not (0.0 <= u <= 1.0):  # the supervisor guarantees this; a plant never extrapolates
-            raise ValueError(f"stimulation must be in [0, 1], got {u!r}")
+            raise InputError(f"stimulation must be in [0, 1], got {u!r}")
         w = self._work
         self._head = self._k.advance(
             self.x, self._p, u, self.t, self.h, self.config.substeps, self._delay_sub, self._ring, self._head,
@@ -346,5 +346,5 @@ def make_plant(
         )
         slow = 1.0 if fatigue else 0.25
     else:
-        raise ValueError(f"plant kind must be 'exact' or 'virtual', got {kind!r}")
+        raise InputError(f"plant kind must be 'exact' or 'virtual', got {kind!r}")
     return SimulatedLeg(params, dt, config, disturbances, x0=x0, locked_angle=locked_angle, fatigue_slow=slow)

@@ -7,7 +7,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..results import Metrics, TimeSeries
+from ..errors import InputError
+from .series import TimeSeries
+from .trial import Metrics
 
 __all__ = ["rms_error_deg", "rms_current_mA", "ntt_integral_s", "peak_torque_Nm", "step_time_stats_us",
            "compute_metrics"]
@@ -66,7 +68,7 @@ def ntt_integral_s(test: TimeSeries, peak: float, dt: float) -> float:
         Sampling period [s].
     """
     if not (math.isfinite(peak) and peak > 0):
-        raise ValueError(f"peak torque for normalisation must be > 0 N m, got {peak!r}")
+        raise InputError(f"peak torque for normalisation must be > 0 N m, got {peak!r}")
     return float(np.sum(test.torque / peak) * dt)
 
 
