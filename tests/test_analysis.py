@@ -160,13 +160,20 @@ def test_plot_fatigue_normalises_torque():
 
 
 def test_plot_fatigue_integrates_ntt_when_not_recorded():
+    """Without ``metrics.ntt_s`` the legend shows the metric's own integral: each sample held for one period."""
     nmpc, pid = fatigue_pair()
     bare = TrialResult(nmpc.series, metrics(peak=70.0), nmpc.metadata, nmpc.isometric_pre, nmpc.isometric_post)
-    post = nmpc.isometric_post
-    y = post.torque / 70.0
-    expected = float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(post.t)))
+    expected = float(np.sum(nmpc.isometric_post.torque / 70.0) * 0.01)  # sampled every 10 ms
     fig = plot_fatigue(bare, pid)
     line(fig.axes[2], f"NMPC (NT-T = {expected:.1f} s)")
+    # a flat test at the peak, 4 samples 0.25 s apart: the rectangle rule gives 1.0 s (a trapezoid 0.75 s)
+    flat = isometric(1.0, 70.0, 0.0)
+    fields = {name: getattr(flat, name) for name in flat.__dataclass_fields__}
+    fields = {k: v[::25] for k, v in fields.items()} | {"torque": np.full(4, 70.0)}
+    coarse = TimeSeries(**fields)
+    assert len(coarse) == 4 and np.allclose(np.diff(coarse.t), 0.25)
+    bare = TrialResult(nmpc.series, metrics(peak=70.0), nmpc.metadata, nmpc.isometric_pre, coarse)
+    line(plot_fatigue(bare, pid).axes[2], "NMPC (NT-T = 1.0 s)")
 
 
 def test_save_figure_writes_png_and_svg_reproducibly(tmp_path):

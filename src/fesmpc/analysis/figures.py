@@ -20,7 +20,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure, FigureBase
 
 from ..errors import InputError
-from ..results import TimeSeries, TrialResult
+from ..results import TimeSeries, TrialResult, ntt_integral_s
 
 __all__ = ["PLANT_LABELS", "plot_trial", "plot_comparison", "plot_fatigue", "save_figure"]
 
@@ -161,11 +161,15 @@ def _peak_torque(result: TrialResult, pre: TimeSeries) -> float:
     return float(peak)
 
 
-def _trapezoid(y: np.ndarray, x: np.ndarray) -> float:
-    """Trapezoidal integral of ``y`` over ``x`` (a NaN sample makes the integral NaN)."""
-    if len(x) < 2:
-        return 0.0
-    return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(x)))
+def _ntt_s(result: TrialResult, post: TimeSeries, peak: float) -> float:
+    """The NT-T integral [s]: the metric if recorded, else :func:`~fesmpc.results.ntt_integral_s` of the
+    post-regulation test (the metric's own rectangle rule) with the test's sampling period, the median step of
+    its time stamps (NaN for a test of fewer than two samples, which has no period)."""
+    if result.metrics.ntt_s is not None:
+        return float(result.metrics.ntt_s)
+    if len(post) < 2:
+        return math.nan
+    return ntt_integral_s(post, peak, float(np.median(np.diff(post.t))))
 
 
 # ----------------------------------------------------------------------------------------- public
@@ -275,8 +279,9 @@ def plot_fatigue(nmpc: TrialResult, pid: TrialResult) -> Figure:
         Three panels: (a) torque of the pre-regulation isometric test divided by its own peak [-];
         (b) the regulation's knee angle [deg] with the reference (dashed); (c) torque of the post-regulation
         isometric test divided by the pre-test peak [-], with each controller's normalised torque-time integral
-        NT-T [s] in the legend (``metrics.ntt_s``, or the trapezoidal integral of the plotted curve where the
-        metric is not recorded). Time axes [s].
+        NT-T [s] in the legend (``metrics.ntt_s``, or where the metric is not recorded the same integral,
+        :func:`~fesmpc.results.ntt_integral_s`, of the plotted curve with the test's sampling period). Time
+        axes [s].
 
     Raises
     ------
@@ -297,7 +302,7 @@ def plot_fatigue(nmpc: TrialResult, pid: TrialResult) -> Figure:
         a_pre.plot(pre.t, pre.torque / peak, color=color, label=f"{label} (peak {peak:.1f} N m)")
         a_reg.plot(result.series.t, result.series.theta * _DEG_PER_RAD, color=color, label=label)
         post_norm = post.torque / peak
-        ntt = result.metrics.ntt_s if result.metrics.ntt_s is not None else _trapezoid(post_norm, post.t)
+        ntt = _ntt_s(result, post, peak)
         a_post.plot(post.t, post_norm, color=color, label=f"{label} (NT-T = {ntt:.1f} s)")
     for (result, _, _), label in zip(runs, labels):  # after the angles, so the legend lists them first
         s = result.series
