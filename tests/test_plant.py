@@ -18,12 +18,10 @@ def test_rk4_plant_matches_adaptive_integrator(p1):
     u_seq = np.r_[np.full(50, 0.6), np.full(50, 0.1)]
     for u in u_seq:
         leg.write(u)
-    f = lambda t, x: model.rhs_fatigue(x, u_seq[min(int(t / 0.01 + 1e-9), 99)])  # noqa: E731
     x = np.array([1.4, 0.0, 0.0, 1.0])
     for k in range(100):  # integrate sample by sample (input held)
         x = solve_ivp(lambda t, y: model.rhs_fatigue(y, u_seq[k]), (0, 0.01), x, rtol=1e-11, atol=1e-12).y[:, -1]
     assert np.allclose(leg.x, x, rtol=1e-7, atol=1e-9)
-    assert f  # (sanity: the lambda is defined)
 
 
 def test_electromechanical_delay(p1):

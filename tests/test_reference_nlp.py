@@ -5,14 +5,13 @@ from __future__ import annotations
 import importlib.util
 import sys
 
+import casadi as ca  # a test dependency: missing, it is a failure, not a skip
 import numpy as np
 import pytest
 
-ca = pytest.importorskip("casadi")
-
-from fesmpc.control import reference_nlp  # noqa: E402
-from fesmpc.control.reference_nlp import IpoptOCP, NLPSolution, casadi_rhs  # noqa: E402
-from fesmpc.model import KneeModel, check_derivative, load_participant  # noqa: E402
+from fesmpc.control import reference_nlp
+from fesmpc.control.reference_nlp import IpoptOCP, NLPSolution, casadi_rhs
+from fesmpc.model import KneeModel, check_derivative, load_participant
 
 N, DT = 50, 0.01
 THETA_REF = np.deg2rad(40.0)

@@ -86,9 +86,10 @@ class Slow(Raising):
     def __init__(self, clock, at, extra_s):
         super().__init__(at)
         self.clock, self.extra = clock, extra_s
+        self.until = math.inf  # the last slow sample
 
     def step(self, x, k):
-        if k >= self.at:
+        if self.at <= k <= self.until:
             self.clock.advance(self.extra)
         return 0.3
 
@@ -217,6 +218,63 @@ def test_absolute_deadlines_do_not_drift_and_overrun_policy(p1):
     assert rig.stimulating is False  # stop_stimulation() on the way out
     ks = np.round(rec.series.t / 0.01).astype(int)
     assert ks[20:].tolist() == [20, 23, 26]  # the slots whose deadlines passed were skipped
+
+
+def test_overrun_policy_hold_runs_every_sample_late(p1):
+    """Under "hold" no sample slot is dropped: the next sample starts at once, late, and the loop catches up."""
+    model, ref, est = _setup(p1)
+    clock = FakeClock()
+    rig = FaultyRig(SimulatedLeg(p1.params))
+    ctrl = Slow(clock, at=20, extra_s=0.015)
+    ctrl.until = 22  # three slow samples (20, 21, 22), 15 ms each: two overruns in a row, then recovery
+    rec = run_session(rig, est, ctrl, ref, 100, p1.stimulation,
+                      options=SessionOptions(realtime=True, clock=clock, overrun=OverrunPolicy("hold", 5)))
+    assert rec.completed
+    ks = np.round(rec.series.t / 0.01).astype(int)
+    assert ks.tolist() == list(range(100))  # every sample ran, none skipped
+    assert rec.timing["skipped_samples"] == 0 and rec.timing["overruns"] >= 2
+    late = rec.series.lateness
+    assert late[21] > 0.004 and late[22] > 0.009  # started late: the previous samples ran over
+    assert np.all(late[30:] == 0.0)  # caught up on the absolute schedule afterwards
+    assert [e.kind for e in rec.events].count("deadline_missed") >= 2
+
+
+def test_a_fallback_that_also_fails_stops_the_session(p1):
+    model, ref, est = _setup(p1)
+    rig = FaultyRig(SimulatedLeg(p1.params))
+    rec = run_session(rig, est, Raising(at=50), ref, 200, p1.stimulation, fallback=Raising(at=60))
+    assert not rec.completed and "controller failure" in rec.stop_reason
+    sent = np.array(rig.sent)
+    assert sent[50] == 0.0 and np.all(sent[50:61] <= sent[49])  # off at the first failure...
+    # ...and stopped at the second: nothing written for sample 60, stimulation stopped on the way out
+    assert len(sent) == 60 and rig.stimulating is False
+    failures = [e for e in rec.events if e.kind == "controller_failure"]
+    assert [e.k for e in failures] == [50, 60]
+    assert "switching to the fallback" in failures[0].detail and "session stopped" in failures[1].detail
+
+
+def test_nmpc_with_preview_acts_before_a_reference_change(p1):
+    """With preview the NMPC sees a step of the reference coming within its horizon (0.5 s) and moves
+    before it; holding the current reference (the chapter's setting) it cannot."""
+    model = KneeModel(p1.params)
+    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0, 40), (8.0, 20)]), 0.01, 900, 50)
+    runs = {}
+    for preview in (False, True):
+        rig = FaultyRig(SimulatedLeg(p1.params))
+        ctrl = NMPC.for_participant(p1, model=model, iterations=5, preview=preview)
+        runs[preview] = run_session(rig, StateEstimator(p1.params.Ta, 0.01, 0.02), ctrl, ref, 900,
+                                    p1.stimulation).series
+    held, seen = runs[False], runs[True]
+    before = (seen.t >= 7.6) & (seen.t < 8.0)
+    assert np.array_equal(held.u[:700], seen.u[:700])  # more than a horizon before the change: the same
+    # 20 deg is more extension: the previewing controller raises the stimulation ahead of the change
+    assert np.mean(seen.u[before] - held.u[before]) > 0.01
+    assert np.max(np.abs(np.rad2deg(held.theta[before]) - 40.0)) < 0.2  # the holding one stays put
+    assert np.mean(np.rad2deg(seen.theta[before] - held.theta[before])) < -0.1  # the other starts to move
+    # and reaches the new reference with less error in the second after the change
+    after = (seen.t >= 8.0) & (seen.t < 9.0)
+    e = {k: np.sqrt(np.mean(np.rad2deg(v.theta[after] - v.theta_ref[after]) ** 2)) for k, v in runs.items()}
+    assert e[True] < e[False]
 
 
 def test_stop_file(p1, tmp_path):

@@ -13,7 +13,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["StateEstimator", "FullStateFeedback", "InvalidMeasurementError"]
+__all__ = ["StateEstimator", "InvalidMeasurementError"]
 
 
 class InvalidMeasurementError(InputError):
@@ -80,19 +80,3 @@ class StateEstimator:
         x[2] = u_sent + (x[2] - u_sent) * self._decay
         self._theta_prev = math.nan
         return x
-
-
-class FullStateFeedback:
-    """Pass-through estimator for simulations that feed the true state (keeps the loop uniform)."""
-
-    def __init__(self) -> None:
-        self.x = np.zeros(3)
-
-    def reset(self, a0: float = 0.0) -> None:
-        """Nothing to forget."""
-        self.x[:] = (math.nan, 0.0, a0)
-
-    def update_state(self, x_true: np.ndarray) -> np.ndarray:
-        """Return the true ``[theta, omega, a]``."""
-        self.x[:] = x_true[:3]
-        return self.x

@@ -6,6 +6,7 @@ import numpy as np
 
 from ..errors import InputError
 from .base import StepInfo
+from .ocp import DT_S
 from .reference import ReferenceTrajectory
 
 __all__ = ["ConstantStimulation"]
@@ -16,7 +17,7 @@ class ConstantStimulation:
 
     name = "constant"
 
-    def __init__(self, u: float, dt: float = 0.01) -> None:
+    def __init__(self, u: float, dt: float = DT_S) -> None:
         if not 0.0 <= float(u) <= 1.0:
             raise InputError(f"constant stimulation must be in [0, 1], got {u!r}")
         self.u = float(u)

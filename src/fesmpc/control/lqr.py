@@ -10,7 +10,7 @@ import numpy as np
 from ..errors import InputError
 from ..model import KneeModel, Participant
 from .base import StepInfo, check_estimate
-from .ocp import InputBox
+from .ocp import DT_S, InputBox
 from .reference import ReferenceTrajectory
 
 __all__ = ["LQR"]
@@ -42,7 +42,7 @@ class LQR:
         Q: np.ndarray,
         R: float,
         bounds: InputBox | None = None,
-        dt: float = 0.01,
+        dt: float = DT_S,
         gain_angle: float | None = math.radians(40.0),
     ) -> None:
         self.model = model
@@ -56,7 +56,7 @@ class LQR:
         self._t = 0.0
 
     @classmethod
-    def for_participant(cls, participant: Participant, *, model: KneeModel | None = None, dt: float = 0.01) -> "LQR":
+    def for_participant(cls, participant: Participant, *, model: KneeModel | None = None, dt: float = DT_S) -> "LQR":
         """LQR with the participant's Q, R and current limit."""
         model = model or KneeModel(participant.params)
         return cls(model, participant.Q, participant.R, InputBox(0.0, min(1.0, participant.stimulation.u_max)), dt)

@@ -9,7 +9,12 @@ import numpy as np
 from ..errors import InputError
 from ..model import KneeModel
 
-__all__ = ["QuadraticCost", "InputBox", "OCP", "OCPDefinitionError"]
+__all__ = ["HORIZON", "DT_S", "QuadraticCost", "InputBox", "OCP", "OCPDefinitionError"]
+
+#: Stages N of the chapter's NMPC horizon (0.5 s at 100 Hz): the one source of the default everywhere.
+HORIZON: int = 50
+#: The control period [s] (100 Hz), also the OCP's stage length: the one source of the default everywhere.
+DT_S: float = 0.01
 
 
 class OCPDefinitionError(InputError):
@@ -83,8 +88,8 @@ class OCP:
     model: KneeModel
     cost: QuadraticCost
     bounds: InputBox = field(default_factory=InputBox)
-    horizon: int = 50
-    dt: float = 0.01
+    horizon: int = HORIZON
+    dt: float = DT_S
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, KneeModel):

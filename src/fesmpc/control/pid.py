@@ -9,7 +9,7 @@ import numpy as np
 from ..errors import InputError
 from ..model import Participant, PIDGains
 from .base import StepInfo, check_estimate
-from .ocp import InputBox
+from .ocp import DT_S, InputBox
 from .reference import ReferenceTrajectory
 
 __all__ = ["PID"]
@@ -34,7 +34,7 @@ class PID:
 
     name = "pid"
 
-    def __init__(self, gains: PIDGains, bounds: InputBox | None = None, dt: float = 0.01) -> None:
+    def __init__(self, gains: PIDGains, bounds: InputBox | None = None, dt: float = DT_S) -> None:
         self.gains = gains
         self.bounds = bounds or InputBox()
         self.dt = float(dt)
@@ -43,7 +43,7 @@ class PID:
         self._t = 0.0
 
     @classmethod
-    def for_participant(cls, participant: Participant, *, dt: float = 0.01) -> "PID":
+    def for_participant(cls, participant: Participant, *, dt: float = DT_S) -> "PID":
         """PID with the participant's gains and current limit."""
         return cls(participant.pid, InputBox(0.0, min(1.0, participant.stimulation.u_max)), dt)
 

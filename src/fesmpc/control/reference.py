@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..model import KneeModel
+from .ocp import HORIZON
 
 __all__ = ["ReferenceSchedule", "ReferenceTrajectory"]
 
@@ -85,7 +86,7 @@ class ReferenceTrajectory:
         reference: ReferenceSchedule | Callable[[float], float],
         dt: float,
         n_steps: int,
-        horizon: int = 50,
+        horizon: int = HORIZON,
     ) -> None:
         fn = reference.angle if isinstance(reference, ReferenceSchedule) else reference
         K = int(n_steps) + int(horizon) + 1

@@ -89,24 +89,17 @@ class KneeModel:
     ) -> None:
         if not isinstance(params, KneeParams):
             raise TypeError(f"`params` must be a KneeParams, got {type(params).__name__}")
-        extra = dict(extra or {})
-        missing = set(muscle.extra_params) - set(extra)
-        unknown = set(extra) - set(muscle.extra_params)
-        if missing or unknown:
-            raise InputError(
-                f"muscle model {muscle.name!r} needs extra parameters {sorted(muscle.extra_params)}; "
-                f"missing {sorted(missing)}, unknown {sorted(unknown)}"
-            )
+        extra_values = muscle.extra_vector(extra)
         if not 0.0 < mu <= 1.0:
             raise InputError(f"`mu` must be in (0, 1], got {mu!r}")
         self.params = params
         self.muscle = muscle
-        self.extra = extra
+        self.extra = dict(extra or {})
         self.mu = float(mu)
         self.tau_d = float(tau_d)
         self._k = load_kernels(muscle)
         base = params.vector(tau_d=tau_d, mu=mu)
-        self.p = np.concatenate([base, np.array([float(extra[n]) for n in muscle.extra_params])])
+        self.p = np.concatenate([base, extra_values])
         self.p.setflags(write=False)
 
     def __repr__(self) -> str:

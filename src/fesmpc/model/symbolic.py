@@ -13,8 +13,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
+import numpy as np
 import sympy as sp
 
+from ..errors import InputError
 from .params import PARAM_NAMES
 
 __all__ = ["MuscleModel", "HILL", "SIGMOID", "knee_dynamics", "SymbolicModel"]
@@ -42,6 +44,32 @@ class MuscleModel:
     name: str
     torque: TorqueFn
     extra_params: tuple[str, ...] = field(default=())
+
+    def extra_vector(self, extra: Mapping[str, float] | None) -> np.ndarray:
+        """The values of :attr:`extra_params`, in order, to append to the parameter vector.
+
+        Parameters
+        ----------
+        extra : mapping of str to float, or None
+            A value for each name in :attr:`extra_params` (units as the torque uses them).
+
+        Raises
+        ------
+        InputError
+            If a name is missing or unknown, or a value is not finite.
+        """
+        extra = dict(extra or {})
+        missing = set(self.extra_params) - set(extra)
+        unknown = set(extra) - set(self.extra_params)
+        if missing or unknown:
+            raise InputError(
+                f"muscle model {self.name!r} needs extra parameters {sorted(self.extra_params)}; "
+                f"missing {sorted(missing)}, unknown {sorted(unknown)}"
+            )
+        values = np.array([float(extra[n]) for n in self.extra_params], dtype=np.float64)
+        if not np.all(np.isfinite(values)):
+            raise InputError(f"extra parameters of muscle model {self.name!r} must be finite, got {extra}")
+        return values
 
 
 def _hill_torque(theta, omega, a, p):

@@ -175,6 +175,8 @@ class SimulatedLeg:
         Muscle model of the true leg.
     fatigue_slow : float
         Factor (<= 1) on the fatigue rate (the virtual participant's "slow fatigue" in every protocol).
+    extra : dict, optional
+        Values of the muscle model's ``extra_params`` (as for :class:`~fesmpc.model.KneeModel`).
     """
 
     def __init__(
@@ -187,6 +189,7 @@ class SimulatedLeg:
         locked_angle: float | None = None,
         muscle: MuscleModel = HILL,
         fatigue_slow: float = 1.0,
+        extra: dict[str, float] | None = None,
     ) -> None:
         self.params = params
         self.dt = float(dt)
@@ -196,7 +199,7 @@ class SimulatedLeg:
         p = params.vector(fatigue=self.config.fatigue)
         if self.config.fatigue:
             p[PARAM_INDEX["fat_rate"]] *= fatigue_slow
-        self._p = p
+        self._p = np.concatenate([p, muscle.extra_vector(extra)])  # user muscles' parameters at the end
         self._pulses = np.array([[d.t_s, d.duration_s, d.peak_Nm] for d in disturbances], dtype=float).reshape(-1, 3)
         self.h = self.dt / self.config.substeps
         self._delay_sub = int(round(self.config.delay_s / self.h))

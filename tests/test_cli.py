@@ -1,0 +1,118 @@
+"""The command line: ``solve``, ``log show``, ``log convert`` and the exit-code policy (bad input vs a bug)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fesmpc import cli
+from fesmpc.control.gpm import GPMSolver, GradientProjection
+from fesmpc.control.ocp import OCP, InputBox, QuadraticCost
+from fesmpc.model import KneeModel, load_participant
+from fesmpc.results import TrialResult
+from fesmpc.runtime.log import read_log
+
+DATA = Path(__file__).parent / "data"
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fesmpc.cli", *args], capture_output=True, text=True)
+
+
+def test_solve_json_is_the_apis_solution():
+    r = _cli("solve", "--participant", "P2", "--theta0", "60", "--ref", "30", "--iterations", "25", "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    part = load_participant("P2")
+    model = KneeModel(part.params)
+    ref = math.radians(30.0)
+    a_eq, u_eq = model.equilibrium(ref)
+    ocp = OCP(model, QuadraticCost(part.Q, part.R, model.terminal_weight(ref, part.Q, part.R)),
+              InputBox(0.0, min(1.0, part.stimulation.u_max)), 50, 0.01)
+    sol = GPMSolver(ocp, GradientProjection(max_iter=25)).solve(
+        np.array([math.radians(60.0), 0.0, 0.0]), np.tile([ref, 0.0, a_eq], (51, 1)), np.full(51, u_eq))
+    assert d["J"] == pytest.approx(sol.J, rel=1e-12) and d["iterations"] == sol.iterations == 25
+    assert d["J"] < d["J_initial"] and len(d["u"]) == 50 and len(d["theta_deg"]) == 51
+    assert np.allclose(d["u"], sol.u, atol=1e-12) and d["theta_deg"][0] == pytest.approx(60.0)
+    assert d["status"] == "fixed_iterations"
+
+
+def test_solve_to_a_tolerance_reports_convergence():
+    r = _cli("solve", "--participant", "P1", "--theta0", "40", "--ref", "20", "--tol", "1e-6", "--step", "bb",
+             "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["status"] == "converged" and d["grad_norm"] <= 1e-6 and d["iterations"] < 10_000
+
+
+def test_solve_rejects_an_unreachable_reference():
+    r = _cli("solve", "--ref", "150")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "cannot hold 150.000 deg" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def session_log(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("log")
+    log, out = folder / "s.jsonl", folder / "run"
+    r = _cli("run", str(DATA / "short.toml"), "--participant", "P1", "--log", str(log), "--out", str(out),
+             "--json")
+    assert r.returncode == 0, r.stderr
+    return log, out, json.loads(r.stdout)
+
+
+def test_log_show_summarises_the_session(session_log):
+    log, _, _ = session_log
+    r = _cli("log", "show", str(log), "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["samples"] == 400 and d["duration_s"] == pytest.approx(4.0)
+    assert d["complete"] is True and d["stop_reason"] == "completed"
+    assert d["participant"] == "P1" and d["protocol"] == "short" and d["controller"] == "nmpc"
+    assert d["events"] == sum(d["event_kinds"].values())
+    text = _cli("log", "show", str(log))
+    assert text.returncode == 0 and "samples: 400" in text.stdout
+
+
+def test_log_convert_gives_the_runs_result(session_log, tmp_path):
+    log, run_out, metrics = session_log
+    r = _cli("log", "convert", str(log), "--out", str(tmp_path / "conv"))
+    assert r.returncode == 0, r.stderr
+    conv, direct = TrialResult.load(tmp_path / "conv"), TrialResult.load(run_out)
+    assert conv.metrics.ssrms_deg == pytest.approx(metrics["ssrms_deg"], rel=1e-9)
+    assert conv.metrics.transient_rms_deg == pytest.approx(metrics["transient_rms_deg"], rel=1e-9)
+    assert np.allclose(conv.series.u, direct.series.u, rtol=0, atol=1e-9)
+    assert len(read_log(log).series) == len(conv.series) == 400
+    # refuses to overwrite
+    again = _cli("log", "convert", str(log), "--out", str(tmp_path / "conv"))
+    assert again.returncode == 2 and "exists and is not empty" in again.stderr
+
+
+def test_log_show_of_a_missing_file_is_bad_input(tmp_path):
+    r = _cli("log", "show", str(tmp_path / "nope.jsonl"))
+    assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_an_internal_error_is_a_crash_not_bad_input(monkeypatch, capsys):
+    """Only the project's own error types become "bad input, exit 2"; a ValueError from a bug propagates."""
+    import fesmpc.experiments.run  # noqa: F401 - the module (the package's attribute `run` is the function)
+
+    run_module = sys.modules["fesmpc.experiments.run"]
+
+    def broken(cfg):
+        raise ValueError("operands could not be broadcast together")  # what a bug looks like
+
+    monkeypatch.setattr(run_module, "run", broken)
+    with pytest.raises(ValueError, match="broadcast"):
+        cli.main(["run", "regulation"])
+    assert "bad input" not in capsys.readouterr().err
+
+
+def test_bad_settings_are_bad_input(capsys):
+    assert cli.main(["run", "regulation", "--iterations", "0"]) == 2
+    assert "`iterations` must be an integer in [1, 1000], got 0" in capsys.readouterr().err

@@ -1,0 +1,30 @@
+"""A first run on an empty numba cache: compilation happens before the loop, never inside a control step."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+DATA = Path(__file__).parent / "data"
+
+SCRIPT = """
+import json, fesmpc
+from fesmpc.kernel_cache import compiled_this_run
+res = fesmpc.run_protocol({protocol!r}, "P1", plant="exact", controller="nmpc", iterations=5)
+print(json.dumps({{"max_us": res.metrics.step_time_us["max"], "compiled": compiled_this_run()}}))
+"""
+
+
+def test_first_run_on_an_empty_cache_times_no_compilation(tmp_path):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"), FESMPC_CACHE_DIR=str(tmp_path / "fesmpc"))
+    code = SCRIPT.format(protocol=str(DATA / "short.toml"))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    # the run really compiled (the cache was empty): the NMPC's and the leg's kernels among them
+    assert any("_gpm_kernels" in n for n in res["compiled"]) and any("plant" in n for n in res["compiled"])
+    # compiling takes seconds; a control step takes about 0.1 ms. 20 ms leaves room for a stall of this
+    # shared 2-core machine and still fails by two orders of magnitude if a step pays for the compilation.
+    assert res["max_us"] < 20_000, res
