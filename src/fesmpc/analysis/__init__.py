@@ -1,12 +1,16 @@
 """Figures and reports of trial results (numpy and matplotlib only; no controller code).
 
 Figures are pyplot-free :class:`matplotlib.figure.Figure` objects; importing this package selects no backend.
+:mod:`~fesmpc.analysis.tables` computes what the report's tables hold (plain data), :mod:`~fesmpc.analysis.report`
+prints them as Markdown and HTML. Here ``tables`` is that module's function :func:`~fesmpc.analysis.tables.tables`
+(as before the split); the module's other names import as ``from fesmpc.analysis.tables import report_data, Table``.
 """
 
 from __future__ import annotations
 
 from .figures import PLANT_LABELS, plot_comparison, plot_fatigue, plot_trial, save_figure
-from .report import MISSING, tables, write_report
+from .report import MISSING, write_report
+from .tables import report_data, tables
 
 __all__ = [
     # figures
@@ -15,8 +19,10 @@ __all__ = [
     "plot_comparison",
     "plot_fatigue",
     "save_figure",
+    # table data
+    "tables",
+    "report_data",
     # report
     "MISSING",
-    "tables",
     "write_report",
 ]

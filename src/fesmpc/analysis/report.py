@@ -1,270 +1,31 @@
-"""The report of a set of trials: the chapter's Tables 4.1-4.3, the fatigue comparison, the computation time.
+"""The report of a set of trials as ``report.md`` and ``report.html``: the chapter's Tables 4.1-4.3, the fatigue
+comparison, the computation time.
 
-:func:`tables` computes the numbers; :func:`write_report` lays them out once as a small document (headings,
-paragraphs, lists, tables, figures) and renders that document to Markdown and to standalone HTML, so both files
-always show the same data.
-
-Which results fill which cell
------------------------------
-Tables 4.1-4.3 compare, per participant, the chapter's experiment with our NMPC runs of the same protocol on
-the virtual participant (``metadata["plant"] == "virtual"``, the stand-in for the chapter's experiments) and on
-the exact model (``"exact"``, the chapter's simulations). Results of other controllers are not in these tables.
-Where several runs (e.g. seeds) fall into one cell, ours is their mean and the table's note says so.
+:func:`~fesmpc.analysis.tables.report_data` decides which numbers fill which cell (see
+:mod:`fesmpc.analysis.tables`); this module prints them: :func:`write_report` lays them out once as a small
+document (headings, paragraphs, lists, tables, figures) and renders that document to Markdown and to standalone
+HTML, so both files always show the same data.
 """
 
 from __future__ import annotations
 
-import copy
 import html
 import math
 import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 from urllib.parse import quote
 
-import numpy as np
-
-from ..errors import InputError, PathNotFoundError
-from ..experiments.chapter import CHAPTER
+from ..errors import PathNotFoundError
 from ..results import TrialResult
-from .figures import PLANT_LABELS
+from .tables import Cell, FatigueSection, Overview, ReportData, Table, TimingSection, WindowSection, report_data
 
-__all__ = ["write_report", "tables", "MISSING"]
+__all__ = ["write_report", "MISSING"]
 
 #: Text of a cell without a number.
 MISSING = "—"
-
-#: The chapter's tables: protocol, table number, title, and per metric its name and window labels.
-_WINDOW_TABLES: tuple[tuple[str, str, str, tuple[tuple[str, str, tuple[str, ...]], ...]], ...] = (
-    ("regulation", "Table 4.1", "regulation at 40 deg",
-     (("transient_rms_deg", "transient RMS", ("5–10 s",)), ("ssrms_deg", "SSRMS", ("10–30 s",)))),
-    ("steps", "Table 4.2", "changing reference (40, 20, 60 deg)",
-     (("transient_rms_deg", "transient RMS", ("5–10 s", "15–20 s", "25–30 s")),
-      ("ssrms_deg", "SSRMS", ("10–15 s", "20–25 s", "30–35 s")))),
-    ("disturbance", "Table 4.3", "disturbance rejection",
-     (("transient_rms_deg", "transient RMS", ("5–10 s",)),
-      ("ssrms_deg", "SSRMS", ("10–30 s, disturbances included",)))),
-)
-_PLANTS = ("virtual", "exact")
-_COLUMNS = {"chapter": "chapter (experiment)", "virtual": "ours (virtual participant)", "exact": "ours (exact model)"}
-_PROTOCOL_ORDER = ("regulation", "steps", "disturbance", "fatigue")
-_CONTROLLER_ORDER = ("nmpc", "pid", "lqr")
-_FATIGUE_ROWS = (
-    ("peak_torque_Nm", "peak torque, pre-regulation test [N m]"),
-    ("ssrms_deg", "SSRMS 10–60 s [deg]"),
-    ("rms_current_mA", "RMS current 5–60 s [mA]"),
-    ("ntt_s", "NT-T integral, post-regulation test [s]"),
-)
-_STEP_STATS = ("mean", "median", "p99", "max")
-
-
-@dataclass(frozen=True)
-class _Finding:
-    """One of the chapter's qualitative fatigue findings: ``lhs`` controller's metric ``op`` the other's."""
-
-    key: str
-    text: str
-    metric: str
-    unit: str
-    lhs: str
-    op: str
-    rhs: str
-
-
-_FINDINGS = (
-    _Finding("pid_ssrms_lower", "PID SSRMS < NMPC SSRMS (the PID keeps the angle better)", "ssrms_deg", "deg",
-             "pid", "<", "nmpc"),
-    _Finding("pid_current_higher", "PID RMS current > NMPC RMS current (by raising the current)", "rms_current_mA",
-             "mA", "pid", ">", "nmpc"),
-    _Finding("nmpc_ntt_higher", "NMPC NT-T > PID NT-T (the PID leaves the muscle more fatigued)", "ntt_s", "s",
-             "nmpc", ">", "pid"),
-)
-
-
-# ----------------------------------------------------------------------------------------- selecting results
-def _meta(result: TrialResult, key: str) -> Any:
-    try:
-        return result.metadata[key]
-    except KeyError:
-        raise InputError(f"result metadata lacks {key!r}; it has {sorted(result.metadata)}") from None
-
-
-def _matching(results: Iterable[TrialResult], **want: str) -> list[TrialResult]:
-    return [r for r in results if all(str(_meta(r, k)) == v for k, v in want.items())]
-
-
-def _natural_key(name: str) -> list[Any]:
-    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
-
-
-def _ordered(values: Iterable[Any], preferred: Sequence[str] = ()) -> list[str]:
-    """Distinct values as strings: the preferred ones in their order, then the others in natural order."""
-    distinct = {str(v) for v in values}
-    return [p for p in preferred if p in distinct] + sorted(distinct - set(preferred), key=_natural_key)
-
-
-def _mean_lists(lists: list[list[float]], what: str) -> list[float]:
-    lengths = {len(v) for v in lists}
-    if len(lengths) != 1:
-        raise InputError(f"runs of one table cell have {what} of different lengths: {sorted(lengths)}")
-    return [float(np.mean([v[i] for v in lists])) for i in range(lengths.pop())]
-
-
-def _mean_optional(values: list[float | None]) -> float | None:
-    if any(v is None for v in values):
-        return None
-    return float(np.mean(values))
-
-
-def _ours_windows(runs: list[TrialResult]) -> dict[str, Any] | None:
-    if not runs:
-        return None
-    return {
-        "transient_rms_deg": _mean_lists([list(r.metrics.transient_rms_deg) for r in runs], "transient RMS windows"),
-        "ssrms_deg": _mean_lists([list(r.metrics.ssrms_deg) for r in runs], "SSRMS windows"),
-        "runs": len(runs),
-        "seeds": [_meta(r, "seed") for r in runs],
-    }
-
-
-def _ours_fatigue(runs: list[TrialResult]) -> dict[str, Any] | None:
-    if not runs:
-        return None
-    return {
-        "peak_torque_Nm": _mean_optional([r.metrics.peak_torque_Nm for r in runs]),
-        "ssrms_deg": _mean_lists([list(r.metrics.ssrms_deg) for r in runs], "SSRMS windows"),
-        "rms_current_mA": _mean_optional([r.metrics.rms_current_mA for r in runs]),
-        "ntt_s": _mean_optional([r.metrics.ntt_s for r in runs]),
-        "runs": len(runs),
-        "seeds": [_meta(r, "seed") for r in runs],
-    }
-
-
-def _scalar(value: Any) -> float | None:
-    """A metric as one finite number (the first window of a list), or None."""
-    if isinstance(value, (list, tuple)):
-        value = value[0] if value else None
-    if value is None or not math.isfinite(float(value)):
-        return None
-    return float(value)
-
-
-def _findings(nmpc: dict[str, Any] | None, pid: dict[str, Any] | None) -> dict[str, bool | None] | None:
-    """Whether each qualitative finding holds (None: a number is missing); ``all_hold`` sums them up."""
-    if nmpc is None or pid is None:
-        return None
-    side = {"nmpc": nmpc, "pid": pid}
-    out: dict[str, bool | None] = {}
-    for f in _FINDINGS:
-        a, b = _scalar(side[f.lhs][f.metric]), _scalar(side[f.rhs][f.metric])
-        out[f.key] = None if a is None or b is None else bool(a < b if f.op == "<" else a > b)
-    verdicts = list(out.values())
-    out["all_hold"] = False if False in verdicts else (None if None in verdicts else True)
-    return out
-
-
-def _chapter_windows(protocol: str, participant: str) -> dict[str, list[float]] | None:
-    table = CHAPTER[protocol]
-    found = {metric: list(by_person[participant]) for metric, by_person in table.items() if participant in by_person}
-    return found or None
-
-
-def _computation_time(results: list[TrialResult], timing: Mapping[str, Any] | None) -> dict[str, Any]:
-    trials = []
-    for r in results:
-        if str(_meta(r, "controller")) != "nmpc":
-            continue
-        st = r.metrics.step_time_us or {}
-        trials.append({
-            "participant": str(_meta(r, "participant")), "protocol": str(_meta(r, "protocol")),
-            "plant": str(_meta(r, "plant")), "seed": _meta(r, "seed"),
-            **{k: (float(st[k]) if st.get(k) is not None else None) for k in _STEP_STATS},
-        })
-    if timing is not None:
-        missing = [k for k in _STEP_STATS if k not in timing]
-        if missing:
-            raise InputError(f"`timing` must have the keys mean, median, p99, max [us]; missing {missing}, "
-                             f"got {sorted(timing)}")
-        summary: dict[str, float] | None = {k: float(timing[k]) for k in _STEP_STATS}
-        source = str(timing.get("source", "the timing given to the report"))
-    else:
-        complete = [t for t in trials if all(t[k] is not None for k in _STEP_STATS)]
-        if complete:
-            summary = {
-                "mean": float(np.mean([t["mean"] for t in complete])),
-                "median": float(np.median([t["median"] for t in complete])),
-                "p99": max(t["p99"] for t in complete),
-                "max": max(t["max"] for t in complete),
-            }
-            source = f"all {len(complete)} NMPC trial(s)"
-        else:
-            summary, source = None, "no NMPC trial"
-    return {"chapter_mean_ms": float(CHAPTER["computation_time_ms"]), "trials": trials, "summary_us": summary,
-            "source": source, "from_timing": timing is not None}
-
-
-def tables(results: Sequence[TrialResult], *, timing: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The numbers behind the report's tables.
-
-    Parameters
-    ----------
-    results : sequence of TrialResult
-        Any mix of participants, protocols, plants, controllers and seeds.
-    timing : mapping, optional
-        NMPC time per step with keys ``mean``, ``median``, ``p99``, ``max`` [us] (and optionally ``source``, a
-        description); replaces the summary pooled from the results' ``metrics.step_time_us``.
-
-    Returns
-    -------
-    dict
-        ``"regulation"``, ``"steps"``, ``"disturbance"``: ``{participant: {"chapter": ..., "virtual": ...,
-        "exact": ...}}`` for every participant in ``results``; ``"chapter"`` is ``{"transient_rms_deg": [...],
-        "ssrms_deg": [...]}`` [deg] (None for a participant the chapter does not have); ``"virtual"`` and
-        ``"exact"`` are our NMPC runs, ``{"transient_rms_deg", "ssrms_deg", "runs", "seeds"}`` (the mean over
-        ``runs`` results), or None where there is none.
-
-        ``"fatigue"``: ``{participant: {"chapter": {"nmpc": ..., "pid": ...}, "virtual": ..., "exact": ...}}`` for
-        the participants with fatigue results; each plant's entry is None or ``{"nmpc", "pid", "findings"}``,
-        the controllers' ``{"peak_torque_Nm" [N m], "ssrms_deg" [deg], "rms_current_mA" [mA], "ntt_s" [s],
-        "runs", "seeds"}`` (or None) and ``findings`` ``{"pid_ssrms_lower", "pid_current_higher",
-        "nmpc_ntt_higher", "all_hold"}``, each True, False or None (a number missing), or None without both
-        controllers.
-
-        ``"computation_time"``: ``{"chapter_mean_ms", "trials" (one dict per NMPC result with its step-time
-        statistics [us]), "summary_us" (mean, median, p99, max [us], or None), "source", "from_timing"}``. Pooled
-        from the trials, the summary is the mean of their means, the median of their medians, and the largest
-        p99 and maximum.
-
-    Raises
-    ------
-    ValueError
-        If a result lacks a metadata key the tables need, or runs of one cell have different window counts.
-    """
-    results = list(results)
-    people = _ordered((_meta(r, "participant") for r in results)) or _ordered(CHAPTER["regulation"]["ssrms_deg"])
-    out: dict[str, Any] = {}
-    for protocol, *_ in _WINDOW_TABLES:
-        out[protocol] = {
-            p: {"chapter": _chapter_windows(protocol, p),
-                **{plant: _ours_windows(_matching(results, participant=p, protocol=protocol, plant=plant,
-                                                  controller="nmpc")) for plant in _PLANTS}}
-            for p in people
-        }
-    fatigue: dict[str, Any] = {}
-    fatigue_results = _matching(results, protocol="fatigue")
-    for p in _ordered(_meta(r, "participant") for r in fatigue_results):
-        entry: dict[str, Any] = {"chapter": copy.deepcopy(CHAPTER["fatigue"])}
-        for plant in _PLANTS:
-            nmpc, pid = (_ours_fatigue(_matching(fatigue_results, participant=p, plant=plant, controller=c))
-                         for c in ("nmpc", "pid"))
-            entry[plant] = None if nmpc is None and pid is None else {"nmpc": nmpc, "pid": pid,
-                                                                      "findings": _findings(nmpc, pid)}
-        fatigue[p] = entry
-    out["fatigue"] = fatigue
-    out["computation_time"] = _computation_time(results, timing)
-    return out
 
 
 # ----------------------------------------------------------------------------------------- number formats
@@ -296,8 +57,9 @@ def _fmt_chapter(value: float | None, digits: int = 3) -> str:
     return f"{v:.{max(_decimals(v, digits), given)}f}"
 
 
-def _at(values: Sequence[float] | None, i: int) -> float | None:
-    return values[i] if values is not None and i < len(values) else None
+def _cell(cell: Cell) -> str:
+    """A table cell as printed: the chapter's number as the chapter gave it, ours to its precision."""
+    return (_fmt_chapter if cell.chapter else _fmt)(cell.value, cell.digits)
 
 
 # ----------------------------------------------------------------------------------------- the document
@@ -320,16 +82,12 @@ class _Bullets:
 
 @dataclass(frozen=True)
 class _Table:
+    """A :class:`~fesmpc.analysis.tables.Table` as text: the row label, then the printed cells."""
+
     caption: str
     columns: tuple[str, ...]
     rows: tuple[tuple[str, ...], ...]
     groups: tuple[tuple[str, int], ...] = ()  # column groups over ``columns`` (label, span), for HTML headers
-
-    def __post_init__(self) -> None:
-        if any(len(row) != len(self.columns) for row in self.rows):
-            raise InputError(f"table {self.caption!r}: every row needs {len(self.columns)} cells")
-        if self.groups and sum(span for _, span in self.groups) != len(self.columns):
-            raise InputError(f"table {self.caption!r}: column groups must span {len(self.columns)} columns")
 
     def flat_columns(self) -> list[str]:
         """Column names with their group prefixed (for formats without grouped headers)."""
@@ -371,40 +129,25 @@ def _figure_url(path: str | Path, out_dir: Path) -> str:
     return quote(Path(rel).as_posix())
 
 
-def _plant_label(plant: str) -> str:
-    return PLANT_LABELS.get(plant, plant)
+def _table_block(t: Table) -> _Table:
+    return _Table(t.caption, t.columns, tuple((row.label, *map(_cell, row.cells)) for row in t.rows), t.groups)
 
 
-def _header_blocks(results: list[TrialResult]) -> list[_Block]:
-    fesmpc_versions: set[str] = set()
-    other_versions: dict[str, set[str]] = {}
-    for r in results:
-        v = r.metadata.get("versions")
-        if isinstance(v, Mapping):
-            for name, ver in v.items():
-                if name == "fesmpc":
-                    fesmpc_versions.add(str(ver))
-                else:
-                    other_versions.setdefault(str(name), set()).add(str(ver))
-        elif v is not None:
-            fesmpc_versions.add(str(v))
-
-    def listing(key: str, order: Sequence[str] = (), show: Any = str) -> str:
-        return ", ".join(show(v) for v in _ordered((_meta(r, key) for r in results), order)) or MISSING
+def _header_blocks(o: Overview) -> list[_Block]:
+    def listing(values: Sequence[str]) -> str:
+        return ", ".join(values) or MISSING
 
     items = [
-        f"Trials: {len(results)}",
-        f"Participants: {listing('participant')}",
-        f"Protocols: {listing('protocol', _PROTOCOL_ORDER)}",
-        f"Plants: {listing('plant', _PLANTS, _plant_label)}",
-        f"Controllers: {listing('controller', _CONTROLLER_ORDER, str.upper)}",
-        f"Seeds: {listing('seed')}",
-        "fesmpc version: " + (", ".join(sorted(fesmpc_versions, key=_natural_key))
-                              or "not recorded in the results' metadata"),
+        f"Trials: {o.trials}",
+        f"Participants: {listing(o.participants)}",
+        f"Protocols: {listing(o.protocols)}",
+        f"Plants: {listing(o.plants)}",
+        f"Controllers: {listing(o.controllers)}",
+        f"Seeds: {listing(o.seeds)}",
+        "fesmpc version: " + (", ".join(o.fesmpc_versions) or "not recorded in the results' metadata"),
     ]
-    if other_versions:
-        items.append("Other versions: " + ", ".join(
-            f"{name} {', '.join(sorted(vers, key=_natural_key))}" for name, vers in sorted(other_versions.items())))
+    if o.other_versions:
+        items.append("Other versions: " + ", ".join(f"{name} {', '.join(vers)}" for name, vers in o.other_versions))
     return [
         _Heading(1, "fesmpc report: the chapter's NMPC experiments reproduced"),
         _Bullets(tuple(items)),
@@ -415,37 +158,15 @@ def _header_blocks(results: list[TrialResult]) -> list[_Block]:
     ]
 
 
-def _runs_note(cells: dict[str, dict[str, Any]]) -> list[_Block]:
-    many = [f"{p}, {_plant_label(plant)}: {c[plant]['runs']} runs (seeds {', '.join(map(str, c[plant]['seeds']))})"
-            for p, c in cells.items() for plant in _PLANTS
-            if isinstance(c.get(plant), dict) and c[plant]["runs"] > 1]
-    if not many:
-        return []
-    return [_Paragraph("Where several runs fill a cell, ours is their mean: " + "; ".join(many) + ".", note=True)]
-
-
-def _window_table_blocks(numbers: dict[str, Any]) -> list[_Block]:
+def _window_table_blocks(sections: Sequence[WindowSection]) -> list[_Block]:
     blocks: list[_Block] = [_Heading(2, "Tables 4.1–4.3: the chapter's experiments and our NMPC runs")]
-    for protocol, number, title, metrics in _WINDOW_TABLES:
-        cells = numbers[protocol]
-        people = list(cells)
-        rows = []
-        for metric, name, windows in metrics:
-            for i, window in enumerate(windows):
-                row = [f"{name} {window} [deg]"]
-                for p in people:
-                    chapter = cells[p]["chapter"] or {}
-                    row.append(_fmt_chapter(_at(chapter.get(metric), i)))
-                    for plant in _PLANTS:
-                        ours = cells[p][plant]
-                        row.append(_fmt(_at(ours[metric] if ours else None, i)))
-                rows.append(tuple(row))
-        columns = ("metric, window", *[_COLUMNS[k] for _ in people for k in ("chapter", *_PLANTS)])
-        groups = (("", 1), *[(p, 1 + len(_PLANTS)) for p in people])
-        blocks.append(_Table(f"{number}: {title}, NMPC", columns, tuple(rows), groups))
-        if not any(cells[p][plant] for p in people for plant in _PLANTS):
-            blocks.append(_Paragraph(f"No NMPC results of the {protocol} protocol.", note=True))
-        blocks.extend(_runs_note(cells))
+    for sec in sections:
+        blocks.append(_table_block(sec.table))
+        if not sec.has_results:
+            blocks.append(_Paragraph(f"No NMPC results of the {sec.protocol} protocol.", note=True))
+        if sec.pooled:
+            many = "; ".join(f"{c.where}: {c.runs} runs (seeds {', '.join(map(str, c.seeds))})" for c in sec.pooled)
+            blocks.append(_Paragraph(f"Where several runs fill a cell, ours is their mean: {many}.", note=True))
     return blocks
 
 
@@ -453,84 +174,45 @@ def _verdict(holds: bool | None) -> str:
     return {True: "holds", False: "does not hold", None: "cannot be checked (a number is missing)"}[holds]
 
 
-def _fatigue_blocks(numbers: dict[str, Any]) -> list[_Block]:
+def _findings_blocks(sec: FatigueSection) -> list[_Block]:
+    if sec.checks is None:
+        return [_Paragraph(f"The chapter's qualitative findings cannot be checked for {sec.where}: "
+                           f"no {' and '.join(sec.lacking)} result.")]
+    items = tuple(f"{c.text}: {_verdict(c.holds)} ({c.lhs} {_fmt(c.lhs_value)} {c.unit}, "
+                  f"{c.rhs} {_fmt(c.rhs_value)} {c.unit})" for c in sec.checks)
+    verdicts = [c.holds for c in sec.checks]
+    held = f"{verdicts.count(True)} of {len(verdicts)} hold"
+    if sec.all_hold is True:
+        line = f"The chapter's qualitative findings hold for {sec.where}: {held}."
+    elif sec.all_hold is False:
+        line = f"The chapter's qualitative findings do not hold for {sec.where}: {held}."
+    else:
+        line = (f"The chapter's qualitative findings cannot all be checked for {sec.where}: {held}, "
+                f"{verdicts.count(None)} cannot be checked.")
+    return [_Bullets(items), _Paragraph(line)]
+
+
+def _fatigue_blocks(sections: Sequence[FatigueSection]) -> list[_Block]:
     blocks: list[_Block] = [_Heading(2, "Fatigue: NMPC against PID (Fig. 4.5)")]
-    fatigue = numbers["fatigue"]
-    if not fatigue:
+    if not sections:
         return blocks + [_Paragraph("No fatigue results.", note=True)]
     blocks.append(_Paragraph("The chapter's numbers are of its single participant, shown beside each of ours. "
                              "Its qualitative findings: the PID keeps the angle better by raising the current as "
                              "fatigue sets in, and leaves the muscle more fatigued."))
-    for p, entry in fatigue.items():
-        chapter = entry["chapter"]
-        for plant in _PLANTS:
-            ours = entry[plant]
-            if ours is None:
-                continue
-            where = f"{p}, {_plant_label(plant)}"
-            rows = []
-            for metric, name in _FATIGUE_ROWS:
-                row = [name]
-                for c in ("nmpc", "pid"):
-                    row.append(_fmt(_scalar(ours[c][metric]) if ours[c] else None))
-                for c in ("nmpc", "pid"):
-                    row.append(_fmt_chapter(_scalar(chapter[c][metric])))
-                rows.append(tuple(row))
-            blocks.append(_Heading(3, where))
-            blocks.append(_Table(f"Fatigue, {where}", ("metric", "NMPC (ours)", "PID (ours)", "NMPC (chapter)",
-                                                        "PID (chapter)"), tuple(rows)))
-            findings = ours["findings"]
-            if findings is None:
-                lacking = " and ".join(c.upper() for c in ("nmpc", "pid") if ours[c] is None)
-                blocks.append(_Paragraph(f"The chapter's qualitative findings cannot be checked for {where}: "
-                                         f"no {lacking} result."))
-                continue
-            items = []
-            for f in _FINDINGS:
-                a, b = _scalar(ours[f.lhs][f.metric]), _scalar(ours[f.rhs][f.metric])
-                items.append(f"{f.text}: {_verdict(findings[f.key])} ({f.lhs.upper()} {_fmt(a)} {f.unit}, "
-                             f"{f.rhs.upper()} {_fmt(b)} {f.unit})")
-            blocks.append(_Bullets(tuple(items)))
-            verdicts = [findings[f.key] for f in _FINDINGS]
-            held = f"{verdicts.count(True)} of {len(verdicts)} hold"
-            if findings["all_hold"] is True:
-                line = f"The chapter's qualitative findings hold for {where}: {held}."
-            elif findings["all_hold"] is False:
-                line = f"The chapter's qualitative findings do not hold for {where}: {held}."
-            else:
-                line = (f"The chapter's qualitative findings cannot all be checked for {where}: {held}, "
-                        f"{verdicts.count(None)} cannot be checked.")
-            blocks.append(_Paragraph(line))
+    for sec in sections:
+        blocks += [_Heading(3, sec.where), _table_block(sec.table), *_findings_blocks(sec)]
     return blocks
 
 
-def _timing_blocks(numbers: dict[str, Any]) -> list[_Block]:
-    ct = numbers["computation_time"]
-
-    def ms(us: float | None) -> float | None:
-        return None if us is None else us / 1000.0
-
-    rows = [
-        (f"{t['participant']}, {t['protocol']}, {_plant_label(t['plant'])}, seed {t['seed']}",
-         *[_fmt(ms(t[k])) for k in _STEP_STATS])
-        for t in ct["trials"]
-    ]
-    summary = ct["summary_us"]
-    rows.append((f"ours: {ct['source']}", *[_fmt(ms(summary[k]) if summary else None) for k in _STEP_STATS]))
-    rows.append(("chapter (average)", _fmt_chapter(ct["chapter_mean_ms"], digits=2), MISSING, MISSING, MISSING))
-    blocks: list[_Block] = [
-        _Heading(2, "Computation time"),
-        _Table("NMPC time per controller step", ("trial", "mean [ms]", "median [ms]", "p99 [ms]", "max [ms]"),
-               tuple(rows)),
-    ]
-    if summary is not None and not ct["from_timing"]:
+def _timing_blocks(sec: TimingSection) -> list[_Block]:
+    blocks: list[_Block] = [_Heading(2, "Computation time"), _table_block(sec.table)]
+    if sec.pooled:
         blocks.append(_Paragraph("Pooled over the trials: the mean of their means, the median of their medians, "
                                  "the largest 99th percentile and the largest maximum.", note=True))
-    if summary is not None:
-        ratio = summary["mean"] / 1000.0 / ct["chapter_mean_ms"]
-        blocks.append(_Paragraph(f"Our mean time per step is {_fmt(ms(summary['mean']))} ms against the "
-                                 f"chapter's {_fmt_chapter(ct['chapter_mean_ms'], digits=2)} ms average "
-                                 f"(ours / chapter = {_fmt(ratio)})."))
+    if sec.mean_ms is not None:
+        blocks.append(_Paragraph(f"Our mean time per step is {_fmt(sec.mean_ms)} ms against the "
+                                 f"chapter's {_fmt_chapter(sec.chapter_mean_ms, digits=2)} ms average "
+                                 f"(ours / chapter = {_fmt(sec.ratio)})."))
     else:
         blocks.append(_Paragraph("No NMPC time per step was recorded.", note=True))
     return blocks
@@ -663,7 +345,7 @@ def write_report(out_dir: str | Path, results: Sequence[TrialResult], *, timing:
     out_dir : str or Path
         Folder of the report (created if missing; existing report files in it are replaced).
     results : sequence of TrialResult
-        The trials (see :func:`tables` for which fill which table).
+        The trials (see :func:`~fesmpc.analysis.tables.tables` for which fill which table).
     timing : mapping, optional
         NMPC time per step with keys ``mean``, ``median``, ``p99``, ``max`` [us] (optionally ``source``);
         default: pooled from the NMPC results' ``metrics.step_time_us``.
@@ -688,12 +370,12 @@ def write_report(out_dir: str | Path, results: Sequence[TrialResult], *, timing:
     results = list(results)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    numbers = tables(results, timing=timing)
+    data: ReportData = report_data(results, timing=timing)
     blocks = [
-        *_header_blocks(results),
-        *_window_table_blocks(numbers),
-        *_fatigue_blocks(numbers),
-        *_timing_blocks(numbers),
+        *_header_blocks(data.overview),
+        *_window_table_blocks(data.windows),
+        *_fatigue_blocks(data.fatigue),
+        *_timing_blocks(data.timing),
         *_figure_blocks(figures or {}, out),
     ]
     title = blocks[0].text if isinstance(blocks[0], _Heading) else "fesmpc report"
