@@ -11,7 +11,7 @@ import pytest
 from matplotlib.figure import Figure
 
 from fesmpc.analysis import MISSING, plot_comparison, plot_fatigue, plot_trial, save_figure, tables, write_report
-from fesmpc.experiments.chapter import CHAPTER
+from fesmpc.results.chapter import CHAPTER
 from fesmpc.results import Metrics, TimeSeries, TrialResult
 
 DEG = 180 / math.pi
@@ -344,3 +344,24 @@ def test_step_time_stats_leave_out_samples_without_a_controller_step():
     kept = st[on & np.isfinite(st)] * 1e6
     assert stats == pytest.approx({"mean": kept.mean(), "median": np.median(kept),
                                    "p99": np.percentile(kept, 99), "max": kept.max()})
+
+
+def test_report_says_the_virtual_participant_is_calibrated(tmp_path):
+    """Beside the chapter's numbers, the report says the virtual column was tuned to them (Markdown and HTML)."""
+    import html
+
+    from fesmpc.model.participants import builtin_participants, load_participant
+
+    note = ("The virtual participant's 3 % static parameter spread was chosen so that its steady-state offsets are "
+            "of the chapter's order: that column is calibrated to the chapter, not predicted.")
+    md_path, html_path = write_report(tmp_path, window_results())
+    paragraphs = md_path.read_text().split("\n\n")
+    intro = next(i for i, p in enumerate(paragraphs) if p.startswith("The chapter's numbers are its experiments"))
+    assert paragraphs[intro + 1] == note  # right after the paragraph that explains the columns
+    html_text = html_path.read_text()
+    assert f"<p>{html.escape(note)}</p>" in html_text
+    assert html_text.index(html.escape(note)) < html_text.index("<table>")
+    # the sentence's number is the built-in participants' spread
+    names = builtin_participants()
+    assert {"P1", "P2", "P3"} <= set(names)
+    assert all(load_participant(n).virtual.static_spread == 0.03 for n in names)

@@ -22,10 +22,14 @@ from ..errors import PathNotFoundError
 from ..results import TrialResult
 from .tables import Cell, FatigueSection, Overview, ReportData, Table, TimingSection, WindowSection, report_data
 
-__all__ = ["write_report", "MISSING"]
+__all__ = ["write_report", "MISSING", "CALIBRATION_NOTE"]
 
 #: Text of a cell without a number.
 MISSING = "—"
+
+#: What the virtual participant's column is: calibrated to the chapter's offsets, not a prediction of them.
+CALIBRATION_NOTE = ("The virtual participant's 3 % static parameter spread was chosen so that its steady-state "
+                    "offsets are of the chapter's order: that column is calibrated to the chapter, not predicted.")
 
 
 # ----------------------------------------------------------------------------------------- number formats
@@ -155,6 +159,7 @@ def _header_blocks(o: Overview) -> list[_Block]:
                    "fatigue comparison). Ours are simulations: on the virtual participant (the stand-in for the "
                    "chapter's experiments) and on the exact model (the controller's own model, the chapter's "
                    f"simulations). {MISSING} marks a missing number."),
+        _Paragraph(CALIBRATION_NOTE),
     ]
 
 
