@@ -9,15 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 from ._version import __version__
+from .control.defaults import DT_S, HORIZON
+from .errors import FesmpcError
 
 __all__ = ["main", "build_parser"]
-
-
-class CLIError(Exception):
-    """A user-facing error: printed without a traceback, exit code 2."""
 
 
 def _dump(obj: Any) -> str:
@@ -162,7 +160,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         stop_file=args.stop_file, fallback=args.fallback,
     )
     if args.rig is not None:
-        from .runtime.udp import parse_rig_url
+        from .runtime.wire import parse_rig_url
 
         parse_rig_url(args.rig)
     out = prepare_output_dir(args.out, overwrite=args.overwrite) if args.out else None
@@ -220,14 +218,8 @@ def _cmd_log(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_rig_sim(args: argparse.Namespace) -> int:
-    from .runtime.udp import rig_sim_main
-
-    return rig_sim_main(args.rest)
-
-
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from .experiments.reproduce import ReproduceConfig, reproduce
+    from .workflows.reproduce import ReproduceConfig, reproduce
 
     cfg = ReproduceConfig(
         participants=tuple(args.participants.split(",")), iterations=args.iterations, seed=args.seed,
@@ -249,7 +241,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"fesmpc {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_model_commands(sub)
+    _add_session_commands(sub)
+    _add_reproduce_command(sub)
+    return parser
 
+
+def _add_model_commands(sub: Any) -> None:
+    """``participants``, ``linearize``, ``solve``, ``bench``."""
     p = sub.add_parser("participants", help="list built-in and user participants")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_participants)
@@ -268,8 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None, help="gradient iterations (default 10; with --tol: the cap)")
     p.add_argument("--tol", type=float, default=None, help="iterate until the projected gradient norm <= TOL")
     p.add_argument("--step", choices=("adaptive", "bb"), default="adaptive", help="step-size rule")
-    p.add_argument("--horizon", type=int, default=50, help="stages N (default 50)")
-    p.add_argument("--dt", type=float, default=0.01, help="stage length [s] (default 0.01)")
+    p.add_argument("--horizon", type=int, default=HORIZON, help="stages N (default %(default)s)")
+    p.add_argument("--dt", type=float, default=DT_S, help="stage length [s] (default %(default)s)")
     p.add_argument("--terminal-angle", type=float, default=None, help="angle of the CARE terminal weight [deg] (default: --ref)")
     p.add_argument("--load-lb", type=float, default=0.0, help="weight added to the machine arm [lb]")
     p.add_argument("--json", action="store_true", help="print JSON (keys J, iterations, grad_norm, u, ...)")
@@ -281,6 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_bench)
 
+
+def _add_session_commands(sub: Any) -> None:
+    """``run``, ``log show|convert``, ``rig-sim``."""
     p = sub.add_parser("run", help="run one protocol in simulation and print its metrics")
     p.add_argument("protocol", help="built-in protocol (regulation, steps, disturbance, fatigue) or a .toml file")
     p.add_argument("--participant", default="P1", help="built-in name or path to a .toml file")
@@ -318,11 +320,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
     q.set_defaults(func=_cmd_log)
 
+    # listed for --help only: main() hands `fesmpc rig-sim ...` to the rig simulator's own parser before this
+    # parser runs (argparse cannot pass options through a subcommand untouched)
     p = sub.add_parser("rig-sim", help="the simulated leg in its own process, behind the UDP rig protocol",
                        add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the rig simulator (--listen HOST:PORT ...)")
-    p.set_defaults(func=_cmd_rig_sim)
 
+
+def _add_reproduce_command(sub: Any) -> None:
+    """``reproduce``."""
     p = sub.add_parser("reproduce", help="run the chapter's experiments and write report.md / report.html")
     p.add_argument("--out", default="results", help="output folder (default: results)")
     p.add_argument("--participants", default="P1,P2,P3", help="comma-separated participants (default P1,P2,P3)")
@@ -332,20 +338,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_reproduce)
 
-    for register in _EXTRA_COMMANDS:
-        register(sub)
-    return parser
-
-
-#: Registration functions of further subcommands (filled below by the modules that define them).
-_EXTRA_COMMANDS: list[Callable[[Any], None]] = []
-
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``fesmpc`` command."""
+    """Entry point of the ``fesmpc`` command.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments after the program name (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        Exit code: 0 success, 2 bad input (an error fesmpc raises on purpose: a file, a setting, a path, an
+        unreachable rig), 3 a session that stopped early, 130 Ctrl-C, 143 an emergency stop. Any other
+        exception is a bug and propagates with its traceback.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["rig-sim"]:  # its own option parser (a separate program in spirit)
-        from .runtime.udp import rig_sim_main
+        from .runtime.rigsim import rig_sim_main
 
         return rig_sim_main(argv[1:])
     parser = build_parser()
@@ -355,13 +366,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args))
-    except CLIError as err:
-        print(f"fesmpc {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except ValueError as err:  # invalid user input: participant/protocol files, unreachable angles, ...
-        print(f"fesmpc {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except (FileExistsError, FileNotFoundError, ConnectionError) as err:
+    except FesmpcError as err:  # bad input or an unreachable rig: the message names the field or the path
         print(f"fesmpc {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..errors import InputError
 from .base import StepInfo
-from .ocp import DT_S
+from .defaults import DT_S
 from .reference import ReferenceTrajectory
 
 __all__ = ["ConstantStimulation"]

@@ -8,13 +8,9 @@ import numpy as np
 
 from ..errors import InputError
 from ..model import KneeModel
+from .defaults import DT_S, HORIZON
 
 __all__ = ["HORIZON", "DT_S", "QuadraticCost", "InputBox", "OCP", "OCPDefinitionError"]
-
-#: Stages N of the chapter's NMPC horizon (0.5 s at 100 Hz): the one source of the default everywhere.
-HORIZON: int = 50
-#: The control period [s] (100 Hz), also the OCP's stage length: the one source of the default everywhere.
-DT_S: float = 0.01
 
 
 class OCPDefinitionError(InputError):

@@ -9,7 +9,8 @@ import numpy as np
 from ..errors import InputError
 from ..model import Participant, PIDGains
 from .base import StepInfo, check_estimate
-from .ocp import DT_S, InputBox
+from .defaults import DT_S
+from .ocp import InputBox
 from .reference import ReferenceTrajectory
 
 __all__ = ["PID"]

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..model import KneeModel
-from .ocp import HORIZON
+from .defaults import HORIZON
 
 __all__ = ["ReferenceSchedule", "ReferenceTrajectory"]
 

@@ -11,16 +11,19 @@ from typing import Literal
 import numpy as np
 
 from .._version import __version__
-from ..analysis.metrics import compute_metrics
+from ..control.base import Controller
 from ..control.constant import ConstantStimulation
 from ..control.lqr import LQR
 from ..control.nmpc import NMPC
+from ..control.defaults import DT_S, HORIZON
 from ..control.pid import PID
 from ..control.reference import ReferenceSchedule, ReferenceTrajectory
+from ..errors import InputError
 from ..estimation import StateEstimator
 from ..model import KneeModel, Participant, load_participant
 from ..plant import make_plant
 from ..results import TrialResult
+from ..results.metrics import compute_metrics
 from ..runtime.loop import run_session
 from ..runtime.rig import SimulatedRig
 from ..runtime.safety import Supervisor, SupervisorConfig
@@ -92,17 +95,17 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         if self.fallback not in ("none", "pid"):
-            raise ValueError(f"`fallback` must be 'none' or 'pid', got {self.fallback!r}")
+            raise InputError(f"`fallback` must be 'none' or 'pid', got {self.fallback!r}")
         if self.plant not in PLANTS:
-            raise ValueError(f"`plant` must be one of {', '.join(PLANTS)}, got {self.plant!r}")
+            raise InputError(f"`plant` must be one of {', '.join(PLANTS)}, got {self.plant!r}")
         if self.controller not in CONTROLLERS:
-            raise ValueError(f"`controller` must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
+            raise InputError(f"`controller` must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or not 1 <= self.iterations <= 1000:
-            raise ValueError(f"`iterations` must be an integer in [1, 1000], got {self.iterations!r}")
+            raise InputError(f"`iterations` must be an integer in [1, 1000], got {self.iterations!r}")
         if not (isinstance(self.rig_spin_ms, (int, float)) and 0.0 <= self.rig_spin_ms < 5.0):
-            raise ValueError(f"`rig_spin_ms` must be in [0, 5) ms (below half the 10 ms period), got {self.rig_spin_ms!r}")
+            raise InputError(f"`rig_spin_ms` must be in [0, 5) ms (below half the 10 ms period), got {self.rig_spin_ms!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"`seed` must be a non-negative integer, got {self.seed!r}")
+            raise InputError(f"`seed` must be a non-negative integer, got {self.seed!r}")
 
 
 def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: Protocol, dt: float):
@@ -115,16 +118,18 @@ def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: P
     return LQR.for_participant(part, model=model, dt=dt)
 
 
-def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol) -> dict:
+def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Controller) -> dict:
     import numba
     import scipy
 
-    settings = {"iterations": cfg.iterations, "step": cfg.step, "terminal": cfg.terminal, "preview": cfg.preview,
-                "terminal_angle_deg": math.degrees(protocol.terminal_angle), "horizon": 50, "dt_s": 0.01}
-    if cfg.controller == "pid":
+    if isinstance(ctrl, NMPC):  # the settings of the controller actually built
+        settings = {"iterations": cfg.iterations, "step": cfg.step, "terminal": cfg.terminal,
+                    "preview": cfg.preview, "terminal_angle_deg": math.degrees(protocol.terminal_angle),
+                    "horizon": ctrl.ocp.N, "dt_s": ctrl.dt}
+    elif isinstance(ctrl, PID):
         settings = asdict(part.pid)
-    elif cfg.controller == "lqr":
-        settings = {"gain_angle_deg": 40.0}
+    else:
+        settings = {"gain_angle_deg": None if ctrl.gain_angle is None else math.degrees(ctrl.gain_angle)}
     return {
         "participant": part.name,
         "participant_source": part.source,
@@ -208,23 +213,23 @@ def _session_options(cfg: RunConfig, networked: bool):
 
 def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
     proto.check_for(part)
-    dt = 0.01
+    dt = DT_S
     model = KneeModel(part.params.with_load(proto.load_kg))
     n = int(round(proto.duration_s / dt))
-    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, 50)
+    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, HORIZON)
     networked = cfg.rig is not None
     if networked:
         from ..runtime.udp import UdpRig
 
         if proto.isometric is not None:
-            raise ValueError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
+            raise InputError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
                              "leg (locking the arm); run its regulation part as a protocol of its own on the rig")
         # the rig paces the loop: read waits for its next sample
         rig = UdpRig(cfg.rig, dt=dt, read_timeout_s=1.5 * dt, spin_s=cfg.rig_spin_ms * 1e-3)
         leg = None
         if rig.participant_name and rig.participant_name != part.name:
             rig.close()
-            raise ValueError(f"the rig at {cfg.rig} is set up for participant {rig.participant_name!r}, "
+            raise InputError(f"the rig at {cfg.rig} is set up for participant {rig.participant_name!r}, "
                              f"but this session is for {part.name!r}")
     else:
         leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
@@ -241,14 +246,15 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
     t_reg = 0.0
     if proto.isometric is not None:
         iso = proto.isometric
-        off = ReferenceTrajectory(model, ReferenceSchedule(((0.0, None),)), dt, int(round(max(iso.pre_s, iso.post_s) / dt)), 50)
+        off = ReferenceTrajectory(model, ReferenceSchedule(((0.0, None),)), dt,
+                                  int(round(max(iso.pre_s, iso.post_s) / dt)), HORIZON)
         leg.lock(iso.angle)
         rec = run_session(rig, estimator, ConstantStimulation(iso.stimulation, dt), off,
                           int(round(iso.pre_s / dt)), part.stimulation)
         pre, events = rec.series, events + rec.events
         leg.unlock()
         t_reg = leg.t
-    meta = _metadata(cfg, part, proto)
+    meta = _metadata(cfg, part, proto, ctrl)
     log = None
     if cfg.log:
         from ..runtime.log import SessionLog

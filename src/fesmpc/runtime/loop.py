@@ -272,6 +272,65 @@ def _prepare(controller: Controller, fallback: Controller | None, rig: Rig, esti
     estimator.reset()
 
 
+class _Session:
+    """One session's roles and running state; :meth:`sample` is one pass of the loop."""
+
+    def __init__(self, rig: Rig, estimator: StateEstimator, controller: Controller, fallback: Controller | None,
+                 reference: ReferenceTrajectory, stimulation: Stimulation, sup: Supervisor, timer: LoopTimer,
+                 opts: SessionOptions, rec: _Recorder, t_offset: float,
+                 on_sample: Callable[[int, dict[str, float]], None] | None) -> None:
+        self.rig, self.estimator, self.reference, self.sup, self.timer = rig, estimator, reference, sup, timer
+        self.controller, self.fallback = controller, fallback
+        self.opts, self.rec, self.t_offset, self.on_sample = opts, rec, t_offset, on_sample
+        self.pacing = _RigPacing(rig, timer, reference.dt) if opts.sync_to_rig else _TimerPacing(rig, timer)
+        self.thr, self.span = stimulation.I_thr_mA, stimulation.I_sat_mA - stimulation.I_thr_mA
+        self.u_prev = 0.0
+        self.using_fallback = False
+
+    def run(self, n_steps: int) -> None:
+        """Run samples until ``n_steps`` (the rig's sample numbers past it end the session too)."""
+        self.pacing.start()
+        k = 0
+        while k < n_steps:
+            if self.opts.stop_file is not None and self.opts.stop_file.exists():
+                raise EmergencyStop(f"stop file {self.opts.stop_file} found")
+            s = self.pacing.acquire(k)
+            if s.k >= n_steps:
+                break
+            k = self.sample(s)
+
+    def sample(self, s: _Sample) -> int:
+        """Check the reading, estimate, control (supervised), write the rig, record; the next sample index."""
+        sup, k, r = self.sup, s.k, s.reading
+        t = self.t_offset + k * self.reference.dt
+        ok = sup.check_reading(r, k, t)
+        x = self.estimator.update(r.angle_rad, self.u_prev) if ok else self.estimator.invalidate(self.u_prev)
+        if sup.using_fallback and not self.using_fallback:
+            self.using_fallback = True
+            assert self.fallback is not None  # the supervisor switches only when a fallback was given
+            self.fallback.reset()
+        active = self.fallback if self.using_fallback else self.controller
+        assert active is not None
+        u_cmd, u, step_time = _supervised_step(sup, active, x, k, t, ok, self.fallback is not None)
+        u = sup.applied(u)
+        self.rig.write(u)
+        written = self.timer.clock.now()
+        row = _row(t, r, x, u_cmd, u, self.thr + u * self.span if u > 0.0 else 0.0, step_time, active.info(),
+                   s.late, written - s.started, self.reference, k, self.rig.true_state())
+        self.rec.add(row)
+        self.u_prev = u
+        _collect_rig_events(self.rig, sup, k, t)
+        self.rec.events(sup.events)
+        if self.on_sample is not None:
+            self.on_sample(k, row)
+        nxt, too_many = self.pacing.finish(s, sup, t)
+        if too_many:
+            self.timer.consecutive = 0
+            sup.controller_failed(k, t, f"{self.opts.overrun.max_consecutive} deadlines missed in a row",
+                                  self.fallback is not None)
+        return nxt
+
+
 def run_session(
     rig: Rig,
     estimator: StateEstimator,
@@ -327,13 +386,11 @@ def run_session(
     sup = supervisor or Supervisor(SupervisorConfig(u_max=min(1.0, stimulation.u_max)), dt=dt)
     sup.reset()
     timer = LoopTimer(dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
-    clock = timer.clock
     _prepare(controller, fallback, rig, estimator, reference)
-    pacing = _RigPacing(rig, timer, dt) if opts.sync_to_rig else _TimerPacing(rig, timer)
     rec = _Recorder(n_steps, log)
-    thr, span = stimulation.I_thr_mA, stimulation.I_sat_mA - stimulation.I_thr_mA
-    u_prev = 0.0
-    stop_reason, completed, using_fallback = "completed", False, False
+    session = _Session(rig, estimator, controller, fallback, reference, stimulation, sup, timer, opts, rec,
+                       t_offset, on_sample)
+    stop_reason, completed = "completed", False
     old_handler = None
     # a paced loop runs with the cyclic garbage collector off: a full collection of this process's objects
     # takes tens of milliseconds, several missed deadlines (so no collection here either: a network rig is
@@ -344,40 +401,7 @@ def run_session(
             old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
         if gc_paused:
             gc.disable()
-        pacing.start()
-        k = 0
-        while k < n_steps:
-            if opts.stop_file is not None and opts.stop_file.exists():
-                raise EmergencyStop(f"stop file {opts.stop_file} found")
-            s = pacing.acquire(k)
-            if s.k >= n_steps:
-                break
-            k, r = s.k, s.reading
-            t = t_offset + k * dt
-            ok = sup.check_reading(r, k, t)
-            x = estimator.update(r.angle_rad, u_prev) if ok else estimator.invalidate(u_prev)
-            if sup.using_fallback and not using_fallback:
-                using_fallback = True
-                assert fallback is not None  # the supervisor switches only when a fallback was given
-                fallback.reset()
-            active = fallback if using_fallback else controller
-            u_cmd, u, step_time = _supervised_step(sup, active, x, k, t, ok, fallback is not None)
-            u = sup.applied(u)
-            rig.write(u)
-            written = clock.now()
-            row = _row(t, r, x, u_cmd, u, thr + u * span if u > 0.0 else 0.0, step_time, active.info(), s.late,
-                       written - s.started, reference, k, rig.true_state())
-            rec.add(row)
-            u_prev = u
-            _collect_rig_events(rig, sup, k, t)
-            rec.events(sup.events)
-            if on_sample is not None:
-                on_sample(k, row)
-            nxt, too_many = pacing.finish(s, sup, t)
-            if too_many:
-                timer.consecutive = 0
-                sup.controller_failed(k, t, f"{opts.overrun.max_consecutive} deadlines missed in a row", fallback is not None)
-            k = nxt
+        session.run(n_steps)
         completed = True
     except SessionAbort as err:
         stop_reason = f"stopped by the supervisor: {err}"
