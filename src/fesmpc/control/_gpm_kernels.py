@@ -70,6 +70,30 @@ def _quad(e0, e1, e2, W):
     )
 
 
+# The Heun step x+ = x + dt/2 (r1 + r2), r1 = rhs(x), r2 = rhs(x + dt r1), input held, is written once, in
+# these two helpers; every kernel runs it as (unpacked: a ``*`` call would build a tuple holding ``p``)
+#     r1 = rhs(th, om, a, u, p)
+#     tp, op, cp = _heun_predict(th, om, a, r1, dt)
+#     r2 = rhs(tp, op, cp, u, p)
+#     th, om, a = _heun_correct(th, om, a, r1, r2, h2)          # h2 = dt/2
+# so the arithmetic (and its order: results are bit-for-bit the same in all kernels) is defined here only. The
+# model calls stay in the kernels on purpose: a helper that also called ``rhs`` would need either a
+# dispatcher argument (callers no longer cacheable), numba-IR inlining (a reference-count pair on ``p`` per
+# stage, +5 % per forward simulation) or an ordinary call (+5 to +15 %, the Jacobian tuples go through memory).
+
+
+@numba.njit(cache=True, inline="always")
+def _heun_predict(th, om, a, r1, dt):
+    """Euler predictor of the Heun step: the point ``x + dt r1`` at which ``r2`` is evaluated."""
+    return th + dt * r1[0], om + dt * r1[1], a + dt * r1[2]
+
+
+@numba.njit(cache=True, inline="always")
+def _heun_correct(th, om, a, r1, r2, h2):
+    """Trapezoidal corrector of the Heun step: the next state ``x + h2 (r1 + r2)``, ``h2 = dt/2``."""
+    return th + h2 * (r1[0] + r2[0]), om + h2 * (r1[1] + r2[1]), a + h2 * (r1[2] + r2[2])
+
+
 @numba.njit(cache=True)
 def forward_cost(x0, u, xdes, udes, p, Q, P, R, dt, X):
     """Simulate the Heun map from ``x0`` under ``u`` into ``X`` (N+1, 3) and return J."""
@@ -82,10 +106,9 @@ def forward_cost(x0, u, xdes, udes, p, Q, P, R, dt, X):
     for k in range(N):
         uk = u[k]
         r1 = f(th, om, a, uk, p)
-        r2 = f(th + dt * r1[0], om + dt * r1[1], a + dt * r1[2], uk, p)
-        th += h2 * (r1[0] + r2[0])
-        om += h2 * (r1[1] + r2[1])
-        a += h2 * (r1[2] + r2[2])
+        tph, oph, cph = _heun_predict(th, om, a, r1, dt)
+        r2 = f(tph, oph, cph, uk, p)
+        th, om, a = _heun_correct(th, om, a, r1, r2, h2)
         X[k + 1, 0], X[k + 1, 1], X[k + 1, 2] = th, om, a
         lnext = _quad(th - xdes[k + 1, 0], om - xdes[k + 1, 1], a - xdes[k + 1, 2], Q)
         e0 = uk - udes[k]
@@ -120,21 +143,19 @@ def forward_cost3(x0, u, d, a0, a1, a2, umin, umax, xdes, udes, p, Q, P, R, dt):
         v0 = _clip(u[k] - a0 * d[k], umin, umax)
         v1 = _clip(u[k] - a1 * d[k], umin, umax)
         v2 = _clip(u[k] - a2 * d[k], umin, umax)
+        # the Heun step of the three trials, stage by stage (independent model calls side by side)
         r0 = f(t0, o0, c0, v0, p)
         r1 = f(t1, o1, c1, v1, p)
         r2 = f(t2, o2, c2, v2, p)
-        s0 = f(t0 + dt * r0[0], o0 + dt * r0[1], c0 + dt * r0[2], v0, p)
-        s1 = f(t1 + dt * r1[0], o1 + dt * r1[1], c1 + dt * r1[2], v1, p)
-        s2 = f(t2 + dt * r2[0], o2 + dt * r2[1], c2 + dt * r2[2], v2, p)
-        t0 += h2 * (r0[0] + s0[0])
-        o0 += h2 * (r0[1] + s0[1])
-        c0 += h2 * (r0[2] + s0[2])
-        t1 += h2 * (r1[0] + s1[0])
-        o1 += h2 * (r1[1] + s1[1])
-        c1 += h2 * (r1[2] + s1[2])
-        t2 += h2 * (r2[0] + s2[0])
-        o2 += h2 * (r2[1] + s2[1])
-        c2 += h2 * (r2[2] + s2[2])
+        tp0, op0, cp0 = _heun_predict(t0, o0, c0, r0, dt)
+        s0 = f(tp0, op0, cp0, v0, p)
+        tp1, op1, cp1 = _heun_predict(t1, o1, c1, r1, dt)
+        s1 = f(tp1, op1, cp1, v1, p)
+        tp2, op2, cp2 = _heun_predict(t2, o2, c2, r2, dt)
+        s2 = f(tp2, op2, cp2, v2, p)
+        t0, o0, c0 = _heun_correct(t0, o0, c0, r0, s0, h2)
+        t1, o1, c1 = _heun_correct(t1, o1, c1, r1, s1, h2)
+        t2, o2, c2 = _heun_correct(t2, o2, c2, r2, s2, h2)
         xd0, xd1, xd2 = xdes[k + 1, 0], xdes[k + 1, 1], xdes[k + 1, 2]
         ln0 = _quad(t0 - xd0, o0 - xd1, c0 - xd2, Q)
         ln1 = _quad(t1 - xd0, o1 - xd1, c1 - xd2, Q)
@@ -164,13 +185,12 @@ def forward_jac(x0, u, xdes, udes, p, Q, P, R, dt, X, J1, J2):
     for k in range(N):
         uk = u[k]
         r1 = fjac(th, om, a, uk, p)
-        r2 = fjac(th + dt * r1[0], om + dt * r1[1], a + dt * r1[2], uk, p)
+        tph, oph, cph = _heun_predict(th, om, a, r1, dt)
+        r2 = fjac(tph, oph, cph, uk, p)
         for i in range(NJ):
             J1[k, i] = r1[3 + i]
             J2[k, i] = r2[3 + i]
-        th += h2 * (r1[0] + r2[0])
-        om += h2 * (r1[1] + r2[1])
-        a += h2 * (r1[2] + r2[2])
+        th, om, a = _heun_correct(th, om, a, r1, r2, h2)
         X[k + 1, 0], X[k + 1, 1], X[k + 1, 2] = th, om, a
         lnext = _quad(th - xdes[k + 1, 0], om - xdes[k + 1, 1], a - xdes[k + 1, 2], Q)
         e0 = uk - udes[k]
@@ -440,10 +460,10 @@ def simulate(x0, u, p, dt, X):
     N = u.shape[0]
     th, om, a = x0[0], x0[1], x0[2]
     X[0, 0], X[0, 1], X[0, 2] = th, om, a
+    h2 = 0.5 * dt
     for k in range(N):
         r1 = f(th, om, a, u[k], p)
-        r2 = f(th + dt * r1[0], om + dt * r1[1], a + dt * r1[2], u[k], p)
-        th += 0.5 * dt * (r1[0] + r2[0])
-        om += 0.5 * dt * (r1[1] + r2[1])
-        a += 0.5 * dt * (r1[2] + r2[2])
+        tph, oph, cph = _heun_predict(th, om, a, r1, dt)
+        r2 = f(tph, oph, cph, u[k], p)
+        th, om, a = _heun_correct(th, om, a, r1, r2, h2)
         X[k + 1, 0], X[k + 1, 1], X[k + 1, 2] = th, om, a
