@@ -23,7 +23,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..errors import InputError
-from ..experiments.chapter import CHAPTER
+from ..results.chapter import CHAPTER
 from ..results import TrialResult
 from .figures import PLANT_LABELS
 
