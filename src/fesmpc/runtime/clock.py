@@ -1,7 +1,8 @@
 """Clocks and the loop timer: absolute deadlines (no drift), per-sample timing, the overrun policy.
 
 The clock is injected: :class:`MonotonicClock` for real time, :class:`FakeClock` for tests, and a loop run
-"as fast as possible" uses no deadlines at all (``LoopTimer(realtime=False)``).
+"as fast as possible" uses no deadlines at all (``LoopTimer(realtime=False)``). :func:`sleep_until_ns` is the
+wait of :class:`MonotonicClock` on the monotonic clock's nanoseconds, also used by the rig simulator's ticks.
 """
 
 from __future__ import annotations
@@ -9,19 +10,62 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Callable, Literal, Protocol
 
 import numpy as np
 
-__all__ = ["Clock", "MonotonicClock", "FakeClock", "OverrunPolicy", "LoopTimer"]
+__all__ = ["Clock", "MonotonicClock", "FakeClock", "OverrunPolicy", "LoopTimer", "sleep_until_ns"]
+
+
+def sleep_until_ns(t_ns: int, spin_ns: int = 0, wait: Callable[[int], bool] | None = None) -> bool:
+    """Return at (or just after) ``time.monotonic_ns()`` = ``t_ns``: wait until ``spin_ns`` before it, then
+    spin (the OS wakes a sleeping thread up late by up to a few hundred microseconds).
+
+    Parameters
+    ----------
+    t_ns : int
+        The deadline on the monotonic clock [ns].
+    spin_ns : int
+        The last part of the wait spent spinning instead of waiting [ns] (0: wait all the way).
+    wait : callable, optional
+        ``wait(until_ns)`` waits until monotonic time ``until_ns`` [ns] (or returns at once if that has
+        passed) and returns whether to go on; False: return False at once, without spinning. Default: sleep
+        (``time.sleep``) when ``until_ns`` is in the future.
+
+    Returns
+    -------
+    bool
+        True when the deadline was reached, False when ``wait`` gave up.
+    """
+    until_ns = t_ns - spin_ns
+    if wait is not None:
+        if not wait(until_ns):
+            return False
+    else:
+        remaining = until_ns - time.monotonic_ns()
+        if remaining > 0:
+            time.sleep(remaining / 1e9)
+    while time.monotonic_ns() < t_ns:
+        pass
+    return True
 
 
 class Clock(Protocol):
     """Source of time [s] that can wait until an absolute time."""
 
-    def now(self) -> float: ...
+    def now(self) -> float:
+        """The current time [s]."""
+        ...
 
-    def sleep_until(self, t: float) -> None: ...
+    def sleep_until(self, t: float) -> None:
+        """Return at (or just after) time ``t``.
+
+        Parameters
+        ----------
+        t : float
+            The deadline [s, on this clock].
+        """
+        ...
 
 
 class MonotonicClock:
@@ -42,11 +86,17 @@ class MonotonicClock:
         return time.monotonic()
 
     def sleep_until(self, t: float) -> None:
-        """Return at (or just after) monotonic time ``t`` [s]."""
-        remaining = t - time.monotonic()
-        if remaining > self.spin_s:
-            time.sleep(remaining - self.spin_s)
-        while time.monotonic() < t:
+        """Return at (or just after) monotonic time ``t`` [s].
+
+        Parameters
+        ----------
+        t : float
+            The deadline on the monotonic clock [s] (NaN or -inf: passed already).
+        """
+        if not t > -math.inf:  # NaN (e.g. a schedule not started) or -inf: nothing to wait for
+            return
+        sleep_until_ns(math.ceil(t * 1e9), round(self.spin_s * 1e9))
+        while time.monotonic() < t:  # t [s] in ns may round down by a few ns (uptime over 100 days)
             pass
 
 
@@ -67,11 +117,23 @@ class FakeClock:
         return self.t
 
     def sleep_until(self, t: float) -> None:
-        """Jump to ``t`` if it is in the future."""
+        """Jump to ``t`` if it is in the future.
+
+        Parameters
+        ----------
+        t : float
+            The deadline [s, fake time].
+        """
         self.t = max(self.t, float(t))
 
     def advance(self, dt: float) -> None:
-        """Let ``dt`` seconds pass (e.g. a slow computation)."""
+        """Let ``dt`` seconds pass (e.g. a slow computation).
+
+        Parameters
+        ----------
+        dt : float
+            Time that passes [s].
+        """
         self.t += float(dt)
 
 
@@ -128,15 +190,33 @@ class LoopTimer:
         self._busy: list[float] = []
 
     def start(self, t0: float | None = None) -> None:
-        """Start the schedule now (or at ``t0``)."""
+        """Start the schedule now (or at ``t0``).
+
+        Parameters
+        ----------
+        t0 : float, optional
+            Time of sample 0 [s, on the clock] (default: now).
+        """
         self.t0 = self.clock.now() if t0 is None else float(t0)
 
     def deadline(self, k: int) -> float:
-        """Absolute deadline of sample ``k`` [s]."""
+        """Absolute deadline of sample ``k`` [s].
+
+        Parameters
+        ----------
+        k : int
+            Sample index [count, 0 at :meth:`start`].
+        """
         return self.t0 + k * self.dt
 
     def wait(self, k: int) -> float:
-        """Wait for sample ``k``'s deadline; return its lateness [s] (0 in simulation)."""
+        """Wait for sample ``k``'s deadline; return its lateness [s] (0 in simulation).
+
+        Parameters
+        ----------
+        k : int
+            Sample index [count].
+        """
         if not self.realtime:
             return 0.0
         self.clock.sleep_until(self.deadline(k))
@@ -146,7 +226,15 @@ class LoopTimer:
 
     def finish(self, k: int, started: float) -> tuple[int, bool]:
         """Sample ``k`` (begun at clock time ``started``) is done. Returns the next sample index (skipping
-        missed slots under the ``skip`` policy) and whether the overrun limit was reached."""
+        missed slots under the ``skip`` policy) and whether the overrun limit was reached.
+
+        Parameters
+        ----------
+        k : int
+            Sample index [count].
+        started : float
+            When the sample's work began [s, on the clock].
+        """
         now = self.clock.now()
         self._busy.append(now - started)
         if not self.realtime:
@@ -164,9 +252,19 @@ class LoopTimer:
         return k + 1, False
 
     def record_external(self, late: float, busy: float, overran: bool | None) -> bool:
-        """Account for a sample paced by someone else (a rig streaming samples): its lateness [s], its busy
-        time [s] and whether it overran (None: unknown, e.g. no new sample came; the count of overruns in a
-        row is then left as it is); returns whether the overrun limit was reached."""
+        """Account for a sample paced by someone else (a rig streaming samples); returns whether the overrun
+        limit was reached.
+
+        Parameters
+        ----------
+        late : float
+            The sample's lateness [s] (NaN: unknown, not recorded).
+        busy : float
+            The sample's busy time [s].
+        overran : bool or None
+            Whether it overran (None: unknown, e.g. no new sample came; the count of overruns in a row is
+            then left as it is) [flag].
+        """
         if math.isfinite(late):
             self._lateness.append(late)
         self._busy.append(busy)
