@@ -42,7 +42,7 @@ def _figures(res) -> dict:
 
 def _against_rig_sim(proto: str, spin_ms: float):
     """One session against a fresh `fesmpc rig-sim` process; the result and the rig's own statistics."""
-    sim = subprocess.Popen([sys.executable, "-m", "fesmpc.runtime.udp", "--listen", "127.0.0.1:0", "--quiet"],
+    sim = subprocess.Popen([sys.executable, "-m", "fesmpc.runtime.rigsim", "--listen", "127.0.0.1:0", "--quiet"],
                            stdout=subprocess.PIPE, text=True)
     try:
         port = int(sim.stdout.readline().rsplit(":", 1)[1])

@@ -27,7 +27,8 @@ from fesmpc.experiments.run import RunConfig, run
 from fesmpc.model import KneeModel
 from fesmpc.runtime.log import read_log
 from fesmpc.runtime.loop import SessionOptions, run_session
-from fesmpc.runtime.udp import HEADER, MsgType, UdpRig
+from fesmpc.runtime.udp import UdpRig
+from fesmpc.runtime.wire import HEADER, MsgType
 
 SHORT = str(Path(__file__).with_name("data") / "short.toml")
 DT = 0.01
@@ -39,7 +40,7 @@ class RigSim:
     def __init__(self, tmp_path, *extra):
         self.trace = tmp_path / "trace.csv"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "fesmpc.runtime.udp", "--listen", "127.0.0.1:0", "--participant", "P1",
+            [sys.executable, "-m", "fesmpc.runtime.rigsim", "--listen", "127.0.0.1:0", "--participant", "P1",
              "--trace", str(self.trace), "--quiet", *extra],
             stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()

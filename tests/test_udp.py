@@ -22,12 +22,13 @@ import pytest
 from fesmpc.model import load_participant
 from fesmpc.plant import make_plant
 from fesmpc.runtime.rig import Rig
-from fesmpc.runtime.udp import (
+from fesmpc.runtime.rigsim import RigSimServer, rig_sim_main
+from fesmpc.runtime.udp import RigConnectionError, UdpRig
+from fesmpc.runtime.wire import (
     HEADER, MAGIC, SIZES, Command, CommandFlag, Error, ErrorCode, Heartbeat, Hello, HelloAck, MsgType,
-    ProtocolError, RigConnectionError, RigSimServer, Sensor, SensorFlag, UdpRig, decode, encode,
-    encode_command, encode_error, encode_hello, encode_hello_ack, encode_sensor, parse_rig_url, rig_sim_main,
+    ProtocolError, Sensor, SensorFlag, _newer, decode, encode, encode_command, encode_error, encode_hello,
+    encode_hello_ack, encode_sensor, parse_rig_url,
 )
-from fesmpc.runtime.udp import _newer
 
 LOOPBACK = "127.0.0.1"
 DT = 0.01
@@ -72,7 +73,7 @@ def _read_line(fd: int, timeout: float) -> str:
 @contextlib.contextmanager
 def rig_sim(*args: str, start_timeout: float = 15.0):
     err = tempfile.TemporaryFile()
-    proc = subprocess.Popen([sys.executable, "-m", "fesmpc.runtime.udp", "--listen", f"{LOOPBACK}:0", *args],
+    proc = subprocess.Popen([sys.executable, "-m", "fesmpc.runtime.rigsim", "--listen", f"{LOOPBACK}:0", *args],
                             stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL)
     try:
         line = _read_line(proc.stdout.fileno(), start_timeout)
@@ -640,7 +641,7 @@ def test_spinning_read_is_bounded_and_returns_a_sample_as_it_arrives():
 
 
 def test_rig_sim_takes_arrival_times_from_the_kernel_not_from_when_it_reads():
-    from fesmpc.runtime.udp import RigSimServer
+    from fesmpc.runtime.rigsim import RigSimServer
 
     server = RigSimServer("P1")
     try:
@@ -687,7 +688,8 @@ def test_spin_baseline_restarts_after_a_glitched_or_restarted_rig_clock():
 
 
 def test_rig_sim_answers_a_hello_between_sessions_even_at_a_slow_tick():
-    from fesmpc.runtime.udp import CommandFlag, HelloAck, RigSimServer, encode_command, encode_hello
+    from fesmpc.runtime.rigsim import RigSimServer
+    from fesmpc.runtime.wire import CommandFlag, HelloAck, encode_command, encode_hello
 
     server = RigSimServer("P1", dt=0.5, watchdog_s=1.0)
     thread = threading.Thread(target=server.serve, kwargs={"duration_s": 6.0}, daemon=True)
@@ -712,7 +714,7 @@ def test_rig_sim_answers_a_hello_between_sessions_even_at_a_slow_tick():
 
 
 def test_rig_sim_arrival_times_survive_a_wall_clock_step(monkeypatch):
-    from fesmpc.runtime.udp import RigSimServer
+    from fesmpc.runtime.rigsim import RigSimServer
 
     server = RigSimServer("P1")
     try:
