@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from ..analysis.figures import plot_comparison, plot_fatigue, save_figure
 from ..analysis.report import write_report
+from ..experiments.protocols import load_protocol
 from ..experiments.run import run_protocol
 from ..results import TrialResult, prepare_output_dir
 
@@ -26,7 +27,8 @@ class ReproduceConfig:
     participants : tuple of str
         Participants (built-in names or files).
     protocols : tuple of str
-        Protocols; ``fatigue`` runs the NMPC and the PID, the others the NMPC.
+        Protocols (built-in names or files); the one named ``fatigue`` runs the NMPC and the PID, the others the
+        NMPC.
     plants : tuple of str
         ``exact`` and/or ``virtual``.
     iterations : int
@@ -46,21 +48,54 @@ class ReproduceConfig:
 
 
 def jobs(cfg: ReproduceConfig) -> list[dict[str, Any]]:
-    """The trials to run, in order."""
+    """The trials to run, in order.
+
+    Parameters
+    ----------
+    cfg : ReproduceConfig
+        What to run; each protocol is loaded (a built-in name or a file) to learn its name.
+
+    Returns
+    -------
+    list of dict
+        Per trial ``protocol`` (as given in ``cfg``), ``protocol_name`` (the protocol's ``name``, which the
+        report's tables go by), ``participant``, ``plant``, ``controller``. A protocol named ``fatigue`` runs the
+        NMPC and the PID, the others the NMPC.
+
+    Raises
+    ------
+    ProtocolFileError
+        If a protocol file is invalid (the message names the field).
+    """
     out = []
     for proto in cfg.protocols:
-        controllers = ("nmpc", "pid") if proto == "fatigue" else ("nmpc",)
+        name = load_protocol(proto).name
+        controllers = ("nmpc", "pid") if name == "fatigue" else ("nmpc",)
         for part in cfg.participants:
             for plant in cfg.plants:
                 for ctrl in controllers:
-                    out.append({"protocol": proto, "participant": part, "plant": plant, "controller": ctrl})
+                    out.append({"protocol": proto, "protocol_name": name, "participant": part, "plant": plant,
+                                "controller": ctrl})
     return out
 
 
 def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True) -> dict[str, Path]:
     """Run :func:`jobs`, save every trial under ``runs/``, the figures under ``figures/``, and the report.
 
-    Returns the paths of ``report.md`` and ``report.html``.
+    Parameters
+    ----------
+    out_dir : str or Path
+        Output folder (must be empty or missing unless ``cfg.overwrite``).
+    cfg : ReproduceConfig
+        What to run.
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    dict of str to Path
+        ``report_md`` and ``report_html``, the report's files, and ``out``, the folder. Trial folders are named
+        ``runs/<protocol name>_<participant name>_<plant>_<controller>``.
     """
     out = prepare_output_dir(out_dir, overwrite=cfg.overwrite)
     todo = jobs(cfg)
@@ -71,7 +106,7 @@ def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, 
         bar.set_postfix_str(f"{job['protocol']} {job['participant']} {job['plant']} {job['controller']}")
         res = run_protocol(job["protocol"], job["participant"], plant=job["plant"], controller=job["controller"],
                            iterations=cfg.iterations, seed=cfg.seed)
-        name = f"{job['protocol']}_{res.metadata['participant']}_{job['plant']}_{job['controller']}"
+        name = f"{job['protocol_name']}_{res.metadata['participant']}_{job['plant']}_{job['controller']}"
         res.save(out / "runs" / name, overwrite=True)
         results.append(res)
     figures: dict[str, list[Path]] = {}
@@ -81,18 +116,18 @@ def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, 
           for r in results}
     names = {"regulation": "Fig. 4.2", "steps": "Fig. 4.3", "disturbance": "Fig. 4.4", "fatigue": "Fig. 4.5"}
     participants = sorted({r.metadata["participant"] for r in results}, key=lambda s: (len(s), s))
-    for proto in cfg.protocols:
+    for proto in dict.fromkeys(job["protocol_name"] for job in todo):
         for part in participants:
             if proto == "fatigue":
                 for plant in cfg.plants:
                     n, p = by.get((proto, part, plant, "nmpc")), by.get((proto, part, plant, "pid"))
                     if n is not None and p is not None:
-                        key = f"{names[proto]} ({proto}, {part}, {plant})"
+                        key = f"{names.get(proto, proto)} ({proto}, {part}, {plant})"
                         figures[key] = save_figure(plot_fatigue(n, p), fig_dir / f"{proto}_{part}_{plant}")
             else:
                 runs = [by[(proto, part, plant, "nmpc")] for plant in cfg.plants if (proto, part, plant, "nmpc") in by]
                 if runs:
-                    key = f"{names[proto]} ({proto}, {part})"
+                    key = f"{names.get(proto, proto)} ({proto}, {part})"
                     figures[key] = save_figure(
                         plot_comparison(runs, title=f"{proto}: participant {part}"), fig_dir / f"{proto}_{part}")
     md, html = write_report(out, results, figures=figures)
