@@ -1,9 +1,12 @@
-"""The chapter's protocols end to end: properties of the metrics that could fail."""
+"""The chapter's protocols end to end: properties of the metrics that could fail, and the metrics themselves
+against the numbers recorded from the full reproduce (tests/data/report_regression.json)."""
 
+import importlib.util
 import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,24 +17,47 @@ from fesmpc.results import OutputFolderError, TrialResult
 PARTICIPANTS = ("P1", "P2", "P3")
 
 
+def _regression():
+    path = Path(__file__).with_name("data") / "make_report_regression.py"
+    spec = importlib.util.spec_from_file_location("make_report_regression", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+REGRESSION = _regression()
+RECORDED = REGRESSION.load()["numbers"]
+# The trials below are the recorded reproduce's (5 NMPC iterations, seed 0: run_protocol's defaults).
+assert REGRESSION.CONFIG["iterations"] == 5 and REGRESSION.CONFIG["seed"] == 0
+
+
+def recorded(value, want):
+    """``value`` is the recorded number(s) ``want``: relative REL_TOL = 1e-6, because the simulations are
+    deterministic (the same bits on one machine) and only floating-point noise of another platform may differ;
+    any change of an experiment moves a number by far more (see tests/data/make_report_regression.py)."""
+    return value == pytest.approx(want, rel=REGRESSION.REL_TOL, abs=REGRESSION.ABS_TOL)
+
+
 @pytest.mark.parametrize("name", PARTICIPANTS)
 @pytest.mark.parametrize("protocol", ["regulation", "steps"])
 def test_exact_plant_ssrms_below_0_1_deg(name, protocol):
     r = run_protocol(protocol, name, plant="exact")
     assert len(r.metrics.ssrms_deg) == (1 if protocol == "regulation" else 3)
-    assert max(r.metrics.ssrms_deg) < 0.1, r.metrics.ssrms_deg
-    # the transient from rest to 40 deg is of the chapter's size (14.4 / 13.5 / 13.4 deg)
-    assert 10.0 < r.metrics.transient_rms_deg[0] < 18.0
+    assert max(r.metrics.ssrms_deg) < 0.1, r.metrics.ssrms_deg  # the exact model settles on its equilibrium
+    want = RECORDED[protocol][name]["exact"]
+    assert recorded(r.metrics.ssrms_deg, want["ssrms_deg"])
+    assert recorded(r.metrics.transient_rms_deg, want["transient_rms_deg"])
     s = r.series
     assert np.all(s.u[s.t < 5.0] == 0.0)  # stimulation off before regulation
     assert np.all((s.u >= 0.0) & (s.u <= 1.0))
 
 
 @pytest.mark.parametrize("name", PARTICIPANTS)
-def test_virtual_participant_errors_of_the_chapters_order(name):
+def test_virtual_participant_regulation_is_the_recorded_one_and_worse_than_exact(name):
     r = run_protocol("regulation", name, plant="virtual", seed=0)
-    assert 0.1 < r.metrics.ssrms_deg[0] < 5.0
-    assert 8.0 < r.metrics.transient_rms_deg[0] < 20.0
+    want = RECORDED["regulation"][name]["virtual"]
+    assert recorded(r.metrics.ssrms_deg, want["ssrms_deg"])
+    assert recorded(r.metrics.transient_rms_deg, want["transient_rms_deg"])
     exact = run_protocol("regulation", name, plant="exact")
     assert r.metrics.ssrms_deg[0] > 3 * exact.metrics.ssrms_deg[0]  # mismatch costs accuracy
 
@@ -57,6 +83,9 @@ def test_disturbance_shows_two_impulses():
     assert np.all(s.torque[(s.t > 15.1) & (s.t < 24.9)] == 0.0)
     # and the controller rejected them
     assert err[(s.t >= 22) & (s.t < 24.9)].max() < 0.1
+    want = RECORDED["disturbance"]["P1"]["exact"]
+    assert recorded(r.metrics.ssrms_deg, want["ssrms_deg"])
+    assert recorded(r.metrics.transient_rms_deg, want["transient_rms_deg"])
 
 
 @pytest.mark.parametrize("name", PARTICIPANTS)
@@ -76,7 +105,10 @@ def test_fatigue_findings(name):
     assert late > 1.5 * early
     assert s.mu_true[-1] < 0.9 and pid.series.mu_true[-1] < s.mu_true[-1]
     assert len(nmpc.isometric_pre) == 200 and len(nmpc.isometric_post) == 3000
-    assert 0 < n.ntt_s < 30.0
+    for result, m in ((nmpc, n), (pid, p)):
+        want = RECORDED["fatigue"][name]["exact"][result.metadata["controller"]]
+        for metric in ("peak_torque_Nm", "ssrms_deg", "rms_current_mA", "ntt_s"):
+            assert recorded(getattr(m, metric), want[metric]), (result.metadata["controller"], metric)
 
 
 def test_result_folder_round_trip_and_no_silent_overwrite(tmp_path):
@@ -100,6 +132,10 @@ def test_cli_run_json(tmp_path):
     assert len(d["transient_rms_deg"]) == 3 and len(d["ssrms_deg"]) == 3
     assert set(d["step_time_us"]) == {"mean", "median", "p99", "max"}
     assert "ntt_s" not in d and d["rms_current_mA"] > 15
+    # the printed metrics are the API's for the same trial (JSON keeps every digit)
+    m = run_protocol("steps", "P1", plant="exact", controller="nmpc", iterations=2).metrics
+    assert d["ssrms_deg"] == m.ssrms_deg and d["transient_rms_deg"] == m.transient_rms_deg
+    assert d["rms_current_mA"] == m.rms_current_mA
 
 
 def test_cli_run_refuses_non_empty_out(tmp_path):
