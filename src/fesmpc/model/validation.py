@@ -4,9 +4,14 @@ pydantic base and one way of turning its errors into messages that name the file
 
 from __future__ import annotations
 
+import re
+
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 __all__ = ["StrictModel", "format_validation_errors"]
+
+
+_LEADING_FIELD = re.compile(r"^`([A-Za-z_][\w.]*)` ")
 
 
 class StrictModel(BaseModel):
@@ -35,12 +40,18 @@ def format_validation_errors(kind: str, source: str, err: ValidationError) -> st
     """
     lines = []
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        loc = ".".join(str(p) for p in e["loc"])
         msg = e["msg"]
+        got = "" if e["type"] == "missing" else f" (got {e.get('input')!r})"
         if e["type"] == "extra_forbidden":
             msg = f"unknown key (not part of the {kind} format)"
         elif e["type"] == "missing":
             msg = "missing required field"
-        got = "" if e["type"] == "missing" else f" (got {e.get('input')!r})"
-        lines.append(f"  field `{loc}`: {msg}{got}")
+        elif e["type"] == "value_error" and isinstance(e.get("input"), (dict, list)):
+            got = ""  # a check across a table's fields: its message has the values that matter
+            field = _LEADING_FIELD.match(str(e.get("ctx", {}).get("error", "")))
+            if field:  # "`name` must ...": the message is about that field of the table
+                loc = f"{loc}.{field.group(1)}" if loc else field.group(1)
+                msg = str(e["ctx"]["error"])[field.end():]
+        lines.append(f"  field `{loc or '(top level)'}`: {msg}{got}")
     return f"invalid {kind} file {source}:\n" + "\n".join(lines)

@@ -14,6 +14,8 @@ from typing import Callable, Literal, Protocol
 
 import numpy as np
 
+from ..errors import InputError
+
 __all__ = ["Clock", "MonotonicClock", "FakeClock", "OverrunPolicy", "LoopTimer", "sleep_until_ns"]
 
 
@@ -155,9 +157,9 @@ class OverrunPolicy:
 
     def __post_init__(self) -> None:
         if self.on_miss not in ("skip", "hold"):
-            raise ValueError(f"`on_miss` must be 'skip' or 'hold', got {self.on_miss!r}")
+            raise InputError(f"`on_miss` must be 'skip' or 'hold', got {self.on_miss!r}")
         if not (isinstance(self.max_consecutive, int) and self.max_consecutive >= 1):
-            raise ValueError(f"`max_consecutive` must be an integer >= 1, got {self.max_consecutive!r}")
+            raise InputError(f"`max_consecutive` must be an integer >= 1, got {self.max_consecutive!r}")
 
 
 class LoopTimer:

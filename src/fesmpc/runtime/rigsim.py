@@ -29,10 +29,25 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
+from ..errors import InputError
 from .clock import sleep_until_ns
 from .wire import (
-    _U32, Command, ErrorCode, Heartbeat, Hello, MsgType, ProtocolError, SensorFlag, _format_addr, _newer,
-    _SeqCounter, _split_host_port, decode, encode_error, encode_hello_ack, encode_sensor,
+    _U32,
+    Command,
+    ErrorCode,
+    Heartbeat,
+    Hello,
+    MsgType,
+    ProtocolError,
+    SensorFlag,
+    _format_addr,
+    _newer,
+    _SeqCounter,
+    _split_host_port,
+    decode,
+    encode_error,
+    encode_hello_ack,
+    encode_sensor,
 )
 
 if TYPE_CHECKING:
@@ -73,13 +88,13 @@ def _rx_stamp_ns(ancillary: list[tuple[int, int, bytes]]) -> int:
 def _check_timing(dt: float, watchdog_s: float, session_timeout_s: float, spin_s: float) -> None:
     """ValueError for settings of :class:`RigSimServer` (all [s]) outside their ranges."""
     if not (math.isfinite(dt) and 1e-4 <= dt <= 1.0):
-        raise ValueError(f"`dt` must be in [0.0001, 1] s, got {dt!r}")
+        raise InputError(f"`dt` must be in [0.0001, 1] s, got {dt!r}")
     if not (math.isfinite(watchdog_s) and 2 * dt <= watchdog_s <= 10.0):
-        raise ValueError(f"`watchdog_s` must be in [2 dt, 10] s = [{2 * dt:g}, 10], got {watchdog_s!r}")
+        raise InputError(f"`watchdog_s` must be in [2 dt, 10] s = [{2 * dt:g}, 10], got {watchdog_s!r}")
     if not (math.isfinite(session_timeout_s) and session_timeout_s >= watchdog_s):
-        raise ValueError(f"`session_timeout_s` must be >= watchdog_s, got {session_timeout_s!r}")
+        raise InputError(f"`session_timeout_s` must be >= watchdog_s, got {session_timeout_s!r}")
     if not 0 <= spin_s < dt:
-        raise ValueError(f"`spin_s` must be in [0, dt), got {spin_s!r}")
+        raise InputError(f"`spin_s` must be in [0, dt), got {spin_s!r}")
 
 
 def _bind(host: str, port: int) -> socket.socket:

@@ -20,16 +20,31 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import FesmpcError, InputError
 from ..plant import Reading
 from .wire import (
-    _U32, CommandFlag, Error, ErrorCode, HelloAck, Message, ProtocolError, Sensor, _format_addr, _newer,
-    _rig_address, _SeqCounter, decode, encode_command, encode_heartbeat, encode_hello,
+    _U32,
+    CommandFlag,
+    Error,
+    ErrorCode,
+    HelloAck,
+    Message,
+    ProtocolError,
+    Sensor,
+    _format_addr,
+    _newer,
+    _rig_address,
+    _SeqCounter,
+    decode,
+    encode_command,
+    encode_heartbeat,
+    encode_hello,
 )
 
 __all__ = ["RigConnectionError", "UdpRig"]
 
 
-class RigConnectionError(ConnectionError):
+class RigConnectionError(FesmpcError, ConnectionError):
     """No session with the rig: it does not answer, refuses the HELLO, or disagrees with the controller."""
 
 
@@ -88,12 +103,12 @@ class UdpRig:
         for name, v in (("timeout_s", timeout_s), ("read_timeout_s", read_timeout_s), ("dt", dt),
                         ("watchdog_s", watchdog_s), ("spin_s", spin_s)):
             if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
+                raise InputError(f"`{name}` must be finite and >= 0, got {v!r}")
         if timeout_s <= 0 or attempts < 1:
-            raise ValueError("`timeout_s` must be > 0 and `attempts` >= 1")
+            raise InputError("`timeout_s` must be > 0 and `attempts` >= 1")
         half = 0.5 * (dt if dt > 0 else 0.01)
         if not spin_s < half:
-            raise ValueError(f"`spin_s` must be in [0, dt/2) = [0, {half:g}) s, got {spin_s!r}")
+            raise InputError(f"`spin_s` must be in [0, dt/2) = [0, {half:g}) s, got {spin_s!r}")
         self.timeout_s = float(timeout_s)
         self.read_timeout_s = float(read_timeout_s)
         self.requested_dt = float(dt)
@@ -307,9 +322,9 @@ class UdpRig:
         """
         u = float(u)
         if not (math.isfinite(u) and 0.0 <= u <= 1.0):
-            raise ValueError(f"stimulation must be finite and in [0, 1], got {u!r}")
+            raise InputError(f"stimulation must be finite and in [0, 1], got {u!r}")
         if u > self.u_max:
-            raise ValueError(f"stimulation {u!r} above the rig's limit u_max={self.u_max:g} "
+            raise InputError(f"stimulation {u!r} above the rig's limit u_max={self.u_max:g} "
                              f"(participant {self.participant_name!r})")
         if self._sock is None:
             raise RigConnectionError("UdpRig is not connected (call connect())")

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import Any, Sequence, Union
 
+from ..errors import InputError
+
 __all__ = [
     "MAGIC", "VERSION", "HEADER", "SIZES", "MsgType", "ErrorCode", "SensorFlag", "CommandFlag",
     "Hello", "HelloAck", "Sensor", "Command", "Heartbeat", "Error", "Message", "ProtocolError",
@@ -89,7 +91,7 @@ _PAYLOAD: dict[MsgType, struct.Struct] = {
 SIZES: dict[MsgType, int] = {t: HEADER.size + s.size for t, s in _PAYLOAD.items()}
 
 
-class ProtocolError(ValueError):
+class ProtocolError(InputError):
     """A datagram that is not a valid message of this protocol.
 
     Parameters
@@ -347,7 +349,7 @@ def encode(msg: Message) -> bytes:
     try:
         return HEADER.pack(MAGIC, VERSION, int(t), 0, msg.seq, msg.stamp_ns) + _PAYLOAD[t].pack(*payload)
     except struct.error as err:
-        raise ValueError(f"cannot encode {t.name}: {err} ({msg!r})") from None
+        raise InputError(f"cannot encode {t.name}: {err} ({msg!r})") from None
 
 
 def decode(datagram: bytes) -> Message:
@@ -549,7 +551,7 @@ def _split_host_port(text: str, *, allow_port_zero: bool, form: str) -> tuple[st
         raise bad()
     port = int(port_s)
     if not (0 if allow_port_zero else 1) <= port <= 65535:
-        raise ValueError(f"port must be in [{0 if allow_port_zero else 1}, 65535], got {port} in {text!r}")
+        raise InputError(f"port must be in [{0 if allow_port_zero else 1}, 65535], got {port} in {text!r}")
     return host, port
 
 
@@ -562,7 +564,7 @@ def parse_rig_url(url: str) -> tuple[str, int]:
         The rig's address [URL ``udp://HOST:PORT``, port in [1, 65535]; an IPv6 host in brackets].
     """
     if not isinstance(url, str) or not url.startswith("udp://"):
-        raise ValueError(f"rig URL must be {_URL_FORM}, got {url!r}")
+        raise InputError(f"rig URL must be {_URL_FORM}, got {url!r}")
     return _split_host_port(url[len("udp://"):], allow_port_zero=False, form=f"rig URL {_URL_FORM}")
 
 
@@ -570,10 +572,10 @@ def _rig_address(address: str | tuple[str, int]) -> tuple[str, int]:
     """``(host, port)`` of a rig given as ``udp://HOST:PORT``, ``HOST:PORT`` or ``(host, port)``."""
     if isinstance(address, tuple):
         if len(address) != 2 or not isinstance(address[0], str) or not isinstance(address[1], int):
-            raise ValueError(f"rig address must be (host, port), got {address!r}")
+            raise InputError(f"rig address must be (host, port), got {address!r}")
         host, port = address
         if not 1 <= port <= 65535:
-            raise ValueError(f"port must be in [1, 65535], got {port}")
+            raise InputError(f"port must be in [1, 65535], got {port}")
         return host, port
     if isinstance(address, str) and address.startswith("udp://"):
         return parse_rig_url(address)
