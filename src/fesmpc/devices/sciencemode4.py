@@ -40,7 +40,8 @@ import math
 import os
 import threading
 import time
-from typing import Awaitable, Callable, TypeVar
+from collections.abc import Awaitable, Callable
+from typing import TypeVar
 
 import serial
 from science_mode_4 import (
@@ -431,7 +432,7 @@ class P24:
         if not (isinstance(limit, (int, float)) and math.isfinite(limit) and 0.0 < limit <= self.current_max_mA):
             raise InputError(f"`current_limit_mA` must be in (0, {self.current_max_mA:g}] mA for the P24, got "
                              f"{limit!r}")
-        width_us = int(round(width))
+        width_us = round(width)
         period_ms = max(1, math.floor(1000.0 / freq + 0.5))
         if 2 * width_us > 1000 * period_ms:
             raise InputError(f"`pulse_width_us` must be in [1, {500 * period_ms}] us at `frequency_hz` "
