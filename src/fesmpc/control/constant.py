@@ -13,7 +13,15 @@ __all__ = ["ConstantStimulation"]
 
 
 class ConstantStimulation:
-    """Apply the same normalised stimulation ``u`` [-] at every sample (an isometric test)."""
+    """Apply the same normalised stimulation at every sample (an isometric test).
+
+    Parameters
+    ----------
+    u : float
+        The normalised stimulation [-], in [0, 1].
+    dt : float
+        Control period [s].
+    """
 
     name = "constant"
 

@@ -29,7 +29,7 @@ from ..results.series import FIELDS
 from .clock import Clock, LoopTimer, OverrunPolicy
 from .log import SessionLog
 from .rig import Rig
-from .safety import Event, SessionAbort, Supervisor, SupervisorConfig
+from .safety import Event, RigFault, SessionAbort, Supervisor, SupervisorConfig
 
 __all__ = ["SessionRecord", "SessionOptions", "EmergencyStop", "run_session"]
 
@@ -403,6 +403,9 @@ def run_session(
             gc.disable()
         session.run(n_steps)
         completed = True
+    except RigFault as err:  # the rig's own fault (a stimulator error): logged as what it is
+        stop_reason = f"stopped: rig fault: {err.detail}"
+        sup.event(rec.n, t_offset + rec.n * dt, err.kind, err.detail + "; stimulation off, session stopped")
     except SessionAbort as err:
         stop_reason = f"stopped by the supervisor: {err}"
     except EmergencyStop as err:

@@ -24,11 +24,29 @@ from typing import Any
 from ..errors import InputError
 from ..plant import Reading
 
-__all__ = ["SupervisorConfig", "Supervisor", "Event", "SessionAbort"]
+__all__ = ["SupervisorConfig", "Supervisor", "Event", "SessionAbort", "RigFault"]
 
 
 class SessionAbort(RuntimeError):
     """The supervisor stopped the session (stimulation is off); the message says why."""
+
+
+class RigFault(SessionAbort):
+    """The rig reported a fault (a stimulator's error, a port that failed): the session stops at once and the
+    fault is an event of kind ``kind`` in the log.
+
+    Parameters
+    ----------
+    kind : str
+        Event kind (e.g. ``"device_electrode"``, ``"device_no_ack"``).
+    detail : str
+        What happened, naming the device and channel.
+    """
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(detail)
+        self.kind = kind
+        self.detail = detail
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,220 @@
+"""What every stimulator and sensor driver offers, and the faults they report.
+
+A stimulator driver is split in two:
+
+* a :class:`StimulatorProtocol` speaks one device's bytes on an open port. Its methods block (each waits for
+  the device's acknowledgement, with a deadline) and are only ever called from one thread;
+* :class:`~fesmpc.devices.stimulator_io.StimulatorIO` owns that thread. The 100 Hz loop hands it the latest
+  current ("latest wins") and never waits; the thread sends only changes, at most once per stimulation
+  period, keeps the device's watchdog fed, and turns every error into a :class:`DeviceFault` that the loop
+  sees at its next read or write (stimulation is already being stopped by then).
+
+A sensor is a :class:`Sensor`: ``read()`` returns the newest :class:`SensorSample` at once, never blocking;
+the hardware rig and the safety supervisor apply the same checks to every sensor as to any rig reading
+(stale, missing, NaN, implausible jumps, sequence gaps).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+from ..errors import FesmpcError
+
+__all__ = [
+    "DeviceError",
+    "DeviceFault",
+    "DeviceFaultError",
+    "FAULT_KINDS",
+    "StimulatorProtocol",
+    "StimulationSettings",
+    "Sensor",
+    "SensorSample",
+    "quantise_current",
+]
+
+#: The kinds of :class:`DeviceFault`, each a reason the session stops.
+FAULT_KINDS: tuple[str, ...] = (
+    "no_ack",  # an acknowledgement did not arrive within its deadline (a silent or unplugged device)
+    "error_ack",  # the device refused a command (transfer, parameter, wrong mode, busy)
+    "electrode",  # electrode error (disconnected, high impedance) on a channel
+    "emergency_switch",  # the emergency switch was pressed (or is not connected)
+    "module",  # stimulation module error
+    "low_current",  # the device could not deliver the current (P24 channel state)
+    "pulse_timeout",  # the device's pulse generation timed out (P24 channel state)
+    "port",  # the serial port failed (unplugged, I/O error)
+    "protocol",  # bytes that are not a valid frame where one was required
+)
+
+
+class DeviceError(FesmpcError):
+    """A device could not be opened, configured or driven (the message names the device and what failed)."""
+
+
+@dataclass(frozen=True)
+class DeviceFault:
+    """A fault a driver reports: stimulation must stop at once.
+
+    Attributes
+    ----------
+    kind : str
+        One of :data:`FAULT_KINDS`.
+    detail : str
+        Human-readable reason, naming the device and the channel (e.g. "electrode error on channel 1").
+    channel : int or None
+        The channel concerned (counting from 1, as in the rig file), if any.
+    t_s : float
+        When the driver noticed it (monotonic clock) [s].
+    """
+
+    kind: str
+    detail: str
+    channel: int | None = None
+    t_s: float = math.nan
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"unknown device fault kind {self.kind!r}; one of {', '.join(FAULT_KINDS)}")
+
+
+@dataclass(frozen=True)
+class StimulationSettings:
+    """What a stimulator is configured with before a session.
+
+    Attributes
+    ----------
+    channels : tuple of int
+        Channels to stimulate, counting from 1 (as printed on the device).
+    pulse_width_us : float
+        Width of each pulse (of each phase for a biphasic pulse) [us].
+    frequency_hz : float
+        Pulse frequency [Hz]; the stimulator's own period is ``1 / frequency_hz`` (rounded as the device does).
+    current_limit_mA : float
+        Hard limit [mA]: no command above it is ever sent (the participant's limit, and never above the
+        device's maximum).
+    """
+
+    channels: tuple[int, ...]
+    pulse_width_us: float
+    frequency_hz: float
+    current_limit_mA: float
+
+
+def quantise_current(current_mA: float, step_mA: float, limit_mA: float) -> float:
+    """The current a device with ``step_mA`` resolution delivers for a command: rounded down to a step, never
+    up, and never above ``limit_mA`` (itself rounded down to a step).
+
+    Parameters
+    ----------
+    current_mA : float
+        Requested current [mA] (>= 0; NaN or negative is 0: stimulation off).
+    step_mA : float
+        The device's current resolution [mA] (RehaStim 2: 2; P24: 0.5).
+    limit_mA : float
+        Hard limit [mA].
+
+    Returns
+    -------
+    float
+        The current to send [mA], a whole number of steps in ``[0, floor(limit / step) * step]``.
+    """
+    if not (math.isfinite(current_mA) and current_mA > 0.0):
+        return 0.0
+    cap = math.floor(limit_mA / step_mA + 1e-9) * step_mA
+    return min(math.floor(current_mA / step_mA + 1e-9) * step_mA, cap)
+
+
+@runtime_checkable
+class StimulatorProtocol(Protocol):
+    """One stimulator's command set on an open port, used from a single thread (blocking, with deadlines).
+
+    Every method raises :class:`DeviceFaultError` on a fault (error acknowledgement, no acknowledgement within
+    ``ack_timeout_s``, an error packet from the device, a port error). Implementations:
+    :class:`~fesmpc.devices.sciencemode2.RehaStim2`, :class:`~fesmpc.devices.sciencemode4.P24`.
+    """
+
+    #: Device name for messages ("RehaStim 2", "P24").
+    name: str
+    #: Current resolution [mA] (see :func:`quantise_current`).
+    current_step_mA: float
+    #: Longest gap the device's watchdog tolerates between packets [s] (RehaStim 2: 1.2; P24: 2).
+    watchdog_s: float
+
+    def initialise(self, settings: StimulationSettings) -> float:
+        """Bring the device from power-on (or after a stop) to ready, configured with ``settings``, current
+        zero; returns the stimulation period actually in force [s]."""
+
+    def update(self, currents_mA: tuple[float, ...]) -> None:
+        """Set the current of each configured channel [mA] (already quantised and limited)."""
+
+    def keep_alive(self) -> None:
+        """Feed the device's watchdog and collect its state (raises on a reported fault)."""
+
+    def poll(self) -> None:
+        """Read whatever the device sent unasked (e.g. a StimulationError) without waiting; raise on a fault."""
+
+    def stop(self) -> None:
+        """Stop all stimulation and wait for the acknowledgement (raises if none comes in time)."""
+
+    def close(self) -> None:
+        """Close the port (after :meth:`stop`)."""
+
+
+class DeviceFaultError(DeviceError):
+    """Raised by a :class:`StimulatorProtocol` method when the device reports or shows a fault.
+
+    Parameters
+    ----------
+    fault : DeviceFault
+        What went wrong.
+    """
+
+    def __init__(self, fault: DeviceFault) -> None:
+        super().__init__(fault.detail)
+        self.fault = fault
+
+
+@dataclass(frozen=True)
+class SensorSample:
+    """One reading of a sensor.
+
+    Attributes
+    ----------
+    value : float
+        The measured quantity in SI units: angle [rad] (knee flexion, 0 = full extension) or torque [N m].
+    t_device_s : float
+        The device's own time stamp of the sample [s] (NaN if it has none).
+    t_host_s : float
+        When the host received it (monotonic clock) [s].
+    seq : int
+        The device's sequence number (-1 if it has none).
+    fresh : bool
+        False if no new sample arrived since the last read (``value`` is then the last one).
+    flags : int
+        Device flags (0 = ok; meaning per device).
+    """
+
+    value: float
+    t_device_s: float
+    t_host_s: float
+    seq: int = -1
+    fresh: bool = True
+    flags: int = 0
+
+
+@runtime_checkable
+class Sensor(Protocol):
+    """A sensor streaming samples (an encoder on a microcontroller, an LSL stream, an NI-DAQmx channel)."""
+
+    #: What it measures: "angle" [rad] or "torque" [N m].
+    quantity: str
+
+    def start(self) -> None:
+        """Open the device and start acquiring (in a background thread where the device streams)."""
+
+    def read(self) -> SensorSample:
+        """The newest sample, at once (``fresh=False`` if nothing new arrived)."""
+
+    def close(self) -> None:
+        """Stop acquiring and release the device."""
