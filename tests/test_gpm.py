@@ -186,3 +186,64 @@ def test_bad_solver_inputs(p1):
         solver.solve(np.zeros(3), xdes[:-1], udes)
     with pytest.raises(OCPDefinitionError, match=r"references `xdes`, `udes` must be finite"):
         solver.solve(np.zeros(3), xdes, np.full(51, np.inf))
+
+
+CONVERGENCE_CASES = [
+    # (theta0 [deg], reference [deg], upper bound): starts at rest
+    (40.0, 20.0, 1.0),   # the adaptive rule used to stall here at a projected gradient norm of 2e-6
+    (89.7, 40.0, 1.0),   # from the rest angle; the lower bound is active later in the horizon
+    (89.7, 40.0, 0.3),   # the upper (input) bound is active
+    (30.0, 60.0, 1.0),   # letting the leg fall: lower bound active
+    (60.0, 40.0, 1.0),
+]
+
+
+@pytest.mark.parametrize("case", CONVERGENCE_CASES)
+def test_both_step_rules_reach_tol_1e8_and_the_same_cost(p1, case):
+    th0, ref, umax = case
+    ocp = _ocp(p1, ref * DEG, InputBox(0.0, umax))
+    xdes, udes = _refs(ocp.model, ref * DEG, ocp.N)
+    x0 = np.array([th0 * DEG, 0.0, 0.0])
+    sols = {}
+    for step in ("adaptive", "bb"):
+        sol = solve_ocp(ocp, x0, xdes, udes, options=GradientProjection(max_iter=5000, tol=1e-8, step=step))
+        assert sol.status is SolveStatus.CONVERGED, (step, sol.iterations, sol.grad_norm)
+        assert sol.grad_norm <= 1e-8
+        # (the adaptive rule's plain gradient steps converge slowly: up to about 1300 iterations here)
+        assert sol.iterations <= (2000 if step == "adaptive" else 500), (step, sol.iterations)
+        sols[step] = sol
+    assert sols["adaptive"].J == pytest.approx(sols["bb"].J, rel=1e-12)
+    assert np.abs(sols["adaptive"].u - sols["bb"].u).max() < 1e-7
+    if umax < 1.0:
+        assert np.any(sols["adaptive"].u >= umax - 1e-12)  # the input bound really is active
+
+
+def test_offline_adaptive_iterations_equal_real_time_ones_before_the_rule_collapses(p1):
+    """The hand-over of a collapsed adaptive line search changes nothing before the collapse: the first
+    iterations of an offline solve are those of a real-time solve, bit for bit."""
+    ocp = _ocp(p1, 20 * DEG)
+    xdes, udes = _refs(ocp.model, 20 * DEG, ocp.N)
+    x0 = np.array([40 * DEG, 0.0, 0.0])
+    for n in (1, 2, 5, 20, 100):
+        rt = GPMSolver(ocp, GradientProjection(max_iter=n)).solve(x0, xdes, udes)
+        off = GPMSolver(ocp, GradientProjection(max_iter=n, tol=1e-300)).solve(x0, xdes, udes)
+        assert off.status is SolveStatus.MAX_ITER
+        assert np.array_equal(off.u, rt.u), n
+        # (J itself may differ in the last digit: real time evaluates the last J without the Jacobians, whose
+        # generated code rounds differently)
+        assert off.J == pytest.approx(rt.J, rel=1e-14)
+
+
+def test_collapsed_adaptive_line_search_hands_over_and_restarts_its_interval(p1):
+    ocp = _ocp(p1, 20 * DEG)
+    xdes, udes = _refs(ocp.model, 20 * DEG, ocp.N)
+    x0 = np.array([40 * DEG, 0.0, 0.0])
+    method = GradientProjection(max_iter=5000, tol=1e-8)
+    solver = GPMSolver(ocp, method)
+    initial = solver.line_search_state[:4]
+    sol = solver.solve(x0, xdes, udes)
+    assert sol.status is SolveStatus.CONVERGED
+    # the tolerance was out of reach of the adaptive rule alone: near the optimum its trial costs differ from J
+    # by rounding only, it shrank its interval to ls_min and then the remaining steps were Barzilai-Borwein ones
+    # (and the interval restarted for the next solve, instead of starting it collapsed)
+    assert np.array_equal(solver.line_search_state[:4], initial)

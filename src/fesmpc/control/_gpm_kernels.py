@@ -22,7 +22,8 @@ from fesmpc.model._kernels_hill import f3 as f, fjac3 as fjac
 # indices into the float options vector `opt`
 O_DT, O_UMIN, O_UMAX, O_R, O_MAXIT, O_TOL, O_METHOD = 0, 1, 2, 3, 4, 5, 6
 O_LS_MIN, O_LS_MAX, O_LS_ADAPT, O_LS_TOL, O_BB_MIN, O_BB_MAX = 7, 8, 9, 10, 11, 12
-N_OPT = 13
+O_LS_INIT, O_LS_IVL = 13, 14  # the initial interval: middle, relative half-width
+N_OPT = 15
 # indices into the persistent line-search state `lss`
 S_LO, S_MID, S_HI, S_FIT, S_BB = 0, 1, 2, 3, 4
 N_LSS = 5
@@ -306,15 +307,125 @@ def fit_quadratic(a0, a1, a2, J0, J1, J2):
 
 
 @numba.njit(cache=True)
+def _adapt_interval(lss, opt):
+    """GRAMPC's interval adaptation: move the three trial steps up (down) by ``ls_adapt`` if the last fitted
+    step lay at the upper (lower) edge of the interval, within ``[ls_min, ls_max]``."""
+    lo = lss[S_LO]
+    hi = lss[S_HI]
+    fit = lss[S_FIT]
+    width = hi - lo
+    if fit >= lo + (1.0 - opt[O_LS_TOL]) * width and hi * opt[O_LS_ADAPT] <= opt[O_LS_MAX]:
+        lss[S_LO] *= opt[O_LS_ADAPT]
+        lss[S_MID] *= opt[O_LS_ADAPT]
+        lss[S_HI] *= opt[O_LS_ADAPT]
+    elif fit <= lo + opt[O_LS_TOL] * width and lo / opt[O_LS_ADAPT] >= opt[O_LS_MIN]:
+        lss[S_LO] /= opt[O_LS_ADAPT]
+        lss[S_MID] /= opt[O_LS_ADAPT]
+        lss[S_HI] /= opt[O_LS_ADAPT]
+
+
+@numba.njit(cache=True)
+def _adaptive_step(x0, u, d, ut, J, last, xdes, udes, p, Q, P, R, dt, umin, umax, X, Xt, J1, J2, opt, lss):
+    """One iteration of the adaptive line search on ``u`` (in place) along ``d``, from cost ``J``.
+
+    Three trial steps, a quadratic fit, never a cost increase: the fitted step if it is no worse than the
+    trials, else the best trial, else no step (and the interval shrinks). Returns ``(J, step, forward
+    simulations, collapsed)``; ``collapsed``: no decrease anywhere although the interval cannot shrink any
+    further, so that the next iteration would be this one again (the state is unchanged).
+    """
+    _adapt_interval(lss, opt)
+    a0, a1, a2 = lss[S_LO], lss[S_MID], lss[S_HI]
+    Jt0, Jt1, Jt2 = forward_cost3(x0, u, d, a0, a1, a2, umin, umax, xdes, udes, p, Q, P, R, dt)
+    nfwd = 4
+    best_a = 0.0
+    best_J = J
+    if Jt0 < best_J:
+        best_a, best_J = a0, Jt0
+    if Jt1 < best_J:
+        best_a, best_J = a1, Jt1
+    if Jt2 < best_J:
+        best_a, best_J = a2, Jt2
+    a_fit = fit_quadratic(a0, a1, a2, Jt0, Jt1, Jt2)
+    lss[S_FIT] = a_fit
+    project_step(u, d, a_fit, umin, umax, ut)
+    if last:
+        Jn = forward_cost(x0, ut, xdes, udes, p, Q, P, R, dt, Xt)
+    else:
+        Jn = forward_jac(x0, ut, xdes, udes, p, Q, P, R, dt, Xt, J1, J2)
+    if Jn <= best_J:
+        _copy(ut, u)
+        _copy_states(Xt, X)
+        return Jn, a_fit, nfwd, False
+    # the fitted step is worse than a trial (or than staying): take the best point seen
+    if best_a > 0.0:
+        project_step(u, d, best_a, umin, umax, u)
+    if best_a > 0.0 or not last:
+        if last:
+            J = forward_cost(x0, u, xdes, udes, p, Q, P, R, dt, X)
+        else:
+            J = forward_jac(x0, u, xdes, udes, p, Q, P, R, dt, X, J1, J2)
+        nfwd += 1
+    if best_a == 0.0:
+        lss[S_FIT] = lss[S_LO]  # no decrease anywhere: shrink the interval next time
+    return J, best_a, nfwd, best_a == 0.0 and lss[S_LO] / opt[O_LS_ADAPT] < opt[O_LS_MIN]
+
+
+@numba.njit(cache=True)
+def _bb_step(x0, u, d, up, dp, last, xdes, udes, p, Q, P, R, dt, umin, umax, X, J1, J2, opt, lss):
+    """One Barzilai-Borwein step (BB2: s'y / y'y, from the previous iterate ``up`` and direction ``dp``) on
+    ``u`` in place; without a usable pair the last step ``lss[S_BB]``. Returns ``(J, step)``."""
+    N = u.shape[0]
+    a = lss[S_BB]
+    sy = 0.0
+    yy = 0.0
+    for k in range(N):
+        sk = u[k] - up[k]
+        yk = d[k] - dp[k]
+        sy += sk * yk
+        yy += yk * yk
+    if sy > 0.0 and yy > 0.0:
+        a = sy / yy
+    if a < opt[O_BB_MIN]:
+        a = opt[O_BB_MIN]
+    elif a > opt[O_BB_MAX]:
+        a = opt[O_BB_MAX]
+    lss[S_BB] = a
+    _copy(u, up)
+    _copy(d, dp)
+    project_step(u, d, a, umin, umax, u)
+    if last:
+        return forward_cost(x0, u, xdes, udes, p, Q, P, R, dt, X), a
+    return forward_jac(x0, u, xdes, udes, p, Q, P, R, dt, X, J1, J2), a
+
+
+@numba.njit(cache=True)
+def _hand_over(u, d, up, dp, lss, opt):
+    """Offline mode, the adaptive line search collapsed: go on with Barzilai-Borwein steps, which need no cost
+    comparisons (the pair ``up, dp = u, d`` makes the first one ``lss[S_BB]``), and restart the interval for the
+    next solve."""
+    _copy(u, up)
+    _copy(d, dp)
+    mid = opt[O_LS_INIT]
+    lss[S_LO] = mid * (1 - opt[O_LS_IVL])
+    lss[S_MID] = mid
+    lss[S_HI] = mid * (1 + opt[O_LS_IVL])
+    lss[S_FIT] = mid
+
+
+@numba.njit(cache=True)
 def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
     """Run the gradient iterations on ``u`` in place (``u`` is the warm start).
 
     ``S`` packs (few arguments keep the call cheap) the initial state ``x0`` (3), the settings ``opt``
     (O_* indices), the step-size state ``lss`` that persists across control steps (S_* indices) and the
-    diagnostics ``diag`` it writes (D_* indices); ``ws`` is the flat workspace (:func:`workspace_size`). Method 0: adaptive line search (three trial steps, quadratic fit,
-    interval adapted across iterations and steps, never accepting a cost increase); method 1:
-    Barzilai-Borwein step. Real-time mode (``opt[O_TOL] <= 0``): exactly ``opt[O_MAXIT]`` iterations.
-    With ``shift`` the warm start is first shifted by one sample (the previous control step's solution).
+    diagnostics ``diag`` it writes (D_* indices); ``ws`` is the flat workspace (:func:`workspace_size`). Method 0:
+    adaptive line search (:func:`_adaptive_step`); method 1: Barzilai-Borwein step (:func:`_bb_step`).
+    Real-time mode (``opt[O_TOL] <= 0``): exactly ``opt[O_MAXIT]`` iterations. Offline mode: until the
+    projected gradient norm is at most ``opt[O_TOL]``; there, once the adaptive line search has collapsed
+    (near the optimum the cost changes of its trial steps fall below the rounding of J, it sees no decrease,
+    shrinks its interval to ``ls_min`` and would stay put), the remaining iterations take Barzilai-Borwein
+    steps (:func:`_hand_over`). With ``shift`` the warm start is first shifted by one sample (the previous
+    control step's solution).
     """
     N = u.shape[0]
     x0 = S[S_X0:S_OPT]
@@ -328,7 +439,7 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
     R = opt[O_R]
     max_iter = int(opt[O_MAXIT])
     tol = opt[O_TOL]
-    method = int(opt[O_METHOD])
+    adaptive = int(opt[O_METHOD]) == 0
     inv_dt = 1.0 / dt
     g = V[0]
     d = V[1]
@@ -357,85 +468,15 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
             converged = 1.0
             break
         last = it == max_iter - 1 and tol <= 0.0
-        if method == 0:
-            # ---- adaptive line search (GRAMPC): move the trial interval if the last fit was at an edge
-            lo = lss[S_LO]
-            hi = lss[S_HI]
-            fit = lss[S_FIT]
-            width = hi - lo
-            if fit >= lo + (1.0 - opt[O_LS_TOL]) * width and hi * opt[O_LS_ADAPT] <= opt[O_LS_MAX]:
-                lss[S_LO] *= opt[O_LS_ADAPT]
-                lss[S_MID] *= opt[O_LS_ADAPT]
-                lss[S_HI] *= opt[O_LS_ADAPT]
-            elif fit <= lo + opt[O_LS_TOL] * width and lo / opt[O_LS_ADAPT] >= opt[O_LS_MIN]:
-                lss[S_LO] /= opt[O_LS_ADAPT]
-                lss[S_MID] /= opt[O_LS_ADAPT]
-                lss[S_HI] /= opt[O_LS_ADAPT]
-            a0, a1, a2 = lss[S_LO], lss[S_MID], lss[S_HI]
-            Jt0, Jt1, Jt2 = forward_cost3(x0, u, d, a0, a1, a2, umin, umax, xdes, udes, p, Q, P, R, dt)
-            nfwd += 3
-            best_a = 0.0
-            best_J = J
-            if Jt0 < best_J:
-                best_a, best_J = a0, Jt0
-            if Jt1 < best_J:
-                best_a, best_J = a1, Jt1
-            if Jt2 < best_J:
-                best_a, best_J = a2, Jt2
-            a_fit = fit_quadratic(a0, a1, a2, Jt0, Jt1, Jt2)
-            lss[S_FIT] = a_fit
-            project_step(u, d, a_fit, umin, umax, ut)
-            if last:
-                Jn = forward_cost(x0, ut, xdes, udes, p, Q, P, R, dt, Xt)
-            else:
-                Jn = forward_jac(x0, ut, xdes, udes, p, Q, P, R, dt, Xt, J1, J2)
-            nfwd += 1
-            if Jn <= best_J:
-                alpha = a_fit
-                _copy(ut, u)
-                _copy_states(Xt, X)
-                J = Jn
-            else:
-                # the fitted step is worse than a trial (or than staying): take the best point seen
-                alpha = best_a
-                if best_a > 0.0:
-                    project_step(u, d, best_a, umin, umax, u)
-                if best_a > 0.0 or not last:
-                    if last:
-                        J = forward_cost(x0, u, xdes, udes, p, Q, P, R, dt, X)
-                    else:
-                        J = forward_jac(x0, u, xdes, udes, p, Q, P, R, dt, X, J1, J2)
-                    nfwd += 1
-                if best_a == 0.0:
-                    lss[S_FIT] = lss[S_LO]  # no decrease anywhere: shrink the interval next time
+        if adaptive:
+            J, alpha, n, collapsed = _adaptive_step(x0, u, d, ut, J, last, xdes, udes, p, Q, P, R, dt, umin, umax,
+                                                    X, Xt, J1, J2, opt, lss)
+            nfwd += n
+            if collapsed and tol > 0.0:
+                _hand_over(u, d, up, dp, lss, opt)
+                adaptive = False
         else:
-            # ---- Barzilai-Borwein step (BB2: s'y / y'y) from the previous iterate; the pair is kept
-            # (shifted) across control steps so that the first iteration of a step has one too
-            a = lss[S_BB]
-            ss = 0.0
-            sy = 0.0
-            yy = 0.0
-            for k in range(N):
-                sk = u[k] - up[k]
-                yk = d[k] - dp[k]
-                ss += sk * sk
-                sy += sk * yk
-                yy += yk * yk
-            if sy > 0.0 and yy > 0.0:
-                a = sy / yy
-            if a < opt[O_BB_MIN]:
-                a = opt[O_BB_MIN]
-            elif a > opt[O_BB_MAX]:
-                a = opt[O_BB_MAX]
-            lss[S_BB] = a
-            alpha = a
-            _copy(u, up)
-            _copy(d, dp)
-            project_step(u, d, a, umin, umax, u)
-            if last:
-                J = forward_cost(x0, u, xdes, udes, p, Q, P, R, dt, X)
-            else:
-                J = forward_jac(x0, u, xdes, udes, p, Q, P, R, dt, X, J1, J2)
+            J, alpha = _bb_step(x0, u, d, up, dp, last, xdes, udes, p, Q, P, R, dt, umin, umax, X, J1, J2, opt, lss)
             nfwd += 1
         it += 1
     diag[D_J] = J

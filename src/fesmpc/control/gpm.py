@@ -7,7 +7,7 @@ allocation inside the kernels. ``solve_ocp`` is the functional entry point (in t
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 from types import ModuleType
 from typing import Literal
@@ -34,19 +34,23 @@ class GradientProjection:
         scaling) is at most ``tol``. ``None``: real-time mode.
     step : {"adaptive", "bb"}
         Step-size rule: GRAMPC's adaptive line search (three trial steps, quadratic fit, interval adapted
-        across iterations and control steps) or the Barzilai-Borwein step.
+        across iterations and control steps) or the Barzilai-Borwein step. Offline mode, ``"adaptive"``: near
+        the optimum the cost changes of the trial steps fall below the rounding of J, the line search sees no
+        decrease and shrinks its interval; once it has shrunk to ``ls_min`` and still sees none (collapsed),
+        the remaining iterations take Barzilai-Borwein steps, so that ``tol`` is reached (real-time mode is
+        unaffected).
     ls_init : float
         Middle trial step of the initial line-search interval [-].
     ls_interval : float
-        Half-width of the trial interval relative to its middle: trials at ``mid*(1-f), mid, mid*(1+f)``.
+        Half-width of the trial interval relative to its middle [-]: trials at ``mid*(1-f), mid, mid*(1+f)``.
     ls_adapt : float
-        Factor by which the interval moves when the fitted step lies at its edge.
+        Factor by which the interval moves when the fitted step lies at its edge [-].
     ls_tol : float
-        Fraction of the interval width that counts as "at the edge".
+        Fraction of the interval width that counts as "at the edge" [-].
     ls_min, ls_max : float
-        Limits of the trial steps.
+        Limits of the trial steps [-].
     bb_init, bb_min, bb_max : float
-        First Barzilai-Borwein step and its limits.
+        First Barzilai-Borwein step and its limits [-].
     """
 
     max_iter: int = 2
@@ -157,7 +161,13 @@ class GPMSolver:
         self.reset_line_search()
 
     def set_method(self, method: GradientProjection) -> None:
-        """Change the options (no rebuilding)."""
+        """Change the options (no rebuilding).
+
+        Parameters
+        ----------
+        method : GradientProjection
+            The new options.
+        """
         k, m, o = self._k, method, self._opt
         self.method = m
         o[k.O_DT], o[k.O_UMIN], o[k.O_UMAX] = self.ocp.dt, self.ocp.bounds.lower, self.ocp.bounds.upper
@@ -165,10 +175,17 @@ class GPMSolver:
         o[k.O_TOL] = -1.0 if m.tol is None else m.tol
         o[k.O_METHOD] = 0 if m.step == "adaptive" else 1
         o[k.O_LS_MIN], o[k.O_LS_MAX], o[k.O_LS_ADAPT], o[k.O_LS_TOL] = m.ls_min, m.ls_max, m.ls_adapt, m.ls_tol
+        o[k.O_LS_INIT], o[k.O_LS_IVL] = m.ls_init, m.ls_interval
         o[k.O_BB_MIN], o[k.O_BB_MAX] = m.bb_min, m.bb_max
 
     def set_terminal_weight(self, P: np.ndarray) -> None:
-        """Replace the terminal weight in place (e.g. P re-linearised at a new reference)."""
+        """Replace the terminal weight in place (e.g. P re-linearised at a new reference).
+
+        Parameters
+        ----------
+        P : ndarray, shape (3, 3)
+            Terminal weight on ``[theta, omega, a]`` (J per squared state; states in rad, rad/s, -).
+        """
         self._P[...] = P
 
     def reset_line_search(self) -> None:
@@ -204,9 +221,19 @@ class GPMSolver:
         """Fast path for the controller: iterate on ``u`` (contiguous float64, shape (N,)) in place, from the
         state in :attr:`x0_buffer`.
 
-        Inputs must already be validated contiguous float64 arrays. With ``shift`` the warm start is first
-        shifted by one sample (last input held). Returns the diagnostics vector (indices ``D_*`` of the kernel
-        module); it is overwritten by the next call.
+        Inputs must already be validated contiguous float64 arrays. Returns the diagnostics vector (indices
+        ``D_*`` of the kernel module); it is overwritten by the next call.
+
+        Parameters
+        ----------
+        xdes : ndarray, shape (N+1, 3)
+            State reference per stage [rad, rad/s, -].
+        udes : ndarray, shape (N+1,)
+            Input reference per stage [-].
+        u : ndarray, shape (N,)
+            Warm start, overwritten with the optimised normalised stimulation [-].
+        shift : bool
+            First shift the warm start by one sample (last input held).
         """
         self._k.gpm_solve(self._S, u, xdes, udes, self.p, self._Q, self._P, self._ws_flat, shift)
         return self._diag
@@ -214,9 +241,18 @@ class GPMSolver:
     def solve(
         self, x0: np.ndarray, xdes: np.ndarray, udes: np.ndarray, u_init: np.ndarray | float | None = None
     ) -> OCPSolution:
-        """Solve from ``x0`` with references ``xdes (N+1, 3)``, ``udes (N+1,)`` starting at ``u_init``.
+        """Solve from ``x0`` with references ``xdes``, ``udes`` starting at ``u_init``.
 
-        ``u_init`` defaults to ``udes[:-1]`` (the equilibrium input); a scalar is held over the horizon.
+        Parameters
+        ----------
+        x0 : ndarray, shape (3,)
+            Initial state ``[theta, omega, a]`` [rad, rad/s, -].
+        xdes : ndarray, shape (N+1, 3)
+            State reference per stage [rad, rad/s, -].
+        udes : ndarray, shape (N+1,)
+            Input reference per stage [-].
+        u_init : ndarray, shape (N,), or float, optional
+            Warm start [-]; default ``udes[:-1]`` (the equilibrium input); a scalar is held over the horizon.
         """
         x0 = self._check_x0(x0)
         xdes, udes = self.ocp.check_references(xdes, udes)
@@ -246,7 +282,19 @@ class GPMSolver:
         )
 
     def cost_and_gradient(self, x0: np.ndarray, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray) -> tuple[float, np.ndarray]:
-        """The discrete J at ``u`` and its exact gradient ``dJ/du`` (adjoint of the Heun map)."""
+        """The discrete J at ``u`` and its exact gradient ``dJ/du`` (adjoint of the Heun map).
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (3,)
+            Initial state ``[theta, omega, a]`` [rad, rad/s, -].
+        xdes : ndarray, shape (N+1, 3)
+            State reference per stage [rad, rad/s, -].
+        udes : ndarray, shape (N+1,)
+            Input reference per stage [-].
+        u : ndarray, shape (N,)
+            Normalised stimulation per stage [-].
+        """
         x0 = self._check_x0(x0)
         xdes, udes = self.ocp.check_references(xdes, udes)
         u = np.ascontiguousarray(u, dtype=np.float64)
@@ -258,7 +306,15 @@ class GPMSolver:
         return float(J), g
 
     def predict(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """States (N+1, 3) predicted by the controller's Heun model under ``u``."""
+        """States (N+1, 3) predicted by the controller's Heun model under ``u``.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (3,)
+            Initial state ``[theta, omega, a]`` [rad, rad/s, -].
+        u : ndarray, shape (N,)
+            Normalised stimulation per stage [-], held over each stage.
+        """
         X = np.empty((self.ocp.N + 1, 3))
         self._k.simulate(self._check_x0(x0), np.ascontiguousarray(u, dtype=np.float64), self.p, self.ocp.dt, X)
         return X
@@ -287,15 +343,15 @@ def solve_ocp(
     x0 : ndarray, shape (3,)
         Initial state ``[theta, omega, a]`` [rad, rad/s, -].
     xdes : ndarray, shape (N+1, 3)
-        State reference per stage.
+        State reference per stage [rad, rad/s, -].
     udes : ndarray, shape (N+1,)
-        Input reference per stage.
+        Input reference per stage [-].
     method : str or type
         A name in :data:`METHODS` or a solver class taking ``(ocp, options)``.
     options : GradientProjection, optional
         Solver options (default: offline mode, tol 1e-8).
     warm_start : ndarray or float, optional
-        Initial inputs (default: ``udes``).
+        Initial inputs [-] (default: ``udes``).
     """
     cls = METHODS.get(method) if isinstance(method, str) else method
     if cls is None:
