@@ -1,5 +1,6 @@
 """The NMPC and LQR controllers: the receding-horizon loop, references at run time, bad input."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -133,3 +134,20 @@ def test_current_limit_bounds_the_nmpc(p1, model_p1):
     assert us.max() <= limited.stimulation.u_max + 1e-15
     assert limited.current_mA(us).max() <= 40.0 + 1e-9
     assert us.max() == pytest.approx(limited.stimulation.u_max)  # the limit was reached
+
+
+def test_with_iterations_returns_a_new_controller_and_leaves_the_original_unchanged(p1, model_p1):
+    ref = ReferenceTrajectory(model_p1, ReferenceSchedule.from_degrees([(0, 40)]), 0.01, 200, 50)
+    ctrl = NMPC.for_participant(p1, model=model_p1, iterations=2, step="bb", terminal="per_reference", preview=True)
+    ctrl.set_reference(ref)
+    before = ctrl.solver.method
+    other = ctrl.with_iterations(7)
+    assert other is not ctrl and other.solver is not ctrl.solver
+    assert ctrl.solver.method == before and ctrl.solver.method.max_iter == 2
+    assert other.solver.method == dataclasses.replace(before, max_iter=7)
+    assert (other.terminal, other.preview, other.ocp.N, other.dt) == (ctrl.terminal, ctrl.preview, ctrl.ocp.N, ctrl.dt)
+    x = np.array([60 * DEG, 0.0, 0.0])
+    other.step(x, 0)  # the reference came along
+    assert other.info().iterations == 7
+    ctrl.step(x, 0)
+    assert ctrl.info().iterations == 2

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Literal
 
 import numpy as np
@@ -92,8 +92,30 @@ class NMPC:
         terminal: Literal["fixed", "per_reference"] = "fixed",
         preview: bool = False,
     ) -> "NMPC":
-        """The chapter's NMPC for ``participant``: its Q, R, P of ``terminal_angle`` [rad], bounds from its
-        current limit, ``iterations`` gradient iterations per step."""
+        """The chapter's NMPC for ``participant``: its Q, R, P of ``terminal_angle``, bounds from its current
+        limit, ``iterations`` gradient iterations per step.
+
+        Parameters
+        ----------
+        participant : Participant
+            Model parameters, weights ``Q``, ``R`` and stimulation limit.
+        model : KneeModel, optional
+            The controller's model (default: the participant's).
+        terminal_angle : float
+            Angle at which the terminal weight P is linearised [rad].
+        iterations : int
+            Gradient iterations per control step [-].
+        step : {"adaptive", "bb"}
+            Step-size rule.
+        horizon : int
+            Stages N [-].
+        dt : float
+            Control period [s].
+        terminal : {"fixed", "per_reference"}
+            As for :class:`NMPC`.
+        preview : bool
+            As for :class:`NMPC`.
+        """
         model = model or KneeModel(participant.params)
         P = model.terminal_weight(terminal_angle, participant.Q, participant.R)
         cost = QuadraticCost(participant.Q, participant.R, P)
@@ -108,7 +130,13 @@ class NMPC:
         self.solver.reset_line_search()
 
     def set_reference(self, reference: ReferenceTrajectory) -> None:
-        """Use ``reference`` from now on (no rebuilding; the warm start is kept)."""
+        """Use ``reference`` from now on (no rebuilding; the warm start is kept).
+
+        Parameters
+        ----------
+        reference : ReferenceTrajectory
+            Sampled at the control period, with at least ``horizon`` stages of look-ahead.
+        """
         if reference.horizon < self.ocp.N:
             raise OCPDefinitionError(f"reference provides {reference.horizon} horizon stages, NMPC needs {self.ocp.N}")
         if abs(reference.dt - self.dt) > 1e-12:
@@ -127,7 +155,13 @@ class NMPC:
         self._warm = False
 
     def set_method(self, method: GradientProjection) -> None:
-        """Change the solver options (e.g. the number of iterations) at run time."""
+        """Change the solver options (e.g. the number of iterations) at run time.
+
+        Parameters
+        ----------
+        method : GradientProjection
+            The new options.
+        """
         self.solver.set_method(method)
 
     def _update_terminal(self, theta_N: float) -> None:
@@ -142,7 +176,15 @@ class NMPC:
         self._P_angle = theta_N
 
     def step(self, x_est: np.ndarray, k: int) -> float:
-        """Normalised stimulation for the state estimate ``x_est = [theta, omega, a]`` at sample ``k``."""
+        """Normalised stimulation [-] for the state estimate ``x_est`` at sample ``k``.
+
+        Parameters
+        ----------
+        x_est : ndarray, shape (3,)
+            State estimate ``[theta, omega, a]`` [rad, rad/s, -].
+        k : int
+            Sample index into the reference [-] (time ``k * dt``).
+        """
         t0 = time.perf_counter()
         ref = self._reference
         if ref is None:
@@ -198,6 +240,20 @@ class NMPC:
         return self._u.copy()
 
     def with_iterations(self, iterations: int) -> "NMPC":
-        """Set the number of gradient iterations per step (returns self)."""
-        self.set_method(replace(self.solver.method, max_iter=iterations))
-        return self
+        """A new NMPC like this one but with ``iterations`` gradient iterations per step; this one is unchanged.
+
+        The new controller has the same model, cost, bounds, horizon, options and reference (if one is set),
+        and starts cold: no warm start, the initial step sizes. To change this controller's iterations, use
+        :meth:`set_method`.
+
+        Parameters
+        ----------
+        iterations : int
+            Gradient iterations per control step [-] (``max_iter`` of the solver options).
+        """
+        method = replace(self.solver.method, max_iter=iterations)
+        new = NMPC(self.model, self.ocp.cost, self.ocp.bounds, self.ocp.N, self.dt, method, self.terminal,
+                   self.preview)
+        if self._reference is not None:
+            new.set_reference(self._reference)
+        return new
