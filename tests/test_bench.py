@@ -4,7 +4,7 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from fesmpc.bench import BenchConfig, run_benchmark  # noqa: E402
+from fesmpc.bench import BenchConfig, format_table, run_benchmark  # noqa: E402
 
 
 def test_converged_closed_loops_agree_through_reference_changes():
@@ -18,3 +18,12 @@ def test_converged_closed_loops_agree_through_reference_changes():
         for it in ("5", "10"):
             assert abs(res[rule][it]["cost_rel"]) < 1e-2, (rule, it)
     assert set(res["speedup_vs_ipopt"]) == {"2", "5"}
+
+
+def test_table_names_the_participant_benchmarked():
+    # a tiny run (8 steps, N = 10, no IPOPT): only the labels matter here
+    res = run_benchmark(BenchConfig(participant="P2", steps=8, horizon=10, ipopt=False, repeats=1))
+    assert res["problem"]["participant"] == "P2"
+    head = format_table(res).splitlines()[0]
+    assert head.startswith("P2 nonlinear, N = 10, 8 closed-loop steps")
+    assert "P1" not in format_table(res)

@@ -1,9 +1,9 @@
 """The NMPC benchmark: time per control step and closed-loop cost, against CasADi + IPOPT in the same run.
 
-Problem: P1 nonlinear model, N = 50, dt = 10 ms, closed loop of 1200 control steps from rest through
-references 40 / 20 / 60 / 40 deg (3 s each); the plant is the controller's own model integrated with RK4 at
-1 kHz. For each step rule (adaptive line search, Barzilai-Borwein) and 1, 2, 5, 10 gradient iterations per
-step it measures the time of ``NMPC.step`` (median, 99th percentile) and the closed-loop cost
+Problem: the nonlinear model of one participant (P1 by default), N = 50, dt = 10 ms, closed loop of 1200
+control steps from rest through references 40 / 20 / 60 / 40 deg (3 s each); the plant is the controller's own
+model integrated with RK4 at 1 kHz. For each step rule (adaptive line search, Barzilai-Borwein) and 1, 2, 5,
+10 gradient iterations per step it measures the time of ``NMPC.step`` (median, 99th percentile) and the closed-loop cost
 ``sum_k dt * l(x_k, u_k)`` relative to the closed loop of the converged solver (IPOPT, warm started).
 Every controller here sees the reference over its horizon (``preview=True``), so that the gradient projection
 and IPOPT solve the same OCP at every step.
@@ -37,11 +37,11 @@ class BenchConfig:
     Attributes
     ----------
     participant : str
-        Participant name.
+        Participant name (built-in or a .toml path) whose model, weights and limits are benchmarked.
     steps : int
-        Closed-loop control steps.
+        Closed-loop control steps [-] (10 ms each).
     horizon : int
-        Stages N.
+        Stages N [-].
     ipopt : bool
         Also run CasADi + IPOPT (needs the ``bench`` extra).
     repeats : int
@@ -67,7 +67,20 @@ def _problem(cfg: BenchConfig) -> tuple[Any, KneeModel, ReferenceTrajectory]:
 def closed_loop(
     step: Callable[[np.ndarray, int], float], part: Any, ref: ReferenceTrajectory, steps: int
 ) -> dict[str, Any]:
-    """Run ``step(x, k) -> u`` against the RK4 plant from rest; return timings [ns], inputs and the cost."""
+    """Run ``step(x, k) -> u`` against the RK4 plant from rest; return timings [ns], inputs and the cost.
+
+    Parameters
+    ----------
+    step : callable
+        The controller: ``step(x, k)`` with the plant state ``x = [theta, omega, a]`` [rad, rad/s, -] at
+        sample ``k`` returns the normalised stimulation [-].
+    part : Participant
+        The participant whose leg is simulated and whose weights ``Q``, ``R`` score the loop.
+    ref : ReferenceTrajectory
+        The reference, sampled at 10 ms.
+    steps : int
+        Control steps to run [-].
+    """
     leg = SimulatedLeg(part.params)
     xs = np.zeros((steps, 3))
     us = np.zeros(steps)
@@ -99,7 +112,8 @@ def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTra
     from .control.reference_nlp import IpoptOCP
 
     P = model.terminal_weight(math.radians(40), part.Q, part.R)
-    nlp = IpoptOCP(model, N=cfg.horizon, dt=0.01, Q=part.Q, R=part.R, P=P, u_min=0.0, u_max=1.0, tol=1e-10)
+    u_max = min(1.0, part.stimulation.u_max)  # the bounds of NMPC.for_participant: the same OCP
+    nlp = IpoptOCP(model, N=cfg.horizon, dt=0.01, Q=part.Q, R=part.R, P=P, u_min=0.0, u_max=u_max, tol=1e-10)
     N = cfg.horizon
     state = {"u": None}
 
@@ -109,7 +123,7 @@ def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTra
         u_init = None if prev is None else np.r_[prev[1:], prev[-1]]
         sol = nlp.solve(x, xd, ud, u_init)
         state["u"] = sol.u
-        return float(np.clip(sol.u[0], 0.0, 1.0))
+        return float(np.clip(sol.u[0], 0.0, u_max))
 
     # one cold solve outside the timed loop (building the NLP), then the warm-started loop
     nlp.solve(np.array([model.rest_angle, 0.0, 0.0]), *ref.window(0))
@@ -119,7 +133,15 @@ def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTra
 
 
 def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the benchmark and return the figures (the JSON of ``fesmpc bench --json``)."""
+    """Run the benchmark and return the figures (the JSON of ``fesmpc bench --json``).
+
+    Parameters
+    ----------
+    cfg : BenchConfig
+        The settings.
+    progress : callable, optional
+        Called with a line of text before each configuration.
+    """
     part, model, ref = _problem(cfg)
     say = progress or (lambda s: None)
     result: dict[str, Any] = {"problem": {"participant": cfg.participant, "N": cfg.horizon, "dt_s": 0.01,
@@ -151,8 +173,8 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
             result["ipopt"] = {"skipped": str(err)}
     if converged_cost is None:
         say("converged closed loop (gradient projection to tol 1e-8)")
-        ctrl = NMPC(model, NMPC.for_participant(part, model=model).ocp.cost, horizon=cfg.horizon,
-                    method=GradientProjection(max_iter=5000, tol=1e-8, step="bb"), preview=True)
+        ctrl = NMPC.for_participant(part, model=model, horizon=cfg.horizon, preview=True)
+        ctrl.set_method(GradientProjection(max_iter=5000, tol=1e-8, step="bb"))
         ctrl.set_reference(ref)
         converged_cost = closed_loop(ctrl.step, part, ref, cfg.steps)["cost"]
     result["converged_cost"] = converged_cost
@@ -179,10 +201,16 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
 
 
 def format_table(res: dict[str, Any]) -> str:
-    """Human-readable table of :func:`run_benchmark`'s figures."""
+    """Human-readable table of :func:`run_benchmark`'s figures.
+
+    Parameters
+    ----------
+    res : dict
+        The result of :func:`run_benchmark` (its ``problem`` entry names the participant benchmarked).
+    """
+    prob = res["problem"]
     lines = [
-        f"P1 nonlinear, N = {res['problem']['N']}, {res['problem']['steps']} closed-loop steps "
-        "through 40/20/60/40 deg",
+        f"{prob['participant']} nonlinear, N = {prob['N']}, {prob['steps']} closed-loop steps through 40/20/60/40 deg",
         f"{'step rule':<10} {'iter':>4} {'median [us]':>12} {'p99 [us]':>10} {'p99/med':>8} {'cost rel.':>10}",
     ]
     for rule in ("adaptive", "bb"):
