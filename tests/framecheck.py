@@ -16,7 +16,9 @@ escape pair. ScienceMode4 (P24; as the ``science-mode-4`` package builds it)::
 
 where ``word`` is the big-endian 16-bit ``packet number << 10 | command``, the CRC is CRC-16/XMODEM of the stuffed
 payload and LEN is the length of the whole frame (stuffed payload + 10). In both a payload byte F0, 0F or 81 is
-sent as ``81, byte ^ 55``, and no raw F0 or 0F may appear between the start and the stop byte.
+sent as ``81, byte ^ 55`` and no raw F0, 0F or 81 may appear in the payload; the header fields are always sent
+as ``81, value ^ 55``, whatever the value, so a value of A5 or 5A puts a raw F0 or 0F right after an ``81``
+there (a reader must take the byte after ``81`` literally).
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ def _unescape_payload(frame: bytes, first: int, proto: str) -> bytes:
 
 def _check_ends(frame: bytes, minimum: int, proto: str) -> None:
     if not isinstance(frame, (bytes, bytearray)):
-        raise AssertionError(f"{proto}: frame must be bytes, got {type(frame).__name__}")
+        raise AssertionError(f"{proto}: frame must be bytes, got {type(frame).__name__}")  # noqa: TRY004
     if len(frame) < minimum:
         raise AssertionError(f"{proto}: frame of {len(frame)} bytes is shorter than the minimum {minimum}: "
                              f"{bytes(frame).hex(' ')}")
@@ -193,21 +195,33 @@ def make_sm4_frame(command: int, number: int, data: bytes = b"") -> bytes:
     return b"\xf0" + header + stuffed + b"\x0f"
 
 
-def split_frames(stream: bytes) -> tuple[list[bytes], bytes]:
-    """Cut a byte stream into ``F0 ... 0F`` pieces (``stream``: bytes); returns (pieces, bytes outside any)."""
+def split_frames(stream: bytes) -> tuple[list[bytes], bytes, bytes]:
+    """Cut a byte stream into ``F0 ... 0F`` pieces (``stream``: bytes), taking the byte after each ``81``
+    literally (a stuffed header field of value A5 or 5A is a raw F0 or 0F on the wire).
+
+    Returns
+    -------
+    tuple
+        (complete pieces, bytes outside any piece, the unfinished tail to prepend to the next bytes).
+    """
     pieces: list[bytes] = []
     outside = bytearray()
     start = -1
-    for i, byte in enumerate(stream):
-        if byte == 0xF0:
-            if start >= 0:
-                outside += stream[start:i]
+    i = 0
+    while i < len(stream):
+        byte = stream[i]
+        if start < 0:
+            if byte == 0xF0:
+                start = i
+            else:
+                outside.append(byte)
+        elif byte == 0x81:
+            i += 1  # the next byte is literal
+        elif byte == 0xF0:
+            outside += stream[start:i]
             start = i
-        elif byte == 0x0F and start >= 0:
+        elif byte == 0x0F:
             pieces.append(bytes(stream[start:i + 1]))
             start = -1
-        elif start < 0:
-            outside.append(byte)
-    if start >= 0:
-        outside += stream[start:]
-    return pieces, bytes(outside)
+        i += 1
+    return pieces, bytes(outside), (bytes(stream[start:]) if start >= 0 else b"")

@@ -79,6 +79,8 @@ def crc16_xmodem(data: bytes) -> int:
 class FrameSplitter:
     """Cuts a byte stream into candidate frames ``F0 ... 0F``.
 
+    The byte after an escape byte ``81`` is taken literally: the checksum and length fields are always sent as
+    ``81, value ^ 55``, which puts a raw ``F0`` or ``0F`` on the wire when the value is ``A5`` or ``5A``.
     Bytes outside a frame are dropped (counted in :attr:`noise_bytes`); a second ``F0`` before the ``0F``
     drops what came before it (counted in :attr:`broken_frames`), as the RehaStim 2 does; a frame longer than
     ``max_len`` bytes is dropped too.
@@ -87,6 +89,7 @@ class FrameSplitter:
     def __init__(self, max_len: int = 512) -> None:
         self._buf = bytearray()
         self._in_frame = False
+        self._escaped = False
         self.max_len = max_len
         self.noise_bytes = 0
         self.broken_frames = 0
@@ -98,21 +101,30 @@ class FrameSplitter:
             if not self._in_frame:
                 if b == START:
                     self._in_frame = True
+                    self._escaped = False
                     self._buf = bytearray((b,))
                 else:
                     self.noise_bytes += 1
                 continue
-            if b == START:
+            if self._escaped:  # the byte after an escape is literal, even F0 or 0F
+                self._escaped = False
+                self._buf.append(b)
+            elif b == START:
                 self.broken_frames += 1
                 self._buf = bytearray((b,))
                 continue
-            self._buf.append(b)
-            if b == STOP:
-                frames.append(bytes(self._buf))
-                self._in_frame = False
-                self._buf = bytearray()
-            elif len(self._buf) > self.max_len:
+            else:
+                self._buf.append(b)
+                if b == ESC:
+                    self._escaped = True
+                elif b == STOP:
+                    frames.append(bytes(self._buf))
+                    self._in_frame = False
+                    self._buf = bytearray()
+                    continue
+            if len(self._buf) > self.max_len:
                 self.broken_frames += 1
                 self._in_frame = False
+                self._escaped = False
                 self._buf = bytearray()
         return frames

@@ -12,7 +12,7 @@ import math
 import threading
 from dataclasses import dataclass, replace
 
-__all__ = ["ANSWER_FAULTS", "FaultSpec", "FaultBook"]
+__all__ = ["ANSWER_FAULTS", "FaultBook", "FaultSpec"]
 
 #: Kinds that act on what the emulator sends or answers, common to both emulators.
 ANSWER_FAULTS: tuple[str, ...] = ("no_ack", "error_ack", "late_ack", "silent", "garbled")

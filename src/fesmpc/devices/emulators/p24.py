@@ -56,11 +56,21 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ._framing import ESC, KEY, START, STOP, StuffingError, crc16_xmodem, stuff, stuffed_byte, unstuff
+from ._framing import (
+    ESC,
+    KEY,
+    START,
+    STOP,
+    StuffingError,
+    crc16_xmodem,
+    stuff,
+    stuffed_byte,
+    unstuff,
+)
 from .faults import ANSWER_FAULTS, FaultSpec
 from .pty_device import PtyDevice, PulseCallback
 
-__all__ = ["P24Emulator", "Sm4Packet", "SM4_COMMANDS", "SM4_FAULTS", "sm4_frame"]
+__all__ = ["SM4_COMMANDS", "SM4_FAULTS", "P24Emulator", "Sm4Packet", "sm4_frame"]
 
 #: Command numbers of ScienceMode4 the emulator knows.
 SM4_COMMANDS: dict[str, int] = {
@@ -301,9 +311,9 @@ class P24Emulator(PtyDevice):
         return packet, ""
 
     def _bad_frame(self) -> bytes:
-        frame = bytearray(sm4_frame(_C["GeneralError"], self._number, b"\x00"))
-        frame[8] ^= 0x5A
-        return bytes(frame)
+        frame = sm4_frame(_C["GeneralError"], self._number, b"\x00")
+        wrong = (frame[8] ^ KEY) ^ 0x01  # the right checksum with its lowest bit flipped
+        return frame[:7] + stuffed_byte(wrong) + frame[9:]
 
     # ------------------------------------------------------------------------------------- the commands
     def _answer(self, packet: Sm4Packet, result: int, t_s: float, extra: bytes = b"") -> bool:

@@ -23,11 +23,12 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
+from typing import Self
 
 from ._framing import FrameSplitter
 from .faults import FaultBook, FaultSpec
 
-__all__ = ["ReceivedFrame", "SentFrame", "PtyDevice"]
+__all__ = ["PtyDevice", "ReceivedFrame", "SentFrame"]
 
 #: Callback called at each stimulation pulse: (pulse time [s], monotonic clock; current per channel [mA]).
 PulseCallback = Callable[[float, tuple[float, ...]], None]
@@ -171,10 +172,11 @@ class PtyDevice:
         """When :meth:`start` was called (monotonic clock) [s] (NaN before)."""
         return self._t_start
 
-    def start(self) -> PtyDevice:
-        """Open the pty and start the device thread (the device "powers on"); returns itself."""
-        if self._thread is not None:
-            raise RuntimeError(f"{self.name} emulator already started")
+    def start(self) -> Self:
+        """Open the pty and start the device thread (the device "powers on"); returns itself. An emulator
+        starts once only."""
+        if not math.isnan(self._t_start):
+            raise RuntimeError(f"{self.name} emulator already started (once only: make a new one)")
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         os.set_blocking(self._master, False)
@@ -216,8 +218,8 @@ class PtyDevice:
                 os.close(fd)
                 setattr(self, attr, -1)
 
-    def __enter__(self) -> PtyDevice:
-        return self.start() if self._thread is None else self
+    def __enter__(self) -> Self:
+        return self.start() if math.isnan(self._t_start) else self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
@@ -284,7 +286,7 @@ class PtyDevice:
         """Longest gap between two consecutive valid packets received [s] (0 with fewer than two)."""
         with self._lock:
             ts = [f.t_s for f in self._frames if f.valid]
-        return max((b - a for a, b in zip(ts, ts[1:])), default=0.0)
+        return max((b - a for a, b in itertools.pairwise(ts)), default=0.0)
 
     @property
     def last_valid_s(self) -> float:

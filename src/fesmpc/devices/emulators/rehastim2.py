@@ -53,15 +53,25 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ._framing import ESC, KEY, START, STOP, StuffingError, crc8, stuff, stuffed_byte, unstuff
+from ._framing import (
+    ESC,
+    KEY,
+    START,
+    STOP,
+    StuffingError,
+    crc8,
+    stuff,
+    stuffed_byte,
+    unstuff,
+)
 from .faults import ANSWER_FAULTS, FaultSpec
 from .pty_device import PtyDevice, PulseCallback
 
 __all__ = [
+    "SM2_COMMANDS",
+    "SM2_FAULTS",
     "RehaStim2Emulator",
     "Sm2Packet",
-    "SM2_FAULTS",
-    "SM2_COMMANDS",
     "sm2_frame",
 ]
 
@@ -158,6 +168,9 @@ class RehaStim2Emulator(PtyDevice):
         Longest time without a valid packet before the device stops and resets [s] (device: 1.2).
     init_interval_s : float
         Repetition of Init until answered [s] (device: 0.5).
+    first_init_s : float
+        Time from :meth:`start` to the first Init [s] (e.g. 0.05 to let a test open the port first: pyserial
+        flushes the input when it opens it).
     ack_delay_s : float
         Time from a command to its answer [s] (device: under 20 ms on average).
     start_latency_s : float
@@ -181,6 +194,7 @@ class RehaStim2Emulator(PtyDevice):
         faults: Sequence[FaultSpec] = (),
         watchdog_s: float = 1.2,
         init_interval_s: float = 0.5,
+        first_init_s: float = 0.0,
         ack_delay_s: float = 0.002,
         start_latency_s: float = 0.015,
         protocol_version: int = 1,
@@ -194,6 +208,7 @@ class RehaStim2Emulator(PtyDevice):
             raise ValueError("watchdog_s, init_interval_s and current_step_mA must be > 0, start_latency_s >= 0")
         self.watchdog_s = watchdog_s
         self.init_interval_s = init_interval_s
+        self.first_init_s = first_init_s
         self.start_latency_s = start_latency_s
         self.protocol_version = protocol_version
         self.current_step_mA = current_step_mA
@@ -324,9 +339,9 @@ class RehaStim2Emulator(PtyDevice):
         return packet, ""
 
     def _bad_frame(self) -> bytes:
-        frame = bytearray(sm2_frame(self._counter, _C["UnknownCommand"], b"\x00"))
-        frame[2] ^= 0x5A  # a wrong checksum, still a valid escape of some byte
-        return bytes(frame)
+        frame = sm2_frame(self._counter, _C["UnknownCommand"], b"\x00")
+        wrong = (frame[2] ^ KEY) ^ 0x01  # the right checksum with its lowest bit flipped
+        return frame[:1] + stuffed_byte(wrong) + frame[3:]
 
     # ------------------------------------------------------------------------------------- the commands
     def _answer(self, packet: Sm2Packet, result: int, now_s: float, extra: bytes = b"") -> bool:
@@ -473,7 +488,7 @@ class RehaStim2Emulator(PtyDevice):
 
     # ----------------------------------------------------------------------------------------- timers
     def _on_start(self, now_s: float) -> None:
-        self._next_init_s = now_s
+        self._next_init_s = now_s + self.first_init_s
 
     def _tick(self, now_s: float) -> None:
         if not self._connected:
