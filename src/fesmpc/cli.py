@@ -157,12 +157,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
         protocol=args.protocol, participant=args.participant, plant=args.plant, controller=args.controller,
         iterations=args.iterations, step=args.step, terminal=args.terminal, seed=args.seed,
         preview=args.preview, rig=args.rig, rig_spin_ms=args.rig_spin_ms, realtime=args.realtime, log=args.log,
-        stop_file=args.stop_file, fallback=args.fallback,
+        stop_file=args.stop_file, fallback=args.fallback, lsl=args.lsl, realtime_priority=args.realtime_priority,
     )
-    if args.rig is not None:
+    if args.rig is not None and args.rig.startswith("udp://"):
         from .runtime.wire import parse_rig_url
 
         parse_rig_url(args.rig)
+    elif args.rig is not None:  # a rig file: checked before anything is opened
+        from .devices.rigfile import load_rig_file
+
+        load_rig_file(args.rig).require_angle()
+        _quiet_device_libraries()
     out = prepare_output_dir(args.out, overwrite=args.overwrite) if args.out else None
     from .runtime.loop import EmergencyStop
 
@@ -215,6 +220,56 @@ def _cmd_log(args: argparse.Namespace) -> int:
         return 0
     log_to_result(args.path, args.out, overwrite=args.overwrite)
     print(f"result folder written to {args.out}")
+    return 0
+
+
+def _quiet_device_libraries() -> None:
+    """science_mode_4 logs every call at INFO on stderr (a line per keep-alive): warnings only."""
+    import logging
+
+    logging.getLogger("science_mode_4").setLevel(logging.WARNING)
+
+
+def _cmd_stim_check(args: argparse.Namespace) -> int:
+    from .devices.base import DeviceError
+    from .devices.rigfile import load_rig_file
+    from .devices.stimcheck import stim_check
+    from .model import load_participant
+
+    rig, part = load_rig_file(args.rig), load_participant(args.participant)
+    _quiet_device_libraries()
+    try:
+        res = stim_check(rig, part, args.current_mA, args.duration_s)
+    except DeviceError as err:  # silent or refusing device: not bad input, a failed check
+        print(f"fesmpc stim-check: {err}", file=sys.stderr)
+        if args.json:
+            print(_dump({"ok": False, "error": str(err)}))
+        return 3
+    if args.json:
+        print(_dump(res.to_dict()))
+    else:
+        print(res.message)
+    if not res.ok:
+        print(f"fesmpc stim-check: {res.message}", file=sys.stderr)
+    return 0 if res.ok else 3
+
+
+def _cmd_devices(args: argparse.Namespace) -> int:
+    from serial.tools import list_ports
+
+    from .devices.lsl import list_lsl_streams
+
+    ports = [{"port": p.device, "description": p.description, "hwid": p.hwid} for p in list_ports.comports()]
+    streams = list_lsl_streams(args.lsl_timeout_s)
+    if args.json:
+        print(_dump({"serial_ports": ports, "lsl_streams": streams}))
+    else:
+        print("serial ports:" + ("" if ports else " none"))
+        for p in ports:
+            print(f"  {p['port']:<20} {p['description']} ({p['hwid']})")
+        print("LSL streams:" + ("" if streams else " none"))
+        for st in streams:
+            print("  " + ", ".join(f"{k}={v}" for k, v in st.items()))
     return 0
 
 
@@ -297,7 +352,11 @@ def _add_session_commands(sub: Any) -> None:
     p.add_argument("--out", default=None, help="write time series, metadata, summary and figure here")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    p.add_argument("--rig", default=None, help="drive a network rig, udp://HOST:PORT (e.g. fesmpc rig-sim)")
+    p.add_argument("--rig", default=None, help="drive a network rig, udp://HOST:PORT (e.g. fesmpc rig-sim), or "
+                   "the stimulator and sensors of a rig file (RIG.toml; e.g. from fesmpc device-sim)")
+    p.add_argument("--lsl", action="store_true", help="publish every sample and event as LSL streams")
+    p.add_argument("--realtime-priority", action="store_true",
+                   help="SCHED_FIFO, pinned core and locked memory where allowed (what was not granted is said)")
     p.add_argument("--rig-spin-ms", type=float, default=0.8,
                    help="with --rig: poll the socket instead of sleeping for up to this long after each "
                         "sample is due [ms] (default 0.8; 0: always sleep)")
@@ -320,11 +379,30 @@ def _add_session_commands(sub: Any) -> None:
     q.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
     q.set_defaults(func=_cmd_log)
 
-    # listed for --help only: main() hands `fesmpc rig-sim ...` to the rig simulator's own parser before this
-    # parser runs (argparse cannot pass options through a subcommand untouched)
+    # listed for --help only: main() hands `fesmpc rig-sim ...` and `fesmpc device-sim ...` to their own parsers
+    # before this parser runs (argparse cannot pass options through a subcommand untouched)
     p = sub.add_parser("rig-sim", help="the simulated leg in its own process, behind the UDP rig protocol",
                        add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the rig simulator (--listen HOST:PORT ...)")
+    p = sub.add_parser("device-sim", help="emulated stimulator and serial encoder on ptys, coupled through the "
+                       "simulated leg; prints a rig file", add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="options (--participant, --stimulator rehastim2|p24, ...)")
+    _add_device_commands(sub)
+
+
+def _add_device_commands(sub: Any) -> None:
+    """``stim-check``, ``devices``."""
+    p = sub.add_parser("stim-check", help="stimulate at a constant current and report what the device acknowledged")
+    p.add_argument("--rig", required=True, help="rig file (only [stimulator] is needed)")
+    p.add_argument("--participant", default="P1", help="whose hard current limit applies")
+    p.add_argument("--current-mA", type=float, required=True, help="constant current [mA]")
+    p.add_argument("--duration-s", type=float, default=2.0, help="how long [s] (default 2)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_cmd_stim_check)
+    p = sub.add_parser("devices", help="list serial ports and visible LSL streams")
+    p.add_argument("--lsl-timeout-s", type=float, default=1.0, help="how long to look for LSL streams [s]")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_cmd_devices)
 
 
 def _add_reproduce_command(sub: Any) -> None:
@@ -359,6 +437,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .runtime.rigsim import rig_sim_main
 
         return rig_sim_main(argv[1:])
+    if argv[:1] == ["device-sim"]:
+        from .devices.emulators.device_sim import device_sim_main
+
+        return device_sim_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

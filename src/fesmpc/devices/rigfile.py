@@ -143,9 +143,11 @@ class SensorSection(StrictModel):
     counts_per_rev: int | None = Field(default=None, ge=4, le=10_000_000)
     offset_deg: float = Field(default=0.0, ge=-360.0, le=360.0, allow_inf_nan=False)
     invert: bool = False
+    Nm_per_count: float | None = Field(default=None, allow_inf_nan=False)  # the encoder line's torque field
+    offset_counts: float = Field(default=0.0, allow_inf_nan=False)
     # LSL
     stream: str | None = Field(default=None, min_length=1, max_length=256)
-    channel_index: int = Field(default=0, ge=0, le=1023)
+    channel: int = Field(default=0, ge=0, le=1023)
     unit: Literal["deg", "rad", "Nm"] | None = None
     timeout_s: float = Field(default=5.0, gt=0, le=60, allow_inf_nan=False)
     # NI-DAQmx
@@ -160,7 +162,8 @@ class SensorSection(StrictModel):
 
     @model_validator(mode="after")
     def _fields_of_the_device(self) -> "SensorSection":
-        need = {"serial-encoder": ("port",), "lsl": ("stream",), "nidaq": ("physical_channel", "kind")}[self.device]
+        # (a serial encoder's port is checked by the file: a torque field on the angle's encoder has none)
+        need = {"serial-encoder": (), "lsl": ("stream",), "nidaq": ("physical_channel", "kind")}[self.device]
         for name in need:
             if getattr(self, name) is None:
                 raise ValueError(f"`{name}` is required for device {self.device!r}")
@@ -185,6 +188,8 @@ class _RigFileModel(StrictModel):
     def _sensor_fields(self) -> "_RigFileModel":
         if self.angle is not None:
             a = self.angle
+            if a.device == "serial-encoder" and a.port is None:
+                raise ValueError("`angle.port` is required for a serial encoder")
             if a.device == "serial-encoder" and a.counts_per_rev is None:
                 raise ValueError("`angle.counts_per_rev` is required for a serial encoder")
             if a.device == "lsl" and a.unit not in ("deg", "rad"):
@@ -202,6 +207,8 @@ class _RigFileModel(StrictModel):
             if t.device == "serial-encoder" and (self.angle is None or self.angle.device != "serial-encoder"):
                 raise ValueError("`torque.device = \"serial-encoder\"` reads the torque field of the angle's "
                                  "serial encoder: `angle.device` must be \"serial-encoder\" too")
+            if t.device == "serial-encoder" and not t.Nm_per_count:
+                raise ValueError("`torque.Nm_per_count` (non-zero) is required for the serial encoder's torque field")
         return self
 
 

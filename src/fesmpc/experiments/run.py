@@ -58,7 +58,8 @@ class RunConfig:
     preview : bool
         NMPC sees the reference schedule over its horizon (False: the current reference held, the chapter).
     rig : str or None
-        ``udp://HOST:PORT``: drive a network rig (e.g. ``fesmpc rig-sim``) instead of the in-process leg.
+        ``udp://HOST:PORT``: drive a network rig (e.g. ``fesmpc rig-sim``); a path to a rig file: drive its
+        stimulator and sensors (see :mod:`fesmpc.devices.rigfile`); None: the in-process simulated leg.
     rig_spin_ms : float
         With a network rig: poll the socket instead of sleeping for up to this long after each sample is due
         [ms], in [0, 5) (0: always sleep; see ``spin_s`` of :class:`~fesmpc.runtime.udp.UdpRig`).
@@ -70,6 +71,11 @@ class RunConfig:
         The session stops, stimulation off, when this file appears.
     fallback : {"none", "pid"}
         Controller that takes over if the main one fails (none: the session stops).
+    lsl : bool
+        Publish every sample and event as Lab Streaming Layer streams (:class:`~fesmpc.runtime.taps.LslTap`).
+    realtime_priority : bool
+        Run the loop (and a hardware rig's I/O thread) under ``SCHED_FIFO`` with locked memory where allowed
+        (:func:`~fesmpc.runtime.priority.request_realtime`); what was in force is in the metadata.
     seed : int
         Seed of the virtual participant (parameter errors, noise).
     velocity_filter_s : float or None
@@ -92,6 +98,8 @@ class RunConfig:
     log: str | None = None
     stop_file: str | None = None
     fallback: Literal["none", "pid"] = "none"
+    lsl: bool = False
+    realtime_priority: bool = False
 
     def __post_init__(self) -> None:
         if self.fallback not in ("none", "pid"):
@@ -202,13 +210,52 @@ def run(cfg: RunConfig) -> TrialResult:
     return _run(cfg, load_participant(cfg.participant), load_protocol(cfg.protocol))
 
 
-def _session_options(cfg: RunConfig, networked: bool):
+def _session_options(cfg: RunConfig, rig_kind: str):
     from pathlib import Path
 
     from ..runtime.loop import SessionOptions
 
-    return SessionOptions(realtime=cfg.realtime or networked, sync_to_rig=networked,
+    return SessionOptions(realtime=cfg.realtime or rig_kind != "simulated", sync_to_rig=rig_kind == "udp",
                           stop_file=Path(cfg.stop_file) if cfg.stop_file else None)
+
+
+def _open_rig(cfg: RunConfig, part: Participant, proto: Protocol, dt: float, grants: list) -> tuple:
+    """The rig of a trial: ``(rig, leg, kind)``, kind ``"simulated"`` (the in-process leg, returned as ``leg``),
+    ``"udp"`` (a network rig, which paces the loop) or ``"hardware"`` (a rig file: stimulator and sensors,
+    started here)."""
+    if cfg.rig is None:
+        leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
+                         disturbances=proto.disturbances)
+        return SimulatedRig(leg), leg, "simulated"
+    if proto.isometric is not None:
+        raise InputError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
+                         "leg (locking the arm); run its regulation part as a protocol of its own on the rig")
+    if cfg.rig.startswith("udp://"):
+        from ..runtime.udp import UdpRig
+
+        # the rig paces the loop: read waits for its next sample
+        rig = UdpRig(cfg.rig, dt=dt, read_timeout_s=1.5 * dt, spin_s=cfg.rig_spin_ms * 1e-3)
+        if rig.participant_name and rig.participant_name != part.name:
+            rig.close()
+            raise InputError(f"the rig at {cfg.rig} is set up for participant {rig.participant_name!r}, "
+                             f"but this session is for {part.name!r}")
+        return rig, None, "udp"
+    from ..devices.rigfile import load_rig_file
+    from ..runtime.hardware import open_hardware_rig
+
+    rig_file = load_rig_file(cfg.rig)
+    hw = open_hardware_rig(rig_file, part, realtime_priority=cfg.realtime_priority or rig_file.realtime.priority,
+                           grants=grants)
+    hw.start()
+    return hw, None, "hardware"
+
+
+def _taps(cfg: RunConfig) -> list:
+    if not cfg.lsl:
+        return []
+    from ..runtime.taps import LslTap
+
+    return [LslTap()]
 
 
 def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
@@ -217,25 +264,18 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
     model = KneeModel(part.params.with_load(proto.load_kg))
     n = int(round(proto.duration_s / dt))
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, HORIZON)
-    networked = cfg.rig is not None
-    if networked:
-        from ..runtime.udp import UdpRig
-
-        if proto.isometric is not None:
-            raise InputError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
-                             "leg (locking the arm); run its regulation part as a protocol of its own on the rig")
-        # the rig paces the loop: read waits for its next sample
-        rig = UdpRig(cfg.rig, dt=dt, read_timeout_s=1.5 * dt, spin_s=cfg.rig_spin_ms * 1e-3)
-        leg = None
-        if rig.participant_name and rig.participant_name != part.name:
+    grants: list = []
+    rig, leg, rig_kind = _open_rig(cfg, part, proto, dt, grants)
+    try:
+        return _run_on(cfg, part, proto, model, ref, n, dt, rig, leg, rig_kind, grants)
+    finally:
+        if rig_kind != "simulated":
             rig.close()
-            raise InputError(f"the rig at {cfg.rig} is set up for participant {rig.participant_name!r}, "
-                             f"but this session is for {part.name!r}")
-    else:
-        leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
-                         disturbances=proto.disturbances)
-        rig = SimulatedRig(leg)
-    options = _session_options(cfg, networked)
+
+
+def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel, ref: ReferenceTrajectory,
+            n: int, dt: float, rig, leg, rig_kind: str, grants: list) -> TrialResult:
+    options = _session_options(cfg, rig_kind)
     fallback = PID.for_participant(part, dt=dt) if cfg.fallback == "pid" else None
     u_limit = min(1.0, part.stimulation.u_max, getattr(rig, "u_max", 1.0))  # the stricter of file and rig
     supervisor = Supervisor(SupervisorConfig(u_max=u_limit), dt=dt)
@@ -255,6 +295,17 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
         leg.unlock()
         t_reg = leg.t
     meta = _metadata(cfg, part, proto, ctrl)
+    if rig_kind == "hardware":
+        meta["rig_devices"] = rig.metadata()  # the stimulator's own period beside the control period
+        meta["control_period_s"] = dt
+    loop_grant = None
+    if cfg.realtime_priority:
+        from ..runtime.priority import request_realtime
+
+        loop_grant = request_realtime()
+        grants.insert(0, loop_grant)
+    if grants:
+        meta["realtime_priority"] = [g.to_dict() for g in grants]
     log = None
     if cfg.log:
         from ..runtime.log import SessionLog
@@ -264,10 +315,10 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
                                                       "current": proto.current_window}})
     try:
         rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation, supervisor=supervisor,
-                          fallback=fallback, log=log, options=options)
+                          fallback=fallback, log=log, options=options, taps=_taps(cfg))
     finally:
-        if networked:
-            rig.close()
+        if loop_grant is not None:
+            loop_grant.release()
     series = rec.series
     events += rec.events
     meta["stop_reason"] = rec.stop_reason

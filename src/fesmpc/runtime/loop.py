@@ -15,7 +15,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from .clock import Clock, LoopTimer, OverrunPolicy
 from .log import SessionLog
 from .rig import Rig
 from .safety import Event, RigFault, SessionAbort, Supervisor, SupervisorConfig
+from .taps import Tap
 
 __all__ = ["SessionRecord", "SessionOptions", "EmergencyStop", "run_session"]
 
@@ -201,10 +202,12 @@ class _RigPacing:
 class _Recorder:
     """The session's time series, recorded by field name, and the log it streams to."""
 
-    def __init__(self, n_steps: int, log: SessionLog | None) -> None:
+    def __init__(self, n_steps: int, log: SessionLog | None, taps: Sequence[Tap] = ()) -> None:
         self.cols = {name: np.full(n_steps, np.nan) for name in FIELDS}
         self.n = 0
         self.log = log
+        self.taps = list(taps)
+        self.failed_taps: list[str] = []
         self.logged_events = 0
 
     def add(self, row: Mapping[str, float]) -> None:
@@ -218,13 +221,34 @@ class _Recorder:
         self.n += 1
         if self.log is not None:
             self.log.sample(row)
+        if self.taps:
+            self._to_taps("sample", self.n - 1, row)
 
     def events(self, events: list[Event]) -> None:
-        """Log the events not logged yet."""
+        """Log (and tap) the events not logged yet."""
         while self.logged_events < len(events):
+            e = events[self.logged_events].to_dict()
             if self.log is not None:
-                self.log.event(events[self.logged_events].to_dict())
+                self.log.event(e)
+            if self.taps:
+                self._to_taps("event", e)
             self.logged_events += 1
+
+    def _to_taps(self, method: str, *args: Any) -> None:
+        for tap in list(self.taps):
+            try:
+                getattr(tap, method)(*args)
+            except Exception as err:  # noqa: BLE001 - a tap never stops a session: it is dropped
+                self.taps.remove(tap)
+                self.failed_taps.append(f"{type(tap).__name__}: {type(err).__name__}: {err}")
+
+    def close_taps(self) -> None:
+        """Tell the taps the session ended."""
+        for tap in self.taps:
+            try:
+                tap.close()
+            except Exception:  # noqa: BLE001 - the session is over; a tap's close cannot change it
+                pass
 
     def series(self) -> TimeSeries:
         """The samples recorded so far."""
@@ -318,6 +342,10 @@ class _Session:
         row = _row(t, r, x, u_cmd, u, self.thr + u * self.span if u > 0.0 else 0.0, step_time, active.info(),
                    s.late, written - s.started, self.reference, k, self.rig.true_state())
         self.rec.add(row)
+        if self.rec.failed_taps:
+            for reason in self.rec.failed_taps:
+                sup.event(k, t, "tap_failed", f"{reason}; the tap is dropped, the session goes on")
+            self.rec.failed_taps.clear()
         self.u_prev = u
         _collect_rig_events(self.rig, sup, k, t)
         self.rec.events(sup.events)
@@ -345,6 +373,7 @@ def run_session(
     options: SessionOptions | None = None,
     t_offset: float = 0.0,
     on_sample: Callable[[int, dict[str, float]], None] | None = None,
+    taps: Sequence[Tap] = (),
 ) -> SessionRecord:
     """Run ``n_steps`` control samples.
 
@@ -375,6 +404,9 @@ def run_session(
         Added to the recorded times [s] (phases of a sequence).
     on_sample : callable, optional
         Called after every sample with ``(k, row)``, ``row`` a dict of the :class:`TimeSeries` fields.
+    taps : sequence of Tap
+        Outputs fed every sample and event without blocking (an LSL outlet, the live monitor); one that raises
+        is dropped, with a ``tap_failed`` event, and the session goes on.
 
     Raises
     ------
@@ -387,7 +419,7 @@ def run_session(
     sup.reset()
     timer = LoopTimer(dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
     _prepare(controller, fallback, rig, estimator, reference)
-    rec = _Recorder(n_steps, log)
+    rec = _Recorder(n_steps, log, taps)
     session = _Session(rig, estimator, controller, fallback, reference, stimulation, sup, timer, opts, rec,
                        t_offset, on_sample)
     stop_reason, completed = "completed", False
@@ -423,14 +455,16 @@ def run_session(
     finally:
         try:
             rig.stop_stimulation()
+            _collect_rig_events(rig, sup, rec.n, t_offset + rec.n * dt)  # e.g. whether the stop was acknowledged
         finally:
             if gc_paused:
                 gc.enable()
             if old_handler is not None:
                 signal.signal(signal.SIGTERM, old_handler)
             timing = timer.summary()
+            rec.events(sup.events)
+            rec.close_taps()
             if log is not None:
-                rec.events(sup.events)
                 log.close({"stop_reason": stop_reason, "completed": completed, "samples": rec.n, "timing": timing})
     return SessionRecord(rec.series(), list(sup.events), completed, stop_reason, timing)
 

@@ -31,6 +31,7 @@ import numpy as np
 
 from ..errors import InputError
 from .clock import sleep_until_ns
+from .priority import request_realtime
 from .wire import (
     _U32,
     Command,
@@ -526,6 +527,8 @@ def _argument_parser() -> argparse.ArgumentParser:
     ap.add_argument("--lock-deg", type=float, default=None, help="lock the arm at this flexion [deg]")
     ap.add_argument("--quiet", action="store_true", help="no incident lines on stderr")
     ap.add_argument("--trace", default=None, help="write the stimulation applied at every tick to this CSV file")
+    ap.add_argument("--realtime-priority", action="store_true",
+                    help="tick under SCHED_FIFO with locked memory where allowed (what was not granted is said)")
     return ap
 
 
@@ -562,12 +565,21 @@ def rig_sim_main(argv: list[str] | None = None) -> int:
         print(f"rig-sim: error: {err}", file=sys.stderr)
         return 2 if isinstance(err, ValueError) else 1
     previous = {s: signal.signal(s, lambda *_: server.stop()) for s in (signal.SIGTERM, signal.SIGINT)}
+    grant = None
+    if args.realtime_priority:
+        grant = request_realtime()
+        for problem in grant.problems:
+            print(f"rig-sim: real-time priority: {problem}", file=sys.stderr)
     try:
         print(f"rig-sim listening on {_format_addr(server.address)}", flush=True)
         server._say(f"participant {server.participant.name}, plant {args.plant}, dt {server.dt:g} s, "
             f"watchdog {server.watchdog_s:g} s, u_max {server.u_max:g}")
         stats = server.serve(args.duration_s)
+        if grant is not None:
+            stats["realtime_priority"] = grant.to_dict()
     finally:
+        if grant is not None:
+            grant.release()
         server.close()
         for s, h in previous.items():
             signal.signal(s, h)

@@ -1,0 +1,207 @@
+"""A hardware rig: one stimulator and one or two sensors composed into the session loop's :class:`Rig`.
+
+The loop, estimator, controllers, supervisor and crash-safe log run unchanged. The host's clock paces the
+loop at 100 Hz (the stimulator has no clock to offer); the stimulator's own period, set by its pulse
+frequency, is recorded next to the control period in the session's metadata. A fault of the stimulator
+(reported by its I/O thread) ends the session at the next read or write, within one control period, as a
+:class:`~fesmpc.runtime.safety.RigFault` event; the I/O thread has already sent the stop command.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from ..devices.base import Sensor
+from ..devices.factory import open_sensor, open_stimulator, settings_for
+from ..devices.rigfile import RigFile
+from ..devices.stimulator_io import StimulatorIO
+from ..model import Participant, Stimulation
+from ..plant import Reading
+from .priority import RealtimeGrant, request_realtime
+from .safety import RigFault
+
+__all__ = ["HardwareRig", "open_hardware_rig"]
+
+
+@dataclass
+class _Priority:
+    """Real-time settings handed to the I/O thread (it asks for them itself, first thing)."""
+
+    fifo_priority: int
+    cpu: int | None
+    grants: list[RealtimeGrant]
+
+    def __call__(self) -> None:
+        self.grants.append(request_realtime(fifo_priority=self.fifo_priority, cpu=self.cpu))
+
+
+class HardwareRig:
+    """A stimulator (through its I/O thread) and sensors as a :class:`~fesmpc.runtime.rig.Rig`.
+
+    Parameters
+    ----------
+    stimulator : StimulatorIO
+        The stimulator's I/O thread (not started yet: :meth:`start` starts it).
+    angle : Sensor
+        The knee-angle sensor [rad].
+    stimulation : Stimulation
+        The participant's current conversion ``I = I_thr + u (I_sat - I_thr)`` [mA].
+    torque : Sensor, optional
+        A torque sensor [N m].
+    clock : callable
+        Monotonic time source [s].
+    """
+
+    def __init__(self, stimulator: StimulatorIO, angle: Sensor, stimulation: Stimulation, *,
+                 torque: Sensor | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.stimulator, self.angle, self.torque, self.stimulation = stimulator, angle, torque, stimulation
+        self._clock = clock
+        self._t0 = math.nan
+        self.events: list[dict[str, Any]] = []
+        self.stimulating = False
+        self._started = False
+        self._closed = False
+        limit = stimulator.settings.current_limit_mA
+        span = stimulation.I_sat_mA - stimulation.I_thr_mA
+        #: Largest normalised stimulation the rig's hard limit allows [-].
+        self.u_max = float(np.clip((limit - stimulation.I_thr_mA) / span, 0.0, 1.0))
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Start the sensors, then initialise the stimulator (zero current); everything is closed again if
+        any part fails."""
+        try:
+            self.angle.start()
+            if self.torque is not None:
+                self.torque.start()
+            self.stimulator.start()
+        except BaseException:
+            self.close()
+            raise
+        self._t0 = self._clock()
+        self._started = True
+
+    def __enter__(self) -> "HardwareRig":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the stimulator (stop command, acknowledgement awaited), close its port, close the sensors."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._stop_and_report()
+        finally:
+            for sensor in (self.angle, self.torque):
+                if sensor is not None:
+                    try:
+                        sensor.close()
+                    except Exception as err:  # noqa: BLE001 - closing the rest matters more
+                        self.events.append({"kind": "sensor_close", "detail": f"{type(err).__name__}: {err}"})
+
+    # ------------------------------------------------------------------ the Rig interface
+    def read(self) -> Reading:
+        """The newest angle (and torque) sample; raises :class:`RigFault` if the stimulator failed."""
+        self._check()
+        a = self.angle.read()
+        torque = math.nan
+        if self.torque is not None:
+            s = self.torque.read()
+            torque = s.value if s.fresh else math.nan
+        self._drain(self.angle)
+        self._drain(self.torque)
+        t = a.t_host_s - self._t0 if math.isfinite(a.t_host_s) else self._clock() - self._t0
+        return Reading(t, a.value if a.fresh else math.nan, torque, a.seq, a.fresh)
+
+    def write(self, u: float) -> None:
+        """Hand the stimulation for the next period to the I/O thread (returns at once).
+
+        Parameters
+        ----------
+        u : float
+            Normalised stimulation [-] (the supervisor's output, in [0, u_max]).
+        """
+        self._check()
+        current = float(self.stimulation.current_mA(u)) if u > 0.0 else 0.0
+        sent = self.stimulator.set_currents(current)
+        self.stimulating = any(c > 0.0 for c in sent)
+
+    def stop_stimulation(self) -> None:
+        """Stimulation off: the stop command, acknowledgement awaited (the session is over)."""
+        self.stimulating = False
+        self._stop_and_report()
+
+    def true_state(self) -> None:
+        """A person has no simulated state."""
+        return None
+
+    def metadata(self) -> dict[str, Any]:
+        """What the session log records about the rig: devices, the stimulator's own period, I/O statistics."""
+        io = self.stimulator
+        return {"stimulator": io.protocol.name, "channels": list(io.settings.channels),
+                "pulse_width_us": io.settings.pulse_width_us, "frequency_hz": io.settings.frequency_hz,
+                "stimulation_period_s": io.period_s, "current_limit_mA": io.settings.current_limit_mA,
+                "current_step_mA": io.protocol.current_step_mA,
+                "angle_sensor": type(self.angle).__name__,
+                "torque_sensor": type(self.torque).__name__ if self.torque is not None else None}
+
+    # ------------------------------------------------------------------ internals
+    def _check(self) -> None:
+        fault = self.stimulator.fault
+        if fault is not None:
+            raise RigFault(f"device_{fault.kind}", fault.detail)
+        if self._started and not self.stimulator.running:
+            raise RigFault("device_port", f"{self.stimulator.protocol.name}: the I/O thread stopped")
+
+    def _drain(self, sensor: Sensor | None) -> None:
+        drain = getattr(sensor, "drain_events", None)
+        if drain is not None:
+            self.events.extend(drain())
+
+    def _stop_and_report(self) -> None:
+        io = self.stimulator
+        was_running = io.running
+        io.close()
+        if was_running and not io.stop_acknowledged:
+            self.events.append({"kind": "stop_not_acknowledged",
+                                "detail": f"{io.protocol.name}: the stop command was not acknowledged "
+                                          f"({io.stop_error}); the device's own watchdog stops it"})
+        elif was_running:
+            self.events.append({"kind": "stimulator_stopped",
+                                "detail": f"{io.protocol.name}: stop command acknowledged"})
+
+
+def open_hardware_rig(rig: RigFile, participant: Participant, *, realtime_priority: bool | None = None,
+                      grants: list[RealtimeGrant] | None = None) -> HardwareRig:
+    """Build (not start) the hardware rig a rig file describes, for a participant.
+
+    Parameters
+    ----------
+    rig : RigFile
+        The validated rig file (needs ``[angle]``).
+    participant : Participant
+        Whose current conversion and hard limit apply.
+    realtime_priority : bool, optional
+        Run the stimulator's I/O thread under ``SCHED_FIFO`` (one above the loop's priority); None: the rig
+        file's ``[realtime] priority``.
+    grants : list of RealtimeGrant, optional
+        Receives what the I/O thread was granted (for the log's metadata).
+    """
+    angle_section = rig.require_angle()
+    rt = rig.realtime
+    wanted = rt.priority if realtime_priority is None else realtime_priority
+    hook = _Priority(min(99, rt.fifo_priority + 1), rt.cpu, grants if grants is not None else []) if wanted else None
+    io = StimulatorIO(open_stimulator(rig), settings_for(rig, participant), on_thread_start=hook)
+    on_encoder = rig.torque if rig.torque is not None and rig.torque.device == "serial-encoder" else None
+    angle = open_sensor(angle_section, "angle", encoder_torque=on_encoder)
+    torque = open_sensor(rig.torque, "torque", angle_sensor=angle) if rig.torque is not None else None
+    return HardwareRig(io, angle, participant.stimulation, torque=torque)
