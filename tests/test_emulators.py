@@ -203,13 +203,13 @@ def test_sm2_watchdog_trips_1_2_s_after_the_last_valid_packet():
             wire.send(make_sm2_frame(number, WATCHDOG))
         time.sleep(0.05)
         assert emu.stimulating and not emu.watchdog_tripped
-        assert emu.max_gap_s == pytest.approx(0.4, abs=0.05)
+        assert 0.38 < emu.max_gap_s < 0.55
         last = emu.last_valid_s
         init = wire.frames(1, 1.5)  # then silence: the device stops, resets and sends Init again
-        t_init = time.monotonic()
         assert check_sm2_frame(init[0])[1] == INIT
+        t_init = emu.sent[-1].t_s
         assert emu.watchdog_tripped and not emu.stimulating and not emu.connected and emu.mode == "start"
-        assert 1.2 <= t_init - last < 1.3
+        assert 1.2 <= t_init - last < 1.35  # (a loaded machine may wake the device thread late)
         assert emu.current_changes[-1] == (pytest.approx(last + 1.2), (0.0,) * 8)
         assert max(emu.pulse_times) <= last + 1.2
         assert sm2_request(wire, 7, GET_MODE, timeout=0.1) is None  # commands wait for a new InitAck

@@ -153,6 +153,7 @@ class PtyDevice:
         self._pulse_count = 0
         self._callbacks: list[tuple[float, tuple[float, ...]]] = []
         self._callback_errors: list[BaseException] = []
+        self._thread_error: BaseException | None = None
 
     # ----------------------------------------------------------------------------------------- life cycle
     @property
@@ -161,6 +162,12 @@ class PtyDevice:
         if not self._port:
             raise RuntimeError(f"{self.name} emulator is not started")
         return self._port
+
+    @property
+    def thread_error(self) -> BaseException | None:
+        """The exception that ended the device thread (an emulator bug), if any."""
+        with self._lock:
+            return self._thread_error
 
     @property
     def running(self) -> bool:
@@ -194,7 +201,8 @@ class PtyDevice:
         return self
 
     def stop(self, timeout_s: float = 2.0) -> None:
-        """Stop the device thread and close the pty (the device is "unplugged"); safe to call twice.
+        """Stop the device thread and close the pty (the device is "unplugged"); safe to call twice. Raises
+        ``RuntimeError`` if the device thread had failed (an emulator bug), after closing everything.
 
         Parameters
         ----------
@@ -217,6 +225,9 @@ class PtyDevice:
             if fd >= 0:
                 os.close(fd)
                 setattr(self, attr, -1)
+        if self._thread_error is not None:
+            error, self._thread_error = self._thread_error, None
+            raise RuntimeError(f"{self.name} emulator thread failed: {error!r}") from error
 
     def __enter__(self) -> Self:
         return self.start() if math.isnan(self._t_start) else self
@@ -485,6 +496,13 @@ class PtyDevice:
                 pass
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception as exc:  # noqa: BLE001 - a bug in the emulator must not pass for a silent device
+            with self._lock:
+                self._thread_error = exc
+
+    def _loop(self) -> None:
         while not self._stop_event.is_set():
             now = time.monotonic()
             with self._lock:
