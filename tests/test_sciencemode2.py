@@ -375,7 +375,7 @@ def test_update_keep_alive_stop_and_initialise_again(fake, stim):
     stim.keep_alive()
     stim.poll()
     stim.stop()
-    assert fake.mode == 0 and fake.commands()[-2:] == [4, 34]
+    assert fake.mode == 0 and fake.commands()[-2:] == [10, 34]  # keep-alive: GetStimulationMode (answered)
     with pytest.raises(ScienceMode2Error, match="before initialise"):
         stim.update((0.0, 0.0))
     t0 = time.monotonic()
@@ -505,7 +505,11 @@ def test_device_reset_is_a_fault(fake, stim):
     stim.initialise(SETTINGS)
     fake.connected, fake.mode = False, 0  # its watchdog fired: Init again every 500 ms
     err = _until(stim.keep_alive)
-    assert err.fault.kind == "module" and str(err) == "RehaStim 2 reset itself (watchdog or power)"
+    # the keep-alive's GetStimulationMode goes unanswered by a reset device (it ignores commands until its Init
+    # is answered): a no_ack fault, or the reset itself if its next Init arrived first
+    assert (err.fault.kind, str(err)) in {("module", "RehaStim 2 reset itself (watchdog or power)"),
+                                          ("no_ack", "RehaStim 2 on " + stim.port_name + " did not acknowledge "
+                                                     "GetStimulationMode within 100 ms")}
     assert stim.initialise(SETTINGS) == pytest.approx(0.0305)  # a new handshake answers the next Init
 
 

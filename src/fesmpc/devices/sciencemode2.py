@@ -400,6 +400,10 @@ class RehaStim2:
     def _await(self, number: int, command: Command, check: bool = True) -> int:
         """The result of the acknowledgement of ``command`` sent as ``number``, within ``ack_timeout_s``
         (raises on a non-zero result if ``check``)."""
+        return self._await_ack(number, command, check)[0]
+
+    def _await_ack(self, number: int, command: Command, check: bool = True) -> tuple[int, Packet]:
+        """The result and the packet of the acknowledgement of ``command`` sent as ``number``."""
         expected = {int(command) + 1, int(Command.UnknownCommand)}
         deadline = self._clock() + self.ack_timeout_s
         while True:
@@ -411,7 +415,7 @@ class RehaStim2:
                     result = self._checked(ack_result, packet)
                     if result != 0 and check:
                         raise self._fault("error_ack", f"RehaStim 2 refused {command.name}: {describe_result(result)}")
-                    return result
+                    return result, packet
                 self._unsolicited(packet)
             remaining = deadline - self._clock()
             if remaining <= 0.0:
@@ -528,9 +532,18 @@ class RehaStim2:
         self._command(Command.StartChannelListMode, encode_start_channel_list_mode(settings.pulse_width_us, currents))
 
     def keep_alive(self) -> None:
-        """Send a Watchdog (it has no acknowledgement, section 4.1) and :meth:`poll`."""
-        self._send(Command.Watchdog)
+        """Feed the watchdog with a GetStimulationMode and check its acknowledgement (section 4.2).
+
+        The Watchdog command (section 4.1) would feed it too, but has no acknowledgement: a device that stopped
+        answering would go unnoticed while the current does not change. GetStimulationMode is answered, so a
+        silent device is a ``no_ack`` fault within ``ack_timeout_s`` of the keep-alive, and a device that is no
+        longer stimulating (it reset, or stopped by itself) is a ``module`` fault.
+        """
         self.poll()
+        _, packet = self._await_ack(self._send(Command.GetStimulationMode), Command.GetStimulationMode)
+        _, mode = self._checked(decode_stimulation_mode, packet)
+        if self._settings is not None and mode != StimulationMode.Started:
+            raise self._fault("module", f"RehaStim 2 is no longer stimulating (mode {mode!r})")
 
     def poll(self) -> None:
         """Read what the device sent unasked, without waiting; raise on a StimulationError or a reset."""
