@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any, Sequence
 
@@ -18,8 +19,20 @@ from .errors import FesmpcError
 __all__ = ["main", "build_parser"]
 
 
+def _finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float as None (JSON has no NaN: a metric over an empty window, e.g. of a
+    session that stopped early, is null)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
 def _dump(obj: Any) -> str:
-    return json.dumps(obj, indent=2, allow_nan=False)
+    return json.dumps(_finite(obj), indent=2, allow_nan=False)
 
 
 def _report_compilation() -> None:
@@ -97,8 +110,6 @@ def _cmd_linearize(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------------- solve / bench
 def _cmd_solve(args: argparse.Namespace) -> int:
-    import math
-
     import numpy as np
 
     from .control.gpm import GPMSolver, GradientProjection
