@@ -190,6 +190,11 @@ class StimulatorIO:
             self._safe_close()
 
     @property
+    def started(self) -> bool:
+        """Whether the device was initialised (so a stop was, or will be, sent on the way out)."""
+        return self._ready.is_set() and self._start_error is None
+
+    @property
     def running(self) -> bool:
         """Whether the thread is commanding the device (started, no fault, not closed)."""
         return self._ready.is_set() and self.fault is None and not self._done.is_set()

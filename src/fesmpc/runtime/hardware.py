@@ -66,6 +66,7 @@ class HardwareRig:
         self.stimulating = False
         self._started = False
         self._closed = False
+        self._stop_reported = False
         limit = stimulator.settings.current_limit_mA
         span = stimulation.I_sat_mA - stimulation.I_thr_mA
         #: Largest normalised stimulation the rig's hard limit allows [-].
@@ -169,13 +170,16 @@ class HardwareRig:
 
     def _stop_and_report(self) -> None:
         io = self.stimulator
-        was_running = io.running
-        io.close()
-        if was_running and not io.stop_acknowledged:
+        if self._stop_reported or not io.started:
+            io.close()
+            return
+        io.close()  # the stop was sent by the I/O thread (at once after a fault, or now)
+        self._stop_reported = True
+        if not io.stop_acknowledged:
             self.events.append({"kind": "stop_not_acknowledged",
                                 "detail": f"{io.protocol.name}: the stop command was not acknowledged "
                                           f"({io.stop_error}); the device's own watchdog stops it"})
-        elif was_running:
+        else:
             self.events.append({"kind": "stimulator_stopped",
                                 "detail": f"{io.protocol.name}: stop command acknowledged"})
 

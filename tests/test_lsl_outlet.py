@@ -1,0 +1,72 @@
+"""``fesmpc run --lsl``: the session's samples and events reach a real LSL inlet on the loopback."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+
+import numpy as np
+import pylsl
+
+from fesmpc.control.constant import ConstantStimulation
+from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
+from fesmpc.estimation import StateEstimator
+from fesmpc.model import KneeModel, load_participant
+from fesmpc.plant import SimulatedLeg
+from fesmpc.runtime.loop import SessionOptions, run_session
+from fesmpc.runtime.rig import SimulatedRig
+from fesmpc.runtime.taps import LSL_CHANNELS, LslTap
+
+
+class _Broken:
+    def sample(self, k, row):
+        raise RuntimeError("tap broke")
+
+    def event(self, e): ...
+
+    def close(self): ...
+
+
+def test_samples_and_events_reach_an_inlet_and_a_broken_tap_changes_nothing():
+    p1 = load_participant("P1")
+    name = f"fesmpc-test-{uuid.uuid4().hex[:8]}"
+    tap = LslTap(name)
+    got: dict[str, list] = {"samples": [], "markers": []}
+    ready = threading.Event()
+
+    def consume():
+        data = pylsl.StreamInlet(pylsl.resolve_byprop("name", name, timeout=5)[0], max_buflen=10)
+        marks = pylsl.StreamInlet(pylsl.resolve_byprop("name", name + "_events", timeout=5)[0])
+        data.open_stream(timeout=5)
+        marks.open_stream(timeout=5)
+        ready.set()
+        end = time.monotonic() + 8
+        while time.monotonic() < end and len(got["samples"]) < 300:
+            chunk, _ = data.pull_chunk(timeout=0.2)
+            got["samples"] += chunk
+            m, _ = marks.pull_chunk(timeout=0.0)
+            got["markers"] += [x[0] for x in m]
+        m, _ = marks.pull_chunk(timeout=0.5)
+        got["markers"] += [x[0] for x in m]
+
+    th = threading.Thread(target=consume)
+    th.start()
+    assert ready.wait(10)
+    model = KneeModel(p1.params)
+    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0, 40)]), 0.01, 300, 50)
+    rec = run_session(SimulatedRig(SimulatedLeg(p1.params)), StateEstimator(p1.params.Ta, 0.01, 0.02),
+                      ConstantStimulation(0.9), ref, 300, p1.stimulation, taps=[tap, _Broken()],
+                      options=SessionOptions(realtime=True))
+    th.join(12)
+    assert rec.completed and rec.timing["overruns"] == 0
+    samples = np.array(got["samples"])
+    assert samples.shape == (300, len(LSL_CHANNELS))
+    assert np.allclose(samples[:, 0], np.rad2deg(rec.series.theta))  # angle [deg]
+    assert np.allclose(samples[:, 2], rec.series.current_mA)  # current [mA]
+    assert np.allclose(samples[:, 1], 40.0)  # reference [deg]
+    # the slew limit of the first ramp and the dropped tap are markers, in order
+    assert any(m.startswith("slew_limit: ") for m in got["markers"])
+    assert any(m.startswith("tap_failed: _Broken: RuntimeError: tap broke") for m in got["markers"])
+    assert math.isfinite(rec.series.theta[-1])
