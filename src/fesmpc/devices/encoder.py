@@ -414,11 +414,16 @@ class SerialEncoder:
         except ImportError as e:  # pragma: no cover - pyserial is a dependency
             raise DeviceError("the serial encoder needs pyserial: pip install pyserial") from e
         try:
-            self._serial = serial.serial_for_url(self.port, baudrate=self.baud, timeout=self.read_timeout_s,
-                                                 write_timeout=0.1, exclusive=True)
-            self._serial.reset_input_buffer()  # lines buffered before the port was opened are old
+            port = serial.serial_for_url(self.port, baudrate=self.baud, timeout=self.read_timeout_s,
+                                         write_timeout=0.1, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as e:
             raise DeviceError(f"cannot open the encoder port {self.port!r}: {e}") from e
+        try:
+            port.reset_input_buffer()  # lines buffered before the port was opened are old
+        except (serial.SerialException, OSError) as e:
+            port.close()
+            raise DeviceError(f"cannot flush the encoder port {self.port!r}: {e}") from e
+        self._serial = port
         self._stop.clear()
         self._reset_state()
         self._thread = threading.Thread(target=self._run, name=f"SerialEncoder({self.port})", daemon=True)
