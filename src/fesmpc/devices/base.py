@@ -143,6 +143,8 @@ class StimulatorProtocol(Protocol):
     current_step_mA: float
     #: Longest gap the device's watchdog tolerates between packets [s] (RehaStim 2: 1.2; P24: 2).
     watchdog_s: float
+    #: When the last frame's last byte was handed to the port (monotonic clock) [s]; NaN before any.
+    last_write_s: float
 
     def initialise(self, settings: StimulationSettings) -> float:
         """Bring the device from power-on (or after a stop) to ready, configured with ``settings``, current

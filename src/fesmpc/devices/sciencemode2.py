@@ -317,6 +317,7 @@ class RehaStim2:
         self.decoder = FrameDecoder()
         self.period_s = math.nan
         self.last_sent_times: dict[Command, float] = {}
+        self.last_write_s = math.nan
         self.sent: deque[tuple[float, Packet]] = deque(maxlen=64)
         self.stale_acks = 0
         self.unexpected = 0
@@ -358,6 +359,7 @@ class RehaStim2:
         frame = encode_frame(number, int(command), data)
         self._io(f"writing {command.name}", lambda: self._port.write(frame))
         t = self._clock()
+        self.last_write_s = t
         self.last_sent_times[command] = t
         self.sent.append((t, Packet(number, int(command), bytes(data))))
         return number

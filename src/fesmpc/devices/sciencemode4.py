@@ -129,6 +129,7 @@ class _BoundedSerialConnection(SerialPortConnection):
         if not self.is_open():
             raise _PortFailure("write failed: the port is not open")
         self._guard("write", lambda: SerialPortConnection.write(self, data))
+        self.last_write_s = time.monotonic()
 
     def clear_buffer(self) -> None:
         """Discard unread input (raises :class:`_PortFailure`)."""
@@ -233,6 +234,7 @@ class P24:
         self.device_id: str | None = None
         self.firmware_version: str | None = None
         self._conn = _BoundedSerialConnection(port, self.ack_timeout_s)
+        self._conn.last_write_s = math.nan
         self._device = DeviceP24(self._conn)
         self._mid = self._device.get_layer_mid_level()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -250,6 +252,12 @@ class P24:
         return f"P24(port={self.port!r}, ack_timeout_s={self.ack_timeout_s!r})"
 
     # ------------------------------------------------------------------ StimulatorProtocol
+    @property
+    def last_write_s(self) -> float:
+        """When the last frame's last byte was handed to the port (monotonic clock) [s]; NaN before any."""
+        conn = getattr(self, "_conn", None)
+        return math.nan if conn is None else float(getattr(conn, "last_write_s", math.nan))
+
     def initialise(self, settings: StimulationSettings) -> float:
         """Open the port, bring the device to mid level with zero current on the configured channels.
 

@@ -47,8 +47,11 @@ class IOStats:
     max_gap_s : float
         Longest time between two packets sent while the session ran [s].
     update_latency_s : list of float
-        For each update sent: from the :meth:`StimulatorIO.set_currents` call that requested it to the end
-        of the protocol's send (acknowledgement included) [s].
+        For each update sent: from the :meth:`StimulatorIO.set_currents` call that requested it to the
+        device's acknowledgement [s].
+    write_latency_s : list of float
+        For each update sent: from that call (the controller's decision) to the command's last byte written
+        on the port [s].
     """
 
     updates: int = 0
@@ -56,6 +59,7 @@ class IOStats:
     superseded: int = 0
     max_gap_s: float = 0.0
     update_latency_s: list[float] = field(default_factory=list)
+    write_latency_s: list[float] = field(default_factory=list)
 
 
 class StimulatorIO:
@@ -240,6 +244,7 @@ class StimulatorIO:
                     self.sent = wanted
                     self.stats.updates += 1
                     self.stats.update_latency_s.append(done - wanted_at)
+                    self.stats.write_latency_s.append(getattr(self.protocol, "last_write_s", math.nan) - wanted_at)
                     self.stats.max_gap_s = max(self.stats.max_gap_s, now - last_packet)
                     last_update = last_packet = done
                 elif self._clock() - last_packet >= self.keepalive_s:

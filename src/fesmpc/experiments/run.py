@@ -75,7 +75,7 @@ class RunConfig:
         Publish every sample and event as Lab Streaming Layer streams (:class:`~fesmpc.runtime.taps.LslTap`).
     realtime_priority : bool
         Run the loop (and a hardware rig's I/O thread) under ``SCHED_FIFO`` with locked memory where allowed
-        (:func:`~fesmpc.runtime.priority.request_realtime`); what was in force is in the metadata.
+        (:func:`~fesmpc.priority.request_realtime`); what was in force is in the metadata.
     seed : int
         Seed of the virtual participant (parameter errors, noise).
     velocity_filter_s : float or None
@@ -265,22 +265,23 @@ def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
     n = int(round(proto.duration_s / dt))
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, HORIZON)
     grants: list = []
+    ctrl = _controller(cfg, part, model, proto, dt)
+    ctrl.warmup()  # compiled code loaded before a rig is connected (a network rig streams, and watches, at once)
     rig, leg, rig_kind = _open_rig(cfg, part, proto, dt, grants)
     try:
-        return _run_on(cfg, part, proto, model, ref, n, dt, rig, leg, rig_kind, grants)
+        return _run_on(cfg, part, proto, model, ref, n, dt, rig, leg, rig_kind, grants, ctrl)
     finally:
         if rig_kind != "simulated":
             rig.close()
 
 
 def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel, ref: ReferenceTrajectory,
-            n: int, dt: float, rig, leg, rig_kind: str, grants: list) -> TrialResult:
+            n: int, dt: float, rig, leg, rig_kind: str, grants: list, ctrl) -> TrialResult:
     options = _session_options(cfg, rig_kind)
     fallback = PID.for_participant(part, dt=dt) if cfg.fallback == "pid" else None
     u_limit = min(1.0, part.stimulation.u_max, getattr(rig, "u_max", 1.0))  # the stricter of file and rig
     supervisor = Supervisor(SupervisorConfig(u_max=u_limit), dt=dt)
     estimator = StateEstimator(model.params.Ta, dt, cfg.velocity_filter_s)
-    ctrl = _controller(cfg, part, model, proto, dt)
     events = []
     pre = post = None
     t_reg = 0.0
@@ -300,7 +301,7 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
         meta["control_period_s"] = dt
     loop_grant = None
     if cfg.realtime_priority:
-        from ..runtime.priority import request_realtime
+        from ..priority import request_realtime
 
         loop_grant = request_realtime()
         grants.insert(0, loop_grant)
@@ -323,6 +324,8 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
     events += rec.events
     meta["stop_reason"] = rec.stop_reason
     meta["timing"] = rec.timing
+    if rig_kind == "hardware":
+        meta["rig_io"] = rig.io_summary()
     if proto.isometric is not None:
         iso = proto.isometric
         leg.lock(iso.angle)

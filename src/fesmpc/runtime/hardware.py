@@ -22,7 +22,7 @@ from ..devices.rigfile import RigFile
 from ..devices.stimulator_io import StimulatorIO
 from ..model import Participant, Stimulation
 from ..plant import Reading
-from .priority import RealtimeGrant, request_realtime
+from ..priority import RealtimeGrant, request_realtime
 from .safety import RigFault
 
 __all__ = ["HardwareRig", "open_hardware_rig"]
@@ -154,6 +154,21 @@ class HardwareRig:
                 "current_step_mA": io.protocol.current_step_mA,
                 "angle_sensor": type(self.angle).__name__,
                 "torque_sensor": type(self.torque).__name__ if self.torque is not None else None}
+
+    def io_summary(self) -> dict[str, Any]:
+        """What the stimulator's I/O thread did: updates, keep-alives, commands superseded (latest wins), the
+        longest gap between packets [s], and from the controller's decision to the command's last byte written
+        on the port and to its acknowledgement (median, p99) [us]."""
+        st = self.stimulator.stats
+
+        def q(values: list[float]) -> dict[str, float | None]:
+            a = np.asarray([v for v in values if math.isfinite(v)]) * 1e6
+            return {"median_us": float(np.median(a)) if a.size else None,
+                    "p99_us": float(np.percentile(a, 99)) if a.size else None}
+
+        return {"updates": st.updates, "keepalives": st.keepalives, "superseded": st.superseded,
+                "max_gap_s": st.max_gap_s, "decision_to_written": q(st.write_latency_s),
+                "decision_to_acknowledged": q(st.update_latency_s)}
 
     # ------------------------------------------------------------------ internals
     def _check(self) -> None:

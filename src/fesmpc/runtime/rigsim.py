@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import InputError
 from .clock import sleep_until_ns
-from .priority import request_realtime
+from ..priority import request_realtime
 from .wire import (
     _U32,
     Command,

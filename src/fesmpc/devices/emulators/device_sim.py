@@ -11,6 +11,7 @@ device's current steps, and the angle is quantised by the encoder.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import signal
 import sys
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ...errors import InputError
+from ...priority import request_realtime
 from ...model import Participant, load_participant
 from ...plant import SimulatedLeg, make_plant
 from .encoder import EncoderEmulator
@@ -129,6 +131,15 @@ class DeviceSim:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def stats(self) -> dict[str, Any]:
+        """What the emulators saw: watchdog trips (and those that stopped stimulation), the longest gap between valid packets [s], frames received
+        (and how many were bad), encoder lines sent, and leg steps that ran late."""
+        stim = self.stim
+        return {"device": stim.name, "watchdog_trips": stim.watchdog_trips, "watchdog_stops": stim.watchdog_stops,
+                "max_gap_s": stim.max_gap_s,
+                "frames": len(stim.frames), "bad_frames": sum(1 for f in stim.frames if not f.valid),
+                "encoder_lines": self.encoder.lines_sent, "leg_late_steps": self.late_steps}
+
     @property
     def u_delivered(self) -> float:
         """The normalised stimulation the leg receives now [-]."""
@@ -167,6 +178,9 @@ def _argument_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, help="seed of the virtual participant")
     ap.add_argument("--rig-file", default=None, help="also write the rig file here")
     ap.add_argument("--duration-s", type=float, default=math.inf, help="stop after this long [s]")
+    ap.add_argument("--realtime-priority", action="store_true",
+                    help="run the emulators and the leg under SCHED_FIFO where allowed (they stand in for devices "
+                         "with processors of their own)")
     return ap
 
 
@@ -179,6 +193,9 @@ def device_sim_main(argv: Sequence[str] | None = None) -> int:
         Command-line arguments (default: ``sys.argv[1:]``).
     """
     args = _argument_parser().parse_args(argv)
+    if args.realtime_priority:  # before the threads start: they inherit the policy
+        for problem in request_realtime(fifo_priority=60).problems:
+            print(f"# device-sim: real-time priority: {problem}", file=sys.stderr)
     sim = DeviceSim(load_participant(args.participant), stimulator=args.stimulator, plant=args.plant,
                     seed=args.seed)
     stop = threading.Event()
@@ -199,6 +216,7 @@ def device_sim_main(argv: Sequence[str] | None = None) -> int:
             pass
         finally:
             signal.signal(signal.SIGTERM, old)
+        print("# device-sim stats " + json.dumps(sim.stats()), flush=True)
     return 0
 
 

@@ -222,6 +222,7 @@ class P24Emulator(PtyDevice):
         self._last_valid_s = math.nan
         self._watchdog_tripped = False
         self._watchdog_trips = 0
+        self._watchdog_stops = 0
         self._stop_acked = False
         self._number = 0
 
@@ -274,6 +275,12 @@ class P24Emulator(PtyDevice):
         """Whether the device ever stopped by itself for want of packets since :meth:`start`."""
         with self._lock:
             return self._watchdog_tripped
+
+    @property
+    def watchdog_stops(self) -> int:
+        """Watchdog trips that stopped stimulation (the controller went quiet mid-session) [-]."""
+        with self._lock:
+            return self._watchdog_stops
 
     @property
     def watchdog_trips(self) -> int:
@@ -487,6 +494,8 @@ class P24Emulator(PtyDevice):
                 break
             self._pulse_channel(ch, self._channels[ch].next_s)
         if now_s >= deadline:
+            if self.stimulating:  # a trip that stopped stimulation (not one after a session ended)
+                self._watchdog_stops += 1
             self._stop_all(deadline)
             self._status = _NONE
             self._watchdog_tripped = True

@@ -232,6 +232,7 @@ class RehaStim2Emulator(PtyDevice):
         self._width_us: tuple[int, ...] = (0,) * _N_CHANNELS
         self._watchdog_tripped = False
         self._watchdog_trips = 0
+        self._watchdog_stops = 0
         self._stop_acked = False
         self._stim_errors: list[tuple[float, int]] = []
         self._single_pulses: list[tuple[float, int, int, int]] = []
@@ -262,6 +263,12 @@ class RehaStim2Emulator(PtyDevice):
         """Whether the device's watchdog ever stopped and reset it since :meth:`start`."""
         with self._lock:
             return self._watchdog_tripped
+
+    @property
+    def watchdog_stops(self) -> int:
+        """Watchdog trips that stopped stimulation (the controller went quiet mid-session) [-]."""
+        with self._lock:
+            return self._watchdog_stops
 
     @property
     def watchdog_trips(self) -> int:
@@ -506,6 +513,8 @@ class RehaStim2Emulator(PtyDevice):
         while self._stimulating and self._one_shots and self._one_shots[0] <= min(now_s, deadline):
             self._deliver(self._one_shots.pop(0))
         if now_s >= deadline:
+            if self._stimulating:  # a trip that stopped stimulation (not one after a session ended)
+                self._watchdog_stops += 1
             self._stop_stimulation(deadline)
             self._connected = False
             self._watchdog_tripped = True

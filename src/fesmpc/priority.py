@@ -24,7 +24,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..errors import InputError
+from .errors import InputError
 
 __all__ = ["RealtimeGrant", "request_realtime"]
 
