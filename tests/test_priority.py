@@ -10,11 +10,11 @@ import sys
 
 import pytest
 
-from fesmpc.runtime.priority import request_realtime
+from fesmpc.priority import request_realtime
 
 CHILD = """
 import ctypes.util, json, os, resource, sys
-from fesmpc.runtime.priority import request_realtime  # imported first: nobody cannot read root's files
+from fesmpc.priority import request_realtime  # imported first: nobody cannot read root's files
 ctypes.util.find_library("c")
 resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
 resource.setrlimit(resource.RLIMIT_MEMLOCK, (0, 0))
