@@ -66,8 +66,12 @@ def _device_run(proto: str, folder: Path, stimulator: str, priority: bool) -> di
     sim = subprocess.Popen([PY, "-m", "fesmpc.cli", "device-sim", "--stimulator", stimulator, "--rig-file", str(rig),
                             "--realtime-priority"], stdout=subprocess.PIPE, text=True)
     try:
-        while "device-sim ready" not in sim.stdout.readline():
-            pass
+        while True:
+            line = sim.stdout.readline()
+            if not line:
+                raise RuntimeError(f"device-sim exited before it was ready (exit code {sim.wait()})")
+            if "device-sim ready" in line:
+                break
         res = _session(proto, str(rig), folder, priority)
     finally:
         sim.terminate()

@@ -99,3 +99,42 @@ def test_wrong_magic_or_version_is_never_decoded(tail):
             assert err.reason in ("magic", "version", "size")
         else:
             raise AssertionError("decoded a datagram with a wrong magic or version")
+
+
+# ------------------------------------------------------------------------------- ScienceMode4 (P24) frames
+from science_mode_4.protocol.packet import Packet as _Sm4Packet  # noqa: E402
+from science_mode_4.protocol.protocol import Protocol as _Sm4Protocol  # noqa: E402
+
+from fesmpc.devices.sciencemode4 import sm4_frame_is_valid  # noqa: E402
+
+
+def _sm4(command: int, number: int, data: bytes) -> bytes:
+    p = _Sm4Packet()  # a plain Packet: a subclass would register itself in the library's packet factory
+    p._command, p.number = command, number
+    p.get_data = lambda: data  # the library's framing of these bytes, to compare against
+    return _Sm4Protocol.packet_to_bytes(p)
+
+
+_SM4_FRAMES = st.builds(_sm4, st.integers(0, 1023), st.integers(0, 63), st.binary(max_size=40))
+
+
+@FUZZ
+@given(_SM4_FRAMES)
+def test_sm4_frames_the_library_builds_are_valid(frame):
+    assert sm4_frame_is_valid(frame)
+
+
+@FUZZ
+@given(_SM4_FRAMES, st.data())
+def test_a_sm4_frame_with_any_byte_changed_is_never_taken(frame, data):
+    i = data.draw(st.integers(0, len(frame) - 1))
+    b = data.draw(st.integers(0, 255).filter(lambda v: v != frame[i]))
+    assert not sm4_frame_is_valid(frame[:i] + bytes([b]) + frame[i + 1:])
+
+
+@FUZZ
+@given(st.binary(max_size=120))
+def test_arbitrary_bytes_are_never_a_sm4_frame_unless_exactly_one(data):
+    if sm4_frame_is_valid(data):  # then it is exactly what the framing of its own content gives
+        command, number, payload = _Sm4Protocol.extract_packet_data(data)
+        assert _sm4(command, number, payload) == data

@@ -70,3 +70,21 @@ def test_samples_and_events_reach_an_inlet_and_a_broken_tap_changes_nothing():
     assert any(m.startswith("slew_limit: ") for m in got["markers"])
     assert any(m.startswith("tap_failed: _Broken: RuntimeError: tap broke") for m in got["markers"])
     assert math.isfinite(rec.series.theta[-1])
+
+
+def test_devices_lists_a_visible_lsl_stream_and_the_serial_ports():
+    import json
+    import subprocess
+    import sys
+
+    name = f"fesmpc-devices-{uuid.uuid4().hex[:8]}"
+    outlet = pylsl.StreamOutlet(pylsl.StreamInfo(name, "Angle", 1, 100, "float32", name))
+    r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "devices", "--json", "--lsl-timeout-s", "2"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert any(s.get("name") == name for s in d["lsl_streams"]), d["lsl_streams"]
+    from serial.tools import list_ports
+
+    assert [p["port"] for p in d["serial_ports"]] == [p.device for p in list_ports.comports()]
+    del outlet

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 from ..errors import InputError
+from ._crc import crc8_with_table
 from .base import DeviceError
 
 __all__ = [
@@ -199,17 +200,6 @@ def decode_stimulation_error(packet: Packet) -> tuple[str, str]:
     return STIMULATION_ERRORS.get(code, ("module", f"stimulation error {code}"))
 
 
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x07) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
 
 
 def crc8(data: bytes) -> int:
@@ -226,10 +216,7 @@ def crc8(data: bytes) -> int:
     int
         The checksum [0, 255].
     """
-    crc = 0
-    for byte in bytes(data):
-        crc = _CRC_TABLE[crc ^ byte]
-    return crc
+    return crc8_with_table(bytes(data))
 
 
 def stuff(data: bytes) -> bytes:

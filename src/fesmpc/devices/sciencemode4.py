@@ -37,20 +37,17 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import threading
 import time
 from collections.abc import Awaitable, Callable
 from typing import TypeVar
 
-import serial
 from science_mode_4 import (
     ChannelPoint,
     DeviceP24,
     MidLevelChannelConfiguration,
     ProtocolError,
     ResultAndError,
-    SerialPortConnection,
     StimStatus,
 )
 from science_mode_4.mid_level.mid_level_current_data import (
@@ -60,19 +57,17 @@ from science_mode_4.mid_level.mid_level_current_data import (
 
 from ..errors import InputError
 from .base import DeviceError, DeviceFault, DeviceFaultError, StimulationSettings
+from .sciencemode4_link import (
+    _SERIAL_ERRORS,
+    _BoundedSerialConnection,
+    _PortFailure,
+    _StrictPacketBuffer,
+    sm4_frame_is_valid,
+)
 
-try:  # POSIX: a failed tcflush raises termios.error, which is not an OSError
-    from termios import error as _TermiosError
-except ImportError:  # pragma: no cover - Windows
-    class _TermiosError(Exception):  # type: ignore[no-redef]
-        """Stand-in where there is no termios."""
-
-__all__ = ["P24"]
+__all__ = ["P24", "sm4_frame_is_valid"]
 
 _T = TypeVar("_T")
-
-#: Errors a serial port raises when it fails (unplugged, I/O error, closed under us, write timeout).
-_SERIAL_ERRORS = (serial.SerialException, OSError, _TermiosError)
 
 #: Channel states that :meth:`P24.keep_alive` maps to faults: state -> (fault kind, wording).
 _CHANNEL_FAULTS: dict[ResultAndError, tuple[str, str]] = {
@@ -80,78 +75,6 @@ _CHANNEL_FAULTS: dict[ResultAndError, tuple[str, str]] = {
     ResultAndError.PULSE_TIMEOUT_ERROR: ("pulse_timeout", "pulse timeout"),
     ResultAndError.PULSE_LOW_CURRENT_ERROR: ("low_current", "low current"),
 }
-
-
-class _PortFailure(Exception):
-    """The serial port failed inside a library call (raised by :class:`_BoundedSerialConnection`)."""
-
-
-class _BoundedSerialConnection(SerialPortConnection):
-    """The library's serial connection, made to fail fast.
-
-    The library's ``_read_intern`` catches a ``SerialException``, closes the port, sleeps
-    ``error_timeout_in_s`` (3 s by default), reopens it and writes the last packet again; it lets an
-    ``OSError`` (what a hung-up port's ``in_waiting`` raises) through as it is. Here every read, write, buffer
-    clear and open raises :class:`_PortFailure` at once, nothing is retried, and writes time out after
-    ``write_timeout_s``.
-
-    Parameters
-    ----------
-    port : str
-        Serial port path (e.g. ``/dev/ttyACM0``).
-    write_timeout_s : float
-        Longest a write may block [s].
-    """
-
-    def __init__(self, port: str, write_timeout_s: float) -> None:
-        super().__init__(port, read_timeout_ins_s=0, write_timeout_ins_s=write_timeout_s, error_timeout_in_s=0)
-        if os.name == "posix":
-            self._ser.exclusive = True  # a second program on the same port fails to open it
-
-    def _guard(self, what: str, fn: Callable[[], _T]) -> _T:
-        try:
-            return fn()
-        except _SERIAL_ERRORS as err:
-            raise _PortFailure(f"{what} failed: {type(err).__name__}: {err}") from err
-
-    def open(self) -> None:
-        """Open the port (raises :class:`_PortFailure`)."""
-        self._guard("open", super().open)
-
-    def write(self, data: bytes) -> None:
-        """Write one frame (raises :class:`_PortFailure`, also on a write timeout).
-
-        Parameters
-        ----------
-        data : bytes
-            The frame.
-        """
-        if not self.is_open():
-            raise _PortFailure("write failed: the port is not open")
-        self._guard("write", lambda: SerialPortConnection.write(self, data))
-        self.last_write_s = time.monotonic()
-
-    def clear_buffer(self) -> None:
-        """Discard unread input (raises :class:`_PortFailure`)."""
-        if not self.is_open():
-            raise _PortFailure("clearing the input failed: the port is not open")
-        self._guard("clearing the input", self._ser.reset_input_buffer)
-
-    def _read_intern(self) -> bytes:
-        if not self.is_open():
-            raise _PortFailure("read failed: the port is not open")
-
-        def read() -> bytes:
-            waiting = self._ser.in_waiting
-            return self._ser.read(waiting) if waiting > 0 else b""
-
-        return self._guard("read", read)
-
-    def check(self) -> None:
-        """Raise :class:`_PortFailure` unless the port is open and answers a status query (no I/O)."""
-        if not self.is_open():
-            raise _PortFailure("the port is not open")
-        self._guard("status query", lambda: self._ser.in_waiting)
 
 
 def _is_step(value: float, step: float) -> bool:
@@ -236,6 +159,8 @@ class P24:
         self._conn = _BoundedSerialConnection(port, self.ack_timeout_s)
         self._conn.last_write_s = math.nan
         self._device = DeviceP24(self._conn)
+        # only fully checked frames become answers (a library internal: the library is pinned to 0.0.23)
+        self._device._packet_buffer = _StrictPacketBuffer(self._conn, self._device._packet_factory)
         self._mid = self._device.get_layer_mid_level()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._owner: int | None = None
