@@ -324,7 +324,7 @@ def test_every_figure_is_referenced_in_both_files(tmp_path):
 
 
 def test_save_figure_closes_pyplot_figures(tmp_path):
-    plt = pytest.importorskip("matplotlib.pyplot")
+    import matplotlib.pyplot as plt  # a dependency of fesmpc
     fig, axes = plt.subplots(3, 1)
     assert plot_trial(result(), ax=axes) is fig
     assert fig.number in plt.get_fignums()

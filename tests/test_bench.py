@@ -1,10 +1,9 @@
 """The benchmark compares like with like: its gradient projection and IPOPT solve the same OCP each step."""
 
+import casadi  # noqa: F401 - a test dependency (the IPOPT peer): missing, it is a failure, not a skip
 import pytest
 
-pytest.importorskip("casadi")
-
-from fesmpc.bench import BenchConfig, format_table, run_benchmark  # noqa: E402
+from fesmpc.bench import BenchConfig, format_table, run_benchmark
 
 
 def test_converged_closed_loops_agree_through_reference_changes():

@@ -310,7 +310,7 @@ def test_p24_mid_level_by_hand():
 
 
 def test_p24_driven_by_science_mode_4():
-    sm4 = pytest.importorskip("science_mode_4")
+    import science_mode_4 as sm4  # a dependency of fesmpc
     logging.getLogger().setLevel(logging.WARNING)
     seen: list[float] = []
 

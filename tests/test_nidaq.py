@@ -22,10 +22,10 @@ from fesmpc.devices.nidaq import (
 )
 from fesmpc.errors import InputError
 
-nidaqmx = pytest.importorskip("nidaqmx")
-from nidaqmx.constants import AcquisitionType, AngleUnits, EncoderType, TerminalConfiguration, VoltageUnits  # noqa: E402
-from nidaqmx.task import Timing  # noqa: E402
-from nidaqmx.task.collections import AIChannelCollection, CIChannelCollection  # noqa: E402
+import nidaqmx  # a test dependency (the package installs without NI's driver): missing, it is a failure
+from nidaqmx.constants import AcquisitionType, AngleUnits, EncoderType, TerminalConfiguration, VoltageUnits
+from nidaqmx.task import Timing
+from nidaqmx.task.collections import AIChannelCollection, CIChannelCollection
 
 
 def test_fesmpc_imports_without_nidaqmx():
