@@ -1,7 +1,7 @@
 """The report of a set of trials as ``report.md`` and ``report.html``: the chapter's Tables 4.1-4.3, the fatigue
 comparison, the computation time.
 
-:func:`~fesmpc.analysis.tables.report_data` decides which numbers fill which cell (see
+:func:`~fesmpc.analysis.sections.report_data` decides which numbers fill which cell (see
 :mod:`fesmpc.analysis.tables`); this module prints them: :func:`write_report` lays them out once as a small
 document (headings, paragraphs, lists, tables, figures) and renders that document to Markdown and to standalone
 HTML, so both files always show the same data.
@@ -20,7 +20,7 @@ from urllib.parse import quote
 
 from ..errors import PathNotFoundError
 from ..results import TrialResult
-from .tables import Cell, FatigueSection, Overview, ReportData, Table, TimingSection, WindowSection, report_data
+from .sections import Cell, FatigueSection, Overview, ReportData, Table, TimingSection, WindowSection, report_data
 
 __all__ = ["write_report", "MISSING", "CALIBRATION_NOTE"]
 
@@ -86,7 +86,7 @@ class _Bullets:
 
 @dataclass(frozen=True)
 class _Table:
-    """A :class:`~fesmpc.analysis.tables.Table` as text: the row label, then the printed cells."""
+    """A :class:`~fesmpc.analysis.sections.Table` as text: the row label, then the printed cells."""
 
     caption: str
     columns: tuple[str, ...]

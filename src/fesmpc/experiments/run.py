@@ -151,6 +151,8 @@ def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Contr
         "estimator": {"velocity": "backward difference", "velocity_filter_s": cfg.velocity_filter_s,
                       "activation": "activation equation integrated with the stimulation sent"},
         "seed": cfg.seed,
+        "windows": {"transient": [list(w) for w in protocol.transient_windows],
+                    "steady": [list(w) for w in protocol.steady_windows], "current": list(protocol.current_window)},
         "load_kg": protocol.load_kg,
         "fatigue_in_plant": protocol.fatigue,
         "stimulation": asdict(part.stimulation),
@@ -311,9 +313,7 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
     if cfg.log:
         from ..runtime.log import SessionLog
 
-        log = SessionLog(cfg.log, meta | {"windows": {"transient": proto.transient_windows,
-                                                      "steady": proto.steady_windows,
-                                                      "current": proto.current_window}})
+        log = SessionLog(cfg.log, meta)  # its windows let `fesmpc log convert` compute the metrics
     try:
         rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation, supervisor=supervisor,
                           fallback=fallback, log=log, options=options, taps=_taps(cfg))
