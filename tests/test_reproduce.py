@@ -126,6 +126,12 @@ def test_short_report_window_cells_are_the_trials_metrics(short_run):
             assert_printed(text, getattr(trials[f"{protocol}_P1_{column}_nmpc"].metrics, metric)[i], where)
             ours += 1
     assert ours == 2 * (2 + 6 + 2)  # every window of every trial has its cell: 1 + 1, 3 + 3, 1 + 1 windows
+    # the row labels name the windows the trials ran (the short files'), not the chapter's
+    labels = [row[0] for caption, (_, rows) in found.items() if caption.startswith("Table 4.1") for row in rows]
+    w = trials["regulation_P1_exact_nmpc"].metadata["windows"]
+    assert labels == [f"transient RMS {w['transient'][0][0]:g}–{w['transient'][0][1]:g} s [deg]",
+                      f"SSRMS {w['steady'][0][0]:g}–{w['steady'][0][1]:g} s [deg]"] == [
+                      "transient RMS 0.5–2 s [deg]", "SSRMS 2–4 s [deg]"]
     html_text = paths["report_html"].read_text(encoding="utf-8")
     for caption, (_, rows) in found.items():
         assert_same_in_html(html_text, caption, rows)
