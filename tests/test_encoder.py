@@ -14,14 +14,14 @@ from hypothesis import strategies as st
 
 from fesmpc.devices.base import DeviceError, Sensor
 from fesmpc.devices.emulators.encoder import FAULT_KINDS, EncoderEmulator
-from fesmpc.devices.encoder import (
+from fesmpc.devices.encoder import SerialEncoder
+from fesmpc.devices.encoder_lines import (
     FLAG_QUAD_ERROR,
     FLAG_TX_DROPPED,
     FLAG_ZERO_ACK,
     FLAG_ZEROED,
     EncoderLine,
     EncoderProtocolError,
-    SerialEncoder,
     count_to_angle_rad,
     crc8,
     format_line,

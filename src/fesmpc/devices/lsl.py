@@ -14,11 +14,11 @@ nominal rate, a time stamp step longer than three periods is recorded as a ``sen
 from __future__ import annotations
 
 import math
-import threading
 import time
 from typing import Any
 
 from ..errors import InputError
+from ._reader import _ReaderSensor
 from .base import DeviceError, SensorSample
 
 __all__ = ["UNITS", "LslSensor", "list_lsl_streams"]
@@ -81,9 +81,12 @@ def list_lsl_streams(timeout_s: float = 1.0) -> list[dict[str, Any]]:
     return sorted((_describe(i) for i in infos), key=lambda d: (d["name"], d["hostname"], d["uid"]))
 
 
-class LslSensor:
+class LslSensor(_ReaderSensor):
     """One channel of an LSL stream as a :class:`~fesmpc.devices.base.Sensor` (rig file: ``stream``,
     ``channel``, ``unit``, ``timeout_s``).
+
+    Its events (see :meth:`drain_events`): ``sensor_gap`` (a time stamp step longer than three nominal
+    periods) and ``sensor_lost`` (the stream is gone: no more samples).
 
     Parameters
     ----------
@@ -127,10 +130,7 @@ class LslSensor:
         self.info: dict[str, Any] = {}
         #: Samples received [-].
         self.samples = 0
-        self._events: list[dict[str, Any]] = []
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        super().__init__(self.pull_timeout_s + 1.0, f"the LSL reader thread of {stream!r} did not stop within 1 s")
         self._inlet: Any = None
         self._n = 0
         self._consumed = 0
@@ -168,9 +168,7 @@ class LslSensor:
         self._inlet = inlet
         self._local_clock = pylsl.local_clock
         self._srate = info.nominal_srate()
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name=f"LslSensor({self.stream})", daemon=True)
-        self._thread.start()
+        self._start_reader(f"LslSensor({self.stream})")
 
     def _resolve(self, pylsl: Any) -> Any:
         resolver = pylsl.ContinuousResolver(forget_after=max(1.0, self.timeout_s))
@@ -195,32 +193,12 @@ class LslSensor:
         finally:
             del resolver
 
-    def close(self) -> None:
-        """Stop the reader thread and close the inlet (safe to call more than once).
+    _release_if_stuck = False  # a stuck thread may be in a pull: leave the inlet to it
 
-        Raises
-        ------
-        DeviceError
-            If the reader thread did not stop within a second (the inlet is closed anyway).
-        """
-        thread, self._thread = self._thread, None
-        self._stop.set()
-        stuck = False
-        if thread is not None:
-            thread.join(timeout=self.pull_timeout_s + 1.0)
-            stuck = thread.is_alive()
-        if self._inlet is not None and not stuck:
+    def _release(self) -> None:  # close the inlet (``close``, inherited, stops the thread first)
+        if self._inlet is not None:
             self._inlet.close_stream()
             self._inlet = None
-        if stuck:
-            raise DeviceError(f"the LSL reader thread of {self.stream!r} did not stop within 1 s")
-
-    def __enter__(self) -> LslSensor:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ------------------------------------------------------------------ reading
     def read(self) -> SensorSample:
@@ -240,18 +218,6 @@ class LslSensor:
         new, self._consumed = n != self._consumed, n
         age = max(time.monotonic() - t_host, self._local_clock() - t_sample)
         return SensorSample(value, t_sample, t_host, -1, new and age <= self.stale_after_s, 0)
-
-    def drain_events(self) -> list[dict[str, Any]]:
-        """The events recorded since the last call (``sensor_gap``, ``sensor_lost``), oldest first.
-
-        Returns
-        -------
-        list of dict
-            Each ``{"kind": ..., "detail": ..., "t_host_s": ...}``.
-        """
-        with self._lock:
-            events, self._events = self._events, []
-        return events
 
     def _run(self) -> None:
         inlet, ch, scale = self._inlet, self.channel, self._scale

@@ -5,7 +5,7 @@ Both sensors are hardware-timed (``cfg_samp_clk_timing``, continuous) at ``sampl
 reads the device buffer with ``read(number_of_samples_per_channel=..., timeout=...)`` and keeps the newest
 sample. A sample's ``seq`` is its index since the task started and ``t_device_s`` that index over the sample
 rate (the device's sample clock), so samples are numbered without gaps unless the device buffer overflowed,
-which stops the stream (an event; the sensor goes stale).
+which stops the stream (a ``sensor_port`` event, see ``drain_events``; the sensor goes stale).
 
 ``nidaqmx`` is imported only when a sensor starts: fesmpc imports and runs without it. A missing package or a
 missing NI driver is a :class:`~fesmpc.devices.base.DeviceError` that says what to install.
@@ -14,11 +14,11 @@ missing NI driver is a :class:`~fesmpc.devices.base.DeviceError` that says what 
 from __future__ import annotations
 
 import math
-import threading
 import time
 from typing import Any
 
 from ..errors import InputError
+from ._reader import _ReaderSensor
 from .base import DeviceError, SensorSample
 
 __all__ = ["DRIVER_HINT", "INSTALL_HINT", "NidaqEncoder", "NidaqAnalog", "volts_to_angle_rad", "volts_to_torque_Nm",
@@ -114,13 +114,13 @@ def volts_to_torque_Nm(volts: float, Nm_per_volt: float, offset_v: float = 0.0) 
     return (volts - offset_v) * Nm_per_volt
 
 
-class _NidaqSensor:
-    """The task, the reader thread and the newest sample, common to both sensors."""
+class _NidaqSensor(_ReaderSensor):
+    """The task, the reader thread and the newest sample, common to both sensors (``what`` names the channel in
+    the task's name and in messages)."""
 
     quantity = ""
-    _what = ""
 
-    def __init__(self, sample_rate_hz: float, stale_after_s: float, samples_per_read: int | None) -> None:
+    def __init__(self, what: str, sample_rate_hz: float, stale_after_s: float, samples_per_read: int | None) -> None:
         if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
             raise InputError(f"`sample_rate_hz` must be > 0 Hz, got {sample_rate_hz!r}")
         if not stale_after_s > 0:
@@ -133,11 +133,9 @@ class _NidaqSensor:
         self.samples_per_read = n
         #: Longest a read waits: the time the samples take plus 50 ms [s].
         self.read_timeout_s = n / self.sample_rate_hz + 0.05
+        super().__init__(self.read_timeout_s + 1.0, f"the NI-DAQmx reader thread of {what} did not stop in time")
+        self._what = what
         self._task: Any = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self._events: list[dict[str, Any]] = []
         self._n = 0  # samples read since the task started
         self._consumed = 0
         self._raw = math.nan
@@ -177,40 +175,15 @@ class _NidaqSensor:
             raise DeviceError(f"NI-DAQmx refused {self._what}: {e}") from e
         self._task = task
         self._n = self._consumed = 0
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, args=(nidaqmx,), name=f"Nidaq({self._what})",
-                                        daemon=True)
-        self._thread.start()
+        self._start_reader(f"Nidaq({self._what})", nidaqmx)
 
-    def close(self) -> None:
-        """Stop the reader thread, stop and close the task (safe to call more than once).
-
-        Raises
-        ------
-        DeviceError
-            If the reader thread did not stop in time (the task is closed anyway, which ends its read).
-        """
-        thread, self._thread = self._thread, None
-        self._stop.set()
-        stuck = False
-        if thread is not None:
-            thread.join(timeout=self.read_timeout_s + 1.0)
-            stuck = thread.is_alive()
+    def _release(self) -> None:  # stop and close the task (``close``, inherited, stops the thread first)
         task, self._task = self._task, None
         if task is not None:
             try:
                 task.stop()
             finally:
                 task.close()
-        if stuck:
-            raise DeviceError(f"the NI-DAQmx reader thread of {self._what} did not stop in time")
-
-    def __enter__(self) -> _NidaqSensor:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def read(self) -> SensorSample:
         """The newest sample, at once.
@@ -229,18 +202,6 @@ class _NidaqSensor:
         new, self._consumed = n != self._consumed, n
         fresh = new and time.monotonic() - t_host <= self.stale_after_s
         return SensorSample(self._convert(raw), (n - 1) / self.sample_rate_hz, t_host, n - 1, fresh, 0)
-
-    def drain_events(self) -> list[dict[str, Any]]:
-        """The events recorded since the last call (``sensor_port``: the acquisition stopped), oldest first.
-
-        Returns
-        -------
-        list of dict
-            Each ``{"kind": ..., "detail": ..., "t_host_s": ...}``.
-        """
-        with self._lock:
-            events, self._events = self._events, []
-        return events
 
     def _store(self, data: Any) -> None:
         values = data if isinstance(data, list) else [data]
@@ -306,13 +267,12 @@ class NidaqEncoder(_NidaqSensor):
             raise InputError(f"`pulses_per_rev` must be a positive integer, got {pulses_per_rev!r}")
         if not math.isfinite(offset_deg):
             raise InputError(f"`offset_deg` must be finite, got {offset_deg!r}")
-        super().__init__(sample_rate_hz, stale_after_s, samples_per_read)
+        super().__init__(f"encoder on {counter}", sample_rate_hz, stale_after_s, samples_per_read)
         self.counter = counter
         self.pulses_per_rev = pulses_per_rev
         self.offset_deg = float(offset_deg)
         self.invert = bool(invert)
         self.sample_clock_source = sample_clock_source
-        self._what = f"encoder on {counter}"
 
     def _configure(self, task: Any, nidaqmx: Any) -> None:
         c = nidaqmx.constants
@@ -368,7 +328,8 @@ class NidaqAnalog(_NidaqSensor):
             raise InputError(f"need finite `offset_v` and `min_v` < `max_v`, got {offset_v!r}, {min_v!r}, {max_v!r}")
         if terminal not in _TERMINALS:
             raise InputError(f"`terminal` must be one of {', '.join(_TERMINALS)}, got {terminal!r}")
-        super().__init__(sample_rate_hz, stale_after_s, samples_per_read)
+        super().__init__(f"{'potentiometer' if volts_per_deg is not None else 'torque cell'} on {channel}",
+                         sample_rate_hz, stale_after_s, samples_per_read)
         self.channel = channel
         self.volts_per_deg = volts_per_deg
         self.Nm_per_volt = Nm_per_volt
@@ -376,7 +337,6 @@ class NidaqAnalog(_NidaqSensor):
         self.min_v, self.max_v = float(min_v), float(max_v)
         self.terminal = terminal
         self.quantity = "angle" if volts_per_deg is not None else "torque"
-        self._what = f"{'potentiometer' if volts_per_deg is not None else 'torque cell'} on {channel}"
 
     def _configure(self, task: Any, nidaqmx: Any) -> None:
         c = nidaqmx.constants

@@ -17,7 +17,7 @@ import tty
 from collections.abc import Callable
 from types import TracebackType
 
-from ..encoder import (
+from ..encoder_lines import (
     FLAG_QUAD_ERROR,
     FLAG_TX_DROPPED,
     FLAG_ZERO_ACK,
