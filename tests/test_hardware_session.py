@@ -139,8 +139,12 @@ def test_a_device_error_stops_stimulation_and_the_session(sim, device, tmp_path,
     sent = [f.t_s for f in sim.stim.sent if f.t_s >= t_inject]
     stops = _stop_times(sim, device, t_inject)
     assert stops, "no stop command after the fault"
-    fault_reached = max(t for t in sent if t <= stops[0])
-    assert stops[0] - fault_reached < 0.010, stops[0] - fault_reached
+    fault_on_wire = max(t for t in sent if t <= stops[0])
+    # the fault reaches the driver when it reads it: our RehaStim 2 driver looks at the port every 2 ms; the
+    # science-mode-4 library, under the P24 driver, every 10 ms. From there the stop is sent within one control
+    # period (10 ms).
+    read_delay = {"rehastim2": 0.002, "p24": 0.010}[device]
+    assert stops[0] - fault_on_wire < read_delay + 0.010, stops[0] - fault_on_wire
 
 
 @pytest.mark.parametrize("kind", ["error_ack", "no_ack", "late_ack", "silent"])

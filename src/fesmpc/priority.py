@@ -54,7 +54,7 @@ class RealtimeGrant:
     cpu: int | None = None
     memory_locked: bool = False
     problems: list[str] = field(default_factory=list)
-    _previous: tuple[int, int, set[int] | None] | None = field(default=None, repr=False)
+    _previous: tuple[int, int, set[int] | None] | None = field(default=None, repr=False, init=False)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (for the log's metadata)."""
