@@ -117,16 +117,12 @@ def _stop_times(sim: DeviceSim, device: str, after: float) -> list[float]:
     return times
 
 
-PUSHED = {"rehastim2": [("electrode", "device_electrode"), ("emergency_switch", "device_emergency_switch"),
-                        ("module", "device_module")],
-          "p24": [("electrode", "device_electrode")]}
+PUSHED = [("rehastim2", "electrode", "device_electrode"), ("rehastim2", "emergency_switch", "device_emergency_switch"),
+          ("rehastim2", "module", "device_module"), ("p24", "electrode", "device_electrode")]
 
 
-@pytest.mark.parametrize("kind_index", [0, 1, 2])
-def test_a_device_error_stops_stimulation_and_the_session(sim, device, tmp_path, kind_index):
-    if kind_index >= len(PUSHED[device]):
-        pytest.skip(f"the {device} has {len(PUSHED[device])} device error kind(s)")
-    kind, event = PUSHED[device][kind_index]
+@pytest.mark.parametrize("device, kind, event", PUSHED)  # overrides the `device` fixture's parameters
+def test_a_device_error_stops_stimulation_and_the_session(sim, device, tmp_path, kind, event):
     res, t_inject, events = _fault_session(sim, tmp_path, kind)
     assert res["rc"] == 3, res["err"]  # stopped early
     kinds = [e["kind"] for e in events]
