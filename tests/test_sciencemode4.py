@@ -454,3 +454,14 @@ def test_close_is_idempotent(fake, p24):
 def test_bad_ack_timeout(bad):
     with pytest.raises(InputError, match=r"`ack_timeout_s` must be in \[0.01, 1\] s"):
         P24("/dev/x", ack_timeout_s=bad)
+
+
+def test_every_layer_reads_through_the_strict_frame_check():
+    """The device and each of its layers take answers only through the buffer that checks length and escapes."""
+    from fesmpc.devices.sciencemode4_link import _StrictPacketBuffer
+
+    p24 = P24("/dev/null-not-opened")
+    d = p24._device
+    buffers = {id(d._packet_buffer)} | {id(layer._packet_buffer) for layer in
+                                        (d._layer_general, d._layer_mid_level, d._layer_low_level)}
+    assert len(buffers) == 1 and isinstance(d._packet_buffer, _StrictPacketBuffer)

@@ -93,3 +93,27 @@ def test_a_current_above_the_limit_is_refused_before_anything_is_sent(tmp_path):
         assert r.returncode == 2 and "must be in (0, 70] mA" in r.stderr and "nothing was sent" in r.stderr
         time.sleep(0.1)
         assert emu.frames == [] and emu.current_changes == []
+
+
+def test_sigterm_during_a_check_sends_the_stop_and_gets_it_acknowledged(tmp_path):
+    import os
+    import signal
+
+    with RehaStim2Emulator() as emu:
+        rig = _rig(tmp_path, "rehastim2", emu.port)
+        proc = subprocess.Popen([sys.executable, "-m", "fesmpc.cli", "stim-check", "--rig", str(rig), "--current-mA",
+                                 "20", "--duration-s", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        end = time.monotonic() + 20
+        while not emu.stimulating and time.monotonic() < end:
+            time.sleep(0.01)
+        assert emu.stimulating
+        os.kill(proc.pid, signal.SIGTERM)
+        proc.communicate(timeout=10)
+        assert proc.returncode == 130  # stopped like Ctrl-C
+        assert emu.stop_acked and not emu.stimulating and not emu.watchdog_tripped
+
+
+def test_a_current_below_one_device_step_is_refused(tmp_path):
+    with RehaStim2Emulator() as emu:
+        r = _check(_rig(tmp_path, "rehastim2", emu.port), 1.0)  # RehaStim 2 steps are 2 mA: this would be 0 mA
+        assert r.returncode == 2 and "below the RehaStim 2's 2 mA step" in r.stderr and "nothing was sent" in r.stderr

@@ -115,3 +115,27 @@ def test_a_silent_device_fails_to_start_within_two_seconds():
         with pytest.raises(DeviceFaultError, match="sent nothing|did not initialise"):
             stim.start()
         assert time.monotonic() - t0 < 2.0
+
+
+def test_a_change_back_while_an_update_is_in_flight_is_still_sent():
+    """The supervisor turns stimulation off while the device acknowledges the last command: the off must reach
+    the device (it was lost when "changes only" compared against the last acknowledged value)."""
+    with RehaStim2Emulator(ack_delay_s=0.02) as emu:  # 20 ms acknowledgements, like the device at its slowest
+        stim = StimulatorIO(RehaStim2(emu.port), SETTINGS)
+        stim.start()
+        try:
+            time.sleep(0.1)
+            stim.set_currents(20.0)
+            t = time.monotonic()
+            while stim._pending and time.monotonic() - t < 1.0:  # the thread took it: the update is in flight
+                time.sleep(0.0005)
+            stim.set_currents(0.0)  # off, during the acknowledgement of 20 mA
+            time.sleep(0.2)
+            assert emu.current_mA[0] == 0.0 and [c[1][0] for c in emu.current_changes][-2:] == [20.0, 0.0]
+            stim.set_currents(10.0)
+            stim.set_currents(20.0)  # A -> B -> A within one period: the device ends at the last command
+            time.sleep(0.2)
+            assert emu.current_mA[0] == 20.0
+        finally:
+            stim.close()
+        assert not emu.stimulating

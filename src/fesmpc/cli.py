@@ -14,6 +14,7 @@ from typing import Any, Sequence
 
 from ._version import __version__
 from .control.defaults import DT_S, HORIZON
+from .devices.base import DeviceError
 from .errors import FesmpcError
 
 __all__ = ["main", "build_parser"]
@@ -440,8 +441,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     -------
     int
         Exit code: 0 success, 2 bad input (an error fesmpc raises on purpose: a file, a setting, a path, an
-        unreachable rig), 3 a session that stopped early, 130 Ctrl-C, 143 an emergency stop. Any other
-        exception is a bug and propagates with its traceback.
+        unreachable rig), 3 a session that stopped early or a device that failed, 130 Ctrl-C, 143 an emergency
+        stop. Any other exception is a bug and propagates with its traceback.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["rig-sim"]:  # its own option parser (a separate program in spirit)
@@ -459,6 +460,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args))
+    except DeviceError as err:  # a device that failed (silent, refusing, unplugged): not the user's input
+        print(f"fesmpc {args.command}: device error: {err}; stimulation is off", file=sys.stderr)
+        return 3
     except FesmpcError as err:  # bad input or an unreachable rig: the message names the field or the path
         print(f"fesmpc {args.command}: error: {err}", file=sys.stderr)
         return 2

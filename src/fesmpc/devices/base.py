@@ -125,6 +125,8 @@ def quantise_current(current_mA: float, step_mA: float, limit_mA: float) -> floa
     if not (math.isfinite(current_mA) and current_mA > 0.0):
         return 0.0
     cap = math.floor(limit_mA / step_mA + 1e-9) * step_mA
+    if cap > limit_mA:  # the tolerance for a limit a hair below a step must never round it up
+        cap -= step_mA
     return math.floor(min(current_mA, cap) / step_mA + 1e-9) * step_mA
 
 

@@ -159,8 +159,12 @@ class P24:
         self._conn = _BoundedSerialConnection(port, self.ack_timeout_s)
         self._conn.last_write_s = math.nan
         self._device = DeviceP24(self._conn)
-        # only fully checked frames become answers (a library internal: the library is pinned to 0.0.23)
-        self._device._packet_buffer = _StrictPacketBuffer(self._conn, self._device._packet_factory)
+        # only fully checked frames become answers: the device and each of its layers (built with the library's
+        # buffer in DeviceP24.__init__) read through the strict one (library internals: pinned to 0.0.23)
+        strict = _StrictPacketBuffer(self._conn, self._device._packet_factory)
+        self._device._packet_buffer = strict
+        for layer in (self._device._layer_general, self._device._layer_mid_level, self._device._layer_low_level):
+            layer._packet_buffer = strict
         self._mid = self._device.get_layer_mid_level()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._owner: int | None = None

@@ -9,9 +9,12 @@ device fails within 2 s.
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from ..errors import InputError
 from ..model import Participant
@@ -21,6 +24,23 @@ from .rigfile import RigFile
 from .stimulator_io import StimulatorIO
 
 __all__ = ["StimCheckResult", "stim_check"]
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt while the check runs (main thread only), so it stops like Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _raise(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt("SIGTERM")
+
+    old = signal.signal(signal.SIGTERM, _raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 @dataclass
@@ -117,21 +137,26 @@ def stim_check(rig: RigFile, participant: Participant, current_mA: float, durati
         raise InputError(f"`duration_s` must be in (0, 600] s, got {duration_s:g}")
     if protocol is None:
         protocol = open_stimulator(rig)
-    io = StimulatorIO(protocol, settings_for(rig, participant), start_timeout_s=start_timeout_s, clock=clock)
-    io.start()
     sent = quantise_current(current_mA, protocol.current_step_mA, limit)
-    t0 = clock()
+    if sent <= 0.0:
+        raise InputError(f"`current_mA` {current_mA:g} mA is below the {protocol.name}'s {protocol.current_step_mA:g} "
+                         "mA step: it would stimulate at 0 mA; nothing was sent")
+    io = StimulatorIO(protocol, settings_for(rig, participant), start_timeout_s=start_timeout_s, clock=clock)
     fault: DeviceFault | None = None
-    try:
-        io.set_currents(current_mA)
-        while clock() - t0 < duration_s:
-            if io.fault is not None:
-                fault = io.fault
-                break
-            time.sleep(0.005)
-    finally:
-        stimulated = clock() - t0
-        io.close()
+    stimulated = 0.0
+    with _sigterm_raises():  # a `kill` of the check is a Ctrl-C: the stop is sent and awaited
+        try:
+            io.start()
+            t0 = clock()
+            io.set_currents(current_mA)
+            while clock() - t0 < duration_s:
+                if io.fault is not None:
+                    fault = io.fault
+                    break
+                time.sleep(0.005)
+            stimulated = clock() - t0
+        finally:
+            io.close()
     fault = fault or io.fault
     return StimCheckResult(
         ok=fault is None and io.stop_acknowledged, device=protocol.name, requested_mA=float(current_mA),

@@ -120,6 +120,7 @@ class StimulatorIO:
         self.fault: DeviceFault | None = None
         self.period_s = math.nan
         self.sent: tuple[float, ...] = self._wanted
+        self._inflight: tuple[float, ...] = self._wanted  # what the device has, or is being sent (under the lock)
         self.stop_acknowledged = False
         self.stop_error: str | None = None
         self.stats = IOStats()
@@ -135,7 +136,9 @@ class StimulatorIO:
         """
         if self._thread is not None:
             raise RuntimeError("StimulatorIO.start() called twice")
-        self._thread = threading.Thread(target=self._run, name=f"fesmpc-{self.protocol.name}-io", daemon=True)
+        # not a daemon: the interpreter waits for it, so the stop on the way out is always written (every call
+        # in it has a deadline, so it always ends)
+        self._thread = threading.Thread(target=self._run, name=f"fesmpc-{self.protocol.name}-io", daemon=False)
         self._thread.start()
         if not self._ready.wait(self.start_timeout_s):
             self.close()
@@ -169,7 +172,9 @@ class StimulatorIO:
             if q != self._wanted:
                 if self._pending:
                     self.stats.superseded += 1
-                self._wanted, self._wanted_at, self._pending = q, self._clock(), q != self.sent
+                # against what the device has or is being sent (the update in flight), never the last one
+                # acknowledged: a change back while an update is in flight must still be sent
+                self._wanted, self._wanted_at, self._pending = q, self._clock(), q != self._inflight
                 self._cv.notify()
         return q
 
@@ -177,21 +182,40 @@ class StimulatorIO:
         """Zero current at once (the next thing the thread sends), without closing."""
         self.set_currents(0.0)
 
-    def close(self, timeout_s: float = 1.0) -> None:
+    def close(self, timeout_s: float | None = None) -> None:
         """Stop stimulation (stop command, acknowledgement awaited), close the port and end the thread.
+
+        A Ctrl-C while the stop is under way does not cut it short (it is bounded by the protocol's deadlines);
+        it is raised again once the thread has finished.
 
         Parameters
         ----------
-        timeout_s : float
-            Longest wait for the thread to finish [s] (the protocol bounds each acknowledgement itself).
+        timeout_s : float, optional
+            Longest wait for the thread to finish [s]; default: from the protocol's acknowledgement deadline
+            (an update in flight and two stop attempts, with margin).
         """
         with self._cv:
             self._closing = True
             self._cv.notify()
-        if self._thread is not None and self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
-        elif self._thread is None:  # never started: still make sure the port is closed
+        thread = self._thread
+        if thread is None:  # never started: still make sure the port is closed
             self._safe_close()
+            return
+        if thread is threading.current_thread():
+            return
+        ack = float(getattr(self.protocol, "ack_timeout_s", 0.1))
+        deadline = time.monotonic() + (timeout_s if timeout_s is not None else max(1.0, 6 * ack + 0.5))
+        interrupted = False
+        while thread.is_alive():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                thread.join(left)
+            except KeyboardInterrupt:
+                interrupted = True
+        if interrupted:
+            raise KeyboardInterrupt
 
     @property
     def started(self) -> bool:
@@ -237,6 +261,7 @@ class StimulatorIO:
                     wanted, wanted_at = self._wanted, self._wanted_at
                     if send:
                         self._pending = False
+                        self._inflight = wanted
                 self.protocol.poll()
                 if send:
                     self.protocol.update(wanted)
@@ -256,7 +281,8 @@ class StimulatorIO:
         except DeviceFaultError as err:
             self.fault = err.fault
         except BaseException as err:  # noqa: BLE001 - any failure of the I/O thread is a device fault
-            self.fault = DeviceFault("port", f"{self.protocol.name}: I/O thread failed: {type(err).__name__}: {err}",
+            kind = "port" if isinstance(err, OSError) else "protocol"  # unplugged, or the driver refused / broke
+            self.fault = DeviceFault(kind, f"{self.protocol.name}: I/O thread failed: {type(err).__name__}: {err}",
                                      t_s=self._clock())
         finally:
             self.stop_acknowledged = self._safe_stop()
@@ -273,6 +299,8 @@ class StimulatorIO:
             self.stop_error = f"{type(err).__name__}: {err}"
             return False
         self.sent = tuple(0.0 for _ in self.settings.channels)
+        with self._cv:
+            self._inflight = self.sent
         return True
 
     def _safe_close(self) -> None:

@@ -67,6 +67,7 @@ class HardwareRig:
         self._started = False
         self._closed = False
         self._stop_reported = False
+        self._fault_raised = False
         limit = stimulator.settings.current_limit_mA
         span = stimulation.I_sat_mA - stimulation.I_thr_mA
         #: Largest normalised stimulation the rig's hard limit allows [-].
@@ -174,6 +175,7 @@ class HardwareRig:
     def _check(self) -> None:
         fault = self.stimulator.fault
         if fault is not None:
+            self._fault_raised = True
             raise RigFault(f"device_{fault.kind}", fault.detail)
         if self._started and not self.stimulator.running:
             raise RigFault("device_port", f"{self.stimulator.protocol.name}: the I/O thread stopped")
@@ -190,6 +192,9 @@ class HardwareRig:
             return
         io.close()  # the stop was sent by the I/O thread (at once after a fault, or now)
         self._stop_reported = True
+        fault = io.fault
+        if fault is not None and not self._fault_raised:  # after the last sample (or while stopping): log it too
+            self.events.append({"kind": f"device_{fault.kind}", "detail": fault.detail + " (after the last sample)"})
         if not io.stop_acknowledged:
             self.events.append({"kind": "stop_not_acknowledged",
                                 "detail": f"{io.protocol.name}: the stop command was not acknowledged "
