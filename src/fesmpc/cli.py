@@ -170,6 +170,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         iterations=args.iterations, step=args.step, terminal=args.terminal, seed=args.seed,
         preview=args.preview, rig=args.rig, rig_spin_ms=args.rig_spin_ms, realtime=args.realtime, log=args.log,
         stop_file=args.stop_file, fallback=args.fallback, lsl=args.lsl, realtime_priority=args.realtime_priority,
+        plant_participant=args.plant_participant,
     )
     if args.rig is not None and args.rig.startswith("udp://"):
         from .runtime.wire import parse_rig_url
@@ -354,6 +355,9 @@ def _add_session_commands(sub: Any) -> None:
     p.add_argument("protocol", help="built-in protocol (regulation, steps, disturbance, fatigue) or a .toml file")
     p.add_argument("--participant", default="P1", help="built-in name or path to a .toml file")
     p.add_argument("--plant", choices=("exact", "virtual"), default="exact", help="simulated leg")
+    p.add_argument("--plant-participant", default=None,
+                   help="the simulated leg follows this participant (name or file) while the controller uses "
+                        "--participant: a model-mismatch study")
     p.add_argument("--controller", choices=("nmpc", "pid", "lqr"), default="nmpc", help="feedback law")
     p.add_argument("--iterations", type=int, default=5, help="NMPC gradient iterations per step (default 5)")
     p.add_argument("--step", choices=("adaptive", "bb"), default="adaptive", help="NMPC step-size rule")

@@ -73,6 +73,9 @@ class RunConfig:
         Controller that takes over if the main one fails (none: the session stops).
     lsl : bool
         Publish every sample and event as Lab Streaming Layer streams (:class:`~fesmpc.runtime.taps.LslTap`).
+    plant_participant : str or None
+        The simulated leg follows this participant (built-in name or file) while the controller uses
+        ``participant``: a model-mismatch study (None: the same participant).
     realtime_priority : bool
         Run the loop (and a hardware rig's I/O thread) under ``SCHED_FIFO`` with locked memory where allowed
         (:func:`~fesmpc.priority.request_realtime`); what was in force is in the metadata.
@@ -100,6 +103,7 @@ class RunConfig:
     fallback: Literal["none", "pid"] = "none"
     lsl: bool = False
     realtime_priority: bool = False
+    plant_participant: str | None = None
 
     def __post_init__(self) -> None:
         if self.fallback not in ("none", "pid"):
@@ -112,6 +116,8 @@ class RunConfig:
             raise InputError(f"`iterations` must be an integer in [1, 1000], got {self.iterations!r}")
         if not (isinstance(self.rig_spin_ms, (int, float)) and 0.0 <= self.rig_spin_ms < 5.0):
             raise InputError(f"`rig_spin_ms` must be in [0, 5) ms (below half the 10 ms period), got {self.rig_spin_ms!r}")
+        if self.plant_participant is not None and self.rig is not None:
+            raise InputError("`plant_participant` sets the simulated leg; a rig has a real one (drop one of them)")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"`seed` must be a non-negative integer, got {self.seed!r}")
 
@@ -144,6 +150,7 @@ def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Contr
         "protocol": protocol.name,
         "protocol_source": protocol.source,
         "plant": cfg.plant if cfg.rig is None else "rig",
+        "plant_participant": cfg.plant_participant or part.name,
         "rig": cfg.rig or "in-process simulated leg",
         "realtime": bool(cfg.realtime or cfg.rig),
         "controller": cfg.controller,
@@ -174,6 +181,7 @@ def run_protocol(
     seed: int = 0,
     velocity_filter_s: float | None = 0.02,
     preview: bool = False,
+    plant_participant: str | None = None,
 ) -> TrialResult:
     """Run one protocol in simulation and return its :class:`~fesmpc.results.TrialResult`.
 
@@ -199,11 +207,13 @@ def run_protocol(
         Low-pass time constant of the velocity estimate [s].
     preview : bool
         Let the NMPC see reference changes over its horizon.
+    plant_participant : str or None
+        The simulated leg follows this participant (built-in name or file): a model-mismatch study.
     """
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
     part = participant if isinstance(participant, Participant) else load_participant(participant)
     cfg = RunConfig(proto.name, part.name, plant, controller, iterations, step, terminal, seed, velocity_filter_s,
-                    preview)
+                    preview, plant_participant=plant_participant)
     return _run(cfg, part, proto)
 
 
@@ -226,9 +236,14 @@ def _open_rig(cfg: RunConfig, part: Participant, proto: Protocol, dt: float, gra
     ``"udp"`` (a network rig, which paces the loop) or ``"hardware"`` (a rig file: stimulator and sensors,
     started here)."""
     if cfg.rig is None:
-        leg = make_plant(part, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
+        truth = load_participant(cfg.plant_participant) if cfg.plant_participant else part
+        leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
                          disturbances=proto.disturbances)
-        return SimulatedRig(leg), leg, "simulated"
+        if truth.stimulation == part.stimulation:  # the same current conversion: u passes as it is
+            return SimulatedRig(leg), leg, "simulated"
+        # the controller's current reaches a muscle with its own threshold and saturation
+        sent, felt = part.stimulation, truth.stimulation
+        return SimulatedRig(leg, lambda u: felt.u_for_current(float(sent.current_mA(u)))), leg, "simulated"
     if proto.isometric is not None:
         raise InputError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
                          "leg (locking the arm); run its regulation part as a protocol of its own on the rig")

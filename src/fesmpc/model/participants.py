@@ -200,6 +200,19 @@ class Stimulation:
         u = np.asarray(u, dtype=float)
         return np.where(u > 0.0, self.I_thr_mA + u * (self.I_sat_mA - self.I_thr_mA), 0.0)
 
+    def u_for_current(self, current_mA: float) -> float:
+        """Normalised stimulation this participant's muscle receives from ``current_mA`` [mA]: 0 up to the
+        threshold, 1 from saturation (the inverse of :meth:`current_mA` within them) [-].
+
+        Parameters
+        ----------
+        current_mA : float
+            Stimulation current [mA].
+        """
+        if not current_mA > self.I_thr_mA:
+            return 0.0
+        return float(min(1.0, (current_mA - self.I_thr_mA) / (self.I_sat_mA - self.I_thr_mA)))
+
 
 @dataclass(frozen=True)
 class PIDGains:

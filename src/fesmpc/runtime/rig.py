@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -32,10 +32,21 @@ class Rig(Protocol):
 
 
 class SimulatedRig:
-    """The in-process simulated leg as a rig (each ``write`` advances the simulation by one period)."""
+    """The in-process simulated leg as a rig (each ``write`` advances the simulation by one period).
 
-    def __init__(self, leg: SimulatedLeg) -> None:
+    Parameters
+    ----------
+    leg : SimulatedLeg
+        The simulated leg.
+    stimulus : callable, optional
+        What the leg's muscle receives for the controller's normalised stimulation ``u`` [-] (default: ``u``
+        itself). A leg of another participant (a mismatch study) gets ``u`` through the current: the
+        controller's participant's ``I(u)``, then the leg's ``u(I)``.
+    """
+
+    def __init__(self, leg: SimulatedLeg, stimulus: Callable[[float], float] | None = None) -> None:
         self.leg = leg
+        self.stimulus = stimulus
         self.stimulating = False
 
     def read(self) -> Reading:
@@ -45,7 +56,7 @@ class SimulatedRig:
     def write(self, u: float) -> None:
         """Apply ``u`` for one control period."""
         self.stimulating = u > 0.0
-        self.leg.write(u)
+        self.leg.write(u if self.stimulus is None else self.stimulus(u))
 
     def stop_stimulation(self) -> None:
         """Stimulation off (the simulation does not advance)."""
