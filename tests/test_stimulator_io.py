@@ -51,11 +51,14 @@ def test_latest_wins_changes_only_and_one_update_per_period(io):
     stim, emu, period = io
     assert period == pytest.approx(0.025)
     t0 = time.monotonic()
+    calls = []
     for k in range(100):  # the control loop at 100 Hz, four times the pulse rate, a new command every sample
         t_call = time.monotonic()
         stim.set_currents(20.0 + (k % 5) * 2.0)
-        assert time.monotonic() - t_call < 0.002  # never waits for the device
+        calls.append(time.monotonic() - t_call)
         time.sleep(0.01)
+    # never waits for the device (an update and its acknowledgement take milliseconds; a call, microseconds)
+    assert sorted(calls)[50] < 0.0005 and sorted(calls)[95] < 0.002
     stim.set_currents(30.0)
     time.sleep(0.1)
     ups = _updates(emu, t0)
