@@ -7,6 +7,7 @@ what it releases.
 from __future__ import annotations
 
 import threading
+from abc import ABC, abstractmethod
 from typing import Any, Self
 
 from .base import DeviceError
@@ -14,7 +15,7 @@ from .base import DeviceError
 __all__ = ["_ReaderSensor"]
 
 
-class _ReaderSensor:
+class _ReaderSensor(ABC):
     """A sensor whose reader thread keeps the newest sample (the base of the streaming sensors).
 
     A subclass defines ``start`` (it opens the device, then calls :meth:`_start_reader`), ``_run``, the thread's
@@ -42,14 +43,17 @@ class _ReaderSensor:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def start(self) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abstractmethod
+    def start(self) -> None:
+        """Open the device and start the reader thread (each sensor's own)."""
 
-    def _run(self, *args: Any) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abstractmethod
+    def _run(self, *args: Any) -> None:
+        """The reader thread's body (each sensor's own)."""
 
-    def _release(self) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abstractmethod
+    def _release(self) -> None:
+        """Release the device once the thread has stopped (each sensor's own)."""
 
     def _start_reader(self, name: str, *args: Any) -> None:
         """Start the reader thread ``name`` on ``self._run(*args)``."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+from abc import abstractmethod
 from typing import Any
 
 from ..errors import InputError
@@ -141,11 +142,13 @@ class _NidaqSensor(_ReaderSensor):
         self._raw = math.nan
         self._t_host = math.nan
 
-    def _configure(self, task: Any, nidaqmx: Any) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abstractmethod
+    def _configure(self, task: Any, nidaqmx: Any) -> None:
+        """Add the channel and the timing to ``task``."""
 
-    def _convert(self, raw: float) -> float:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abstractmethod
+    def _convert(self, raw: float) -> float:
+        """The SI value of one raw sample."""
 
     def _timing_source(self) -> str:
         return ""

@@ -19,6 +19,7 @@ import select
 import threading
 import time
 import tty
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -81,7 +82,7 @@ class SentFrame:
     data: bytes
 
 
-class PtyDevice:
+class PtyDevice(ABC):
     """Base of a device emulator on a pseudo-terminal.
 
     Subclasses implement :meth:`_parse` (check one frame), :meth:`_handle_packet` (act on a valid one),
@@ -453,9 +454,9 @@ class PtyDevice:
             return None
         return default if spec.code is None else spec.code
 
+    @abstractmethod
     def _bad_frame(self) -> bytes:
         """A well-framed packet with a wrong checksum (for the ``garbled`` fault)."""
-        raise NotImplementedError
 
     @property
     def suppressed(self) -> int:
@@ -469,13 +470,13 @@ class PtyDevice:
     def _on_start(self, now_s: float) -> None:
         """Called once under the lock when the device powers on."""
 
+    @abstractmethod
     def _parse(self, raw: bytes) -> tuple[object | None, str]:
         """Check one frame: (the protocol's packet, "") if valid, else (None or a partial packet, the error)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _handle_packet(self, packet: object, t_s: float) -> None:
         """Act on a valid packet received at ``t_s`` (lock held)."""
-        raise NotImplementedError
 
     def _handle_invalid(self, packet: object | None, error: str, t_s: float) -> None:
         """Act on an invalid frame (lock held); by default nothing."""
