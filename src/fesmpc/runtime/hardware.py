@@ -187,10 +187,9 @@ class HardwareRig:
 
     def _stop_and_report(self) -> None:
         io = self.stimulator
+        io.close()  # the stop was sent by the I/O thread (at once after a fault, or now); idempotent
         if self._stop_reported or not io.started:
-            io.close()
             return
-        io.close()  # the stop was sent by the I/O thread (at once after a fault, or now)
         self._stop_reported = True
         fault = io.fault
         if fault is not None and not self._fault_raised:  # after the last sample (or while stopping): log it too

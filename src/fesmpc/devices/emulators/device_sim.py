@@ -81,11 +81,9 @@ class DeviceSim:
 
     # ------------------------------------------------------------------ coupling
     def _on_pulse(self, t_s: float, currents_mA: tuple[float, ...]) -> None:
-        s = self.participant.stimulation
-        current = currents_mA[self.channel - 1]
-        u = (current - s.I_thr_mA) / (s.I_sat_mA - s.I_thr_mA) if current > 0.0 else 0.0
+        u = self.participant.stimulation.u_for_current(currents_mA[self.channel - 1])
         with self._lock:
-            self._u = min(1.0, max(0.0, u))
+            self._u = u
 
     def _angle_now(self) -> float:
         with self._lock:
