@@ -317,7 +317,7 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
         meta["rig_devices"] = rig.metadata()  # the stimulator's own period beside the control period
         meta["control_period_s"] = dt
     loop_grant = None
-    if cfg.realtime_priority:
+    if cfg.realtime_priority or grants:  # asked for, or by the rig file ([realtime]: the I/O thread has it)
         from ..priority import request_realtime
 
         loop_grant = request_realtime()
