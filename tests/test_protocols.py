@@ -11,7 +11,8 @@ STEPS = (resources.files("fesmpc.experiments") / "data" / "steps.toml").read_tex
 
 
 def test_builtins():
-    assert builtin_protocols() == ["disturbance", "fatigue", "regulation", "steps"]
+    assert builtin_protocols() == ["disturbance", "fatigue", "id-activation", "id-dynamic", "id-fatigue",
+                                   "id-force-angle", "id-pendulum", "id-recruitment", "regulation", "steps"]
     steps = load_protocol("steps")
     assert steps.steady_windows == ((10.0, 15.0), (20.0, 25.0), (30.0, 35.0))
     assert steps.start_s == 5.0 and steps.duration_s == 35.0

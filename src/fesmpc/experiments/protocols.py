@@ -32,6 +32,7 @@ from ..errors import InputError
 from ..model import LB_TO_KG, KneeModel, Participant, UnreachableAngleError
 from ..model.validation import StrictModel, format_validation_errors
 from ..plant import Disturbance
+from .idprotocols import IdentificationProtocol, identification_protocol_from_dict
 
 __all__ = ["Protocol", "IsometricTest", "ProtocolFileError", "load_protocol", "builtin_protocols"]
 
@@ -260,20 +261,28 @@ def builtin_protocols() -> list[str]:
     return sorted(p.name[:-5] for p in data.iterdir() if p.name.endswith(".toml"))
 
 
-def load_protocol(name_or_path: str | os.PathLike[str]) -> Protocol:
-    """Load a protocol.
+def _from_dict(data: dict[str, Any], source: str) -> "Protocol | IdentificationProtocol":
+    if isinstance(data, dict) and "test" in data:  # an identification test (open-loop, see idprotocols)
+        return identification_protocol_from_dict(data, source)
+    return protocol_from_dict(data, source)
+
+
+def load_protocol(name_or_path: str | os.PathLike[str]) -> "Protocol | IdentificationProtocol":
+    """Load a protocol: a closed-loop one (:class:`Protocol`) or an identification test
+    (:class:`~fesmpc.experiments.idprotocols.IdentificationProtocol`, a file with a ``test`` key).
 
     Parameters
     ----------
     name_or_path : str or path
-        A built-in name (``"regulation"``, ``"steps"``, ``"disturbance"``, ``"fatigue"``) or a path.
+        A built-in name (``"regulation"``, ``"steps"``, ``"disturbance"``, ``"fatigue"``, ``"id-pendulum"``
+        ...) or a path.
     """
     text = str(name_or_path)
     path = Path(text)
     if text in builtin_protocols() and not path.is_file():
         ref = resources.files("fesmpc.experiments") / "data" / f"{text}.toml"
         data = tomllib.loads(ref.read_text())
-        return protocol_from_dict(data, source=f"built-in:{text}")
+        return _from_dict(data, source=f"built-in:{text}")
     if not path.is_file():
         raise ProtocolFileError(
             f"unknown protocol {text!r}: give a built-in name ({', '.join(builtin_protocols())}) or a .toml file"
@@ -282,4 +291,4 @@ def load_protocol(name_or_path: str | os.PathLike[str]) -> Protocol:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
         raise ProtocolFileError(f"protocol file {path} is not valid TOML: {err}") from None
-    return protocol_from_dict(data, source=str(path))
+    return _from_dict(data, source=str(path))

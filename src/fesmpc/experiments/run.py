@@ -76,6 +76,10 @@ class RunConfig:
     plant_participant : str or None
         The simulated leg follows this participant (built-in name or file) while the controller uses
         ``participant``: a model-mismatch study (None: the same participant).
+    encoder_counts : int or None
+        The simulated leg's encoder resolution [counts/rev] (None: the plant kind's own: ideal for ``exact``).
+    torque_noise_Nm : float
+        Standard deviation of the simulated load cell's white noise [N m] (isometric tests).
     realtime_priority : bool
         Run the loop (and a hardware rig's I/O thread) under ``SCHED_FIFO`` with locked memory where allowed
         (:func:`~fesmpc.priority.request_realtime`); what was in force is in the metadata.
@@ -104,6 +108,8 @@ class RunConfig:
     lsl: bool = False
     realtime_priority: bool = False
     plant_participant: str | None = None
+    encoder_counts: int | None = None
+    torque_noise_Nm: float = 0.0
 
     def __post_init__(self) -> None:
         if self.fallback not in ("none", "pid"):
@@ -118,6 +124,12 @@ class RunConfig:
             raise InputError(f"`rig_spin_ms` must be in [0, 5) ms (below half the 10 ms period), got {self.rig_spin_ms!r}")
         if self.plant_participant is not None and self.rig is not None:
             raise InputError("`plant_participant` sets the simulated leg; a rig has a real one (drop one of them)")
+        if self.encoder_counts is not None and not (isinstance(self.encoder_counts, int) and self.encoder_counts >= 16):
+            raise InputError(f"`encoder_counts` must be an integer >= 16 counts/rev, got {self.encoder_counts!r}")
+        if not (isinstance(self.torque_noise_Nm, (int, float)) and 0.0 <= self.torque_noise_Nm <= 20.0):
+            raise InputError(f"`torque_noise_Nm` must be in [0, 20] N m, got {self.torque_noise_Nm!r}")
+        if (self.encoder_counts is not None or self.torque_noise_Nm) and self.rig is not None:
+            raise InputError("`encoder_counts` and `torque_noise_Nm` set the simulated leg's sensors; a rig has real ones")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"`seed` must be a non-negative integer, got {self.seed!r}")
 
@@ -275,7 +287,13 @@ def _taps(cfg: RunConfig) -> list:
     return [LslTap()]
 
 
-def _run(cfg: RunConfig, part: Participant, proto: Protocol) -> TrialResult:
+def _run(cfg: RunConfig, part: Participant, proto) -> TrialResult:
+    if not isinstance(proto, Protocol):  # an identification test: open loop, phase by phase
+        from .idrun import run_identification
+
+        return run_identification(cfg, part, proto)
+    if cfg.encoder_counts is not None or cfg.torque_noise_Nm:
+        raise InputError("`encoder_counts` and `torque_noise_Nm` apply to identification tests only")
     proto.check_for(part)
     dt = DT_S
     model = KneeModel(part.params.with_load(proto.load_kg))

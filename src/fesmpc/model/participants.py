@@ -33,6 +33,7 @@ __all__ = [
     "load_participant",
     "list_participants",
     "builtin_participants",
+    "normalised_stimulation",
 ]
 
 
@@ -165,9 +166,25 @@ class _ParticipantFile(StrictModel):
     fatigue: _FatigueSection = Field(default_factory=_FatigueSection)
     pid: _PIDSection = Field(default_factory=_PIDSection)
     virtual: _VirtualSection = Field(default_factory=_VirtualSection)
+    identification: dict[str, Any] | None = None
 
 
 # ----------------------------------------------------------------------------------- public objects
+def normalised_stimulation(current_mA: np.ndarray | float, I_thr_mA: float, I_sat_mA: float) -> np.ndarray:
+    """Normalised stimulation a muscle with threshold ``I_thr_mA`` and saturation ``I_sat_mA`` receives from
+    ``current_mA``: 0 up to the threshold, 1 from saturation, linear between [-].
+
+    Parameters
+    ----------
+    current_mA : array-like or float
+        Stimulation current [mA].
+    I_thr_mA, I_sat_mA : float
+        Motor threshold and saturation current [mA], ``I_sat_mA > I_thr_mA``.
+    """
+    c = np.asarray(current_mA, dtype=float)
+    return np.clip((c - I_thr_mA) / (I_sat_mA - I_thr_mA), 0.0, 1.0)
+
+
 @dataclass(frozen=True)
 class Stimulation:
     """Stimulator settings of a participant.
@@ -209,9 +226,7 @@ class Stimulation:
         current_mA : float
             Stimulation current [mA].
         """
-        if not current_mA > self.I_thr_mA:
-            return 0.0
-        return float(min(1.0, (current_mA - self.I_thr_mA) / (self.I_sat_mA - self.I_thr_mA)))
+        return float(normalised_stimulation(current_mA, self.I_thr_mA, self.I_sat_mA))
 
 
 @dataclass(frozen=True)
@@ -292,6 +307,8 @@ class Participant:
         Free text.
     source : str
         ``built-in`` or the file it was read from.
+    identification : dict or None
+        The ``[identification]`` table of a file ``fesmpc identify`` wrote (data, standard errors, statuses).
     """
 
     name: str
@@ -303,6 +320,7 @@ class Participant:
     virtual: VirtualProfile
     description: str = ""
     source: str = "built-in"
+    identification: dict[str, Any] | None = None
 
     def current_mA(self, u: np.ndarray | float) -> np.ndarray:
         """Stimulation current [mA] for normalised stimulation ``u``."""
@@ -347,6 +365,7 @@ def participant_from_dict(data: dict[str, Any], source: str = "<dict>") -> Parti
         virtual=VirtualProfile(**v.model_dump()),
         description=f.description,
         source=source,
+        identification=f.identification,
     )
 
 

@@ -73,3 +73,22 @@ def advance(x, p, u_cmd, t, h, n, delay_sub, ring, head, pulses, locked, k1, k2,
 def isometric_torque(x, p):
     """Extension torque on the load cell [N m]: fitness times muscle torque at the locked angle."""
     return x[3] * muscle_torque(x[0], 0.0, x[2], p)
+
+
+@numba.njit(cache=True)
+def simulate(x, p, u, h, n, delay_sub, ring, head, pulses, t0, dt, locked, theta_out, torque_out, work):
+    """Open-loop record: for each sample ``k`` read the angle and load-cell torque into ``theta_out[k]`` and
+    ``torque_out[k]``, then apply ``u[k]`` for one period ``dt`` [s] (``n`` substeps of ``h``), as a session
+    does with a rig. ``x``, ``ring`` and ``p`` carry on (the leg's state); returns the new ring head.
+    ``work`` is (5, 4) scratch.
+    """
+    for k in range(u.shape[0]):
+        t = t0 + k * dt
+        theta_out[k] = x[0]
+        if locked:
+            torque_out[k] = isometric_torque(x, p)
+        else:
+            torque_out[k] = disturbance(t, pulses)
+        head = advance(x, p, u[k], t, h, n, delay_sub, ring, head, pulses, locked,
+                       work[0], work[1], work[2], work[3], work[4])
+    return head

@@ -73,6 +73,8 @@ class PlantConfig:
         Encoder resolution [counts/rev]; None = ideal angle sensor.
     noise_deg : float
         Standard deviation of white angle-measurement noise [deg].
+    torque_noise_Nm : float
+        Standard deviation of white load-cell noise [N m] (on the isometric torque).
     tremor_deg, tremor_Hz : float
         Amplitude [deg] and frequency [Hz] of a sinusoidal tremor on the measured angle.
     fatigue : bool
@@ -89,6 +91,7 @@ class PlantConfig:
     tremor_Hz: float = 6.0
     fatigue: bool = False
     seed: int = 0
+    torque_noise_Nm: float = 0.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 1000:
@@ -99,6 +102,8 @@ class PlantConfig:
             raise InputError(f"`encoder_counts` must be >= 16 counts/rev, got {self.encoder_counts}")
         if self.noise_deg < 0 or self.tremor_deg < 0 or self.tremor_Hz <= 0:
             raise InputError("noise and tremor amplitudes must be >= 0 and the tremor frequency > 0")
+        if not (math.isfinite(self.torque_noise_Nm) and 0 <= self.torque_noise_Nm <= 20):
+            raise InputError(f"`torque_noise_Nm` must be in [0, 20] N m, got {self.torque_noise_Nm}")
 
 
 @dataclass(frozen=True)
@@ -270,7 +275,10 @@ class SimulatedLeg:
         if c.encoder_counts:
             q = 2 * math.pi / c.encoder_counts
             theta = round(theta / q) * q
-        return Reading(self.t, float(theta), self.torque(), self._step, True)
+        torque = self.torque()
+        if c.torque_noise_Nm and self.locked_angle is not None:
+            torque += c.torque_noise_Nm * self._rng.standard_normal()
+        return Reading(self.t, float(theta), torque, self._step, True)
 
     def write(self, u: float) -> None:
         """Apply normalised stimulation ``u`` in [0, 1] for one control period (advances time by ``dt``)."""
@@ -284,6 +292,32 @@ class SimulatedLeg:
         )
         self._step += 1
         self._last_u = u
+
+    def simulate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run an open-loop record from the current state, as a session would, in one compiled call.
+
+        Returns the true angle [rad] and the load-cell torque [N m] read at each sample before its
+        stimulation is applied (no sensor noise or quantisation: what a model predicts); the leg's state and
+        time move on by ``len(u)`` periods, as after that many :meth:`write`.
+
+        Parameters
+        ----------
+        u : ndarray, shape (K,)
+            Normalised stimulation of each period [-], in [0, 1].
+        """
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if u.ndim != 1 or (u.size and not (np.all(u >= 0.0) and np.all(u <= 1.0))):
+            raise InputError("stimulation must be a 1-D array of values in [0, 1]")
+        theta = np.empty(u.size)
+        torque = np.empty(u.size)
+        self._head = self._k.simulate(
+            self.x, self._p, u, self.h, self.config.substeps, self._delay_sub, self._ring, self._head,
+            self._pulses, self.t, self.dt, self.locked_angle is not None, theta, torque, self._work,
+        )
+        self._step += u.size
+        if u.size:
+            self._last_u = float(u[-1])
+        return theta, torque
 
     def warmup(self) -> None:
         """Load the compiled kernels on scratch copies (no effect on the leg), before a real-time run."""
@@ -310,6 +344,9 @@ def make_plant(
     disturbances: Sequence[Disturbance] = (),
     locked_angle: float | None = None,
     x0: Sequence[float] | None = None,
+    encoder_counts: int | None = None,
+    torque_noise_Nm: float = 0.0,
+    noise_seed: int | None = None,
 ) -> SimulatedLeg:
     """The plant of a protocol: ``exact`` (the controller's model, ideal sensor) or ``virtual``.
 
@@ -335,6 +372,13 @@ def make_plant(
         Start locked at this angle [rad] (isometric test).
     x0 : sequence, optional
         Initial ``[theta, omega, a, mu]`` (default: at rest, fresh).
+    encoder_counts : int, optional
+        Quantise the measured angle with this encoder [counts/rev] (default: the kind's own sensor).
+    torque_noise_Nm : float
+        Standard deviation of white load-cell noise [N m] (identification tests on a noisy torque cell).
+    noise_seed : int, optional
+        Seed of the measurement noise alone (default ``seed``): the tests of a battery are the same leg (one
+        ``seed``) read by a sensor whose noise does not repeat from one test to the next.
     """
     if kind == "exact":
         params = participant.params.with_load(m_load)
@@ -350,4 +394,6 @@ def make_plant(
         slow = 1.0 if fatigue else 0.25
     else:
         raise InputError(f"plant kind must be 'exact' or 'virtual', got {kind!r}")
+    config = replace(config, torque_noise_Nm=float(torque_noise_Nm), seed=seed if noise_seed is None else int(noise_seed),
+                     encoder_counts=config.encoder_counts if encoder_counts is None else int(encoder_counts))
     return SimulatedLeg(params, dt, config, disturbances, x0=x0, locked_angle=locked_angle, fatigue_slow=slow)

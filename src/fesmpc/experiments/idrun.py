@@ -1,0 +1,206 @@
+"""Running an identification test through the session loop, phase by phase, on the simulated leg or a rig.
+
+Each phase is one run of the same loop the controllers use (safety supervisor, log format, rig), with an
+open-loop schedule in place of the controller. Currents go to the loop in a linear scale from 0 mA
+(``u = I / I_max_mA``, :func:`current_scale`) because the tests send currents below the participant file's
+threshold, which the file's own ``u`` cannot express; the participant's current limit is unchanged. The time
+series of the phases are joined into one; the metadata's ``identification`` table says where each phase
+starts and ends, how the arm was set up, and the sensors' noise, which is what the fit needs.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import platform
+from dataclasses import asdict, fields, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .._version import __version__
+from ..control.defaults import DT_S, HORIZON
+from ..control.open_loop import OpenLoopStimulation
+from ..control.reference import ReferenceSchedule, ReferenceTrajectory
+from ..errors import InputError
+from ..estimation import StateEstimator
+from ..model import KneeModel, Participant, Stimulation, load_participant
+from ..plant import make_plant
+from ..results import Metrics, TimeSeries, TrialResult
+from ..results.metrics import rms_current_mA, step_time_stats_us
+from ..runtime.loop import SessionOptions, run_session
+from ..runtime.rig import SimulatedRig
+from ..runtime.safety import Supervisor, SupervisorConfig
+from .idprotocols import TESTS, IdentificationProtocol, Phase
+
+__all__ = ["run_identification", "current_scale", "Operator", "join_series", "noise_seed"]
+
+#: Asked before each phase on a rig (the experimenter locks the arm, lifts the leg...): ``(index, phase)``.
+Operator = Callable[[int, Phase], None]
+
+
+def current_scale(participant: Participant) -> Stimulation:
+    """The loop's current conversion for identification tests: ``I = u I_max_mA`` from 0 mA, with the
+    participant's limit, pulse frequency and width.
+
+    Parameters
+    ----------
+    participant : Participant
+        Whose limit.
+    """
+    s = participant.stimulation
+    return Stimulation(I_thr_mA=0.0, I_sat_mA=s.I_max_mA, I_max_mA=s.I_max_mA, frequency_Hz=s.frequency_Hz,
+                       pulse_width_us=s.pulse_width_us)
+
+
+def join_series(parts: list[TimeSeries]) -> TimeSeries:
+    """The phases' series as one, in order.
+
+    Parameters
+    ----------
+    parts : list of TimeSeries
+        Series of consecutive phases.
+    """
+    if not parts:
+        return TimeSeries.empty()
+    return TimeSeries(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(TimeSeries)})
+
+
+def noise_seed(seed: int, test: str) -> int:
+    """Seed of the simulated sensors' noise in a test: the same leg (``seed``) in every test of a battery,
+    but noise that differs from test to test.
+
+    Parameters
+    ----------
+    seed : int
+        The trial's seed.
+    test : str
+        Which test (one of :data:`~fesmpc.experiments.idprotocols.TESTS`).
+    """
+    return int(np.random.SeedSequence([seed, TESTS.index(test) + 1]).generate_state(1)[0])
+
+
+def _setup_leg(leg, phase: Phase) -> None:
+    if phase.setup == "locked":
+        leg.lock(phase.angle)
+    elif phase.setup == "release":  # lifted to the angle, then let go at rest
+        leg.lock(phase.angle)
+        leg.unlock(to_rest=False)
+    elif leg.locked_angle is not None:  # free after a locked phase: the experimenter lowers the leg
+        leg.unlock(to_rest=True)
+
+
+def _open(cfg, part: Participant, proto: IdentificationProtocol, scale: Stimulation, dt: float):
+    """``(rig, leg)``: the simulated leg (``leg`` set) or a hardware rig (``leg`` None)."""
+    if cfg.rig is None:
+        truth = load_participant(cfg.plant_participant) if cfg.plant_participant else part
+        leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, fatigue=proto.fatigue,
+                         encoder_counts=cfg.encoder_counts, torque_noise_Nm=cfg.torque_noise_Nm,
+                         noise_seed=noise_seed(cfg.seed, proto.test))
+        felt = truth.stimulation
+        return SimulatedRig(leg, lambda u: felt.u_for_current(float(scale.current_mA(u)))), leg
+    if cfg.rig.startswith("udp://"):
+        raise InputError("identification tests need currents in mA from 0, which the UDP rig protocol (normalised "
+                         "stimulation in the rig's own participant range) cannot carry; use a rig file (--rig RIG.toml)")
+    from ..devices.rigfile import load_rig_file
+    from ..runtime.hardware import open_hardware_rig
+
+    rig_file = load_rig_file(cfg.rig)
+    if proto.locked and rig_file.torque is None:
+        raise InputError(f"test {proto.test!r} measures isometric torque, but rig file {cfg.rig} has no [torque] "
+                         "sensor")
+    hw = open_hardware_rig(rig_file, replace(part, stimulation=scale),
+                           realtime_priority=cfg.realtime_priority or rig_file.realtime.priority)
+    hw.start()
+    return hw, None
+
+
+def _metadata(cfg, part: Participant, proto: IdentificationProtocol, leg, bounds: list[dict]) -> dict:
+    import numba
+    import scipy
+
+    sensors = {}
+    if leg is not None:
+        c = leg.config
+        sensors = {"encoder_counts": c.encoder_counts, "noise_deg": c.noise_deg, "torque_noise_Nm": c.torque_noise_Nm,
+                   "delay_s": c.delay_s}
+    return {
+        "participant": part.name,
+        "participant_source": part.source,
+        "protocol": proto.name,
+        "protocol_source": proto.source,
+        "plant": cfg.plant if cfg.rig is None else "rig",
+        "plant_participant": cfg.plant_participant or part.name,
+        "plant_participant_source": cfg.plant_participant or (part.name if part.source == "built-in" else part.source),
+        "rig": cfg.rig or "in-process simulated leg",
+        "realtime": bool(cfg.realtime or cfg.rig),
+        "controller": "open-loop",
+        "seed": cfg.seed,
+        "fatigue_in_plant": proto.fatigue,
+        "stimulation": asdict(part.stimulation),
+        "identification": {"test": proto.test, "phases": bounds, "sensors": sensors,
+                           "current_scale": "u = I / I_max_mA"},
+        "windows": {"transient": [], "steady": [], "current": [0.0, bounds[-1]["end_s"] if bounds else 0.0]},
+        "versions": {"fesmpc": __version__, "python": platform.python_version(), "numpy": np.__version__,
+                     "scipy": scipy.__version__, "numba": numba.__version__},
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def run_identification(cfg, part: Participant, proto: IdentificationProtocol,
+                       operator: Operator | None = None) -> TrialResult:
+    """Run an identification test and return its trial (all phases in one series).
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        Plant or rig, seed, sensor noise, real-time pacing, log, stop file.
+    part : Participant
+        Whose current limit (and, for ``random`` schedules, current range).
+    proto : IdentificationProtocol
+        The test.
+    operator : callable, optional
+        Called as ``operator(index, phase)`` before each phase on a rig, to have the experimenter set the arm
+        up (lock it, lift the leg); on the simulated leg the setup is done in software.
+    """
+    dt = DT_S
+    proto.check_for(part, dt)
+    scale = current_scale(part)
+    currents = proto.currents_mA(part, dt)
+    rig, leg = _open(cfg, part, proto, scale, dt)
+    estimator = StateEstimator(KneeModel(part.params).params.Ta, dt, cfg.velocity_filter_s)
+    options = SessionOptions(realtime=bool(cfg.realtime or cfg.rig),
+                             stop_file=None if cfg.stop_file is None else Path(cfg.stop_file))
+    off = ReferenceTrajectory(KneeModel(part.params), ReferenceSchedule(((0.0, None),)), dt,
+                              max(c.size for c in currents), HORIZON)
+    parts, events, bounds, stop_reason, timing = [], [], [], "completed", {}
+    t = 0.0
+    try:
+        for i, (phase, amps) in enumerate(zip(proto.phases, currents)):
+            if leg is not None:
+                _setup_leg(leg, phase)
+            elif operator is not None:
+                operator(i, phase)
+            supervisor = Supervisor(SupervisorConfig(u_max=min(1.0, getattr(rig, "u_max", 1.0))), dt=dt)
+            rec = run_session(rig, estimator, OpenLoopStimulation(amps / scale.I_max_mA, dt), off, amps.size, scale,
+                              supervisor=supervisor, options=options, t_offset=t)
+            parts.append(rec.series)
+            events += [e.to_dict() for e in rec.events]
+            bounds.append({"index": i, "setup": phase.setup,
+                           "angle_deg": None if phase.angle is None else math.degrees(phase.angle),
+                           "start_s": t, "end_s": t + len(rec.series) * dt})
+            t += len(rec.series) * dt
+            timing = rec.timing
+            if not rec.completed:
+                stop_reason = rec.stop_reason
+                break
+    finally:
+        if leg is None:
+            rig.close()
+    series = join_series(parts)
+    meta = _metadata(cfg, part, proto, leg, bounds)
+    meta["stop_reason"] = stop_reason
+    meta["timing"] = timing
+    metrics = Metrics([], [], rms_current_mA(series, (0.0, t)), step_time_stats_us(series))
+    return TrialResult(series, metrics, meta, None, None, events)

@@ -1,0 +1,215 @@
+"""A battery's data: the trial folders ``fesmpc collect-id`` (or ``fesmpc run id-... --out``) wrote, checked.
+
+Each test is a trial folder (``timeseries.csv``, ``metadata.json``) whose metadata has an ``identification``
+table (the test, and each phase's start, end, setup and angle). :func:`load_battery` reads every such folder
+under a directory and refuses, naming the file and what is wrong: a required test missing, a test twice, a
+phase with NaN in a channel the fit uses (the angle; the torque of a locked phase), a record shorter than its
+phases, too short a phase.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from ..results import TimeSeries
+
+__all__ = ["PhaseData", "TestData", "BatteryData", "BatteryDataError", "load_battery", "REQUIRED_TESTS"]
+
+#: Tests the fit needs; ``fatigue`` is optional.
+REQUIRED_TESTS: tuple[str, ...] = ("pendulum", "recruitment", "force_angle", "activation", "dynamic")
+#: Shortest phase the fit accepts [s].
+MIN_PHASE_S = 1.0
+
+
+class BatteryDataError(InputError):
+    """A battery's data cannot be fitted; the message names the file and what is missing or wrong."""
+
+
+@dataclass(frozen=True)
+class PhaseData:
+    """The samples of one phase.
+
+    Attributes
+    ----------
+    setup : str
+        ``locked``, ``release`` or ``free``.
+    angle : float or None
+        Lock or release angle [rad].
+    theta : ndarray
+        Measured angle [rad].
+    current_mA : ndarray
+        Current sent in each period [mA].
+    torque : ndarray
+        Load-cell torque [N m] (NaN where not measured).
+    """
+
+    setup: str
+    angle: float | None
+    theta: np.ndarray
+    current_mA: np.ndarray
+    torque: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.theta)
+
+
+@dataclass(frozen=True)
+class TestData:
+    """One test of the battery.
+
+    Attributes
+    ----------
+    test : str
+        Which test (``pendulum`` ... ``fatigue``).
+    source : Path
+        Its trial folder.
+    dt : float
+        Sampling period [s].
+    phases : tuple of PhaseData
+        Its phases in order.
+    metadata : dict
+        The trial's metadata.
+    """
+
+    test: str
+    source: Path
+    dt: float
+    phases: tuple[PhaseData, ...]
+    metadata: dict[str, Any] = field(repr=False)
+
+    @property
+    def n_samples(self) -> int:
+        """Samples in all phases."""
+        return sum(len(p) for p in self.phases)
+
+    @property
+    def top_mA(self) -> float:
+        """Largest current sent [mA]."""
+        return float(max((p.current_mA.max() for p in self.phases if len(p)), default=0.0))
+
+
+@dataclass(frozen=True)
+class BatteryData:
+    """The tests of a battery, by test name.
+
+    Attributes
+    ----------
+    tests : dict of str to TestData
+        The tests found.
+    folder : Path
+        Where they were read from.
+    """
+
+    tests: dict[str, TestData]
+    folder: Path
+
+    def __getitem__(self, test: str) -> TestData:
+        return self.tests[test]
+
+    def __contains__(self, test: object) -> bool:
+        return test in self.tests
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The first test's metadata (participant, plant, seed: the same for the whole battery)."""
+        return next(iter(self.tests.values())).metadata
+
+
+def _phase_rows(series: TimeSeries, start_s: float, end_s: float) -> np.ndarray:
+    return series.window(start_s, end_s)
+
+
+def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
+    ident = meta["identification"]
+    test = ident.get("test")
+    csv = folder / "timeseries.csv"
+    if not csv.is_file():
+        raise BatteryDataError(f"{folder}: no timeseries.csv (a trial folder as fesmpc run --out writes it)")
+    try:
+        series = TimeSeries.read_csv(csv)
+    except (ValueError, IndexError) as err:
+        raise BatteryDataError(f"{csv}: not a time series fesmpc wrote ({err})") from None
+    if len(series) < 2:
+        raise BatteryDataError(f"{csv}: too short a record ({len(series)} samples)")
+    dt = float(np.median(np.diff(series.t)))
+    if not (math.isfinite(dt) and 0 < dt <= 0.1):
+        raise BatteryDataError(f"{csv}: column t_s is not a sampling grid (median step {dt!r} s)")
+    phases = []
+    bounds = ident.get("phases") or []
+    if not bounds:
+        raise BatteryDataError(f"{folder / 'metadata.json'}: identification.phases is empty")
+    for b in bounds:
+        i = b.get("index")
+        m = _phase_rows(series, b["start_s"], b["end_s"])
+        n_expected = int(round((b["end_s"] - b["start_s"]) / dt))
+        if m.sum() < n_expected - 1:
+            raise BatteryDataError(f"{csv}: phase {i} should have {n_expected} samples "
+                                   f"({b['start_s']:g}-{b['end_s']:g} s), the record has {int(m.sum())}: too short")
+        if n_expected * dt < MIN_PHASE_S:
+            raise BatteryDataError(f"{csv}: phase {i} lasts {n_expected * dt:g} s, below the {MIN_PHASE_S:g} s the fit needs")
+        theta, current, torque = series.theta[m], series.current_mA[m], series.torque[m]
+        for name, col, values in (("angle", "theta_meas_deg", theta), ("current", "current_mA", current)):
+            bad = np.flatnonzero(~np.isfinite(values))
+            if bad.size:
+                raise BatteryDataError(f"{csv}: column {col} has {bad.size} NaN sample(s) in phase {i} "
+                                       f"(first at t = {series.t[m][bad[0]]:g} s); the fit needs every {name} sample")
+        if b["setup"] == "locked":
+            bad = np.flatnonzero(~np.isfinite(torque))
+            if bad.size == torque.size:
+                raise BatteryDataError(f"{csv}: phase {i} is isometric (arm locked) but column torque_Nm has no "
+                                       "samples: the test needs the rig's torque channel")
+            if bad.size:
+                raise BatteryDataError(f"{csv}: column torque_Nm has {bad.size} NaN sample(s) in isometric phase {i} "
+                                       f"(first at t = {series.t[m][bad[0]]:g} s)")
+        angle = b.get("angle_deg")
+        phases.append(PhaseData(b["setup"], None if angle is None else math.radians(angle), theta, current, torque))
+    return TestData(test, folder, dt, tuple(phases), meta)
+
+
+def load_battery(folder: str | Path, *, required: tuple[str, ...] = REQUIRED_TESTS) -> BatteryData:
+    """Read and check every identification trial under ``folder`` (its sub-folders, or itself).
+
+    Parameters
+    ----------
+    folder : str or Path
+        A battery folder (as ``fesmpc collect-id --out`` writes it).
+    required : tuple of str
+        Tests that must be present.
+
+    Raises
+    ------
+    BatteryDataError
+        Naming the file and what is missing or wrong.
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        raise BatteryDataError(f"battery folder {root} does not exist")
+    tests: dict[str, TestData] = {}
+    candidates = [root] + sorted(p for p in root.iterdir() if p.is_dir())
+    for d in candidates:
+        mp = d / "metadata.json"
+        if not mp.is_file():
+            continue
+        try:
+            meta = json.loads(mp.read_text())
+        except json.JSONDecodeError as err:
+            raise BatteryDataError(f"{mp}: not valid JSON ({err})") from None
+        if not isinstance(meta, dict) or "identification" not in meta:
+            continue  # a controller trial beside the battery: not ours
+        td = _load_test(d, meta)
+        if td.test in tests:
+            raise BatteryDataError(f"test {td.test!r} appears twice: {tests[td.test].source} and {d}; keep one")
+        tests[td.test] = td
+    missing = [t for t in required if t not in tests]
+    if missing:
+        found = ", ".join(sorted(tests)) or "none"
+        raise BatteryDataError(f"battery folder {root}: test(s) {', '.join(missing)} missing (found: {found}); "
+                               "run them with fesmpc collect-id or fesmpc run id-<test> --out")
+    return BatteryData(tests, root)
