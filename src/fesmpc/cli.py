@@ -170,7 +170,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         iterations=args.iterations, step=args.step, terminal=args.terminal, seed=args.seed,
         preview=args.preview, rig=args.rig, rig_spin_ms=args.rig_spin_ms, realtime=args.realtime, log=args.log,
         stop_file=args.stop_file, fallback=args.fallback, lsl=args.lsl, realtime_priority=args.realtime_priority,
-        plant_participant=args.plant_participant,
+        plant_participant=args.plant_participant, encoder_counts=args.encoder_counts,
+        torque_noise_Nm=args.torque_noise_nm,
     )
     if args.rig is not None and args.rig.startswith("udp://"):
         from .runtime.wire import parse_rig_url
@@ -299,6 +300,129 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------------- identification
+def _operator_prompt(index: int, phase: Any) -> None:
+    """Ask the experimenter to set the arm up for a phase on a rig (Enter goes on, Ctrl-C stops)."""
+    angle = None if phase.angle is None else math.degrees(phase.angle)
+    what = {"locked": f"lock the arm at {angle:g} deg (load cell connected)",
+            "release": f"lift the leg to {angle:g} deg and hold it; after Enter, let go",
+            "free": "unlock the arm and leave the leg free, at rest"}[phase.setup]
+    input(f"phase {index}: {what}, then press Enter (Ctrl-C stops, stimulation off) ")
+
+
+def _cmd_collect_id(args: argparse.Namespace) -> int:
+    from .experiments.idprotocols import TESTS
+    from .experiments.run import RunConfig
+    from .identification.battery import collect
+
+    tests = [t for t in (args.tests.split(",") if args.tests else TESTS) if not (args.skip_fatigue and t == "fatigue")]
+    cfg = RunConfig(participant=args.participant, plant=args.plant, seed=args.seed, rig=args.rig,
+                    plant_participant=args.plant_participant, encoder_counts=args.encoder_counts,
+                    torque_noise_Nm=args.torque_noise_nm, realtime=args.realtime)
+    if args.rig is not None:
+        _quiet_device_libraries()
+
+    def report(test: str, result: Any) -> None:
+        stop = result.metadata.get("stop_reason", "completed")
+        print(f"{test}: {len(result.series)} samples, {result.series.current_mA.max(initial=0):.1f} mA at most"
+              + ("" if stop == "completed" else f" -- stopped: {stop}"), flush=True)
+
+    results = collect(cfg, args.out, tests=tests, rest_s=args.rest_s, overwrite=args.overwrite,
+                      operator=_operator_prompt if args.rig else None, progress=report)
+    print(f"battery written to {args.out} ({len(results)} tests); fit it with: fesmpc identify {args.out} --out FILE.toml")
+    _report_compilation()
+    done = all(r.metadata.get("stop_reason", "completed") == "completed" for r in results.values())
+    return 0 if done and len(results) == len(tests) else 3
+
+
+def _segment(args: argparse.Namespace) -> Any:
+    from .errors import InputError
+    from .identification import SegmentInputs, winter_segment
+
+    direct = [args.mass_kg, args.com_m, args.inertia_kgm2]
+    table = [args.body_mass_kg, args.shank_length_m]
+    if any(v is not None for v in direct) and any(v is not None for v in table):
+        raise InputError("give the segment either directly (--mass-kg, --com-m, --inertia-kgm2) or from the "
+                         "anthropometric table (--body-mass-kg, --shank-length-m), not both")
+    if any(v is not None for v in direct):
+        if any(v is None for v in direct):
+            raise InputError("--mass-kg, --com-m and --inertia-kgm2 go together (all three are needed)")
+        return SegmentInputs(args.mass_kg, args.com_m, args.inertia_kgm2, source="given on the command line")
+    if any(v is not None for v in table):
+        if any(v is None for v in table):
+            raise InputError("--body-mass-kg and --shank-length-m go together (Winter's table needs both)")
+        return winter_segment(args.body_mass_kg, args.shank_length_m)
+    return None
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from .workflows.identify import IdentifyConfig, run_identify
+
+    cfg = IdentifyConfig(data=args.data, out=args.out, report=args.report, segment=_segment(args),
+                         template=args.template, name=args.name, closed_loop=not args.no_closed_loop,
+                         overwrite=args.overwrite)
+    o = run_identify(cfg, progress=not args.json)
+    r = o.result
+    if args.json:
+        print(_dump({"participant_file": str(o.participant_file), "report": [str(p) for p in o.report],
+                     "delay_s": r.delay_s, "simulations": r.simulations, "elapsed_s": r.elapsed_s,
+                     "parameters": {n: e.to_dict() for n, e in r.estimates.items()},
+                     "rms_residual": r.residual_rms,
+                     "closed_loop": {lab: t.metrics.to_dict() for lab, t in o.closed_loop}}))
+    else:
+        for n, e in r.estimates.items():
+            se = "" if e.se is None else f" +- {e.se:.3g}"
+            print(f"  {n:10s} {e.value:12.6g}{se:14s} {e.status}")
+        for lab, t in o.closed_loop:
+            print(f"closed loop, {lab}: SSRMS {', '.join(f'{v:.3f}' for v in t.metrics.ssrms_deg)} deg")
+        print(f"participant file: {o.participant_file}\nreport: {o.report[0]}\n        {o.report[1]}")
+    _report_compilation()
+    return 0
+
+
+def _add_sensor_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--encoder-counts", type=int, default=None,
+                   help="simulated leg: quantise the angle with this encoder [counts/rev] (default: the plant's own)")
+    p.add_argument("--torque-noise-nm", type=float, default=0.0,
+                   help="simulated leg: white load-cell noise [N m] in isometric tests (default 0)")
+
+
+def _add_identification_commands(sub: Any) -> None:
+    """``collect-id``, ``identify``."""
+    p = sub.add_parser("collect-id", help="run the identification battery (pendulum, recruitment, force-angle, "
+                       "activation, dynamic, fatigue) and save every test")
+    p.add_argument("--participant", default="P1", help="whose current limit and range (name or .toml file)")
+    p.add_argument("--plant", choices=("exact", "virtual"), default="exact", help="simulated leg")
+    p.add_argument("--plant-participant", default=None, help="the simulated leg follows this participant")
+    p.add_argument("--rig", default=None, help="a rig file (RIG.toml): the battery on real hardware, with prompts")
+    p.add_argument("--seed", type=int, default=0, help="seed of the virtual participant and the sensor noise")
+    _add_sensor_options(p)
+    p.add_argument("--tests", default=None, help="comma-separated subset of the tests (default: all six)")
+    p.add_argument("--skip-fatigue", action="store_true", help="leave the (optional) fatigue test out")
+    p.add_argument("--rest-s", type=float, default=60.0, help="rest between tests on a rig [s] (default 60)")
+    p.add_argument("--realtime", action="store_true", help="pace the simulated leg in real time")
+    p.add_argument("--out", required=True, help="battery folder (one sub-folder per test)")
+    p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
+    p.set_defaults(func=_cmd_collect_id)
+
+    p = sub.add_parser("identify", help="fit a participant file to a battery, with a validation report")
+    p.add_argument("data", help="battery folder (from fesmpc collect-id)")
+    p.add_argument("--out", required=True, help="participant file to write (.toml)")
+    p.add_argument("--report", default=None, help="report folder (default: <out stem>_report next to --out)")
+    g = p.add_argument_group("segment (not identifiable from kinematics: inputs)")
+    g.add_argument("--mass-kg", type=float, default=None, help="shank-foot mass [kg]")
+    g.add_argument("--com-m", type=float, default=None, help="knee axis to the shank-foot centre of mass [m]")
+    g.add_argument("--inertia-kgm2", type=float, default=None, help="shank-foot inertia about the knee [kg m^2]")
+    g.add_argument("--body-mass-kg", type=float, default=None, help="body mass [kg] (Winter's table)")
+    g.add_argument("--shank-length-m", type=float, default=None, help="knee to medial malleolus [m] (Winter's table)")
+    p.add_argument("--template", default="P1", help="starting values, literature values and weights (default P1)")
+    p.add_argument("--name", default=None, help="name of the fitted participant (default: the file's stem)")
+    p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop check")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing file and report")
+    p.add_argument("--json", action="store_true", help="print the estimates as JSON")
+    p.set_defaults(func=_cmd_identify)
+
+
 # ----------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fesmpc`` (angles in degrees)."""
@@ -312,6 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_commands(sub)
     _add_session_commands(sub)
     _add_reproduce_command(sub)
+    _add_identification_commands(sub)
     return parser
 
 
@@ -358,7 +483,9 @@ def _add_session_commands(sub: Any) -> None:
     p.add_argument("--plant-participant", default=None,
                    help="the simulated leg follows this participant (name or file) while the controller uses "
                         "--participant: a model-mismatch study")
-    p.add_argument("--controller", choices=("nmpc", "pid", "lqr"), default="nmpc", help="feedback law")
+    p.add_argument("--controller", choices=("nmpc", "pid", "lqr"), default="nmpc",
+                   help="feedback law (identification protocols, id-*, are open loop and ignore it)")
+    _add_sensor_options(p)
     p.add_argument("--iterations", type=int, default=5, help="NMPC gradient iterations per step (default 5)")
     p.add_argument("--step", choices=("adaptive", "bb"), default="adaptive", help="NMPC step-size rule")
     p.add_argument("--terminal", choices=("fixed", "per_reference"), default="fixed",

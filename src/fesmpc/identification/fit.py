@@ -261,22 +261,30 @@ def _stage(state: _State, free: list[str], tests: tuple[str, ...], *, loss: str 
 
 
 def _fit_delay(state: _State) -> None:
-    """Electromechanical delay by a grid search (multiples of the model's substep) of the activation test's
-    cost with the activation time constant and the strength refitted at each delay."""
+    """Electromechanical delay by a grid search of the activation test's cost, with the activation time
+    constant and the strength refitted at each delay: every 10 ms up to ``max_delay_s``, then every model
+    substep (2 ms) within 10 ms of the best."""
     h = 0.01 / state.opts.substeps
-    grid = np.arange(0.0, state.opts.max_delay_s + 1e-12, h)
-    best = (math.inf, 0.0, {})
     start = dict(state.values)
-    for d in grid:
-        state.values.clear()
-        state.values.update(start)
-        state.delay_s = float(d)
-        cost = state.problem(["Ta", "Fmax"], ("activation",)).solve(max_nfev=20)
-        if cost < best[0]:
-            best = (cost, float(d), dict(state.values))
+    costs: dict[float, tuple[float, dict[str, float]]] = {}
+
+    def cost(d: float) -> float:
+        d = round(d / h) * h
+        if d not in costs:
+            state.values.clear()
+            state.values.update(start)
+            state.delay_s = d
+            costs[d] = (state.problem(["Ta", "Fmax"], ("activation",)).solve(max_nfev=20), dict(state.values))
+        return costs[d][0]
+
+    coarse = np.arange(0.0, state.opts.max_delay_s + 1e-12, 0.01)
+    best = min(coarse, key=cost)
+    for d in np.arange(max(0.0, best - 0.01), min(state.opts.max_delay_s, best + 0.01) + 1e-12, h):
+        cost(float(d))
+    d_best = min(costs, key=lambda d: costs[d][0])
     state.values.clear()
-    state.values.update(best[2])
-    state.delay_s = best[1]
+    state.values.update(costs[d_best][1])
+    state.delay_s = d_best
 
 
 def identify(battery: BatteryData, options: FitOptions | None = None) -> IdentificationResult:
