@@ -108,3 +108,27 @@ def test_leg_rests_at_passive_equilibrium(p1):
     for _ in range(300):
         leg.write(0.0)
     assert leg.x[0] == pytest.approx(KneeModel(p1.params).rest_angle, abs=1e-9)
+
+
+@pytest.mark.parametrize("locked", [None, 40 * DEG])
+def test_open_loop_simulate_equals_reading_and_writing_sample_by_sample(p1, locked):
+    """``simulate`` (one compiled call, what the identification fit uses) is the session's read-then-write,
+    delay, fatigue and lock included; it reads the true values (no sensor noise)."""
+    u = np.random.default_rng(3).uniform(0.0, 0.7, 400)
+    cfg = PlantConfig(delay_s=0.03, fatigue=True, encoder_counts=4000, torque_noise_Nm=0.5, seed=2)
+    a = SimulatedLeg(p1.params, config=cfg, locked_angle=locked)
+    b = SimulatedLeg(p1.params, config=cfg, locked_angle=locked)
+    theta, torque = [], []
+    for uk in u:
+        theta.append(a.x[0])
+        torque.append(a.torque())
+        a.write(uk)
+    th, tq = b.simulate(u)
+    assert np.array_equal(th, theta) and np.array_equal(tq, torque)
+    assert np.array_equal(a.x, b.x) and a.t == pytest.approx(b.t)
+    if locked is not None:
+        assert tq.max() > 5.0  # the muscle pulled on the locked arm
+        noisy = np.array([b.read().torque_Nm for _ in range(200)])  # readings do carry the load cell's noise
+        assert 0.3 < noisy.std() < 0.7
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        b.simulate(np.array([0.2, 1.5]))

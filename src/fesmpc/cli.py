@@ -186,7 +186,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .runtime.loop import EmergencyStop
 
     try:
-        result = run(cfg)
+        result = run(cfg, operator=_operator_prompt if args.rig is not None else None)
     except EmergencyStop as err:
         print(f"fesmpc run: emergency stop ({err}); stimulation is off", file=sys.stderr)
         return 143
@@ -200,7 +200,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(_dump(metrics))
     else:
         m = result.metrics
-        print(f"{cfg.protocol} | participant {cfg.participant} | plant {cfg.plant} | controller {cfg.controller}")
+        ctrl = result.metadata.get("controller", cfg.controller)  # "open-loop" for an identification test
+        print(f"{cfg.protocol} | participant {cfg.participant} | plant {cfg.plant} | controller {ctrl}")
         print("transient RMS [deg]:", ", ".join(f"{v:.3f}" for v in m.transient_rms_deg) or "-")
         print("steady-state RMS [deg]:", ", ".join(f"{v:.3f}" for v in m.ssrms_deg) or "-")
         print(f"RMS current [mA]: {m.rms_current_mA:.2f}")
@@ -208,7 +209,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"peak isometric torque [N m]: {m.peak_torque_Nm:.2f}   NT-T integral [s]: {m.ntt_s:.2f}")
         st = m.step_time_us
         print(f"controller time per step [us]: mean {st['mean']:.1f}, median {st['median']:.1f}, "
-              f"p99 {st['p99']:.1f}, max {st['max']:.1f} (chapter: 2000 us average)")
+              f"p99 {st['p99']:.1f}, max {st['max']:.1f}" + (" (chapter: 2000 us average)" if ctrl == "nmpc" else ""))
         if out is not None:
             print(f"results written to {out}")
         timing = result.metadata.get("timing", {})

@@ -229,9 +229,18 @@ def run_protocol(
     return _run(cfg, part, proto)
 
 
-def run(cfg: RunConfig) -> TrialResult:
-    """Run the trial described by ``cfg`` (on the in-process leg, or on a network rig)."""
-    return _run(cfg, load_participant(cfg.participant), load_protocol(cfg.protocol))
+def run(cfg: RunConfig, *, operator=None) -> TrialResult:
+    """Run the trial described by ``cfg`` (on the in-process leg, or on a network rig).
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The trial.
+    operator : callable, optional
+        For an identification test on a rig: asked ``operator(index, phase)`` before each phase, to have the
+        experimenter set the arm up (see :func:`~fesmpc.experiments.idrun.run_identification`).
+    """
+    return _run(cfg, load_participant(cfg.participant), load_protocol(cfg.protocol), operator)
 
 
 def _session_options(cfg: RunConfig, rig_kind: str):
@@ -287,11 +296,11 @@ def _taps(cfg: RunConfig) -> list:
     return [LslTap()]
 
 
-def _run(cfg: RunConfig, part: Participant, proto) -> TrialResult:
+def _run(cfg: RunConfig, part: Participant, proto, operator=None) -> TrialResult:
     if not isinstance(proto, Protocol):  # an identification test: open loop, phase by phase
         from .idrun import run_identification
 
-        return run_identification(cfg, part, proto)
+        return run_identification(cfg, part, proto, operator)
     if cfg.encoder_counts is not None or cfg.torque_noise_Nm:
         raise InputError("`encoder_counts` and `torque_noise_Nm` apply to identification tests only")
     proto.check_for(part)

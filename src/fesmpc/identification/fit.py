@@ -72,6 +72,9 @@ class FitOptions:
         Robust loss of the joint and fatigue fits (``scipy.optimize.least_squares``), in noise units.
     name : str
         Name of the fitted participant.
+    sparse_jacobian : bool
+        Re-simulate only the tests a parameter acts on when differencing (False: all of them; the same fit,
+        slower: the benchmark's peer).
     """
 
     segment: SegmentInputs | None = None
@@ -85,6 +88,7 @@ class FitOptions:
     loss: str = "soft_l1"
     f_scale: float = 3.0
     name: str = "fitted"
+    sparse_jacobian: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.substeps, int) and 1 <= self.substeps <= 50):
@@ -115,7 +119,7 @@ class _State:
 
     def problem(self, free: list[str], tests: tuple[str, ...]) -> Problem:
         return Problem(self.battery, self.values, free, tests, self.bounds, self.scale, self.sigma, self.delay_s,
-                       self.opts.substeps, self.counter)
+                       self.opts.substeps, self.counter, self.opts.sparse_jacobian)
 
 
 def _initial_values(battery: BatteryData, template: Participant, segment: SegmentInputs) -> dict[str, float]:

@@ -120,6 +120,9 @@ class Problem:
         Electromechanical delay [s] and RK4 substeps of the model.
     counter : SimulationCounter
         Counts the simulations.
+    sparse : bool
+        Difference only the units a parameter acts on (False: every unit for every parameter, as a plain
+        finite-difference Jacobian does; the same numbers, for comparison).
     """
 
     battery: BatteryData
@@ -132,6 +135,7 @@ class Problem:
     delay_s: float
     substeps: int
     counter: SimulationCounter
+    sparse: bool = True
     _units: list[tuple[Unit, list[np.ndarray]]] = field(default_factory=list, init=False, repr=False)
     _cache: tuple[np.ndarray, list[np.ndarray]] | None = field(default=None, init=False, repr=False)
 
@@ -185,7 +189,7 @@ class Problem:
             xj[j] += h
             v = self._with(xj)
             for k, (unit, meas) in enumerate(self._units):
-                if _acts_on(name, unit):
+                if not self.sparse or _acts_on(name, unit):
                     jac[offsets[k]:offsets[k + 1], j] = (self._unit_residual(v, unit, meas) - base[k]) / h
         return jac
 
