@@ -163,8 +163,6 @@ def test_invalid_identification_file_names_file_and_field(tmp_path, case):
         assert part in msg, f"{part!r} not in message:\n{msg}"
 
 
-@pytest.mark.xfail(strict=True, reason="a negative `current_mA` time passes validation (the check starts from "
-                   "-inf, not 0) although the message's rule is [0, duration_s); the current then starts at t=0")
 def test_negative_current_time_is_refused(tmp_path):
     path = _write(tmp_path, "neg.toml", _HEAD.format(test="recruitment")
                   + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\ncurrent_mA = [[-1.0, 10.0]]\n')
@@ -223,9 +221,6 @@ def test_staircase_default_top_follows_each_participant(tmp_path):
         np.testing.assert_array_equal(phase.currents_mA(part, DT), _staircase_expected(1.0, levels, 0.1, 0.1))
 
 
-@pytest.mark.xfail(strict=True, reason="a staircase without top_mA whose first_mA is above the participant's "
-                   "limit is silently clipped to one level at the limit (np.arange is empty, the top is appended), "
-                   "so check_for passes, against the documented 'never clipped' rule")
 def test_staircase_starting_above_the_limit_is_refused(tmp_path, P1):
     path = _write(tmp_path, "st80.toml", _HEAD.format(test="recruitment")
                   + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
@@ -235,8 +230,6 @@ def test_staircase_starting_above_the_limit_is_refused(tmp_path, P1):
         proto.check_for(P1)
 
 
-@pytest.mark.xfail(strict=True, reason="a staircase with top_mA below first_mA is accepted and sends one level "
-                   "at top_mA (never first_mA): the contradictory file is not refused")
 def test_staircase_top_below_first_is_refused(tmp_path):
     path = _write(tmp_path, "sttop.toml", _HEAD.format(test="recruitment")
                   + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
@@ -648,9 +641,6 @@ def test_trial_without_timeseries_is_named(copy):
         load_battery(copy)
 
 
-@pytest.mark.xfail(strict=True, reason="a timeseries.csv without one of its columns (here torque_Nm) makes "
-                   "TimeSeries.read_csv raise TypeError (missing constructor argument), which load_battery does not "
-                   "catch: a crash with a traceback instead of a BatteryDataError naming the file")
 def test_csv_missing_a_column_is_a_battery_error(copy):
     csv_path = copy / "recruitment" / "timeseries.csv"
 
@@ -691,9 +681,6 @@ def test_winter_segment_out_of_range(args, name, rng):
     assert f"`{name}`" in msg and rng in msg
 
 
-@pytest.mark.xfail(strict=True, reason="winter_segment(250, 0.7), both inside their documented ranges, raises "
-                   "'segment input `J` must be in [0.01, 3.0] kg m^2' (J = 4.04): the error names neither argument "
-                   "the user gave; the documented ranges are not jointly accepted")
 def test_winter_segment_documented_corner_is_accepted_or_names_the_arguments():
     try:
         seg = winter_segment(250.0, 0.7)
@@ -793,8 +780,6 @@ def test_collect_id_unknown_test(capsys, tmp_path):
     assert not out.exists()  # refused before anything is written
 
 
-@pytest.mark.xfail(strict=True, reason="collect-id --tests pendulum,pendulum runs the test once and completes, "
-                   "but exits 3 (a stopped session) because it compares len(results) with the duplicated list")
 def test_collect_id_duplicated_test_is_not_reported_as_stopped(capsys, tmp_path):
     out = tmp_path / "b"
     rc, err = _cli(capsys, ["collect-id", "--out", str(out), "--tests", "pendulum,pendulum"])

@@ -316,7 +316,8 @@ def _cmd_collect_id(args: argparse.Namespace) -> int:
     from .experiments.run import RunConfig
     from .identification.battery import collect
 
-    tests = [t for t in (args.tests.split(",") if args.tests else TESTS) if not (args.skip_fatigue and t == "fatigue")]
+    asked = dict.fromkeys(args.tests.split(",") if args.tests else TESTS)  # in order, each once
+    tests = [t for t in asked if not (args.skip_fatigue and t == "fatigue")]
     cfg = RunConfig(participant=args.participant, plant=args.plant, seed=args.seed, rig=args.rig,
                     plant_participant=args.plant_participant, encoder_counts=args.encoder_counts,
                     torque_noise_Nm=args.torque_noise_nm, realtime=args.realtime)

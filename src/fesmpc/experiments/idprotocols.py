@@ -57,6 +57,13 @@ class _Staircase(StrictModel):
     rest_s: float = Field(ge=0, le=600, allow_inf_nan=False)
 
 
+    @model_validator(mode="after")
+    def _top(self) -> "_Staircase":
+        if self.top_mA is not None and self.top_mA < self.first_mA:
+            raise InputError(f"`top_mA` ({self.top_mA}) must not be below first_mA ({self.first_mA})")
+        return self
+
+
 class _Random(StrictModel):
     start_s: float = Field(default=0.0, ge=0, allow_inf_nan=False)
     low_u: float = Field(ge=0, le=1, allow_inf_nan=False)
@@ -102,7 +109,7 @@ class _Phase(StrictModel):
                 if len(pair) != 2:
                     raise InputError(f"`current_mA` entry {i} must be a pair [t_s, mA] (got {pair})")
                 t, c = pair
-                if not (math.isfinite(t) and prev < t < self.duration_s):  # type: ignore[operator]
+                if not (math.isfinite(t) and 0 <= t < self.duration_s and t > prev):  # type: ignore[operator]
                     raise InputError(f"`current_mA` entry {i}: times must increase within the phase's "
                                      f"[0, {self.duration_s}) s (got {t})")
                 if not (math.isfinite(c) and 0 <= c <= 150):
@@ -170,6 +177,9 @@ class Phase:
         if "staircase" in sched:
             s = sched["staircase"]
             top = s["top_mA"] if s["top_mA"] is not None else participant.stimulation.I_max_mA
+            if s["first_mA"] > top:  # a staircase that would start above its top is refused, never clipped
+                raise InputError(f"staircase `first_mA` = {s['first_mA']:g} mA is above its top, {top:g} mA "
+                                 f"(participant {participant.name}'s limit I_max_mA unless top_mA is given)")
             levels = list(np.arange(s["first_mA"], top - 1e-9, s["step_mA"])) + [top]
             n_on, n_rest = int(round(s["on_s"] / dt)), int(round(s["rest_s"] / dt))
             parts = [np.zeros(int(round(s["start_s"] / dt)))]
@@ -251,7 +261,11 @@ class IdentificationProtocol:
             Sampling period [s].
         """
         limit = participant.stimulation.I_max_mA
-        for i, c in enumerate(self.currents_mA(participant, dt)):
+        for i, phase in enumerate(self.phases):
+            try:
+                c = phase.currents_mA(participant, dt)
+            except InputError as err:
+                raise InputError(f"protocol {self.source}: field `phase[{i}]`: {err}") from None
             if c.size and c.max() > limit + 1e-9:
                 raise InputError(
                     f"protocol {self.source}: field `phase[{i}]` asks for {c.max():g} mA, above participant "

@@ -68,5 +68,11 @@ def winter_segment(body_mass_kg: float, shank_length_m: float) -> SegmentInputs:
         raise InputError(f"`shank_length_m` must be in [0.2, 0.7] m, got {shank_length_m!r}")
     fm, fc, fr = WINTER_LEG_FOOT
     m = fm * body_mass_kg
-    return SegmentInputs(m=m, l=fc * shank_length_m, J=m * (fr * shank_length_m) ** 2,
-                         source=f"Winter (2009) Table 4.1 from body mass {body_mass_kg:g} kg, shank {shank_length_m:g} m")
+    try:
+        return SegmentInputs(m=m, l=fc * shank_length_m, J=m * (fr * shank_length_m) ** 2,
+                             source=f"Winter (2009) Table 4.1 from body mass {body_mass_kg:g} kg, "
+                                    f"shank {shank_length_m:g} m")
+    except InputError as err:
+        raise InputError(f"`body_mass_kg` = {body_mass_kg:g} kg with `shank_length_m` = {shank_length_m:g} m give "
+                         f"a segment outside what the fit accepts ({err}); measure the segment and give it directly "
+                         "(--mass-kg, --com-m, --inertia-kgm2)") from None

@@ -24,6 +24,8 @@ __all__ = ["PhaseData", "TestData", "BatteryData", "BatteryDataError", "load_bat
 
 #: Tests the fit needs; ``fatigue`` is optional.
 REQUIRED_TESTS: tuple[str, ...] = ("pendulum", "recruitment", "force_angle", "activation", "dynamic")
+#: Columns of ``timeseries.csv`` the fit reads.
+NEEDED_COLUMNS: tuple[str, ...] = ("t_s", "theta_meas_deg", "current_mA", "torque_Nm")
 #: Shortest phase the fit accepts [s].
 MIN_PHASE_S = 1.0
 
@@ -132,9 +134,15 @@ def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
     csv = folder / "timeseries.csv"
     if not csv.is_file():
         raise BatteryDataError(f"{folder}: no timeseries.csv (a trial folder as fesmpc run --out writes it)")
+    with open(csv, newline="") as fh:
+        header = fh.readline().strip().split(",")
+    missing = [c for c in NEEDED_COLUMNS if c not in header]
+    if missing:
+        raise BatteryDataError(f"{csv}: column(s) {', '.join(missing)} missing (the fit needs "
+                               f"{', '.join(NEEDED_COLUMNS)})")
     try:
         series = TimeSeries.read_csv(csv)
-    except (ValueError, IndexError) as err:
+    except (ValueError, IndexError, TypeError) as err:
         raise BatteryDataError(f"{csv}: not a time series fesmpc wrote ({err})") from None
     if len(series) < 2:
         raise BatteryDataError(f"{csv}: too short a record ({len(series)} samples)")
