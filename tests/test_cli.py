@@ -104,7 +104,7 @@ def test_an_internal_error_is_a_crash_not_bad_input(monkeypatch, capsys):
 
     run_module = sys.modules["fesmpc.experiments.run"]
 
-    def broken(cfg):
+    def broken(cfg, **kwargs):
         raise ValueError("operands could not be broadcast together")  # what a bug looks like
 
     monkeypatch.setattr(run_module, "run", broken)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import platform
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np

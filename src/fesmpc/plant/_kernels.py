@@ -7,7 +7,6 @@ Kept small; the Python class :class:`fesmpc.plant.SimulatedLeg` validates, alloc
 import math
 
 import numba
-import numpy as np
 
 from fesmpc.model._kernels_hill import muscle_torque, rhs4 as rhs
 
