@@ -9,6 +9,7 @@ current range, Winter's fractions), not taken from the package.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import shutil
 from pathlib import Path
@@ -138,9 +139,9 @@ INVALID_FILES = {
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
         'staircase = { first_mA = 4.0, step_mA = 0.0, on_s = 1.0, rest_s = 1.0 }\n',
         ["phase.0.staircase.step_mA", "greater than 0"]),
-    "angle above 120 deg": (
+    "angle above the safe 115 deg": (
         "recruitment", '[[phase]]\nsetup = "locked"\nangle_deg = 130.0\nduration_s = 2.0\n',
-        ["phase.0.angle_deg", "120"]),
+        ["phase.0.angle_deg", "115"]),
     "unknown setup": (
         "recruitment", '[[phase]]\nsetup = "clamped"\nangle_deg = 40.0\nduration_s = 2.0\n',
         ["phase.0.setup", "locked", "release", "free"]),
@@ -786,3 +787,45 @@ def test_collect_id_duplicated_test_is_not_reported_as_stopped(capsys, tmp_path)
     assert rc in (0, 2), err  # run once (0) or refused as a duplicate (2), not "stopped early" (3)
     if rc == 0:
         assert (out / "pendulum" / "timeseries.csv").is_file()
+
+
+# ============================================================================ 6. metadata and data the fit cannot use
+def _edit_meta(path: Path, edit) -> None:
+    meta = json.loads(path.read_text())
+    edit(meta)
+    path.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("edit, expected", [
+    (lambda m: m["identification"]["phases"][0].pop("start_s"), "identification.phases[0] needs setup"),
+    (lambda m: m["identification"]["phases"][0].update(setup="hanging"), "identification.phases[0] needs setup"),
+    (lambda m: m["identification"].update(test="sprint"), "identification.test must be one of"),
+    (lambda m: m.update(identification="pendulum"), "identification.test must be one of"),
+    (lambda m: m.update(stop_reason="stopped: sensor fault"), "stopped early (stopped: sensor fault)"),
+])
+def test_malformed_metadata_is_a_battery_error(copy, edit, expected):
+    _edit_meta(copy / "pendulum" / "metadata.json", edit)
+    with pytest.raises(BatteryDataError) as err:
+        load_battery(copy)
+    assert expected in str(err.value) and "pendulum" in str(err.value)
+
+
+def test_tests_of_different_legs_are_not_one_battery(copy):
+    _edit_meta(copy / "dynamic" / "metadata.json", lambda m: m.update(seed=5))
+    with pytest.raises(BatteryDataError, match=r"differ in `seed`"):
+        load_battery(copy)
+
+
+def test_a_gap_in_the_sampling_grid_is_named(copy):
+    csv_path = copy / "activation" / "timeseries.csv"
+    _edit_csv(csv_path, lambda header, data: [header] + data[:300] + data[301:] + [data[-1]])
+    with pytest.raises(BatteryDataError, match=r"gaps in column t_s|too short"):
+        load_battery(copy)
+
+
+def test_a_recruitment_test_whose_torque_never_rose_is_refused_by_the_fit(copy):
+    from fesmpc.identification import identify
+
+    _set_column(copy / "recruitment" / "timeseries.csv", "torque_Nm", "0.01")
+    with pytest.raises(BatteryDataError, match=r"recruitment.*not clearly above the load cell's noise"):
+        identify(load_battery(copy))

@@ -22,6 +22,10 @@ test = "dynamic"
 setup = "free"
 duration_s = 3.0
 current_mA = [[0.5, 8.0], [1.0, 40.0], [2.2, 0.0]]
+[[phase]]
+setup = "free"
+duration_s = 1.5
+current_mA = [[0.2, 30.0], [1.0, 0.0]]
 """
 LOCKED = """
 name = "id-short-activation"
@@ -62,7 +66,10 @@ def test_a_free_leg_test_runs_on_the_rig_with_currents_below_the_threshold(sim, 
         watcher.join()
     assert result.metadata["stop_reason"] == "completed"
     assert result.metadata["plant"] == "rig" and result.metadata["controller"] == "open-loop"
-    assert asked == [0]  # the experimenter was asked to set the leg up
+    assert asked == [0, 1]  # the experimenter was asked before each phase (each on its own stimulator session)
+    phases = result.metadata["identification"]["phases"]
+    assert [(p["start_s"], p["end_s"]) for p in phases] == [(0.0, 3.0), (3.0, 4.5)]
+    assert np.any(np.isclose(result.series.current_mA[result.series.t >= 3.0], 30.0))
     seen_arr = np.array(seen)
     # 8 mA is below P1's threshold (15 mA): a participant's own u could not express it; the device got it
     assert np.any(np.isclose(seen_arr, 8.0)) and np.any(np.isclose(seen_arr, 40.0))
@@ -76,6 +83,20 @@ def test_a_free_leg_test_runs_on_the_rig_with_currents_below_the_threshold(sim, 
 
 def test_a_locked_test_needs_the_rigs_torque_channel(sim, tmp_path):
     (tmp_path / "locked.toml").write_text(LOCKED)
+    asked: list[int] = []
     with pytest.raises(InputError, match=r"torque"):
-        run(RunConfig(protocol=str(tmp_path / "locked.toml"), participant="P1", rig=str(tmp_path / "rig.toml")))
+        run(RunConfig(protocol=str(tmp_path / "locked.toml"), participant="P1", rig=str(tmp_path / "rig.toml")),
+            operator=lambda i, phase: asked.append(i))
+    assert not sim.stim.stimulating and asked == []  # refused before the experimenter was asked anything
+
+
+def test_a_rig_without_an_operator_or_above_its_limit_is_refused(sim, tmp_path):
+    (tmp_path / "free.toml").write_text(FREE)
+    with pytest.raises(InputError, match=r"experimenter"):
+        run(RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "rig.toml")))
+    (tmp_path / "low.toml").write_text((tmp_path / "rig.toml").read_text().replace(
+        "[angle]", "current_limit_mA = 30\n\n[angle]"))
+    with pytest.raises(InputError, match=r"40 mA, above rig file .* limit 30 mA"):
+        run(RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "low.toml")),
+            operator=lambda i, phase: None)
     assert not sim.stim.stimulating

@@ -15,7 +15,7 @@ from typing import Any, Sequence
 from ._version import __version__
 from .control.defaults import DT_S, HORIZON
 from .devices.base import DeviceError
-from .errors import FesmpcError
+from .errors import FesmpcError, InputError
 
 __all__ = ["main", "build_parser"]
 
@@ -182,6 +182,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         load_rig_file(args.rig).require_angle()
         _quiet_device_libraries()
+    if args.rig is not None:
+        from .experiments.protocols import Protocol, load_protocol
+
+        if not isinstance(load_protocol(args.protocol), Protocol):  # an identification test on a rig
+            _confirm_on_rig(args.participant, [args.protocol])
     out = prepare_output_dir(args.out, overwrite=args.overwrite) if args.out else None
     from .runtime.loop import EmergencyStop
 
@@ -302,13 +307,48 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------- identification
+def _ask(prompt: str) -> str:
+    """A line from the experimenter at the terminal; a closed input is bad input, not a crash."""
+    try:
+        return input(prompt)
+    except EOFError:
+        raise InputError("the experimenter's input closed; nothing more is stimulated") from None
+
+
 def _operator_prompt(index: int, phase: Any) -> None:
     """Ask the experimenter to set the arm up for a phase on a rig (Enter goes on, Ctrl-C stops)."""
     angle = None if phase.angle is None else math.degrees(phase.angle)
     what = {"locked": f"lock the arm at {angle:g} deg (load cell connected)",
             "release": f"lift the leg to {angle:g} deg and hold it; after Enter, let go",
             "free": "unlock the arm and leave the leg free, at rest"}[phase.setup]
-    input(f"phase {index}: {what}, then press Enter (Ctrl-C stops, stimulation off) ")
+    _ask(f"phase {index}: {what}, then press Enter (Ctrl-C stops; nothing stimulates meanwhile) ")
+
+
+def _confirm_on_rig(participant: str, protocols: Sequence[Any]) -> None:
+    """Before identification tests on a rig: an experimenter at a terminal, who types the largest current the
+    tests will send (the participant's limit), having seen it per test."""
+    from .experiments.protocols import load_protocol
+    from .model import load_participant
+
+    if not sys.stdin.isatty():
+        raise InputError("identification tests on a rig ask the experimenter before each phase: run them from a "
+                           "terminal (standard input is not one)")
+    part = load_participant(participant)
+    tops = {}
+    for name in protocols:
+        proto = load_protocol(name)
+        tops[proto.name] = max(float(c.max(initial=0.0)) for c in proto.currents_mA(part, DT_S))
+    for name, top in tops.items():
+        print(f"  {name}: up to {top:g} mA")
+    top = max(tops.values())
+    typed = _ask(f"participant {part.name}: the tests send up to {top:g} mA (its limit I_max_mA = "
+                 f"{part.stimulation.I_max_mA:g} mA). Type {top:g} to confirm: ").strip()
+    try:
+        ok = abs(float(typed) - top) < 1e-9
+    except ValueError:
+        ok = False
+    if not ok:
+        raise InputError(f"not confirmed (typed {typed!r}); nothing was stimulated")
 
 
 def _cmd_collect_id(args: argparse.Namespace) -> int:
@@ -322,6 +362,9 @@ def _cmd_collect_id(args: argparse.Namespace) -> int:
                     plant_participant=args.plant_participant, encoder_counts=args.encoder_counts,
                     torque_noise_Nm=args.torque_noise_nm, realtime=args.realtime)
     if args.rig is not None:
+        from .identification.battery import BATTERY
+
+        _confirm_on_rig(args.participant, [BATTERY[t] for t in tests if t in BATTERY])
         _quiet_device_libraries()
 
     def report(test: str, result: Any) -> None:

@@ -245,7 +245,7 @@ def write_identification_report(out_dir: str | Path, data: IdReportData) -> tupl
                             title="closed-loop check: regulation"), fig_dir / "closed_loop")
     blocks: list[Block] = [Heading(1, data.title), Bullets(tuple(data.summary)), Heading(2, "Parameters"),
                            _parameter_table(data)]
-    not_id = [p for p in data.parameters if p.status in ("fixed", "conditional", "bound")]
+    not_id = [p for p in data.parameters if p.status in ("fixed", "conditional", "undetermined", "bound")]
     blocks.append(Heading(2, "Identifiability"))
     if not_id:
         blocks.append(Paragraph("Not measured as such by these data (never returned as if they were):"))
@@ -253,8 +253,8 @@ def write_identification_report(out_dir: str | Path, data: IdReportData) -> tupl
     else:
         blocks.append(Paragraph("Every fitted parameter was determined by the data."))
     if data.collinear:
-        blocks.append(Paragraph("Nearly collinear pairs (absolute correlation of 0.95 or more) in each stage's fit "
-                                "with all its parameters free, and in the joint fit:"))
+        blocks.append(Paragraph("Nearly collinear pairs in each stage's fit with all its parameters free, and in the "
+                                "joint fit:"))
         blocks.append(Bullets(tuple(f"{d}: {a} and {b}, correlation {r:+.3f}" for d, a, b, r in data.collinear)))
     blocks += [Heading(2, "Residuals"),
                DocTable("RMS residual of the fitted model per test", ("test", "channel", "RMS residual"),

@@ -182,6 +182,28 @@ class StimulatorIO:
         """Zero current at once (the next thing the thread sends), without closing."""
         self.set_currents(0.0)
 
+    def wait_off(self, timeout_s: float | None = None) -> bool:
+        """After :meth:`stop_now`: wait until the device has acknowledged zero current on every channel.
+
+        Returns False if it did not within ``timeout_s`` (default: from the protocol's acknowledgement deadline,
+        as :meth:`close`), or the thread failed or stopped; the caller then closes (the stop command).
+
+        Parameters
+        ----------
+        timeout_s : float, optional
+            Longest wait [s].
+        """
+        ack = float(getattr(self.protocol, "ack_timeout_s", 0.1))
+        deadline = time.monotonic() + (timeout_s if timeout_s is not None else max(1.0, 6 * ack + 0.5))
+        while time.monotonic() < deadline:
+            if not self.running:
+                return False
+            with self._cv:
+                if not self._pending and all(c == 0.0 for c in self._wanted) and all(c == 0.0 for c in self.sent):
+                    return True
+            time.sleep(self.poll_s / 4)
+        return False
+
     def close(self, timeout_s: float | None = None) -> None:
         """Stop stimulation (stop command, acknowledgement awaited), close the port and end the thread.
 

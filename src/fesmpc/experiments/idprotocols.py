@@ -53,7 +53,7 @@ class _Staircase(StrictModel):
     first_mA: float = Field(gt=0, le=150, allow_inf_nan=False)
     step_mA: float = Field(gt=0, le=50, allow_inf_nan=False)
     top_mA: float | None = Field(default=None, gt=0, le=150, allow_inf_nan=False)
-    on_s: float = Field(gt=0, le=60, allow_inf_nan=False)
+    on_s: float = Field(ge=0.05, le=60, allow_inf_nan=False)
     rest_s: float = Field(ge=0, le=600, allow_inf_nan=False)
 
 
@@ -83,7 +83,7 @@ class _Random(StrictModel):
 
 class _Phase(StrictModel):
     setup: Literal["locked", "release", "free"]
-    angle_deg: float | None = Field(default=None, ge=0, le=120, allow_inf_nan=False)
+    angle_deg: float | None = Field(default=None, ge=2, le=115, allow_inf_nan=False)  # the supervisor's safe range
     duration_s: float | None = Field(default=None, gt=0, le=1800, allow_inf_nan=False)
     current_mA: list[list[float]] | None = None
     staircase: _Staircase | None = None
@@ -117,8 +117,6 @@ class _Phase(StrictModel):
                 prev = t
         if self.random is not None and self.random.start_s >= self.duration_s:  # type: ignore[operator]
             raise InputError(f"`random.start_s` = {self.random.start_s} s is not inside the phase")
-        if self.setup == "free" and self.current_mA is None and self.random is None and self.staircase is None:
-            pass  # a rest with the leg free
         return self
 
 

@@ -34,7 +34,7 @@ from ..runtime.rig import SimulatedRig
 from ..runtime.safety import Supervisor, SupervisorConfig
 from .idprotocols import TESTS, IdentificationProtocol, Phase
 
-__all__ = ["run_identification", "current_scale", "Operator", "join_series", "noise_seed"]
+__all__ = ["run_identification", "current_scale", "Operator", "join_series", "noise_seed", "check_rig"]
 
 #: Asked before each phase on a rig (the experimenter locks the arm, lifts the leg...): ``(index, phase)``.
 Operator = Callable[[int, Phase], None]
@@ -91,29 +91,108 @@ def _setup_leg(leg, phase: Phase) -> None:
         leg.unlock(to_rest=True)
 
 
-def _open(cfg, part: Participant, proto: IdentificationProtocol, scale: Stimulation, dt: float):
-    """``(rig, leg)``: the simulated leg (``leg`` set) or a hardware rig (``leg`` None)."""
+def check_rig(cfg, protocols: list[IdentificationProtocol], part: Participant) -> None:
+    """Refuse, before anything is opened or stimulated, what a rig cannot do for these tests: the UDP rig (its
+    protocol carries normalised stimulation in the rig's own participant range, not mA from 0), a locked test
+    without a ``[torque]`` sensor, a schedule above the rig file's own current limit, and the options the
+    identification runner does not support (the crash-safe log, LSL).
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The trial settings.
+    protocols : list of IdentificationProtocol
+        The tests to run.
+    part : Participant
+        Whose current limit.
+    """
+    if cfg.log or cfg.lsl:
+        raise InputError("identification tests do not write the crash-safe session log or LSL streams yet "
+                         "(each test's folder holds its data); leave out --log / --lsl")
     if cfg.rig is None:
-        truth = load_participant(cfg.plant_participant) if cfg.plant_participant else part
-        leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, fatigue=proto.fatigue,
-                         encoder_counts=cfg.encoder_counts, torque_noise_Nm=cfg.torque_noise_Nm,
-                         noise_seed=noise_seed(cfg.seed, proto.test))
-        felt = truth.stimulation
-        return SimulatedRig(leg, lambda u: felt.u_for_current(float(scale.current_mA(u)))), leg
+        return
     if cfg.rig.startswith("udp://"):
         raise InputError("identification tests need currents in mA from 0, which the UDP rig protocol (normalised "
                          "stimulation in the rig's own participant range) cannot carry; use a rig file (--rig RIG.toml)")
     from ..devices.rigfile import load_rig_file
+
+    rig_file = load_rig_file(cfg.rig)
+    rig_file.require_angle()
+    limit = part.stimulation.I_max_mA
+    rig_limit = rig_file.stimulator.limit_mA
+    for proto in protocols:
+        if proto.locked and rig_file.torque is None:
+            raise InputError(f"test {proto.test!r} measures isometric torque, but rig file {cfg.rig} has no [torque] "
+                             "sensor")
+        top = max((c.max(initial=0.0) for c in proto.currents_mA(part, DT_S)), default=0.0)
+        if rig_limit is not None and top > min(limit, rig_limit) + 1e-9:
+            raise InputError(f"test {proto.test!r} sends up to {top:g} mA, above rig file {cfg.rig}'s limit "
+                             f"{rig_limit:g} mA (refused, not clipped: lower the participant's I_max_mA)")
+
+
+def _simulated(cfg, part: Participant, proto: IdentificationProtocol, scale: Stimulation, dt: float):
+    """The in-process simulated leg as a rig, and the leg."""
+    truth = load_participant(cfg.plant_participant) if cfg.plant_participant else part
+    leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, fatigue=proto.fatigue,
+                     encoder_counts=cfg.encoder_counts, torque_noise_Nm=cfg.torque_noise_Nm,
+                     noise_seed=noise_seed(cfg.seed, proto.test))
+    felt = truth.stimulation
+    return SimulatedRig(leg, lambda u: felt.u_for_current(float(scale.current_mA(u)))), leg
+
+
+def _hardware(cfg, part: Participant, scale: Stimulation):
+    """The hardware rig of a test, started."""
+    from ..devices.rigfile import load_rig_file
     from ..runtime.hardware import open_hardware_rig
 
     rig_file = load_rig_file(cfg.rig)
-    if proto.locked and rig_file.torque is None:
-        raise InputError(f"test {proto.test!r} measures isometric torque, but rig file {cfg.rig} has no [torque] "
-                         "sensor")
     hw = open_hardware_rig(rig_file, replace(part, stimulation=scale),
                            realtime_priority=cfg.realtime_priority or rig_file.realtime.priority)
-    hw.start()
-    return hw, None
+    try:
+        hw.start()
+    except BaseException:
+        hw.close()
+        raise
+    return hw
+
+
+class _BetweenPhases:
+    """A hardware rig across the phases of one test: the end of a phase's session sets zero current and waits
+    for the device to acknowledge it, instead of the stop that ends the rig; if the zero is not acknowledged,
+    the rig is stopped and closed (and the next phase faults). :meth:`close` is the real stop."""
+
+    def __init__(self, hw) -> None:
+        self.hw = hw
+        self.u_max = hw.u_max
+        self.events = hw.events
+
+    def read(self):
+        return self.hw.read()
+
+    def write(self, u: float) -> None:
+        self.hw.write(u)
+
+    @property
+    def stimulating(self) -> bool:
+        return self.hw.stimulating
+
+    def stop_stimulation(self) -> None:
+        io = self.hw.stimulator
+        io.stop_now()
+        self.hw.stimulating = False
+        if not io.wait_off():
+            self.hw.events.append({"kind": "stop_not_acknowledged",
+                                   "detail": "zero current after a phase not acknowledged: rig stopped"})
+            self.hw.close()
+
+    def true_state(self) -> None:
+        return None
+
+    def warmup(self) -> None:
+        """Nothing to load."""
+
+    def close(self) -> None:
+        self.hw.close()
 
 
 def _metadata(cfg, part: Participant, proto: IdentificationProtocol, leg, bounds: list[dict]) -> dict:
@@ -166,41 +245,54 @@ def run_identification(cfg, part: Participant, proto: IdentificationProtocol,
     """
     dt = DT_S
     proto.check_for(part, dt)
+    check_rig(cfg, [proto], part)
+    if cfg.rig is not None and operator is None:
+        raise InputError("an identification test on a rig needs the experimenter: give an operator (the command "
+                         "line asks before each phase)")
     scale = current_scale(part)
     currents = proto.currents_mA(part, dt)
-    rig, leg = _open(cfg, part, proto, scale, dt)
     estimator = StateEstimator(KneeModel(part.params).params.Ta, dt, cfg.velocity_filter_s)
     options = SessionOptions(realtime=bool(cfg.realtime or cfg.rig),
                              stop_file=None if cfg.stop_file is None else Path(cfg.stop_file))
     off = ReferenceTrajectory(KneeModel(part.params), ReferenceSchedule(((0.0, None),)), dt,
                               max(c.size for c in currents), HORIZON)
-    parts, events, bounds, stop_reason, timing = [], [], [], "completed", {}
+    leg = None
+    if cfg.rig is None:
+        rig, leg = _simulated(cfg, part, proto, scale, dt)
+    else:
+        rig = _BetweenPhases(_hardware(cfg, part, scale))
+    parts, events, bounds, stop_reason, timing = [], [], [], "completed", []
     t = 0.0
     try:
         for i, (phase, amps) in enumerate(zip(proto.phases, currents)):
             if leg is not None:
                 _setup_leg(leg, phase)
-            elif operator is not None:
-                operator(i, phase)
+            else:
+                operator(i, phase)  # the experimenter sets the arm up, the device at zero current
             supervisor = Supervisor(SupervisorConfig(u_max=min(1.0, getattr(rig, "u_max", 1.0))), dt=dt)
             rec = run_session(rig, estimator, OpenLoopStimulation(amps / scale.I_max_mA, dt), off, amps.size, scale,
                               supervisor=supervisor, options=options, t_offset=t)
             parts.append(rec.series)
             events += [e.to_dict() for e in rec.events]
+            # the phase spans its schedule on the sampling grid (a real-time loop that skipped a late sample has
+            # a gap in its rows, which the fit refuses rather than misplace)
+            n = amps.size if rec.completed else (round((rec.series.t[-1] - t) / dt) + 1 if len(rec.series) else 0)
             bounds.append({"index": i, "setup": phase.setup,
                            "angle_deg": None if phase.angle is None else math.degrees(phase.angle),
-                           "start_s": t, "end_s": t + len(rec.series) * dt})
-            t += len(rec.series) * dt
-            timing = rec.timing
+                           "start_s": t, "end_s": t + n * dt})
+            t += n * dt
+            timing.append(rec.timing)
             if not rec.completed:
                 stop_reason = rec.stop_reason
                 break
     finally:
         if leg is None:
-            rig.close()
+            seen = len(rig.events)
+            rig.close()  # the stop command, acknowledgement awaited, port closed
+            events += [{"t": t, **e} for e in rig.events[seen:]]  # what the stop itself reported
     series = join_series(parts)
     meta = _metadata(cfg, part, proto, leg, bounds)
     meta["stop_reason"] = stop_reason
-    meta["timing"] = timing
+    meta["timing"] = timing[-1] if len(timing) == 1 else {"phases": timing}
     metrics = Metrics([], [], rms_current_mA(series, (0.0, t)), step_time_stats_us(series))
     return TrialResult(series, metrics, meta, None, None, events)

@@ -3,8 +3,8 @@
 The six tests are the built-in protocols ``id-pendulum``, ``id-recruitment``, ``id-force-angle``,
 ``id-activation``, ``id-dynamic`` and (optional in a session) ``id-fatigue``; each is saved in the format of
 ``fesmpc run --out`` under ``OUT/<test>/``. On the simulated leg every test starts on a rested leg (a full
-recovery between tests); on a rig the battery waits ``rest_s`` between tests, counting down, and asks the
-experimenter to set the arm up before each phase.
+recovery between tests); on a rig the battery waits ``rest_s`` between tests and asks the experimenter to set
+the arm up before each phase.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Callable, Sequence
 
 from ..errors import InputError
 from ..experiments.idprotocols import TESTS
-from ..experiments.idrun import Operator, run_identification
+from ..experiments.idrun import Operator, check_rig, run_identification
 from ..experiments.protocols import load_protocol
 from ..experiments.run import RunConfig
 from ..model import load_participant
@@ -66,6 +66,10 @@ def collect(cfg: RunConfig, out: str | Path, *, tests: Sequence[str] = TESTS, re
     protocols = {t: load_protocol(BATTERY[t]) for t in order}
     for proto in protocols.values():
         proto.check_for(part)  # every test's currents within the limit before anything is stimulated
+    check_rig(cfg, list(protocols.values()), part)  # and what the rig can do, before the first test
+    if cfg.rig is not None and operator is None:
+        raise InputError("the battery on a rig needs the experimenter: give an operator (the command line asks "
+                         "before each phase)")
     root = prepare_output_dir(out, overwrite=overwrite)
     results: dict[str, TrialResult] = {}
     for k, test in enumerate(order):

@@ -124,13 +124,37 @@ class BatteryData:
         return next(iter(self.tests.values())).metadata
 
 
-def _phase_rows(series: TimeSeries, start_s: float, end_s: float) -> np.ndarray:
-    return series.window(start_s, end_s)
+_SETUPS = ("locked", "release", "free")
+
+
+def _phase_bounds(mp: Path, ident: Any) -> list[dict[str, Any]]:
+    """The ``identification.phases`` of a metadata file, checked."""
+    from ..experiments.idprotocols import TESTS
+
+    if not isinstance(ident, dict) or ident.get("test") not in TESTS:
+        raise BatteryDataError(f"{mp}: identification.test must be one of {', '.join(TESTS)} "
+                               f"(got {ident.get('test') if isinstance(ident, dict) else ident!r})")
+    bounds = ident.get("phases")
+    if not isinstance(bounds, list) or not bounds:
+        raise BatteryDataError(f"{mp}: identification.phases must be a non-empty list")
+    for i, b in enumerate(bounds):
+        ok = (isinstance(b, dict) and b.get("setup") in _SETUPS
+              and all(isinstance(b.get(k), (int, float)) and math.isfinite(b[k]) for k in ("start_s", "end_s"))
+              and b["end_s"] > b["start_s"] >= 0
+              and (b.get("angle_deg") is None or isinstance(b["angle_deg"], (int, float))))
+        if not ok:
+            raise BatteryDataError(f"{mp}: identification.phases[{i}] needs setup ({', '.join(_SETUPS)}), "
+                                   f"0 <= start_s < end_s and a numeric angle_deg or none (got {b!r})")
+    return bounds
 
 
 def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
     ident = meta["identification"]
-    test = ident.get("test")
+    bounds = _phase_bounds(folder / "metadata.json", ident)
+    test = ident["test"]
+    stop = meta.get("stop_reason", "completed")
+    if stop != "completed":
+        raise BatteryDataError(f"{folder}: test {test!r} stopped early ({stop}); run it again")
     csv = folder / "timeseries.csv"
     if not csv.is_file():
         raise BatteryDataError(f"{folder}: no timeseries.csv (a trial folder as fesmpc run --out writes it)")
@@ -150,16 +174,19 @@ def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
     if not (math.isfinite(dt) and 0 < dt <= 0.1):
         raise BatteryDataError(f"{csv}: column t_s is not a sampling grid (median step {dt!r} s)")
     phases = []
-    bounds = ident.get("phases") or []
-    if not bounds:
-        raise BatteryDataError(f"{folder / 'metadata.json'}: identification.phases is empty")
     for b in bounds:
         i = b.get("index")
-        m = _phase_rows(series, b["start_s"], b["end_s"])
+        m = series.window(b["start_s"], b["end_s"])
         n_expected = int(round((b["end_s"] - b["start_s"]) / dt))
-        if m.sum() < n_expected - 1:
+        if m.sum() < n_expected:
             raise BatteryDataError(f"{csv}: phase {i} should have {n_expected} samples "
-                                   f"({b['start_s']:g}-{b['end_s']:g} s), the record has {int(m.sum())}: too short")
+                                   f"({b['start_s']:g}-{b['end_s']:g} s), the record has {int(m.sum())}: too short "
+                                   "(or samples skipped by a late real-time loop)")
+        steps = np.diff(series.t[m])
+        if steps.size and not np.allclose(steps, dt, rtol=0.01):
+            raise BatteryDataError(f"{csv}: phase {i} has gaps in column t_s (a sample skipped at "
+                                   f"t = {series.t[m][1:][~np.isclose(steps, dt, rtol=0.01)][0]:g} s); the fit "
+                                   "needs every sample")
         if n_expected * dt < MIN_PHASE_S:
             raise BatteryDataError(f"{csv}: phase {i} lasts {n_expected * dt:g} s, below the {MIN_PHASE_S:g} s the fit needs")
         theta, current, torque = series.theta[m], series.current_mA[m], series.torque[m]
@@ -207,7 +234,7 @@ def load_battery(folder: str | Path, *, required: tuple[str, ...] = REQUIRED_TES
             continue
         try:
             meta = json.loads(mp.read_text())
-        except json.JSONDecodeError as err:
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise BatteryDataError(f"{mp}: not valid JSON ({err})") from None
         if not isinstance(meta, dict) or "identification" not in meta:
             continue  # a controller trial beside the battery: not ours
@@ -215,6 +242,11 @@ def load_battery(folder: str | Path, *, required: tuple[str, ...] = REQUIRED_TES
         if td.test in tests:
             raise BatteryDataError(f"test {td.test!r} appears twice: {tests[td.test].source} and {d}; keep one")
         tests[td.test] = td
+    for key in ("participant", "plant", "seed"):
+        values = {str(td.metadata.get(key)) for td in tests.values()}
+        if len(values) > 1:
+            raise BatteryDataError(f"battery folder {root}: its tests differ in `{key}` ({', '.join(sorted(values))}): "
+                                   "one battery is one participant on one leg")
     missing = [t for t in required if t not in tests]
     if missing:
         found = ", ".join(sorted(tests)) or "none"

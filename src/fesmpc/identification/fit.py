@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import InputError
 from ..model import KneeParams, Participant, load_participant
 from .anthropometry import SegmentInputs
-from .data import BatteryData
+from .data import BatteryData, BatteryDataError
 from .predict import MODEL_FIELDS, release_start, tare_name, torque_baseline
 from .problem import ACTIVE, DYNAMIC, FATIGUE, PASSIVE, Covariance, Problem, SimulationCounter
 from .result import IdentificationResult, ParameterEstimate
@@ -116,6 +116,7 @@ class _State:
     conditional: dict[str, str] | None = None  # name -> which fixed parameter it depends on
     pinned: set[str] = field(default_factory=set)  # fixed by a stage, determined by the joint fit
     collinear: list = field(default_factory=list)  # (tests, a, b, correlation) of each stage's first fit
+    undetermined: dict[str, str] = field(default_factory=dict)  # flagged, nothing to fix it at: name -> why
 
     def problem(self, free: list[str], tests: tuple[str, ...]) -> Problem:
         return Problem(self.battery, self.values, free, tests, self.bounds, self.scale, self.sigma, self.delay_s,
@@ -164,12 +165,19 @@ def _current_bounds(state: _State) -> None:
     levels, torques = _recruitment_levels(state.battery)
     top = float(levels.max())
     tmax = float(torques.max())
-    if not tmax > 0:
-        raise InputError(f"{state.battery['recruitment'].source}: no torque rose with the current in the recruitment "
-                         "test (is the torque channel connected, and the arm locked?)")
+    src = state.battery["recruitment"].source
+    noise = state.sigma.get("recruitment", _TORQUE_SIGMA)
+    if not tmax > 10 * noise:
+        raise BatteryDataError(f"{src}: the torque rose by at most {tmax:.3g} N m with the current in the recruitment "
+                               f"test, not clearly above the load cell's noise (~{noise:.2g} N m): is the torque "
+                               "channel connected, the arm locked, the current reaching the muscle?")
     low = float(levels[np.argmax(torques > 0.2 * tmax)])
-    high = float(levels[np.flatnonzero(torques < 0.8 * tmax)].max(initial=levels.min()))
-    high = max(high, low + 1e-3)
+    below = levels[(torques < 0.8 * tmax) & (levels > low)]
+    high = float(below.max()) if below.size else low
+    if not low < top:
+        raise BatteryDataError(f"{src}: only the top level of the staircase ({top:g} mA) moved the muscle: the "
+                               "threshold is not bracketed (start the staircase lower or step it finer)")
+    high = min(max(high, low + 1e-3), top - 1e-3)
     state.bounds["I_thr_mA"] = (0.0, low)
     state.bounds["I_sat_mA"] = (high, top)
     v = state.values
@@ -195,6 +203,9 @@ def _flagged(cov: Covariance, names: list[str], values: dict[str, float], opts: 
                     out.setdefault(a, f"correlation with {b} {corr[i, j]:+.3f}")
     se = cov.se
     for n in names:
+        if not (math.isfinite(se[n]) and se[n] > 0):
+            out.setdefault(n, "the data do not depend on it (no standard error)")
+            continue
         rel = se[n] / max(abs(values[n]), 1e-12)
         if rel >= opts.max_relative_se:
             out.setdefault(n, f"relative standard error {100 * rel:.0f} %")
@@ -225,6 +236,10 @@ def _stage(state: _State, free: list[str], tests: tuple[str, ...], *, loss: str 
     """Fit ``free`` to ``tests``, fixing undeterminable parameters one at a time; returns the covariance.
     With ``reopen`` the parameters earlier stages fixed are fitted again (another test may pin them)."""
     nuisance = [n for n in state.values if _nuisance_of(n, tests)]
+    for n in free:  # a bound, and whether the data determine it, are decided again by every stage
+        if state.fixed.get(n) == "bound":
+            del state.fixed[n]
+        state.undetermined.pop(n, None)
     if reopen:
         for n in free:
             if n in state.fixed and state.fixed[n] != "bound":
@@ -249,6 +264,9 @@ def _stage(state: _State, free: list[str], tests: tuple[str, ...], *, loss: str 
         if not fixable:
             for n in bound:
                 state.fixed.setdefault(n, "bound")
+            for n, why in flags.items():  # flagged, but without a stated value to fix it at: said so
+                if n not in bound:
+                    state.undetermined[n] = why
             for t in tests:
                 state.sigma[t] = cov.sigma[t]
             return cov
@@ -351,10 +369,13 @@ def _result(state: _State, stages: dict[str, Covariance], segment: SegmentInputs
             lo, hi = state.bounds[n]
             side = "upper" if state.values[n] >= (lo + hi) / 2 else "lower"
             note = ("at the top of the staircase: saturation not reached below it, so u = 1 there"
-                    if n == "I_sat_mA" else f"on its {side} bound [{lo:g}, {hi:g}]")
+                    if n == "I_sat_mA" and side == "upper" else f"on its {side} bound [{lo:g}, {hi:g}]")
             estimates[n] = ParameterEstimate(n, state.values[n], None, "bound", note)
         elif why is not None:
             estimates[n] = ParameterEstimate(n, state.values[n], None, "fixed", why)
+        elif n in state.undetermined:
+            estimates[n] = ParameterEstimate(n, state.values[n], se.get(n), "undetermined",
+                                             f"fitted, but the data do not determine it ({state.undetermined[n]})")
         elif n in state.conditional:
             estimates[n] = ParameterEstimate(n, state.values[n], se.get(n), "conditional",
                                              f"fitted with {state.conditional[n]} fixed (they are collinear in these data)")

@@ -44,19 +44,21 @@ class SimulationCounter:
     samples: int = 0
 
 
-def _acts_on(name: str, unit: Unit) -> bool:
-    """Whether parameter ``name`` changes the prediction of ``unit``."""
+def _acts_on(name: str, unit: Unit, free_leg: bool, stimulated: bool) -> bool:
+    """Whether parameter ``name`` changes the prediction of ``unit``, from what the unit holds: the passive
+    torques act only where the leg moves (a locked arm's load cell reads the muscle alone), the muscle's
+    parameters only where it is stimulated, force-velocity only where both, fatigue only in the fatigue test."""
     if name.startswith(("theta0[", "omega0[")):
         return unit.key == f"pendulum[{name[name.index('[') + 1:-1]}]"
     if name.startswith("tare["):
         return unit.test == name[5:name.index(":")]
-    if unit.test == "pendulum":
-        return name in PASSIVE
-    if unit.test in _ISOMETRIC:
-        return name in ACTIVE
-    if unit.test == "fatigue":
-        return name in ACTIVE or name in FATIGUE
-    return name not in FATIGUE  # dynamic: everything but fatigue
+    if name in PASSIVE:
+        return free_leg
+    if name in DYNAMIC:
+        return free_leg and stimulated
+    if name in FATIGUE:
+        return unit.test == "fatigue" and stimulated
+    return stimulated  # the muscle's strength, force-length, activation and recruitment
 
 
 @dataclass(frozen=True)
@@ -138,9 +140,15 @@ class Problem:
     sparse: bool = True
     _units: list[tuple[Unit, list[np.ndarray]]] = field(default_factory=list, init=False, repr=False)
     _cache: tuple[np.ndarray, list[np.ndarray]] | None = field(default=None, init=False, repr=False)
+    _content: list[tuple[bool, bool]] = field(default_factory=list, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._units = [(u, measured(self.battery[t], u)) for t in self.tests for u in units_of(self.battery[t])]
+        self._content = []
+        for u, _ in self._units:
+            phases = [self.battery[u.test].phases[i] for i in u.phases]
+            self._content.append((any(p.setup != "locked" for p in phases),
+                                  any(bool(np.any(p.current_mA > 0)) for p in phases)))
 
     # ------------------------------------------------------------------ vector <-> values
     def x(self) -> np.ndarray:
@@ -189,7 +197,7 @@ class Problem:
             xj[j] += h
             v = self._with(xj)
             for k, (unit, meas) in enumerate(self._units):
-                if not self.sparse or _acts_on(name, unit):
+                if not self.sparse or _acts_on(name, unit, *self._content[k]):
                     jac[offsets[k]:offsets[k + 1], j] = (self._unit_residual(v, unit, meas) - base[k]) / h
         return jac
 
@@ -235,8 +243,10 @@ class Problem:
         sigma: dict[str, list[float]] = {}
         inflation: dict[str, list[float]] = {}
         row = 0
+        n_clusters = 0
         for (unit, _), r in zip(self._units, blocks):
             n = max(1, int(round(CLUSTER_S / self.battery[unit.test].dt)))
+            n_clusters += -(-r.size // n)
             g = jac[row:row + r.size] * r[:, None]
             row += r.size
             for a in range(0, r.size, n):
@@ -246,7 +256,11 @@ class Problem:
             inflation[unit.test][1] += float(r @ r)
             sigma.setdefault(unit.test, []).extend(r.tolist())
         bread = np.linalg.pinv(jac.T @ jac)
-        cov = bread @ meat @ bread
+        n_obs, k = jac.shape
+        clusters = max(2, n_clusters)
+        # the usual small-sample correction of a cluster-robust covariance (few clusters understate it)
+        cr1 = clusters / (clusters - 1) * (n_obs - 1) / max(1, n_obs - k)
+        cov = cr1 * (bread @ meat @ bread)
         return Covariance(names, 0.5 * (cov + cov.T),
                           {t: float(np.sqrt(np.mean(np.square(v)))) * self.sigma[t] for t, v in sigma.items()},
                           {t: v[0] / v[1] if v[1] > 0 else 1.0 for t, v in inflation.items()})

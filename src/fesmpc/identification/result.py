@@ -2,7 +2,8 @@
 participant file (with its ``[identification]`` table) written from them.
 
 Statuses: ``measured`` (determined by the data, with a standard error), ``conditional`` (determined given a
-collinear partner that was fixed), ``fixed`` (not identifiable from the data: held at the template's value,
+collinear partner that was fixed), ``undetermined`` (fitted, but the data do not determine it and there is no
+stated value to fix it at: its value is a guess, its standard error large), ``fixed`` (not identifiable from the data: held at the template's value,
 with the reason), ``bound`` (ended on a bound, e.g. saturation never reached), ``input`` (mass, centre of mass,
 inertia: given, not fitted) and ``template`` (no test for it in the battery).
 """
@@ -46,7 +47,7 @@ class ParameterEstimate:
     se : float or None
         Standard error (None where not estimated from the data).
     status : str
-        ``measured``, ``conditional``, ``fixed``, ``bound``, ``input`` or ``template``.
+        ``measured``, ``conditional``, ``undetermined``, ``fixed``, ``bound``, ``input`` or ``template``.
     note : str
         Why (for every status other than ``measured``).
     """
@@ -169,7 +170,8 @@ class IdentificationResult:
             "rms_residual": {k: (math.degrees(x) if k in ("pendulum", "dynamic") else x)
                              for k, x in self.residual_rms.items()},
             "rms_residual_units": {k: ("deg" if k in ("pendulum", "dynamic") else "N m") for k in self.residual_rms},
-            "not_identifiable": [n for n, e in self.estimates.items() if e.status in ("fixed", "conditional")],
+            "not_identifiable": [n for n, e in self.estimates.items()
+                                 if e.status in ("fixed", "conditional", "undetermined")],
             "collinear": [{"data": d, "a": a, "b": b, "correlation": r} for d, a, b, r in self.collinear],
             "simulations": self.simulations,
         }

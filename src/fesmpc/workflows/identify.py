@@ -21,6 +21,7 @@ from ..analysis.idreport import BalanceRow, IdReportData, ParameterRow, TestTrac
 from ..errors import InputError, PathExistsError
 from ..experiments.run import run_protocol
 from ..identification import FitOptions, IdentificationResult, SegmentInputs, identify, load_battery
+from ..identification.predict import release_window
 from ..identification.result import UNITS, static_balance
 from ..model import Participant, load_participant
 from ..results import TrialResult
@@ -119,7 +120,8 @@ def _traces(result: IdentificationResult) -> list[TestTrace]:
         for unit, meas, pred in units:
             for i, m, p in zip(unit.phases, meas, pred):
                 ph = td.phases[i]
-                start = sum(len(td.phases[j]) for j in range(i)) + (len(ph) - len(m) if ph.setup == "release" else 0)
+                start = sum(len(td.phases[j]) for j in range(i)) + (release_window(ph.theta, td.dt)[0]
+                                                                     if ph.setup == "release" else 0)
                 t = (start + np.arange(len(m))) * td.dt
                 label = f"phase {i} ({ph.setup}{'' if ph.angle is None else f' {math.degrees(ph.angle):.0f} deg'})"
                 phases.append((label, t, m * scale, p * scale))
@@ -128,8 +130,7 @@ def _traces(result: IdentificationResult) -> list[TestTrace]:
     return out
 
 
-def _closed_loop(result: IdentificationResult, fitted: Participant, truth_src: str | None, plant: str,
-                 seed: int) -> tuple[list[tuple[str, TrialResult]], str]:
+def _closed_loop(fitted: Participant, truth_src: str | None, plant: str, seed: int) -> tuple[list[tuple[str, TrialResult]], str]:
     if truth_src is None:
         r = run_protocol("regulation", fitted, plant="virtual", seed=seed)
         return [("NMPC on the fitted model (its own virtual participant)", r)], (
@@ -158,21 +159,25 @@ def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutc
         raise InputError(f"--out must be a .toml participant file, got {out}")
     report_dir = Path(cfg.report) if cfg.report else out.with_name(f"{out.stem}_report")
     if not cfg.overwrite:
-        for p in (out, report_dir / "report.md"):
-            if p.exists():
-                raise PathExistsError(f"{p} exists; choose another path or pass --overwrite")
+        if out.exists():
+            raise PathExistsError(f"{out} exists; choose another path or pass --overwrite")
+        if report_dir.exists() and any(report_dir.iterdir()):
+            raise PathExistsError(f"report folder {report_dir} is not empty; choose another or pass --overwrite")
     battery = load_battery(cfg.data)
     meta = battery.metadata
     name = cfg.name or out.stem
     if progress:
         print(f"fitting {len(battery.tests)} tests from {battery.folder} ...", flush=True)
+    truth_src = truth_of(meta)
+    truth = load_participant(truth_src) if truth_src else None  # before anything is written
+    plant = str(meta.get("plant"))
+    seed = meta.get("seed", 0)
+    if not isinstance(seed, int) or seed < 0:
+        raise InputError(f"{battery.folder}: the tests' metadata has seed {seed!r}, not a non-negative integer")
     result = identify(battery, FitOptions(segment=cfg.segment, template=cfg.template, name=name))
     out.parent.mkdir(parents=True, exist_ok=True)
     result.write(out)
     fitted = load_participant(out)
-    truth_src = truth_of(meta)
-    plant, seed = str(meta.get("plant")), int(meta.get("seed", 0))
-    truth = load_participant(truth_src) if truth_src else None
     rows = [ParameterRow(n, UNITS.get(n, ""), e.value, e.se, e.status, e.note,
                          None if truth is None else _reference_value(truth, plant, seed, n))
             for n, e in result.estimates.items()]
@@ -188,7 +193,7 @@ def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutc
     if cfg.closed_loop:
         if progress:
             print("closed-loop check (regulation) ...", flush=True)
-        closed, note = _closed_loop(result, fitted, truth_src, plant, seed)
+        closed, note = _closed_loop(fitted, truth_src, plant, seed)
     summary = [
         f"data: {battery.folder} ({', '.join(battery.tests)}), plant {plant}"
         + (f", seed {seed}" if plant == "virtual" else "") + (f", leg of {truth_src}" if truth_src else ""),
@@ -203,7 +208,5 @@ def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutc
         parameters=rows, correlation_names=result.correlation_names, correlation=result.correlation,
         collinear=result.collinear, traces=_traces(result), balance=balance, closed_loop=closed, closed_loop_note=note,
     )
-    if report_dir.exists() and not cfg.overwrite and any(report_dir.iterdir()):
-        raise PathExistsError(f"report folder {report_dir} is not empty; choose another or pass --overwrite")
     md_html = write_identification_report(report_dir, data)
     return IdentifyOutcome(result, out, md_html, closed)
