@@ -100,3 +100,18 @@ def test_a_rig_without_an_operator_or_above_its_limit_is_refused(sim, tmp_path):
         run(RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "low.toml")),
             operator=lambda i, phase: None)
     assert not sim.stim.stimulating
+
+
+def test_the_command_line_needs_an_experimenter_at_a_terminal(sim, tmp_path, capsys):
+    """On a rig, `collect-id` and `run id-...` ask before each phase and have the largest current confirmed:
+    without a terminal (stdin piped or closed, as under pytest) they refuse before anything is stimulated."""
+    from fesmpc import cli
+
+    rc = cli.main(["collect-id", "--participant", "P1", "--rig", str(tmp_path / "rig.toml"), "--tests", "dynamic",
+                   "--out", str(tmp_path / "battery")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "run them from a terminal" in err
+    assert not (tmp_path / "battery").exists() and not sim.stim.stimulating
+    (tmp_path / "free.toml").write_text(FREE)
+    rc = cli.main(["run", str(tmp_path / "free.toml"), "--participant", "P1", "--rig", str(tmp_path / "rig.toml")])
+    assert rc == 2 and "run them from a terminal" in capsys.readouterr().err
