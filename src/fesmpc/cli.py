@@ -432,6 +432,41 @@ def _add_sensor_options(p: argparse.ArgumentParser) -> None:
                    help="simulated leg: white load-cell noise [N m] in isometric tests (default 0)")
 
 
+def _cmd_study(args: argparse.Namespace) -> int:
+    if args.example:
+        from .studies import EXAMPLE
+
+        print(EXAMPLE, end="")
+        return 0
+    if not args.study or not args.out:
+        raise InputError("give a study file and --out DIR (or --example to print one to start from)")
+    from .workflows.study import study
+
+    o = study(args.study, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+    run = o["run"]
+    if args.json:
+        print(_dump({"total": run.total, "ran": run.ran, "skipped": run.skipped, "failed": run.failed,
+                     "elapsed_s": run.elapsed_s, "mode": run.mode, "trials": str(run.trials_path),
+                     "report": [str(o["report_md"]), str(o["report_html"])]}))
+    else:
+        print(f"{run.total} trials: {run.ran} run ({run.mode}, {run.elapsed_s:.1f} s), {run.skipped} already done, "
+              f"{run.failed} failed now\nrows: {run.trials_path}\nreport: {o['report_md']}\n        {o['report_html']}")
+    _report_compilation()
+    return 0
+
+
+def _add_study_command(sub: Any) -> None:
+    p = sub.add_parser("study", help="a population study: many virtual participants, local processes or Dask")
+    p.add_argument("study", nargs="?", help="study file (.toml)")
+    p.add_argument("--out", default=None, help="output folder (a rerun on it resumes)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    p.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a Dask scheduler")
+    p.add_argument("--example", action="store_true", help="print a small example study and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the run's summary as JSON")
+    p.set_defaults(func=_cmd_study)
+
+
 def _add_identification_commands(sub: Any) -> None:
     """``collect-id``, ``identify``."""
     p = sub.add_parser("collect-id", help="run the identification battery (pendulum, recruitment, force-angle, "
@@ -482,6 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_session_commands(sub)
     _add_reproduce_command(sub)
     _add_identification_commands(sub)
+    _add_study_command(sub)
     return parser
 
 

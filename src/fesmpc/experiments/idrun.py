@@ -25,7 +25,7 @@ from ..control.open_loop import OpenLoopStimulation
 from ..control.reference import ReferenceSchedule, ReferenceTrajectory
 from ..errors import InputError
 from ..estimation import StateEstimator
-from ..model import KneeModel, Participant, Stimulation, load_participant
+from ..model import KneeModel, Participant, Stimulation
 from ..plant import make_plant
 from ..results import Metrics, TimeSeries, TrialResult
 from ..results.metrics import rms_current_mA, step_time_stats_us
@@ -132,7 +132,9 @@ def check_rig(cfg, protocols: list[IdentificationProtocol], part: Participant) -
 
 def _simulated(cfg, part: Participant, proto: IdentificationProtocol, scale: Stimulation, dt: float):
     """The in-process simulated leg as a rig, and the leg."""
-    truth = load_participant(cfg.plant_participant) if cfg.plant_participant else part
+    from .run import leg_participant
+
+    truth = leg_participant(cfg, part)
     leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, fatigue=proto.fatigue,
                      encoder_counts=cfg.encoder_counts, torque_noise_Nm=cfg.torque_noise_Nm,
                      noise_seed=noise_seed(cfg.seed, proto.test))
@@ -199,6 +201,9 @@ def _metadata(cfg, part: Participant, proto: IdentificationProtocol, leg, bounds
     import numba
     import scipy
 
+    from .run import leg_participant
+
+    truth = leg_participant(cfg, part)
     sensors = {}
     if leg is not None:
         c = leg.config
@@ -210,8 +215,8 @@ def _metadata(cfg, part: Participant, proto: IdentificationProtocol, leg, bounds
         "protocol": proto.name,
         "protocol_source": proto.source,
         "plant": cfg.plant if cfg.rig is None else "rig",
-        "plant_participant": cfg.plant_participant or part.name,
-        "plant_participant_source": cfg.plant_participant or (part.name if part.source == "built-in" else part.source),
+        "plant_participant": truth.name,
+        "plant_participant_source": truth.name if truth.source == "built-in" else truth.source,
         "rig": cfg.rig or "in-process simulated leg",
         "realtime": bool(cfg.realtime or cfg.rig),
         "controller": "open-loop",

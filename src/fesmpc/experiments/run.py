@@ -29,7 +29,7 @@ from ..runtime.rig import SimulatedRig
 from ..runtime.safety import Supervisor, SupervisorConfig
 from .protocols import Protocol, load_protocol
 
-__all__ = ["RunConfig", "run", "run_protocol", "CONTROLLERS", "PLANTS"]
+__all__ = ["RunConfig", "run", "run_protocol", "CONTROLLERS", "PLANTS", "leg_participant"]
 
 CONTROLLERS = ("nmpc", "pid", "lqr")
 PLANTS = ("exact", "virtual")
@@ -73,9 +73,9 @@ class RunConfig:
         Controller that takes over if the main one fails (none: the session stops).
     lsl : bool
         Publish every sample and event as Lab Streaming Layer streams (:class:`~fesmpc.runtime.taps.LslTap`).
-    plant_participant : str or None
-        The simulated leg follows this participant (built-in name or file) while the controller uses
-        ``participant``: a model-mismatch study (None: the same participant).
+    plant_participant : str, Participant or None
+        The simulated leg follows this participant (built-in name, file, or a :class:`Participant`) while the
+        controller uses ``participant``: a model-mismatch study (None: the same participant).
     encoder_counts : int or None
         The simulated leg's encoder resolution [counts/rev] (None: the plant kind's own: ideal for ``exact``).
     torque_noise_Nm : float
@@ -107,7 +107,7 @@ class RunConfig:
     fallback: Literal["none", "pid"] = "none"
     lsl: bool = False
     realtime_priority: bool = False
-    plant_participant: str | None = None
+    plant_participant: "str | Participant | None" = None
     encoder_counts: int | None = None
     torque_noise_Nm: float = 0.0
 
@@ -132,6 +132,26 @@ class RunConfig:
             raise InputError("`encoder_counts` and `torque_noise_Nm` set the simulated leg's sensors; a rig has real ones")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"`seed` must be a non-negative integer, got {self.seed!r}")
+
+
+def _name_of(p: "str | Participant | None") -> str | None:
+    return p.name if isinstance(p, Participant) else p
+
+
+def leg_participant(cfg: RunConfig, part: Participant) -> Participant:
+    """Whose leg the simulation is: ``cfg.plant_participant`` (loaded if a name or file), else ``part``.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The trial settings.
+    part : Participant
+        The controller's participant.
+    """
+    p = cfg.plant_participant
+    if p is None:
+        return part
+    return p if isinstance(p, Participant) else load_participant(p)
 
 
 def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: Protocol, dt: float):
@@ -162,7 +182,7 @@ def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Contr
         "protocol": protocol.name,
         "protocol_source": protocol.source,
         "plant": cfg.plant if cfg.rig is None else "rig",
-        "plant_participant": cfg.plant_participant or part.name,
+        "plant_participant": _name_of(cfg.plant_participant) or part.name,
         "rig": cfg.rig or "in-process simulated leg",
         "realtime": bool(cfg.realtime or cfg.rig),
         "controller": cfg.controller,
@@ -193,7 +213,7 @@ def run_protocol(
     seed: int = 0,
     velocity_filter_s: float | None = 0.02,
     preview: bool = False,
-    plant_participant: str | None = None,
+    plant_participant: "str | Participant | None" = None,
 ) -> TrialResult:
     """Run one protocol in simulation and return its :class:`~fesmpc.results.TrialResult`.
 
@@ -219,8 +239,8 @@ def run_protocol(
         Low-pass time constant of the velocity estimate [s].
     preview : bool
         Let the NMPC see reference changes over its horizon.
-    plant_participant : str or None
-        The simulated leg follows this participant (built-in name or file): a model-mismatch study.
+    plant_participant : str, Participant or None
+        The simulated leg follows this participant (built-in name, file or object): a model-mismatch study.
     """
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
     part = participant if isinstance(participant, Participant) else load_participant(participant)
@@ -257,7 +277,7 @@ def _open_rig(cfg: RunConfig, part: Participant, proto: Protocol, dt: float, gra
     ``"udp"`` (a network rig, which paces the loop) or ``"hardware"`` (a rig file: stimulator and sensors,
     started here)."""
     if cfg.rig is None:
-        truth = load_participant(cfg.plant_participant) if cfg.plant_participant else part
+        truth = leg_participant(cfg, part)
         leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
                          disturbances=proto.disturbances)
         if truth.stimulation == part.stimulation:  # the same current conversion: u passes as it is

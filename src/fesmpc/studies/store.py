@@ -1,0 +1,120 @@
+"""Where a study's rows go: Parquet, written as each trial completes, so that a killed study loses at most the
+trials in flight, and a rerun skips what is done.
+
+Each completed row is written at once as its own small Parquet file under ``parts/`` (written to a temporary
+name and renamed, so a file is whole or absent). :meth:`ResultStore.compact` folds the parts into
+``trials.parquet`` (results: identical for the same study on any number of workers) and ``timing.parquet``
+(each trial's wall time and worker, which are not), then removes the parts. A crash between the two steps
+leaves rows in both places; reading de-duplicates by key.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from pathlib import Path
+from typing import Any, Iterable
+
+__all__ = ["ResultStore", "TIMING_COLUMNS"]
+
+#: Columns that describe how a trial ran rather than what it found.
+TIMING_COLUMNS: tuple[str, ...] = ("elapsed_s", "worker", "traceback")
+
+
+def _pa():
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError as err:  # pragma: no cover - pyarrow is a dependency
+        raise ImportError("studies write Parquet with pyarrow: pip install pyarrow") from err
+    return pa, pq
+
+
+class ResultStore:
+    """The rows of one study folder.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The study's output folder.
+    """
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        self.parts = self.folder / "parts"
+        self.parts.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def trials_path(self) -> Path:
+        """``trials.parquet``: one row per trial (key, identity, sampled values, metrics, status, error)."""
+        return self.folder / "trials.parquet"
+
+    @property
+    def timing_path(self) -> Path:
+        """``timing.parquet``: per key, wall time and worker."""
+        return self.folder / "timing.parquet"
+
+    def add(self, row: dict[str, Any]) -> None:
+        """Write one completed row now (whole or not at all).
+
+        Parameters
+        ----------
+        row : dict
+            A row from :func:`~fesmpc.studies.trial.run_trial`.
+        """
+        pa, pq = _pa()
+        table = pa.Table.from_pylist([row])
+        tmp = self.parts / f".{row['key']}.{uuid.uuid4().hex}.tmp"
+        pq.write_table(table, tmp)
+        os.replace(tmp, self.parts / f"{row['key']}.parquet")
+
+    def rows(self) -> list[dict[str, Any]]:
+        """Every row written so far (compacted and parts), one per key."""
+        _, pq = _pa()
+        rows: dict[str, dict[str, Any]] = {}
+        for path in [self.trials_path] if self.trials_path.exists() else []:
+            timing = {}
+            if self.timing_path.exists():
+                timing = {r["key"]: r for r in pq.read_table(self.timing_path).to_pylist()}
+            for r in pq.read_table(path).to_pylist():
+                rows[r["key"]] = {**r, **{k: v for k, v in timing.get(r["key"], {}).items() if k != "key"}}
+        for part in sorted(self.parts.glob("*.parquet")):
+            for r in pq.read_table(part).to_pylist():
+                rows[r["key"]] = r
+        return list(rows.values())
+
+    def done_keys(self) -> set[str]:
+        """Keys of the trials with a row."""
+        return {r["key"] for r in self.rows()}
+
+    def compact(self, order: Iterable[str] | None = None) -> Path:
+        """Fold the parts into ``trials.parquet`` and ``timing.parquet`` (rows in ``order`` of keys where
+        given) and remove them.
+
+        Parameters
+        ----------
+        order : iterable of str, optional
+            Keys in the order the rows should have (the study's trial order).
+        """
+        pa, pq = _pa()
+        rows = self.rows()
+        if order is not None:
+            rank = {k: i for i, k in enumerate(order)}
+            rows.sort(key=lambda r: rank.get(r["key"], len(rank)))
+        results = [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+        timing = [{"key": r["key"], **{k: r.get(k) for k in TIMING_COLUMNS}} for r in rows]
+        for data, path in ((results, self.trials_path), (timing, self.timing_path)):
+            tmp = path.with_suffix(f".{uuid.uuid4().hex}.tmp")
+            pq.write_table(pa.Table.from_pylist(_uniform(data)), tmp)
+            os.replace(tmp, path)
+        for part in self.parts.glob("*.parquet"):
+            part.unlink()
+        return self.trials_path
+
+
+def _uniform(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows with the same columns (a failed row lacks nothing, but members of different populations may)."""
+    cols: dict[str, None] = {}
+    for r in rows:
+        cols.update(dict.fromkeys(r))
+    return [{c: r.get(c) for c in cols} for r in rows]

@@ -1,0 +1,307 @@
+"""Study files: a population, protocols, controllers with their settings, seeds; the trials are their cross
+product, each identified by a stable key.
+
+::
+
+    name = "example"
+    population = "population.toml"   # a file (relative to this one), or a [population] table here
+    protocols = ["regulation", "steps"]
+    plant = "virtual"                # exact | virtual (delay, encoder and noise of each participant)
+    model = "nominal"                # the controller's model: the base participant (nominal) or the member's own
+    seeds = [0]
+    metrics = ["ssrms_max_deg", "rms_current_mA"]     # optional; default: all of METRICS
+    [[controller]]
+    name = "nmpc-5"                  # optional label (default: kind and settings)
+    kind = "nmpc"                    # nmpc | pid | lqr
+    iterations = 5                   # nmpc: iterations, step, terminal, preview
+    [tolerances]                     # optional: the report's "fraction within"
+    ssrms_max_deg = 2.0
+    [output]
+    series_participants = [0]        # save the time series of these members' trials
+
+The key of a trial is a hash of everything that defines it (the member's values, protocol, controller
+settings, plant, model, seed), so a rerun recognises the trials already done, whatever the order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, ValidationError, model_validator
+
+from ..errors import InputError
+from ..experiments.protocols import load_protocol
+from ..model.validation import StrictModel, format_validation_errors
+from .population import Population, population_from_dict
+
+__all__ = ["Study", "TrialSpec", "ControllerSpec", "StudyFileError", "load_study", "METRICS", "EXAMPLE"]
+
+#: Metrics a trial row can keep.
+METRICS: tuple[str, ...] = ("ssrms_max_deg", "ssrms_mean_deg", "transient_rms_max_deg", "transient_rms_mean_deg",
+                            "ssrms_deg", "transient_rms_deg", "rms_current_mA", "ntt_s", "peak_torque_Nm",
+                            "stop_reason")
+
+
+class StudyFileError(InputError):
+    """A study file is invalid; the message names the field."""
+
+
+class _Controller(StrictModel):
+    name: str | None = Field(default=None, min_length=1)
+    kind: Literal["nmpc", "pid", "lqr"]
+    iterations: int = Field(default=5, ge=1, le=1000)
+    step: Literal["adaptive", "bb"] = "adaptive"
+    terminal: Literal["fixed", "per_reference"] = "fixed"
+    preview: bool = False
+
+
+class _Output(StrictModel):
+    series_participants: list[int] = Field(default_factory=list)
+
+
+class _StudyFile(StrictModel):
+    name: str = Field(min_length=1)
+    description: str = ""
+    population: str | dict[str, Any]
+    protocols: list[str] = Field(min_length=1)
+    plant: Literal["exact", "virtual"] = "virtual"
+    model: Literal["nominal", "own"] = "nominal"
+    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
+    metrics: list[str] | None = None
+    controller: list[_Controller] = Field(min_length=1)
+    tolerances: dict[str, float] = Field(default_factory=dict)
+    output: _Output = Field(default_factory=_Output)
+
+    @model_validator(mode="after")
+    def _check(self) -> "_StudyFile":
+        for m in self.metrics or []:
+            if m not in METRICS:
+                raise InputError(f"`metrics`: unknown metric {m!r} (allowed: {', '.join(METRICS)})")
+        for m in self.tolerances:
+            if m not in METRICS or m in ("ssrms_deg", "transient_rms_deg", "stop_reason"):
+                raise InputError(f"`tolerances.{m}`: not a scalar metric (allowed: ssrms_max_deg, rms_current_mA, ...)")
+        if any(s < 0 for s in self.seeds):
+            raise InputError("`seeds` must be non-negative integers")
+        labels = [_label(c) for c in self.controller]
+        if len(set(labels)) != len(labels):
+            raise InputError(f"`controller`: two controllers have the same label ({', '.join(labels)}); name them")
+        return self
+
+
+def _label(c: _Controller) -> str:
+    if c.name:
+        return c.name
+    return f"nmpc-{c.iterations}-{c.step}" if c.kind == "nmpc" else c.kind
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A controller of a study.
+
+    Attributes
+    ----------
+    label : str
+        Its name in the results.
+    settings : dict
+        ``kind`` and, for the NMPC, ``iterations``, ``step``, ``terminal``, ``preview``.
+    """
+
+    label: str
+    settings: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial (plain data: it travels to the workers as it is).
+
+    Attributes
+    ----------
+    key : str
+        Stable identifier.
+    fields : dict
+        ``participant`` (index), ``member`` (name), ``base``, ``values`` (sampled), ``protocol``,
+        ``controller`` (label), ``settings``, ``plant``, ``model``, ``seed``, ``series_dir`` (or None).
+    """
+
+    key: str
+    fields: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study (see the module docstring).
+
+    Attributes
+    ----------
+    name, description : str
+        Identifier and free text.
+    population : Population
+        Who.
+    protocols : tuple of str
+        Protocol names or files (resolved paths).
+    controllers : tuple of ControllerSpec
+        What controls them.
+    plant, model : str
+        The simulated leg, and the controller's model (``nominal``: the base participant; ``own``: the member's).
+    seeds : tuple of int
+        Seeds of the virtual leg (noise).
+    metrics : tuple of str
+        Metrics kept per row.
+    tolerances : dict
+        Metric name to the tolerance of the report's "fraction within".
+    series_participants : tuple of int
+        Members whose trials keep their time series.
+    source : str
+        Where it was read from.
+    """
+
+    name: str
+    description: str
+    population: Population
+    protocols: tuple[str, ...]
+    controllers: tuple[ControllerSpec, ...]
+    plant: str
+    model: str
+    seeds: tuple[int, ...]
+    metrics: tuple[str, ...]
+    tolerances: dict[str, float]
+    series_participants: tuple[int, ...] = field(default=())
+    source: str = "<dict>"
+
+    def trials(self, series_dir: str | None = None) -> list[TrialSpec]:
+        """The cross product of members, protocols, controllers and seeds, in that nesting order.
+
+        Parameters
+        ----------
+        series_dir : str, optional
+            Folder where the trials of :attr:`series_participants` save their time series.
+        """
+        out = []
+        for member in self.population.sample():
+            for proto in self.protocols:
+                for c in self.controllers:
+                    for seed in self.seeds:
+                        what = {"base": member.base, "member": member.name, "values": sorted(member.values.items()),
+                                "protocol": proto, "settings": c.settings, "plant": self.plant, "model": self.model,
+                                "seed": seed, "nominal": self.population.base}
+                        key = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+                        keep = series_dir is not None and member.index in self.series_participants
+                        out.append(TrialSpec(key, {
+                            "participant": member.index, "member": member.name, "base": member.base,
+                            "nominal": self.population.base, "values": dict(member.values), "protocol": proto,
+                            "controller": c.label, "settings": dict(c.settings), "plant": self.plant,
+                            "model": self.model, "seed": seed, "metrics": list(self.metrics),
+                            "series_dir": os.path.join(series_dir, key) if keep else None}))
+        return out
+
+
+def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | None = None) -> Study:
+    """Validate a parsed study file.
+
+    Parameters
+    ----------
+    data : dict
+        The parsed TOML.
+    source : str
+        Where it came from (for messages).
+    root : Path, optional
+        Folder that relative paths (population, protocols) are relative to.
+    """
+    try:
+        f = _StudyFile.model_validate(data)
+    except ValidationError as err:
+        raise StudyFileError(format_validation_errors("study", source, err)) from None
+    root = root or Path.cwd()
+    if isinstance(f.population, dict):
+        pop = population_from_dict(f.population, f"{source} [population]")
+    else:
+        path = (root / f.population) if not Path(f.population).is_absolute() else Path(f.population)
+        if not path.is_file():
+            raise StudyFileError(f"study {source}: field `population`: file {path} does not exist")
+        try:
+            pop = population_from_dict(tomllib.loads(path.read_text()), str(path))
+        except tomllib.TOMLDecodeError as err:
+            raise StudyFileError(f"population file {path} is not valid TOML: {err}") from None
+    protocols = []
+    for i, p in enumerate(f.protocols):
+        resolved = str(root / p) if (p.endswith(".toml") and not Path(p).is_absolute()) else p
+        proto = load_protocol(resolved)
+        if not hasattr(proto, "reference"):
+            raise StudyFileError(f"study {source}: field `protocols[{i}]`: {p!r} is an identification test, "
+                                 "not a controller protocol")
+        protocols.append(resolved)
+    for i in f.output.series_participants:
+        if not 0 <= i < pop.size:
+            raise StudyFileError(f"study {source}: field `output.series_participants`: {i} is not a member "
+                                 f"(0 to {pop.size - 1})")
+    controllers = tuple(ControllerSpec(_label(c), c.model_dump(exclude={"name"}) if c.kind == "nmpc"
+                                       else {"kind": c.kind}) for c in f.controller)
+    return Study(f.name, f.description, pop, tuple(protocols), controllers, f.plant, f.model, tuple(f.seeds),
+                 tuple(f.metrics or METRICS), dict(f.tolerances), tuple(f.output.series_participants), source)
+
+
+def load_study(path: str | os.PathLike[str]) -> Study:
+    """Read and validate a study file.
+
+    Parameters
+    ----------
+    path : str or path
+        The study file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise StudyFileError(f"study file {p} does not exist")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise StudyFileError(f"study file {p} is not valid TOML: {err}") from None
+    return study_from_dict(data, str(p), p.parent)
+
+
+#: What ``fesmpc study --example`` prints: a small study (3 x 2 x 2 = a few dozen short trials).
+EXAMPLE = '''# A small study: 12 virtual participants around P1, the chapter's NMPC at 2 and 5 iterations and the PID,
+# on the regulation protocol. Run it with: fesmpc study example.toml --out example_study
+name = "example"
+description = "P1-like participants: NMPC (2 and 5 iterations) against PID on the regulation protocol"
+protocols = ["regulation"]
+plant = "virtual"
+model = "nominal"
+seeds = [0]
+
+[population]
+name = "p1-like"
+base = "P1"
+size = 12
+seed = 1
+[population.parameters]
+Fmax = { dist = "normal", mean = 1161.4, sd = 120.0, low = 850.0, high = 1500.0 }
+Ta = { dist = "lognormal", median = 0.16, sigma = 0.2 }
+k1 = { dist = "uniform", low = 1.5, high = 6.0 }
+theta_opt_deg = { dist = "normal", mean = 65.0, sd = 5.0 }
+delay_s = { dist = "uniform", low = 0.0, high = 0.05 }
+[population.correlations]
+"Fmax,Ta" = 0.3
+
+[[controller]]
+kind = "nmpc"
+iterations = 2
+
+[[controller]]
+kind = "nmpc"
+iterations = 5
+
+[[controller]]
+kind = "pid"
+
+[tolerances]
+ssrms_max_deg = 2.0
+
+[output]
+series_participants = [0]
+'''

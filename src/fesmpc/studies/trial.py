@@ -1,0 +1,94 @@
+"""One trial of a study, as a worker runs it: plain data in, one row out (never an exception).
+
+:func:`run_trial` is a module-level function, so Dask and the local process pool send it to their workers by
+reference (the worker imports ``fesmpc``; nothing compiled is shipped by value).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import traceback
+from typing import Any
+
+__all__ = ["run_trial", "row_of"]
+
+
+def _finite_or_nan(x: Any) -> float:
+    return float(x) if x is not None and math.isfinite(float(x)) else math.nan
+
+
+def row_of(fields: dict[str, Any], metrics: Any, stop_reason: str) -> dict[str, Any]:
+    """The kept metrics of a trial as row columns.
+
+    Parameters
+    ----------
+    fields : dict
+        The trial's fields (:class:`~fesmpc.studies.study.TrialSpec`), ``metrics`` naming the kept ones.
+    metrics : Metrics
+        The trial's metrics.
+    stop_reason : str
+        How the session ended.
+    """
+    ss = [float(v) for v in metrics.ssrms_deg]
+    tr = [float(v) for v in metrics.transient_rms_deg]
+    finite_ss = [v for v in ss if math.isfinite(v)]
+    finite_tr = [v for v in tr if math.isfinite(v)]
+    all_metrics = {
+        "ssrms_max_deg": max(finite_ss) if finite_ss else math.nan,
+        "ssrms_mean_deg": sum(finite_ss) / len(finite_ss) if finite_ss else math.nan,
+        "transient_rms_max_deg": max(finite_tr) if finite_tr else math.nan,
+        "transient_rms_mean_deg": sum(finite_tr) / len(finite_tr) if finite_tr else math.nan,
+        "ssrms_deg": ss, "transient_rms_deg": tr,
+        "rms_current_mA": _finite_or_nan(metrics.rms_current_mA),
+        "ntt_s": _finite_or_nan(metrics.ntt_s), "peak_torque_Nm": _finite_or_nan(metrics.peak_torque_Nm),
+        "stop_reason": stop_reason,
+    }
+    return {k: all_metrics[k] for k in fields["metrics"]}
+
+
+def run_trial(fields: dict[str, Any]) -> dict[str, Any]:
+    """Run one trial and return its row: the trial's identity, its sampled values (``p_<name>``), the kept
+    metrics, ``status`` (``ok`` or ``failed``) and ``error``; plus ``elapsed_s`` and ``worker`` (timing, kept
+    apart from the results by the store). A trial that raises is a failed row, not a lost study.
+
+    Parameters
+    ----------
+    fields : dict
+        A :class:`~fesmpc.studies.study.TrialSpec`'s ``fields`` plus its ``key``.
+    """
+    import os
+    import socket
+
+    t0 = time.perf_counter()
+    row: dict[str, Any] = {"key": fields["key"], "participant": fields["participant"], "member": fields["member"],
+                           "protocol": fields["protocol"], "controller": fields["controller"],
+                           "seed": fields["seed"], "plant": fields["plant"], "model": fields["model"]}
+    row.update({f"p_{k}": float(v) for k, v in sorted(fields["values"].items())})
+    try:
+        from ..experiments.run import run_protocol
+        from .population import build_participant
+
+        leg = build_participant(fields["base"], fields["values"], fields["member"])
+        s = fields["settings"]
+        nmpc = {k: s[k] for k in ("iterations", "step", "terminal", "preview")} if s["kind"] == "nmpc" else {}
+        if fields["model"] == "own" or fields["nominal"] is None:
+            result = run_protocol(fields["protocol"], leg, plant=fields["plant"], controller=s["kind"],
+                                  seed=fields["seed"], **nmpc)
+        else:
+            controller = build_participant(fields["nominal"], {}, fields["nominal"])
+            result = run_protocol(fields["protocol"], controller, plant=fields["plant"], controller=s["kind"],
+                                  seed=fields["seed"], plant_participant=leg, **nmpc)
+        if fields.get("series_dir"):
+            result.save(fields["series_dir"], overwrite=True)
+        row.update(row_of(fields, result.metrics, str(result.metadata.get("stop_reason", "completed"))))
+        row["status"], row["error"] = "ok", ""
+    except Exception as err:  # noqa: BLE001 - a trial that raises is one failed row
+        row.update({m: ([] if m in ("ssrms_deg", "transient_rms_deg") else "" if m == "stop_reason" else math.nan)
+                    for m in fields["metrics"]})
+        row["status"] = "failed"
+        row["error"] = f"{type(err).__name__}: {err}"
+        row["traceback"] = traceback.format_exc(limit=6)
+    row["elapsed_s"] = time.perf_counter() - t0
+    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    return row

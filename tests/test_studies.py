@@ -1,0 +1,272 @@
+"""Population studies: the seeded sampler, study files and keys, the same rows on one process, two local
+workers and a real Dask cluster (scheduler and workers started here on 127.0.0.1), resume after a kill, failed
+trials as rows, the chapter's participants reproducing ``reproduce``, and the summary report."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from fesmpc.experiments.run import run_protocol
+from fesmpc.model import KneeModel, UnreachableAngleError
+from fesmpc.studies import ResultStore, load_study, population_from_dict, run_study, study_from_dict
+from fesmpc.studies.population import PopulationFileError
+from fesmpc.studies.study import EXAMPLE, StudyFileError
+from fesmpc.workflows.reproduce import ReproduceConfig, jobs
+
+SHORT = """name = "short"
+duration_s = 8.0
+reference = [[1.0, 40.0]]
+[windows]
+transient = [[1.0, 4.0]]
+steady = [[4.0, 8.0]]
+"""
+
+
+def _population(size=4, seed=3, **extra):
+    pop = {"name": "pop", "base": "P1", "size": size, "seed": seed,
+           "parameters": {"Fmax": {"dist": "normal", "mean": 1161.4, "sd": 100.0, "low": 950.0, "high": 1400.0},
+                          "Ta": {"dist": "lognormal", "median": 0.16, "sigma": 0.2},
+                          "delay_s": {"dist": "uniform", "low": 0.0, "high": 0.04}}}
+    pop.update(extra)
+    return pop
+
+
+def _study(tmp_path, population=None, controllers=None, **extra):
+    (tmp_path / "short.toml").write_text(SHORT)
+    data = {"name": "t", "population": population or _population(), "protocols": ["short.toml"],
+            "plant": "virtual", "seeds": [0],
+            "controller": controllers or [{"kind": "nmpc", "iterations": 2}, {"kind": "pid"}]}
+    data.update(extra)
+    return study_from_dict(data, "test", tmp_path)
+
+
+def _comparable(rows):
+    """Rows by key, NaN made comparable (identical results, wherever they ran)."""
+    def norm(v):
+        if isinstance(v, float) and math.isnan(v):
+            return "nan"
+        if isinstance(v, list):
+            return [norm(x) for x in v]
+        return v
+    return {r["key"]: {k: norm(v) for k, v in r.items()} for r in rows}
+
+
+# ---------------------------------------------------------------------------------------------- population
+def test_the_sampler_is_seeded_truncated_and_follows_its_distributions():
+    pop = population_from_dict(_population(size=3000, seed=5, correlations={"Fmax,Ta": 0.6}))
+    a, b = pop.sample(), population_from_dict(_population(size=3000, seed=5, correlations={"Fmax,Ta": 0.6})).sample()
+    assert [m.values for m in a] == [m.values for m in b]
+    assert [m.values for m in a] != [m.values for m in population_from_dict(_population(size=3000, seed=6)).sample()]
+    fmax = np.array([m.values["Fmax"] for m in a])
+    ta = np.array([m.values["Ta"] for m in a])
+    delay = np.array([m.values["delay_s"] for m in a])
+    assert fmax.min() >= 950.0 and fmax.max() <= 1400.0  # truncated, never outside
+    assert np.median(ta) == pytest.approx(0.16, rel=0.03)  # lognormal median
+    assert np.std(np.log(ta)) == pytest.approx(0.2, rel=0.06)
+    assert delay.min() >= 0.0 and delay.max() <= 0.04 and np.mean(delay) == pytest.approx(0.02, rel=0.05)
+    # the correlation is that of the normal scores (a Gaussian copula)
+    d = stats.truncnorm((950 - 1161.4) / 100, (1400 - 1161.4) / 100, loc=1161.4, scale=100)
+    z_f = stats.norm.ppf(d.cdf(fmax))
+    z_t = (np.log(ta) - math.log(0.16)) / 0.2
+    assert np.corrcoef(z_f, z_t)[0, 1] == pytest.approx(0.6, abs=0.04)
+
+
+def test_a_member_is_the_base_with_its_values():
+    m = population_from_dict(_population(size=2)).sample()[1]
+    p = m.participant()
+    assert p.params.Fmax == m.values["Fmax"] and p.params.Ta == m.values["Ta"]
+    assert p.virtual.delay_s == m.values["delay_s"] and p.virtual.param_spread == 0 and p.virtual.static_spread == 0
+    assert p.params.k1 == 2.626 and p.name == "pop-0001"  # what is not sampled is the base's
+
+
+@pytest.mark.parametrize("change, expected", [
+    ({"parameters": {"Fmx": {"dist": "normal", "mean": 1.0, "sd": 1.0}}}, "parameters.Fmx`: unknown parameter"),
+    ({"parameters": {"Fmax": {"dist": "normal", "mean": 1.0}}}, "`sd` is required for dist = 'normal'"),
+    ({"parameters": {"Fmax": {"dist": "uniform", "low": 2.0, "high": 1.0}}}, "`low` must be below high"),
+    ({"correlations": {"Fmax,Ta": 1.5}}, "must be in (-1, 1)"),
+    ({"correlations": {"Fmax,k1": 0.2}}, "'k1' is not a sampled"),
+    ({"participants": ["P1"]}, "degenerate population: leave out base"),
+])
+def test_bad_populations_name_the_field(change, expected):
+    with pytest.raises(PopulationFileError) as err:
+        population_from_dict(_population(**change), "pop.toml")
+    assert expected in str(err.value) and "pop.toml" in str(err.value)
+
+
+# ---------------------------------------------------------------------------------------------- study files
+def test_trials_are_the_cross_product_with_stable_keys(tmp_path):
+    st = _study(tmp_path, seeds=[0, 1])
+    trials = st.trials()
+    assert len(trials) == 4 * 1 * 2 * 2
+    assert len({t.key for t in trials}) == len(trials)
+    assert [t.key for t in _study(tmp_path, seeds=[0, 1]).trials()] == [t.key for t in trials]
+    other = _study(tmp_path, seeds=[0, 1], controllers=[{"kind": "nmpc", "iterations": 3}, {"kind": "pid"}])
+    changed = {t.key for t in other.trials()} ^ {t.key for t in trials}
+    assert len(changed) == 2 * 8  # only the NMPC's trials (8 each side) changed key; the PID's did not
+
+
+def test_the_example_study_is_valid(tmp_path):
+    st = study_from_dict(tomllib.loads(EXAMPLE), "example")
+    assert len(st.trials()) == 12 * 1 * 3 and st.tolerances == {"ssrms_max_deg": 2.0}
+
+
+@pytest.mark.parametrize("change, expected", [
+    ({"metrics": ["ssrms"]}, "unknown metric 'ssrms'"),
+    ({"controller": [{"kind": "pid"}, {"kind": "pid"}]}, "same label"),
+    ({"protocols": ["id-pendulum"]}, "identification test"),
+    ({"output": {"series_participants": [9]}}, "9 is not a member"),
+    ({"population": "missing.toml"}, "does not exist"),
+])
+def test_bad_studies_name_the_field(tmp_path, change, expected):
+    with pytest.raises(StudyFileError) as err:
+        _study(tmp_path, **change)
+    assert expected in str(err.value)
+
+
+# ---------------------------------------------------------------------------------------------- running
+@pytest.fixture(scope="module")
+def dask_cluster(tmp_path_factory):
+    """A real Dask scheduler and two one-thread workers on 127.0.0.1."""
+    distributed = pytest.importorskip("distributed")
+    d = tmp_path_factory.mktemp("dask")
+    sched_file = d / "scheduler.json"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    procs = [subprocess.Popen(dask + ["--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                      "--scheduler-file", str(sched_file)], env=env, cwd=d,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        end = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < end:
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads",
+                                       "1", "--nworkers", "2", "--no-dashboard", "--host", "127.0.0.1"], env=env,
+                                      cwd=d, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        with distributed.Client(address, timeout=30) as client:
+            client.wait_for_workers(2, timeout=90)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_one_process_two_workers_and_dask_give_identical_rows(tmp_path, dask_cluster):
+    st = _study(tmp_path)
+    single = run_study(st, tmp_path / "one", workers=1)
+    local = run_study(st, tmp_path / "two", workers=2)
+    cluster = run_study(st, tmp_path / "dask", scheduler=dask_cluster)
+    assert (single.mode, local.mode, cluster.mode) == ("single process", "2 local workers", dask_cluster)
+    rows = [_comparable(ResultStore(tmp_path / n).rows()) for n in ("one", "two", "dask")]
+    for r in rows:
+        for v in r.values():
+            for k in ("elapsed_s", "worker", "traceback"):
+                v.pop(k, None)
+    assert rows[0] == rows[1] == rows[2]
+    assert len(rows[0]) == 8 and all(v["status"] == "ok" for v in rows[0].values())
+    workers = {r["worker"] for r in ResultStore(tmp_path / "dask").rows()}
+    assert len(workers) == 2  # both Dask workers ran trials
+
+
+def test_a_killed_study_resumes_without_running_a_trial_twice(tmp_path):
+    (tmp_path / "short.toml").write_text(SHORT)
+    study = {"name": "kill", "population": _population(size=10), "protocols": ["short.toml"], "plant": "virtual",
+             "controller": [{"kind": "nmpc", "iterations": 2}, {"kind": "pid"}]}
+    import tomli_w
+
+    (tmp_path / "study.toml").write_text(tomli_w.dumps(study))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "fesmpc.cli", "study", str(tmp_path / "study.toml"), "--out", str(out),
+           "--workers", "1", "--no-progress", "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    parts = out / "parts"
+    end = time.monotonic() + 120
+    while time.monotonic() < end and (not parts.exists() or len(list(parts.glob("*.parquet"))) < 5):
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = {r["key"]: r["worker"] for r in ResultStore(out).rows()}
+    assert 5 <= len(first) < 20, "the kill should land half-way"
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr
+    summary = json.loads(second.stdout)
+    assert summary["total"] == 20 and summary["skipped"] == len(first) and summary["ran"] == 20 - len(first)
+    rows = ResultStore(out).rows()
+    assert sorted(r["key"] for r in rows) == sorted(t.key for t in load_study(tmp_path / "study.toml").trials())
+    for r in rows:  # the trials of the first run kept their rows (same worker): none ran again
+        if r["key"] in first:
+            assert r["worker"] == first[r["key"]]
+    assert not list(parts.glob("*.parquet"))  # compacted
+
+
+def test_a_trial_that_raises_is_one_failed_row(tmp_path):
+    # members too weak to hold 40 deg: their protocol check raises inside the trial
+    pop = _population(size=6, seed=2, parameters={"Fmax": {"dist": "uniform", "low": 60.0, "high": 1400.0}})
+    st = _study(tmp_path, population=pop, controllers=[{"kind": "pid"}], model="own")
+    run = run_study(st, tmp_path / "out", workers=1)
+    rows = {r["member"]: r for r in ResultStore(tmp_path / "out").rows()}
+    weak = set()
+    for m in st.population.sample():  # who cannot hold 40 deg, computed independently of the trials
+        try:
+            KneeModel(m.participant().params).equilibrium(math.radians(40.0))
+        except UnreachableAngleError:
+            weak.add(m.name)
+    assert weak and len(weak) < 6 and run.failed == len(weak) and run.ran == 6
+    for name, r in rows.items():
+        if name in weak:
+            assert r["status"] == "failed" and "cannot hold 40" in r["error"] and math.isnan(r["ssrms_max_deg"])
+        else:
+            assert r["status"] == "ok" and r["error"] == "" and math.isfinite(r["ssrms_max_deg"])
+
+
+def test_the_chapters_participants_reproduce_reproduce(tmp_path):
+    cfg = ReproduceConfig(protocols=("regulation", "disturbance"), plants=("virtual",))
+    st = study_from_dict({"name": "chapter", "population": {"name": "chapter", "participants": ["P1", "P2", "P3"]},
+                          "protocols": list(cfg.protocols), "plant": "virtual", "model": "own", "seeds": [cfg.seed],
+                          "controller": [{"kind": "nmpc", "iterations": cfg.iterations}]}, "chapter")
+    run_study(st, tmp_path / "out", workers=2)
+    rows = {(r["member"], r["protocol"]): r for r in ResultStore(tmp_path / "out").rows()}
+    for job in jobs(cfg):
+        ref = run_protocol(job["protocol"], job["participant"], plant=job["plant"], controller=job["controller"],
+                           iterations=cfg.iterations, seed=cfg.seed).metrics
+        r = rows[(job["participant"], job["protocol"])]
+        assert r["ssrms_deg"] == list(ref.ssrms_deg) and r["transient_rms_deg"] == list(ref.transient_rms_deg)
+        assert r["rms_current_mA"] == ref.rms_current_mA
+
+
+def test_the_report_shows_the_fraction_within_tolerance(tmp_path):
+    from fesmpc.workflows.study import study as run_and_report
+
+    (tmp_path / "short.toml").write_text(SHORT)
+    import tomli_w
+
+    (tmp_path / "s.toml").write_text(tomli_w.dumps(
+        {"name": "rep", "population": _population(size=5), "protocols": ["short.toml"], "plant": "virtual",
+         "controller": [{"kind": "pid"}], "tolerances": {"ssrms_max_deg": 0.5}, "output": {"series_participants": [1]}}))
+    o = run_and_report(str(tmp_path / "s.toml"), tmp_path / "out", workers=1, progress=False)
+    rows = ResultStore(tmp_path / "out").rows()
+    within = 100 * np.mean([r["ssrms_max_deg"] <= 0.5 for r in rows])
+    text = Path(o["report_md"]).read_text()
+    assert f"| pid | 5 | 0 | {within:.0f} % |" in text
+    assert "Spearman rank correlation" in text and "worst participants" in text
+    assert (tmp_path / "out" / "figures" / "distributions_short.png").is_file()
+    saved = [r["key"] for r in rows if r["participant"] == 1]
+    assert (tmp_path / "out" / "series" / saved[0] / "timeseries.csv").is_file()  # the requested time series
+    assert not any((tmp_path / "out" / "series" / r["key"]).exists() for r in rows if r["participant"] != 1)
