@@ -99,6 +99,14 @@ def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
     except (OSError, TimeoutError) as err:
         raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {err}") from None
     try:
+        threads = client.nthreads()
+        many = {w: n for w, n in threads.items() if n != 1}
+        if many:
+            raise InputError(f"the Dask workers at {scheduler} must run one trial at a time (one thread each); "
+                             f"{', '.join(f'{w} has {n}' for w, n in many.items())}: start them with --nthreads 1 "
+                             "(and OMP_NUM_THREADS=1)")
+        if not threads:
+            raise InputError(f"the Dask scheduler at {scheduler} has no workers")
         futures = [client.submit(run_trial, _payload(s), key=f"fesmpc-trial-{s.key}", pure=False) for s in todo]
         for f in dask_completed(futures):
             yield f.result()
