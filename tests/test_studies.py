@@ -21,6 +21,7 @@ from scipy import stats
 from fesmpc.experiments.run import run_protocol
 from fesmpc.model import KneeModel, UnreachableAngleError
 from fesmpc.studies import ResultStore, load_study, population_from_dict, run_study, study_from_dict
+from fesmpc.errors import InputError
 from fesmpc.studies.population import PopulationFileError
 from fesmpc.studies.study import EXAMPLE, StudyFileError
 from fesmpc.workflows.reproduce import ReproduceConfig, jobs
@@ -270,3 +271,48 @@ def test_the_report_shows_the_fraction_within_tolerance(tmp_path):
     saved = [r["key"] for r in rows if r["participant"] == 1]
     assert (tmp_path / "out" / "series" / saved[0] / "timeseries.csv").is_file()  # the requested time series
     assert not any((tmp_path / "out" / "series" / r["key"]).exists() for r in rows if r["participant"] != 1)
+
+
+def test_keys_do_not_depend_on_the_folder_the_study_is_read_from(tmp_path, monkeypatch):
+    import tomli_w
+
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    (sub / "short.toml").write_text(SHORT)
+    (sub / "s.toml").write_text(tomli_w.dumps({"name": "k", "population": _population(), "protocols": ["short.toml"],
+                                               "controller": [{"kind": "pid"}]}))
+    a = [t.key for t in load_study(sub / "s.toml").trials()]
+    monkeypatch.chdir(sub)
+    b = [t.key for t in load_study("s.toml").trials()]
+    assert a == b
+    (sub / "short.toml").write_text(SHORT.replace("8.0", "9.0", 1))  # the protocol changed: so do its keys
+    assert not set(a) & {t.key for t in load_study("s.toml").trials()}
+
+
+def test_a_folder_of_another_study_is_refused(tmp_path):
+    run_study(_study(tmp_path, controllers=[{"kind": "pid"}]), tmp_path / "out", workers=1)
+    with pytest.raises(InputError, match=r"holds the rows of study"):
+        run_study(_study(tmp_path, controllers=[{"kind": "lqr"}]), tmp_path / "out", workers=1)
+
+
+@pytest.mark.parametrize("change, expected", [
+    ({"seeds": [0, 0]}, "field `seeds`: lists an entry twice"),
+    ({"controller": [{"kind": "pid", "name": "a"}, {"kind": "pid", "name": "b"}]}, "same settings"),
+    ({"controller": [{"kind": "pid", "name": "x"}, {"kind": "lqr", "name": "x"}]}, "same label"),
+    ({"controller": [{"kind": "pid", "iterations": 3}]}, r"controller.0.iterations`: is an NMPC setting"),
+    ({"tolerances": {"ssrms_max_deg": 1.0}, "metrics": ["rms_current_mA"]}, "the metric is not kept"),
+])
+def test_duplicate_trials_and_meaningless_settings_are_refused(tmp_path, change, expected):
+    with pytest.raises(StudyFileError, match=expected):
+        _study(tmp_path, **change)
+
+
+def test_truncation_far_in_a_tail_stays_inside_its_window():
+    pop = population_from_dict(_population(size=200, parameters={
+        "Fmax": {"dist": "normal", "mean": 1000.0, "sd": 10.0, "low": 1080.0, "high": 1090.0}}))
+    values = np.array([m.values["Fmax"] for m in pop.sample()])
+    assert values.min() >= 1080.0 and values.max() <= 1090.0 and np.all(np.isfinite(values))
+    assert np.median(values) < 1082.0  # a truncated normal's mass sits at the near end of the window
+    with pytest.raises(PopulationFileError, match=r"holds almost none"):
+        population_from_dict(_population(parameters={
+            "Fmax": {"dist": "normal", "mean": 1000.0, "sd": 1.0, "low": 1100.0, "high": 1200.0}}))

@@ -445,12 +445,13 @@ def _cmd_study(args: argparse.Namespace) -> int:
     o = study(args.study, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
     run = o["run"]
     if args.json:
-        print(_dump({"total": run.total, "ran": run.ran, "skipped": run.skipped, "failed": run.failed,
+        print(_dump({"total": run.total, "ran": run.ran, "skipped": run.skipped, "failed": run.failed, "lost": run.lost,
                      "elapsed_s": run.elapsed_s, "mode": run.mode, "trials": str(run.trials_path),
                      "report": [str(o["report_md"]), str(o["report_html"])]}))
     else:
         print(f"{run.total} trials: {run.ran} run ({run.mode}, {run.elapsed_s:.1f} s), {run.skipped} already done, "
-              f"{run.failed} failed now\nrows: {run.trials_path}\nreport: {o['report_md']}\n        {o['report_html']}")
+              f"{run.failed} failed now" + (f", {run.lost} lost with their worker (rerun to complete)" if run.lost else "")
+              + f"\nrows: {run.trials_path}\nreport: {o['report_md']}\n        {o['report_html']}")
     _report_compilation()
     return 0
 

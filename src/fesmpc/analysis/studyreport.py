@@ -54,14 +54,14 @@ def _plots(protocol: str, by_ctrl: dict[str, list], metrics: list[str]) -> Figur
 
 
 def _tolerance_table(protocol: str, by_ctrl: dict[str, list], tolerances: Mapping[str, float]) -> DocTable:
-    cols = ("controller", "participants", "failed") + tuple(f"{m} <= {t:g}" for m, t in tolerances.items())
+    cols = ("controller", "trials", "failed") + tuple(f"{m} <= {t:g}" for m, t in tolerances.items())
     rows = []
     for c, rs in by_ctrl.items():
         ok = [r for r in rs if r["status"] == "ok"]
         cells = [c, str(len(rs)), str(len(rs) - len(ok))]
         for m, t in tolerances.items():
-            v = _values(ok, m)
-            cells.append(f"{100 * np.mean(v <= t):.0f} %" if v.size else MISSING)
+            v = _values(ok, m)  # a failed trial (or a NaN metric) is outside the tolerance
+            cells.append(f"{100 * np.sum(v <= t) / len(rs):.0f} %" if rs else MISSING)
         rows.append(tuple(cells))
     return DocTable(f"{protocol}: fraction of participants within the tolerances (failed trials count as outside)"
                     if tolerances else f"{protocol}: trials", cols, tuple(rows))

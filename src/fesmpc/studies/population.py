@@ -51,6 +51,26 @@ _MODEL = ("J", "m", "l", "k1", "k2", "k3", "B1", "B2", "B3", "Fmax", "theta_opt_
 SAMPLED_NAMES: tuple[str, ...] = _MODEL + ("I_thr_mA", "I_sat_mA", "mu_min", "T_fat_s", "T_rec_s", "delay_s", "noise_deg")
 
 
+def participant_identity(name_or_path: str) -> str:
+    """What a participant *is*, for trial keys: a hash of its file's text (built-in or user file), so the key
+    does not depend on the folder it is read from, and changes when the file does.
+
+    Parameters
+    ----------
+    name_or_path : str
+        Built-in name or participant file.
+    """
+    from importlib import resources
+    from pathlib import Path
+
+    p = load_participant(name_or_path)
+    if p.source == "built-in":
+        text = (resources.files("fesmpc.model") / "data" / f"{name_or_path}.toml").read_text()
+    else:
+        text = Path(p.source).read_text()
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 class PopulationFileError(InputError):
     """A population is invalid; the message names the field."""
 
@@ -105,7 +125,7 @@ class _PopulationFile(StrictModel):
     description: str = ""
     base: str | None = None
     size: int | None = Field(default=None, ge=1, le=1_000_000)
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
     parameters: dict[str, Any] = Field(default_factory=dict)
     correlations: dict[str, float] = Field(default_factory=dict)
     participants: list[str] | None = None
@@ -135,6 +155,19 @@ class _PopulationFile(StrictModel):
             if not -1.0 < r < 1.0:
                 raise InputError(f"`correlations.{key}` must be in (-1, 1), got {r}")
         return self
+
+
+def _truncated(spec: tuple[Any, float, float], u: float) -> float:
+    """The ``u``-quantile (0 < u < 1) of a distribution truncated to ``[lo, hi]``, computed from the tail it
+    lies in (the survival function above the median), so that a window far in a tail stays inside it."""
+    dist, lo, hi = spec
+    if dist.cdf(lo) > 0.5:  # upper tail: work with the survival function, which keeps its precision there
+        slo, shi = dist.sf(lo), dist.sf(hi)
+        x = dist.isf(slo - u * (slo - shi))
+    else:
+        flo, fhi = dist.cdf(lo), dist.cdf(hi)
+        x = dist.ppf(flo + u * (fhi - flo))
+    return float(min(max(x, lo), hi))
 
 
 @dataclass(frozen=True)
@@ -192,6 +225,9 @@ def build_participant(base: str, values: dict[str, float], name: str) -> Partici
         if not 0 < thr < sat:
             raise InputError(f"needs 0 < I_thr_mA < I_sat_mA (got {thr:g}, {sat:g})")
         stim = replace(s, I_thr_mA=thr, I_sat_mA=sat, I_max_mA=min(s.I_max_mA, sat))
+        for k, lo, hi, unit in (("delay_s", 0.0, 0.2, "s"), ("noise_deg", 0.0, 5.0, "deg")):
+            if k in values and not lo <= values[k] <= hi:
+                raise InputError(f"`{k}` must be in [{lo:g}, {hi:g}] {unit}, got {values[k]!r}")
         virtual = replace(p.virtual, param_spread=0.0, static_spread=0.0, param_scale={},
                           delay_s=values.get("delay_s", p.virtual.delay_s),
                           noise_deg=values.get("noise_deg", p.virtual.noise_deg))
@@ -223,6 +259,10 @@ class Population:
         Correlation matrix of the normal scores of the sampled parameters (in ``distributions``' order).
     participants : tuple of str or None
         The members of a degenerate population.
+    definition : str
+        A hash of what defines the members (the validated table, the base participant's file): with a
+        member's index, what a trial key is made of (not the sampled floats, whose last bits could differ
+        between machines).
     """
 
     name: str
@@ -233,13 +273,14 @@ class Population:
     constants: dict[str, float]
     correlation: np.ndarray
     participants: tuple[str, ...] | None = None
+    definition: str = ""
 
     def sample(self) -> list[SampledParticipant]:
         """The members, in order (the same for the same population and seed on any machine)."""
         if self.participants is not None:
             return [SampledParticipant(i, {}, name, load_participant(name).name)
                     for i, name in enumerate(self.participants)]
-        names = list(self.distributions)
+        names = sorted(self.distributions)  # the file's order of parameters does not change the members
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x5EED]))
         e = rng.standard_normal((self.size, len(names)))
         z = e @ np.linalg.cholesky(self.correlation).T if names else e
@@ -247,16 +288,10 @@ class Population:
         for i in range(self.size):
             values = dict(self.constants)
             for j, n in enumerate(names):
-                dist, lo, hi = self.distributions[n]
-                flo, fhi = dist.cdf(lo), dist.cdf(hi)
-                values[n] = float(dist.ppf(flo + stats.norm.cdf(z[i, j]) * (fhi - flo)))
+                values[n] = _truncated(self.distributions[n], float(stats.norm.cdf(z[i, j])))
             out.append(SampledParticipant(i, values, self.base, f"{self.name}-{i:04d}"))  # type: ignore[arg-type]
         return out
 
-    def fingerprint(self) -> str:
-        """A hash of what defines the members (their values), for the trial keys."""
-        members = [(m.base, m.name, sorted(m.values.items())) for m in self.sample()]
-        return hashlib.sha256(json.dumps(members).encode()).hexdigest()[:16]
 
 
 def population_from_dict(data: dict[str, Any], source: str = "<dict>") -> Population:
@@ -273,25 +308,43 @@ def population_from_dict(data: dict[str, Any], source: str = "<dict>") -> Popula
         f = _PopulationFile.model_validate(data)
     except ValidationError as err:
         raise PopulationFileError(format_validation_errors("population", source, err)) from None
+    def named(field: str, name: str) -> str:
+        try:
+            return participant_identity(name)
+        except InputError as err:
+            raise PopulationFileError(f"invalid population file {source}: field `{field}`: {err}") from None
+
     if f.participants is not None:
-        for name in f.participants:
-            load_participant(name)  # a missing one is named now, not on a worker
-        return Population(f.name, None, len(f.participants), f.seed, {}, {}, np.eye(0), tuple(f.participants))
-    load_participant(f.base)  # type: ignore[arg-type]
+        ids = [named(f"participants[{i}]", n) for i, n in enumerate(f.participants)]
+        definition = hashlib.sha256(json.dumps({"participants": ids}).encode()).hexdigest()[:16]
+        return Population(f.name, None, len(f.participants), f.seed, {}, {}, np.eye(0), tuple(f.participants),
+                          definition)
+    table = f.model_dump()
+    table["base"] = named("base", f.base)  # type: ignore[arg-type]
+    table.pop("description", None)
+    definition = hashlib.sha256(json.dumps(table, sort_keys=True).encode()).hexdigest()[:16]
     parsed = {n: _parse(n, v) for n, v in f.parameters.items()}
     dists = {n: (d.frozen(), -math.inf if d.low is None else d.low, math.inf if d.high is None else d.high)
              for n, d in parsed.items() if isinstance(d, _Dist)}
     consts = {n: float(d) for n, d in parsed.items() if not isinstance(d, _Dist)}
-    names = list(dists)
+    names = sorted(dists)
     corr = np.eye(len(names))
     for key, r in f.correlations.items():
         a, b = (p.strip() for p in key.split(","))
         i, j = names.index(a), names.index(b)
+        if corr[i, j] != 0:
+            raise PopulationFileError(f"invalid population file {source}:\n  field `correlations.{key}`: the pair "
+                                      f"{a}, {b} is given twice")
         corr[i, j] = corr[j, i] = r
+    for n, (dist, lo, hi) in dists.items():
+        if not max(dist.cdf(hi) - dist.cdf(lo), dist.sf(lo) - dist.sf(hi)) > 0:
+            raise PopulationFileError(f"invalid population file {source}:\n  field `parameters.{n}`: the window "
+                                      f"[{lo:g}, {hi:g}] holds almost none of the distribution")
     if names and np.linalg.eigvalsh(corr).min() <= 0:
         raise PopulationFileError(f"invalid population file {source}:\n  field `correlations`: the correlation "
                                   "matrix is not positive definite")
-    pop = Population(f.name, f.base, int(f.size), f.seed, dists, consts, corr)  # type: ignore[arg-type]
+    pop = Population(f.name, f.base, int(f.size), f.seed, dists, consts, corr,  # type: ignore[arg-type]
+                     definition=definition)
     try:
         pop.sample()[0].participant()  # a value no participant can have is found now, naming the field
     except InputError as err:

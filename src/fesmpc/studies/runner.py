@@ -32,7 +32,8 @@ _BLAS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_
 
 
 def pin_blas_threads() -> None:
-    """One BLAS thread in the worker processes started from here (each worker is one trial at a time)."""
+    """One BLAS thread in the processes started from here (this process's environment, which the local workers
+    inherit: each worker runs one trial at a time)."""
     for name in _BLAS:
         os.environ[name] = "1"
 
@@ -53,6 +54,8 @@ class StudyRun:
         Failed rows among them.
     elapsed_s : float
         Wall time [s].
+    lost : int
+        Trials whose worker died (no row: a rerun runs them).
     trials_path : Path
         ``trials.parquet``.
     mode : str
@@ -64,6 +67,7 @@ class StudyRun:
     ran: int
     failed: int
     elapsed_s: float
+    lost: int
     trials_path: Path
     mode: str
 
@@ -77,13 +81,43 @@ def _sequential(todo: list[TrialSpec]) -> Iterator[dict[str, Any]]:
         yield run_trial(_payload(spec))
 
 
+def _exit_with_parent(ppid: int) -> None:
+    """Worker initializer: end this worker when the study's process is gone (killed), not orphan it."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == ppid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _lost(spec: TrialSpec, err: BaseException) -> dict[str, Any]:
+    """A trial whose worker died: no row (a rerun runs it), only the news."""
+    return {"key": spec.key, "lost": f"{type(err).__name__}: {err}"}
+
+
 def _local(todo: list[TrialSpec], workers: int) -> Iterator[dict[str, Any]]:
-    pin_blas_threads()
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_trial, _payload(s)) for s in todo]
+    env = {n: os.environ.get(n) for n in _BLAS}
+    pin_blas_threads()  # inherited by the spawned workers
+    try:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                   initializer=_exit_with_parent, initargs=(os.getpid(),))
+    finally:
+        for n, v in env.items():  # the caller's environment as it was
+            if v is None:
+                os.environ.pop(n, None)
+            else:
+                os.environ[n] = v
+    with pool:
+        futures = {pool.submit(run_trial, _payload(s)): s for s in todo}
         try:
             for f in as_completed(futures):
-                yield f.result()
+                try:
+                    yield f.result()
+                except Exception as err:  # noqa: BLE001 - a dead worker (run_trial itself never raises)
+                    yield _lost(futures[f], err)
         finally:
             for f in futures:
                 f.cancel()
@@ -107,9 +141,15 @@ def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
                              "(and OMP_NUM_THREADS=1)")
         if not threads:
             raise InputError(f"the Dask scheduler at {scheduler} has no workers")
-        futures = [client.submit(run_trial, _payload(s), key=f"fesmpc-trial-{s.key}", pure=False) for s in todo]
-        for f in dask_completed(futures):
-            yield f.result()
+        futures = {client.submit(run_trial, _payload(s), key=f"fesmpc-trial-{s.key}", pure=False): s for s in todo}
+        for f in dask_completed(list(futures)):
+            spec = futures.pop(f)
+            try:
+                yield f.result()
+            except Exception as err:  # noqa: BLE001 - a killed worker (run_trial itself never raises)
+                yield _lost(spec, err)
+            finally:
+                f.release()  # the driver holds no finished results: memory stays flat
     finally:
         client.close()
 
@@ -133,10 +173,14 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
     """
     if workers is not None and not (isinstance(workers, int) and workers >= 1):
         raise InputError(f"`workers` must be a positive integer, got {workers!r}")
-    out = Path(out)
+    out = Path(out).resolve()  # absolute: the workers may run elsewhere
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} exists and is not a folder")
     store = ResultStore(out)
     specs = study.trials(series_dir=str(out / "series"))
-    done = store.done_keys()
+    store.claim(study.identity(), study.name)
+    keys = [s.key for s in specs]
+    done = set(store.done_keys()) & set(keys)
     todo = [s for s in specs if s.key not in done]
     n_workers = workers or os.cpu_count() or 1
     if scheduler:
@@ -146,12 +190,17 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
     else:
         rows, mode = _local(todo, n_workers), f"{n_workers} local workers"
     t0 = time.perf_counter()
-    ran = failed = 0
-    for row in rows:
-        store.add(row)
-        ran += 1
-        failed += row["status"] != "ok"
-        if on_row is not None:
-            on_row(row, len(done) + ran, len(specs))
-    path = store.compact(order=[s.key for s in specs])
-    return StudyRun(len(specs), len(specs) - len(todo), ran, failed, time.perf_counter() - t0, path, mode)
+    ran = failed = lost = 0
+    try:
+        for row in rows:
+            if "lost" in row:
+                lost += 1
+                continue
+            store.add(row)
+            ran += 1
+            failed += row["status"] != "ok"
+            if on_row is not None:
+                on_row(row, len(done) + ran, len(specs))
+    finally:
+        path = store.compact(order=keys)  # also on Ctrl-C: what completed is kept
+    return StudyRun(len(specs), len(specs) - len(todo), ran, failed, time.perf_counter() - t0, lost, path, mode)

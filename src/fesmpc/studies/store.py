@@ -17,7 +17,7 @@ from typing import Any, Iterable
 
 __all__ = ["ResultStore", "TIMING_COLUMNS"]
 
-#: Columns that describe how a trial ran rather than what it found.
+#: Columns that describe how a trial ran rather than what it found (kept in ``timing.parquet``).
 TIMING_COLUMNS: tuple[str, ...] = ("elapsed_s", "worker", "traceback")
 
 
@@ -68,8 +68,42 @@ class ResultStore:
         pq.write_table(table, tmp)
         os.replace(tmp, self.parts / f"{row['key']}.parquet")
 
-    def rows(self) -> list[dict[str, Any]]:
-        """Every row written so far (compacted and parts), one per key."""
+    def claim(self, identity: str, name: str) -> None:
+        """Record which study this folder holds (``study.json``), or refuse one that holds another (a changed
+        study file defines other trials: its rows would mix with these).
+
+        Parameters
+        ----------
+        identity : str
+            :meth:`~fesmpc.studies.study.Study.identity`.
+        name : str
+            The study's name.
+        """
+        import json
+
+        manifest = self.folder / "study.json"
+        if manifest.exists():
+            held = json.loads(manifest.read_text())
+            if held.get("identity") != identity:
+                from ..errors import InputError
+
+                raise InputError(f"{self.folder} holds the rows of study {held.get('name')!r} with other trials "
+                                 f"(identity {held.get('identity')}; this one {identity}): the study file changed or "
+                                 "another study uses the folder; choose another --out")
+            return
+        manifest.write_text(json.dumps({"name": name, "identity": identity}, indent=2))
+
+    def rows(self, keys: Iterable[str] | None = None) -> list[dict[str, Any]]:
+        """Every row written so far (compacted and parts), one per key; only those of ``keys`` if given.
+
+        Parameters
+        ----------
+        keys : iterable of str, optional
+            Keep only these.
+        """
+        return list(self._read(keys)[0].values())
+
+    def _read(self, keys: Iterable[str] | None = None) -> tuple[dict[str, dict[str, Any]], list[Path]]:
         _, pq = _pa()
         rows: dict[str, dict[str, Any]] = {}
         for path in [self.trials_path] if self.trials_path.exists() else []:
@@ -78,18 +112,22 @@ class ResultStore:
                 timing = {r["key"]: r for r in pq.read_table(self.timing_path).to_pylist()}
             for r in pq.read_table(path).to_pylist():
                 rows[r["key"]] = {**r, **{k: v for k, v in timing.get(r["key"], {}).items() if k != "key"}}
-        for part in sorted(self.parts.glob("*.parquet")):
+        parts = sorted(self.parts.glob("*.parquet"))
+        for part in parts:
             for r in pq.read_table(part).to_pylist():
                 rows[r["key"]] = r
-        return list(rows.values())
+        if keys is not None:
+            wanted = set(keys)
+            rows = {k: r for k, r in rows.items() if k in wanted}
+        return rows, parts
 
     def done_keys(self) -> set[str]:
         """Keys of the trials with a row."""
-        return {r["key"] for r in self.rows()}
+        return set(self._read()[0])
 
     def compact(self, order: Iterable[str] | None = None) -> Path:
-        """Fold the parts into ``trials.parquet`` and ``timing.parquet`` (rows in ``order`` of keys where
-        given) and remove them.
+        """Fold the parts into ``trials.parquet`` and ``timing.parquet`` (only the rows of ``order``'s keys,
+        in that order, where given) and remove them.
 
         Parameters
         ----------
@@ -97,17 +135,19 @@ class ResultStore:
             Keys in the order the rows should have (the study's trial order).
         """
         pa, pq = _pa()
-        rows = self.rows()
+        order = None if order is None else list(order)
+        by_key, read = self._read(order)
+        rows = list(by_key.values())
         if order is not None:
             rank = {k: i for i, k in enumerate(order)}
-            rows.sort(key=lambda r: rank.get(r["key"], len(rank)))
+            rows.sort(key=lambda r: rank[r["key"]])
         results = [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
         timing = [{"key": r["key"], **{k: r.get(k) for k in TIMING_COLUMNS}} for r in rows]
         for data, path in ((results, self.trials_path), (timing, self.timing_path)):
             tmp = path.with_suffix(f".{uuid.uuid4().hex}.tmp")
             pq.write_table(pa.Table.from_pylist(_uniform(data)), tmp)
             os.replace(tmp, path)
-        for part in self.parts.glob("*.parquet"):
+        for part in read:  # only the parts folded in (another writer's newer ones stay)
             part.unlink()
         return self.trials_path
 

@@ -19,8 +19,10 @@ product, each identified by a stable key.
     [output]
     series_participants = [0]        # save the time series of these members' trials
 
-The key of a trial is a hash of everything that defines it (the member's values, protocol, controller
-settings, plant, model, seed), so a rerun recognises the trials already done, whatever the order.
+The key of a trial is a hash of everything that defines it: the population's definition (its table and the
+base participant's file text) and the member's index, the protocol's file text, the controller's label and
+settings, plant, model and seed; not paths or sampled floats, so a rerun from another folder or machine
+recognises the trials already done, and editing a file changes the keys it defines.
 """
 
 from __future__ import annotations
@@ -60,6 +62,13 @@ class _Controller(StrictModel):
     terminal: Literal["fixed", "per_reference"] = "fixed"
     preview: bool = False
 
+    @model_validator(mode="after")
+    def _nmpc_only(self) -> "_Controller":
+        extra = sorted(self.model_fields_set & {"iterations", "step", "terminal", "preview"})
+        if self.kind != "nmpc" and extra:
+            raise InputError(f"`{extra[0]}` is an NMPC setting; a {self.kind!r} controller has none")
+        return self
+
 
 class _Output(StrictModel):
     series_participants: list[int] = Field(default_factory=list)
@@ -86,11 +95,20 @@ class _StudyFile(StrictModel):
         for m in self.tolerances:
             if m not in METRICS or m in ("ssrms_deg", "transient_rms_deg", "stop_reason"):
                 raise InputError(f"`tolerances.{m}`: not a scalar metric (allowed: ssrms_max_deg, rms_current_mA, ...)")
-        if any(s < 0 for s in self.seeds):
-            raise InputError("`seeds` must be non-negative integers")
+        if any(not 0 <= s <= 2**31 - 1 for s in self.seeds):
+            raise InputError("`seeds` must be integers in [0, 2^31 - 1]")
         labels = [_label(c) for c in self.controller]
         if len(set(labels)) != len(labels):
             raise InputError(f"`controller`: two controllers have the same label ({', '.join(labels)}); name them")
+        for name, items in (("seeds", self.seeds), ("protocols", self.protocols)):
+            if len(set(items)) != len(items):
+                raise InputError(f"`{name}` lists an entry twice ({items}): each trial would run twice")
+        settings = [json.dumps(c.model_dump(exclude={"name"}), sort_keys=True) for c in self.controller]
+        if len(set(settings)) != len(settings):
+            raise InputError("`controller`: two controllers have the same settings (under different names)")
+        for m in self.tolerances:
+            if self.metrics is not None and m not in self.metrics:
+                raise InputError(f"`tolerances.{m}`: the metric is not kept (add it to `metrics`)")
         return self
 
 
@@ -159,6 +177,8 @@ class Study:
         Members whose trials keep their time series.
     source : str
         Where it was read from.
+    protocol_ids : tuple of str
+        Per protocol, a hash of its file's text (what the trial keys use: not its path).
     """
 
     name: str
@@ -173,6 +193,11 @@ class Study:
     tolerances: dict[str, float]
     series_participants: tuple[int, ...] = field(default=())
     source: str = "<dict>"
+    protocol_ids: tuple[str, ...] = ()
+
+    def identity(self) -> str:
+        """A hash of the trials this study defines (its keys), recorded in its output folder."""
+        return hashlib.sha256("".join(sorted(t.key for t in self.trials())).encode()).hexdigest()[:16]
 
     def trials(self, series_dir: str | None = None) -> list[TrialSpec]:
         """The cross product of members, protocols, controllers and seeds, in that nesting order.
@@ -184,12 +209,12 @@ class Study:
         """
         out = []
         for member in self.population.sample():
-            for proto in self.protocols:
+            for proto, proto_id in zip(self.protocols, self.protocol_ids):
                 for c in self.controllers:
                     for seed in self.seeds:
-                        what = {"base": member.base, "member": member.name, "values": sorted(member.values.items()),
-                                "protocol": proto, "settings": c.settings, "plant": self.plant, "model": self.model,
-                                "seed": seed, "nominal": self.population.base}
+                        what = {"population": self.population.definition, "member": member.index,
+                                "protocol": proto_id, "controller": c.label, "settings": c.settings,
+                                "plant": self.plant, "model": self.model, "seed": seed}
                         key = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
                         keep = series_dir is not None and member.index in self.series_participants
                         out.append(TrialSpec(key, {
@@ -228,22 +253,41 @@ def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | N
             pop = population_from_dict(tomllib.loads(path.read_text()), str(path))
         except tomllib.TOMLDecodeError as err:
             raise StudyFileError(f"population file {path} is not valid TOML: {err}") from None
-    protocols = []
+    protocols, ids = [], []
     for i, p in enumerate(f.protocols):
-        resolved = str(root / p) if (p.endswith(".toml") and not Path(p).is_absolute()) else p
-        proto = load_protocol(resolved)
+        resolved = str((root / p).resolve()) if (p.endswith(".toml") and not Path(p).is_absolute()) else p
+        try:
+            proto = load_protocol(resolved)
+        except InputError as err:
+            raise StudyFileError(f"study {source}: field `protocols[{i}]`: {err}") from None
         if not hasattr(proto, "reference"):
             raise StudyFileError(f"study {source}: field `protocols[{i}]`: {p!r} is an identification test, "
                                  "not a controller protocol")
         protocols.append(resolved)
+        ids.append(_protocol_identity(proto.source))
     for i in f.output.series_participants:
         if not 0 <= i < pop.size:
             raise StudyFileError(f"study {source}: field `output.series_participants`: {i} is not a member "
                                  f"(0 to {pop.size - 1})")
     controllers = tuple(ControllerSpec(_label(c), c.model_dump(exclude={"name"}) if c.kind == "nmpc"
                                        else {"kind": c.kind}) for c in f.controller)
+    if f.model == "nominal" and pop.base is None:
+        raise StudyFileError(f"study {source}: field `model`: a degenerate population (participants = [...]) has "
+                             "no nominal participant; use model = \"own\"")
     return Study(f.name, f.description, pop, tuple(protocols), controllers, f.plant, f.model, tuple(f.seeds),
-                 tuple(f.metrics or METRICS), dict(f.tolerances), tuple(f.output.series_participants), source)
+                 tuple(f.metrics or METRICS), dict(f.tolerances), tuple(f.output.series_participants), source,
+                 tuple(ids))
+
+
+def _protocol_identity(source: str) -> str:
+    """A hash of a protocol's file text (``built-in:NAME`` or a path)."""
+    from importlib import resources
+
+    if source.startswith("built-in:"):
+        text = (resources.files("fesmpc.experiments") / "data" / f"{source[9:]}.toml").read_text()
+    else:
+        text = Path(source).read_text()
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def load_study(path: str | os.PathLike[str]) -> Study:
@@ -264,7 +308,7 @@ def load_study(path: str | os.PathLike[str]) -> Study:
     return study_from_dict(data, str(p), p.parent)
 
 
-#: What ``fesmpc study --example`` prints: a small study (3 x 2 x 2 = a few dozen short trials).
+#: What ``fesmpc study --example`` prints: a small study (12 participants x 1 protocol x 3 controllers = 36 trials).
 EXAMPLE = '''# A small study: 12 virtual participants around P1, the chapter's NMPC at 2 and 5 iterations and the PID,
 # on the regulation protocol. Run it with: fesmpc study example.toml --out example_study
 name = "example"
