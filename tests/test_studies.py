@@ -237,19 +237,27 @@ def test_a_trial_that_raises_is_one_failed_row(tmp_path):
             assert r["status"] == "ok" and r["error"] == "" and math.isfinite(r["ssrms_max_deg"])
 
 
-def test_the_chapters_participants_reproduce_reproduce(tmp_path):
-    cfg = ReproduceConfig(protocols=("regulation", "disturbance"), plants=("virtual",))
+@pytest.mark.parametrize("protocols, plant", [(("regulation", "disturbance"), "virtual"), (("fatigue",), "exact")])
+def test_the_chapters_participants_reproduce_reproduce(tmp_path, protocols, plant):
+    """The degenerate population of P1-P3 gives, trial for trial, the numbers of the trials `fesmpc reproduce`
+    runs (its job list: the NMPC, and on the fatigue protocol the PID too, with its isometric tests)."""
+    cfg = ReproduceConfig(protocols=protocols, plants=(plant,))
+    controllers = sorted({j["controller"] for j in jobs(cfg)})
     st = study_from_dict({"name": "chapter", "population": {"name": "chapter", "participants": ["P1", "P2", "P3"]},
-                          "protocols": list(cfg.protocols), "plant": "virtual", "model": "own", "seeds": [cfg.seed],
-                          "controller": [{"kind": "nmpc", "iterations": cfg.iterations}]}, "chapter")
+                          "protocols": list(cfg.protocols), "plant": plant, "model": "own", "seeds": [cfg.seed],
+                          "controller": [{"kind": c, **({"iterations": cfg.iterations} if c == "nmpc" else {})}
+                                         for c in controllers]}, "chapter")
     run_study(st, tmp_path / "out", workers=2)
-    rows = {(r["member"], r["protocol"]): r for r in ResultStore(tmp_path / "out").rows()}
+    rows = {(r["member"], r["protocol"], r["controller"].split("-")[0]): r for r in ResultStore(tmp_path / "out").rows()}
+    assert len(rows) == len(jobs(cfg))
     for job in jobs(cfg):
         ref = run_protocol(job["protocol"], job["participant"], plant=job["plant"], controller=job["controller"],
                            iterations=cfg.iterations, seed=cfg.seed).metrics
-        r = rows[(job["participant"], job["protocol"])]
+        r = rows[(job["participant"], job["protocol"], job["controller"])]
         assert r["ssrms_deg"] == list(ref.ssrms_deg) and r["transient_rms_deg"] == list(ref.transient_rms_deg)
         assert r["rms_current_mA"] == ref.rms_current_mA
+        if ref.ntt_s is not None:  # the fatigue protocol's isometric tests
+            assert r["ntt_s"] == ref.ntt_s and r["peak_torque_Nm"] == ref.peak_torque_Nm
 
 
 def test_the_report_shows_the_fraction_within_tolerance(tmp_path):
