@@ -217,6 +217,18 @@ def test_a_killed_study_resumes_without_running_a_trial_twice(tmp_path):
     assert not list(parts.glob("*.parquet"))  # compacted
 
 
+def test_a_study_whose_trials_all_fail_keeps_the_schema(tmp_path):
+    import pyarrow.parquet as pq
+
+    pop = _population(size=2, parameters={"Fmax": {"dist": "uniform", "low": 50.0, "high": 60.0}})
+    run = run_study(_study(tmp_path, population=pop, controllers=[{"kind": "pid"}], model="own"), tmp_path / "o",
+                    workers=1)
+    assert run.failed == 2
+    schema = pq.read_schema(tmp_path / "o" / "trials.parquet")
+    assert str(schema.field("ssrms_deg").type) == "list<element: double>"
+    assert str(schema.field("ssrms_max_deg").type) == "double"
+
+
 def test_a_trial_that_raises_is_one_failed_row(tmp_path):
     # members too weak to hold 40 deg: their protocol check raises inside the trial
     pop = _population(size=6, seed=2, parameters={"Fmax": {"dist": "uniform", "low": 60.0, "high": 1400.0}})
@@ -230,6 +242,10 @@ def test_a_trial_that_raises_is_one_failed_row(tmp_path):
         except UnreachableAngleError:
             weak.add(m.name)
     assert weak and len(weak) < 6 and run.failed == len(weak) and run.ran == 6
+    import pyarrow.parquet as pq
+
+    schema = pq.read_schema(tmp_path / "out" / "trials.parquet")
+    assert str(schema.field("ssrms_deg").type) == "list<element: double>"
     for name, r in rows.items():
         if name in weak:
             assert r["status"] == "failed" and "cannot hold 40" in r["error"] and math.isnan(r["ssrms_max_deg"])

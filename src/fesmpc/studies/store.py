@@ -145,11 +145,26 @@ class ResultStore:
         timing = [{"key": r["key"], **{k: r.get(k) for k in TIMING_COLUMNS}} for r in rows]
         for data, path in ((results, self.trials_path), (timing, self.timing_path)):
             tmp = path.with_suffix(f".{uuid.uuid4().hex}.tmp")
-            pq.write_table(pa.Table.from_pylist(_uniform(data)), tmp)
+            pq.write_table(_typed(pa.Table.from_pylist(_uniform(data))), tmp)
             os.replace(tmp, path)
         for part in read:  # only the parts folded in (another writer's newer ones stay)
             part.unlink()
         return self.trials_path
+
+
+def _typed(table):
+    """Columns pyarrow could only type as null (every trial failed, or none kept the metric) as float64, or
+    lists of float64: the same schema whatever the trials found."""
+    pa, _ = _pa()
+    fields = []
+    for f in table.schema:
+        if pa.types.is_null(f.type):
+            fields.append(pa.field(f.name, pa.float64()))
+        elif pa.types.is_list(f.type) and pa.types.is_null(f.type.value_type):
+            fields.append(pa.field(f.name, pa.list_(pa.float64())))
+        else:
+            fields.append(f)
+    return table.cast(pa.schema(fields))
 
 
 def _uniform(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
