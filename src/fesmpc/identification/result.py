@@ -249,11 +249,11 @@ def static_balance(participant: Participant, angles_deg: tuple[float, ...] = (20
         Angles [deg].
     """
     model = KneeModel(participant.params)
-    p = participant.params
     out = {}
     for a in angles_deg:
         th = math.radians(a)
-        hold = p.m * p.g * p.l * math.cos(th) - p.k1 * math.exp(-p.k2 * th) * (th - p.k3)
         a_eq = model.equilibrium(th)[0]
+        # at rest the muscle's torque balances gravity and the passive moments: the model's own kernel says it
+        hold = model.muscle_torque(th, 0.0, a_eq)
         out[a] = {"torque_Nm": hold, "a_eq": a_eq, "current_mA": float(participant.stimulation.current_mA(a_eq))}
     return out
