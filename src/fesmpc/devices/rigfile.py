@@ -33,15 +33,14 @@ errors that name the field and the allowed range. Only ``fesmpc stim-check`` may
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
 from ..errors import InputError
-from ..model.validation import StrictModel, format_validation_errors
+from ..model.validation import StrictModel, read_toml, validated
 
 __all__ = ["RigFile", "RigFileError", "DEVICE_LIMITS", "DeviceLimits", "load_rig_file", "rig_file_from_dict"]
 
@@ -264,10 +263,7 @@ def rig_file_from_dict(data: dict[str, Any], source: str = "<dict>") -> RigFile:
     source : str
         Where it came from (for messages).
     """
-    try:
-        m = _RigFileModel.model_validate(data)
-    except ValidationError as err:
-        raise RigFileError(format_validation_errors("rig", source, err)) from None
+    m = validated(_RigFileModel, data, "rig", source, RigFileError)
     return RigFile(m.stimulator, m.angle, m.torque, m.realtime, source)
 
 
@@ -280,10 +276,4 @@ def load_rig_file(path: str | Path) -> RigFile:
         The TOML file.
     """
     p = Path(path)
-    if not p.is_file():
-        raise RigFileError(f"rig file {p} does not exist")
-    try:
-        data = tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise RigFileError(f"rig file {p} is not valid TOML: {err}") from None
-    return rig_file_from_dict(data, str(p))
+    return rig_file_from_dict(read_toml(p, "rig", RigFileError), str(p))

@@ -36,11 +36,11 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
 from ..errors import InputError
 from ..model import Participant
-from ..model.validation import StrictModel, format_validation_errors
+from ..model.validation import StrictModel, validated
 
 __all__ = ["IdentificationProtocol", "Phase", "TESTS", "identification_protocol_from_dict"]
 
@@ -282,12 +282,9 @@ def identification_protocol_from_dict(data: dict[str, Any], source: str = "<dict
     source : str
         Where it came from (for messages).
     """
-    try:
-        f = _IdFile.model_validate(data)
-    except ValidationError as err:
-        from .protocols import ProtocolFileError
+    from .protocols import ProtocolFileError
 
-        raise ProtocolFileError(format_validation_errors("protocol", source, err)) from None
+    f = validated(_IdFile, data, "protocol", source, ProtocolFileError)
     phases = []
     for p in f.phase:
         sched = None

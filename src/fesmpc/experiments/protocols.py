@@ -26,11 +26,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from ..errors import InputError
 from ..model import LB_TO_KG, KneeModel, Participant, UnreachableAngleError
-from ..model.validation import StrictModel, format_validation_errors
+from ..model.validation import StrictModel, read_toml, validated
 from ..plant import Disturbance
 from .idprotocols import IdentificationProtocol, identification_protocol_from_dict
 
@@ -228,10 +228,7 @@ class Protocol:
 
 def protocol_from_dict(data: dict[str, Any], source: str = "<dict>") -> Protocol:
     """Validate a parsed protocol file."""
-    try:
-        f = _ProtocolFile.model_validate(data)
-    except ValidationError as err:
-        raise ProtocolFileError(format_validation_errors("protocol", source, err)) from None
+    f = validated(_ProtocolFile, data, "protocol", source, ProtocolFileError)
     start = f.reference[0][0]
     current = tuple(f.windows.current) if f.windows.current else (start, f.duration_s)
     iso = None
@@ -287,8 +284,4 @@ def load_protocol(name_or_path: str | os.PathLike[str]) -> "Protocol | Identific
         raise ProtocolFileError(
             f"unknown protocol {text!r}: give a built-in name ({', '.join(builtin_protocols())}) or a .toml file"
         )
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ProtocolFileError(f"protocol file {path} is not valid TOML: {err}") from None
-    return _from_dict(data, source=str(path))
+    return _from_dict(read_toml(path, "protocol", ProtocolFileError), source=str(path))

@@ -11,18 +11,17 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from ..errors import InputError
 from .params import KneeParams
-from .validation import StrictModel, format_validation_errors
+from .validation import StrictModel, read_toml, validated
 
 __all__ = [
     "Participant",
@@ -329,10 +328,7 @@ class Participant:
 
 def participant_from_dict(data: dict[str, Any], source: str = "<dict>") -> Participant:
     """Validate a parsed participant file and build the :class:`Participant`."""
-    try:
-        f = _ParticipantFile.model_validate(data)
-    except ValidationError as err:
-        raise ParticipantFileError(format_validation_errors("participant", source, err)) from None
+    f = validated(_ParticipantFile, data, "participant", source, ParticipantFileError)
     m = f.model
     model_kw = m.model_dump(exclude={"theta_opt_deg"})
     params = KneeParams(
@@ -370,15 +366,7 @@ def participant_from_dict(data: dict[str, Any], source: str = "<dict>") -> Parti
 
 
 def _read(path: Path) -> Participant:
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise ParticipantFileError(f"cannot read participant file {path}: {err.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ParticipantFileError(f"participant file {path} is not valid TOML: {err}") from None
-    return participant_from_dict(data, str(path))
+    return participant_from_dict(read_toml(path, "participant", ParticipantFileError), str(path))
 
 
 def builtin_participants() -> list[str]:

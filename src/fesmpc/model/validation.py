@@ -5,10 +5,15 @@ pydantic base and one way of turning its errors into messages that name the file
 from __future__ import annotations
 
 import re
+import tomllib
+from pathlib import Path
+from typing import Any, TypeVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-__all__ = ["StrictModel", "format_validation_errors"]
+__all__ = ["StrictModel", "format_validation_errors", "validated", "read_toml"]
+
+_M = TypeVar("_M", bound=BaseModel)
 
 
 _LEADING_FIELD = re.compile(r"^`([A-Za-z_][\w.]*)` ")
@@ -55,3 +60,51 @@ def format_validation_errors(kind: str, source: str, err: ValidationError) -> st
                 msg = str(e["ctx"]["error"])[field.end():]
         lines.append(f"  field `{loc or '(top level)'}`: {msg}{got}")
     return f"invalid {kind} file {source}:\n" + "\n".join(lines)
+
+
+def validated(schema: type[_M], data: Any, kind: str, source: str, error: type[Exception]) -> _M:
+    """``schema.model_validate(data)``, its errors raised as one ``error`` naming the file and every field.
+
+    Parameters
+    ----------
+    schema : type of StrictModel
+        The file's schema.
+    data : Any
+        The parsed file.
+    kind : str
+        What the file is ("participant", "protocol", ...).
+    source : str
+        Where it came from.
+    error : type of Exception
+        The error to raise (the file kind's own :class:`~fesmpc.errors.InputError`).
+    """
+    try:
+        return schema.model_validate(data)
+    except ValidationError as err:
+        raise error(format_validation_errors(kind, source, err)) from None
+
+
+def read_toml(path: Path, kind: str, error: type[Exception]) -> dict[str, Any]:
+    """The parsed TOML file at ``path``; a missing, unreadable or malformed file is one ``error`` naming it.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    kind : str
+        What it is ("participant", "rig", ...), for the messages.
+    error : type of Exception
+        The error to raise.
+    """
+    if not path.is_file():
+        raise error(f"{kind} file {path} does not exist")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as err:
+        raise error(f"{kind} file {path} is not valid TOML: {err}") from None
+    except OSError as err:
+        raise error(f"cannot read {kind} file {path}: {err.strerror}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise error(f"{kind} file {path} is not valid TOML: {err}") from None

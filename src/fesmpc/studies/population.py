@@ -40,7 +40,7 @@ from scipy import stats
 
 from ..errors import InputError
 from ..model import Participant, load_participant
-from ..model.validation import StrictModel, format_validation_errors
+from ..model.validation import StrictModel, validated
 
 __all__ = ["Population", "SampledParticipant", "PopulationFileError", "population_from_dict", "SAMPLED_NAMES",
            "build_participant"]
@@ -304,10 +304,8 @@ def population_from_dict(data: dict[str, Any], source: str = "<dict>") -> Popula
     source : str
         Where it came from (for messages).
     """
-    try:
-        f = _PopulationFile.model_validate(data)
-    except ValidationError as err:
-        raise PopulationFileError(format_validation_errors("population", source, err)) from None
+    f = validated(_PopulationFile, data, "population", source, PopulationFileError)
+
     def named(field: str, name: str) -> str:
         try:
             return participant_identity(name)

@@ -30,16 +30,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
 from ..errors import InputError
 from ..experiments.protocols import load_protocol
-from ..model.validation import StrictModel, format_validation_errors
+from ..model.validation import StrictModel, read_toml, validated
 from .population import Population, population_from_dict
 
 __all__ = ["Study", "TrialSpec", "ControllerSpec", "StudyFileError", "load_study", "METRICS", "EXAMPLE"]
@@ -238,10 +237,7 @@ def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | N
     root : Path, optional
         Folder that relative paths (population, protocols) are relative to.
     """
-    try:
-        f = _StudyFile.model_validate(data)
-    except ValidationError as err:
-        raise StudyFileError(format_validation_errors("study", source, err)) from None
+    f = validated(_StudyFile, data, "study", source, StudyFileError)
     root = root or Path.cwd()
     if isinstance(f.population, dict):
         pop = population_from_dict(f.population, f"{source} [population]")
@@ -249,10 +245,7 @@ def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | N
         path = (root / f.population) if not Path(f.population).is_absolute() else Path(f.population)
         if not path.is_file():
             raise StudyFileError(f"study {source}: field `population`: file {path} does not exist")
-        try:
-            pop = population_from_dict(tomllib.loads(path.read_text()), str(path))
-        except tomllib.TOMLDecodeError as err:
-            raise StudyFileError(f"population file {path} is not valid TOML: {err}") from None
+        pop = population_from_dict(read_toml(path, "population", StudyFileError), str(path))
     protocols, ids = [], []
     for i, p in enumerate(f.protocols):
         resolved = str((root / p).resolve()) if (p.endswith(".toml") and not Path(p).is_absolute()) else p
@@ -299,13 +292,7 @@ def load_study(path: str | os.PathLike[str]) -> Study:
         The study file.
     """
     p = Path(path)
-    if not p.is_file():
-        raise StudyFileError(f"study file {p} does not exist")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise StudyFileError(f"study file {p} is not valid TOML: {err}") from None
-    return study_from_dict(data, str(p), p.parent)
+    return study_from_dict(read_toml(p, "study", StudyFileError), str(p), p.parent)
 
 
 #: What ``fesmpc study --example`` prints: a small study (12 participants x 1 protocol x 3 controllers = 36 trials).
