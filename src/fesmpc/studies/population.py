@@ -32,6 +32,7 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
@@ -276,10 +277,15 @@ class Population:
     definition: str = ""
 
     def sample(self) -> list[SampledParticipant]:
-        """The members, in order (the same for the same population and seed on any machine)."""
+        """The members, in order (the same for the same population, seed, numpy and scipy)."""
+        return list(self._members)
+
+    @cached_property
+    def _members(self) -> tuple[SampledParticipant, ...]:
+        """The members, drawn once per population (validation, the trial list and the keys all use them)."""
         if self.participants is not None:
-            return [SampledParticipant(i, {}, name, load_participant(name).name)
-                    for i, name in enumerate(self.participants)]
+            return tuple(SampledParticipant(i, {}, name, load_participant(name).name)
+                         for i, name in enumerate(self.participants))
         names = sorted(self.distributions)  # the file's order of parameters does not change the members
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x5EED]))
         e = rng.standard_normal((self.size, len(names)))
@@ -290,7 +296,7 @@ class Population:
             for j, n in enumerate(names):
                 values[n] = _truncated(self.distributions[n], float(stats.norm.cdf(z[i, j])))
             out.append(SampledParticipant(i, values, self.base, f"{self.name}-{i:04d}"))  # type: ignore[arg-type]
-        return out
+        return tuple(out)
 
 
 

@@ -178,7 +178,7 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
         raise InputError(f"--out {out} exists and is not a folder")
     store = ResultStore(out)
     specs = study.trials(series_dir=str(out / "series"))
-    store.claim(study.identity(), study.name)
+    store.claim(study.identity(specs), study.name)
     keys = [s.key for s in specs]
     done = set(store.done_keys()) & set(keys)
     todo = [s for s in specs if s.key not in done]

@@ -194,9 +194,15 @@ class Study:
     source: str = "<dict>"
     protocol_ids: tuple[str, ...] = ()
 
-    def identity(self) -> str:
-        """A hash of the trials this study defines (its keys), recorded in its output folder."""
-        return hashlib.sha256("".join(sorted(t.key for t in self.trials())).encode()).hexdigest()[:16]
+    def identity(self, trials: list[TrialSpec] | None = None) -> str:
+        """A hash of the trials this study defines (its keys), recorded in its output folder.
+
+        Parameters
+        ----------
+        trials : list of TrialSpec, optional
+            :meth:`trials`, where the caller has them already.
+        """
+        return hashlib.sha256("".join(sorted(t.key for t in trials or self.trials())).encode()).hexdigest()[:16]
 
     def trials(self, series_dir: str | None = None) -> list[TrialSpec]:
         """The cross product of members, protocols, controllers and seeds, in that nesting order.
