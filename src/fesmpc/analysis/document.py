@@ -16,7 +16,7 @@ from urllib.parse import quote
 
 from ..errors import PathNotFoundError
 
-__all__ = ["Heading", "Paragraph", "Bullets", "DocTable", "Images", "Block", "fmt", "figure_url", "figure_blocks",
+__all__ = ["Heading", "Paragraph", "Bullets", "DocTable", "Images", "Block", "fmt", "fmt_g", "figure_url", "figure_blocks",
            "render_markdown", "render_html", "write_document", "MISSING"]
 
 #: Text of a cell without a number.
@@ -48,6 +48,22 @@ def fmt(value: float | None, digits: int = 3) -> str:
     if math.isinf(v):
         return "∞" if v > 0 else "−∞"
     return f"{v:.{_decimals(v, digits)}f}"
+
+
+def fmt_g(value: float | None, digits: int = 3) -> str:
+    """``value`` in ``%g`` style with ``digits`` significant figures; None, NaN and infinities as
+    :data:`MISSING`.
+
+    Parameters
+    ----------
+    value : float or None
+        The number.
+    digits : int
+        Significant figures.
+    """
+    if value is None or not math.isfinite(value):
+        return MISSING
+    return f"{value:.{digits}g}"
 
 
 # ----------------------------------------------------------------------------------------- the document

@@ -6,7 +6,6 @@ on the leg the data came from). Fed plain data (:class:`IdReportData`), as ``rep
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -16,6 +15,7 @@ from matplotlib.figure import Figure
 
 from ..results import TrialResult
 from .document import MISSING, Block, Bullets, DocTable, Heading, Paragraph, figure_blocks, fmt, write_document
+from .document import fmt_g as _g
 from .figures import plot_comparison, save_figure
 
 __all__ = ["ParameterRow", "TestTrace", "BalanceRow", "IdReportData", "write_identification_report", "plot_test"]
@@ -169,12 +169,6 @@ def _plot_correlation(names: list[str], corr: np.ndarray) -> Figure:
     return fig
 
 
-def _g(v: float | None, digits: int = 4) -> str:
-    if v is None or not math.isfinite(v):
-        return MISSING
-    return f"{v:.{digits}g}"
-
-
 def _parameter_table(d: IdReportData) -> DocTable:
     cols = ["parameter", "unit", "estimate", "standard error", "relative", "status"]
     if d.reference_label:
@@ -183,10 +177,10 @@ def _parameter_table(d: IdReportData) -> DocTable:
     rows = []
     for p in d.parameters:
         rel = None if p.se is None or p.value == 0 else 100 * p.se / abs(p.value)
-        row = [p.name, p.unit, _g(p.value), _g(p.se, 3), MISSING if rel is None else f"{rel:.2g} %", p.status]
+        row = [p.name, p.unit, _g(p.value, 4), _g(p.se, 3), MISSING if rel is None else f"{rel:.2g} %", p.status]
         if d.reference_label:
             z = None if (p.se is None or p.reference is None or p.se == 0) else (p.value - p.reference) / p.se
-            row += [_g(p.reference), _g(z, 2)]
+            row += [_g(p.reference, 4), _g(z, 2)]
         row.append(p.note or "")
         rows.append(tuple(row))
     return DocTable("Identified parameters (standard errors from the cluster-robust covariance of the fit)",

@@ -15,6 +15,7 @@ from matplotlib.figure import Figure
 from scipy import stats
 
 from .document import MISSING, Block, Bullets, DocTable, Heading, Paragraph, figure_blocks, write_document
+from .document import fmt_g as _g
 from .figures import save_figure
 
 __all__ = ["write_study_report", "SCALAR_METRICS"]
@@ -27,10 +28,6 @@ _WORST = 5
 
 def _values(rows: Sequence[Mapping[str, Any]], metric: str) -> np.ndarray:
     return np.array([float(r[metric]) if r.get(metric) is not None else math.nan for r in rows], dtype=float)
-
-
-def _g(v: float | None, digits: int = 3) -> str:
-    return MISSING if v is None or not math.isfinite(v) else f"{v:.{digits}g}"
 
 
 def _plots(protocol: str, by_ctrl: dict[str, list], metrics: list[str]) -> Figure:
