@@ -10,16 +10,13 @@ starts and ends, how the arm was set up, and the sensors' noise, which is what t
 
 from __future__ import annotations
 
-import datetime as _dt
 import math
-import platform
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from .._version import __version__
 from ..control.defaults import DT_S, HORIZON
 from ..control.open_loop import OpenLoopStimulation
 from ..control.reference import ReferenceSchedule, ReferenceTrajectory
@@ -33,6 +30,7 @@ from ..runtime.loop import SessionOptions, run_session
 from ..runtime.rig import SimulatedRig
 from ..runtime.safety import Supervisor, SupervisorConfig
 from .idprotocols import TESTS, IdentificationProtocol, Phase
+from .provenance import leg_participant, provenance
 
 __all__ = ["run_identification", "current_scale", "Operator", "join_series", "noise_seed", "check_rig"]
 
@@ -130,11 +128,8 @@ def check_rig(cfg, protocols: list[IdentificationProtocol], part: Participant) -
                              f"{rig_limit:g} mA (refused, not clipped: lower the participant's I_max_mA)")
 
 
-def _simulated(cfg, part: Participant, proto: IdentificationProtocol, scale: Stimulation, dt: float):
-    """The in-process simulated leg as a rig, and the leg."""
-    from .run import leg_participant
-
-    truth = leg_participant(cfg, part)
+def _simulated(cfg, truth: Participant, proto: IdentificationProtocol, scale: Stimulation, dt: float):
+    """The in-process simulated leg of ``truth`` as a rig, and the leg."""
     leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, fatigue=proto.fatigue,
                      encoder_counts=cfg.encoder_counts, torque_noise_Nm=cfg.torque_noise_Nm,
                      noise_seed=noise_seed(cfg.seed, proto.test))
@@ -197,13 +192,8 @@ class _BetweenPhases:
         self.hw.close()
 
 
-def _metadata(cfg, part: Participant, proto: IdentificationProtocol, leg, bounds: list[dict]) -> dict:
-    import numba
-    import scipy
-
-    from .run import leg_participant
-
-    truth = leg_participant(cfg, part)
+def _metadata(cfg, part: Participant, truth: Participant, proto: IdentificationProtocol, leg,
+              bounds: list[dict]) -> dict:
     sensors = {}
     if leg is not None:
         c = leg.config
@@ -226,9 +216,7 @@ def _metadata(cfg, part: Participant, proto: IdentificationProtocol, leg, bounds
         "identification": {"test": proto.test, "phases": bounds, "sensors": sensors,
                            "current_scale": "u = I / I_max_mA"},
         "windows": {"transient": [], "steady": [], "current": [0.0, bounds[-1]["end_s"] if bounds else 0.0]},
-        "versions": {"fesmpc": __version__, "python": platform.python_version(), "numpy": np.__version__,
-                     "scipy": scipy.__version__, "numba": numba.__version__},
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        **provenance(),
     }
 
 
@@ -256,14 +244,15 @@ def run_identification(cfg, part: Participant, proto: IdentificationProtocol,
                          "line asks before each phase)")
     scale = current_scale(part)
     currents = proto.currents_mA(part, dt)
-    estimator = StateEstimator(KneeModel(part.params).params.Ta, dt, cfg.velocity_filter_s)
+    estimator = StateEstimator(part.params.Ta, dt, cfg.velocity_filter_s)
     options = SessionOptions(realtime=bool(cfg.realtime or cfg.rig),
                              stop_file=None if cfg.stop_file is None else Path(cfg.stop_file))
     off = ReferenceTrajectory(KneeModel(part.params), ReferenceSchedule(((0.0, None),)), dt,
                               max(c.size for c in currents), HORIZON)
+    truth = leg_participant(cfg, part)
     leg = None
     if cfg.rig is None:
-        rig, leg = _simulated(cfg, part, proto, scale, dt)
+        rig, leg = _simulated(cfg, truth, proto, scale, dt)
     else:
         rig = _BetweenPhases(_hardware(cfg, part, scale))
     parts, events, bounds, stop_reason, timing = [], [], [], "completed", []
@@ -296,7 +285,7 @@ def run_identification(cfg, part: Participant, proto: IdentificationProtocol,
             rig.close()  # the stop command, acknowledgement awaited, port closed
             events += [{"t": t, **e} for e in rig.events[seen:]]  # what the stop itself reported
     series = join_series(parts)
-    meta = _metadata(cfg, part, proto, leg, bounds)
+    meta = _metadata(cfg, part, truth, proto, leg, bounds)
     meta["stop_reason"] = stop_reason
     meta["timing"] = timing[-1] if len(timing) == 1 else {"phases": timing}
     metrics = Metrics([], [], rms_current_mA(series, (0.0, t)), step_time_stats_us(series))

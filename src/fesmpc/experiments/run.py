@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import datetime as _dt
 import math
-import platform
 from dataclasses import asdict, dataclass
 from typing import Literal
 
-import numpy as np
 
-from .._version import __version__
 from ..control.base import Controller
 from ..control.constant import ConstantStimulation
 from ..control.lqr import LQR
@@ -28,8 +24,9 @@ from ..runtime.loop import run_session
 from ..runtime.rig import SimulatedRig
 from ..runtime.safety import Supervisor, SupervisorConfig
 from .protocols import Protocol, load_protocol
+from .provenance import leg_participant, provenance
 
-__all__ = ["RunConfig", "run", "run_protocol", "CONTROLLERS", "PLANTS", "leg_participant"]
+__all__ = ["RunConfig", "run", "run_protocol", "CONTROLLERS", "PLANTS"]
 
 CONTROLLERS = ("nmpc", "pid", "lqr")
 PLANTS = ("exact", "virtual")
@@ -138,22 +135,6 @@ def _name_of(p: "str | Participant | None") -> str | None:
     return p.name if isinstance(p, Participant) else p
 
 
-def leg_participant(cfg: RunConfig, part: Participant) -> Participant:
-    """Whose leg the simulation is: ``cfg.plant_participant`` (loaded if a name or file), else ``part``.
-
-    Parameters
-    ----------
-    cfg : RunConfig
-        The trial settings.
-    part : Participant
-        The controller's participant.
-    """
-    p = cfg.plant_participant
-    if p is None:
-        return part
-    return p if isinstance(p, Participant) else load_participant(p)
-
-
 def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: Protocol, dt: float):
     if cfg.controller == "nmpc":
         return NMPC.for_participant(part, model=model, terminal_angle=protocol.terminal_angle,
@@ -165,9 +146,6 @@ def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: P
 
 
 def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Controller) -> dict:
-    import numba
-    import scipy
-
     if isinstance(ctrl, NMPC):  # the settings of the controller actually built
         settings = {"iterations": cfg.iterations, "step": cfg.step, "terminal": cfg.terminal,
                     "preview": cfg.preview, "terminal_angle_deg": math.degrees(protocol.terminal_angle),
@@ -195,9 +173,7 @@ def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Contr
         "load_kg": protocol.load_kg,
         "fatigue_in_plant": protocol.fatigue,
         "stimulation": asdict(part.stimulation),
-        "versions": {"fesmpc": __version__, "python": platform.python_version(), "numpy": np.__version__,
-                     "scipy": scipy.__version__, "numba": numba.__version__},
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        **provenance(),
     }
 
 

@@ -1,0 +1,42 @@
+"""What every trial's metadata says about where it came from: whose leg the simulation was, and the software
+that ran it (shared by the controller trials of :mod:`~fesmpc.experiments.run` and the identification tests
+of :mod:`~fesmpc.experiments.idrun`)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import platform
+from typing import Any
+
+import numpy as np
+
+from .._version import __version__
+from ..model import Participant, load_participant
+
+__all__ = ["leg_participant", "provenance"]
+
+
+def leg_participant(cfg: Any, part: Participant) -> Participant:
+    """Whose leg the simulation is: ``cfg.plant_participant`` (loaded if a name or file), else ``part``.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The trial settings.
+    part : Participant
+        The controller's participant.
+    """
+    p = cfg.plant_participant
+    if p is None:
+        return part
+    return p if isinstance(p, Participant) else load_participant(p)
+
+
+def provenance() -> dict[str, Any]:
+    """``versions`` (fesmpc, Python, numpy, scipy, numba) and ``created`` (UTC, to the second)."""
+    import numba
+    import scipy
+
+    return {"versions": {"fesmpc": __version__, "python": platform.python_version(), "numpy": np.__version__,
+                         "scipy": scipy.__version__, "numba": numba.__version__},
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
