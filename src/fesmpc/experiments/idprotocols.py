@@ -42,10 +42,16 @@ from ..errors import InputError
 from ..model import Participant
 from ..model.validation import StrictModel, validated
 
-__all__ = ["IdentificationProtocol", "Phase", "TESTS", "identification_protocol_from_dict"]
+__all__ = ["IdentificationProtocol", "Phase", "TESTS", "ProtocolFileError", "identification_protocol_from_dict"]
 
 #: The identification tests, in the order of the battery.
 TESTS: tuple[str, ...] = ("pendulum", "recruitment", "force_angle", "activation", "dynamic", "fatigue")
+
+
+class ProtocolFileError(InputError):
+    """A protocol file (a chapter's protocol or an identification test; see
+    :mod:`~fesmpc.experiments.protocols`) is invalid or does not fit a participant; the message names the field.
+    """
 
 
 class _Staircase(StrictModel):
@@ -282,8 +288,6 @@ def identification_protocol_from_dict(data: dict[str, Any], source: str = "<dict
     source : str
         Where it came from (for messages).
     """
-    from .protocols import ProtocolFileError
-
     f = validated(_IdFile, data, "protocol", source, ProtocolFileError)
     phases = []
     for p in f.phase:

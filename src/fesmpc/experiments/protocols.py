@@ -32,13 +32,9 @@ from ..errors import InputError
 from ..model import LB_TO_KG, KneeModel, Participant, UnreachableAngleError
 from ..model.validation import StrictModel, read_toml, validated
 from ..plant import Disturbance
-from .idprotocols import IdentificationProtocol, identification_protocol_from_dict
+from .idprotocols import IdentificationProtocol, ProtocolFileError, identification_protocol_from_dict
 
 __all__ = ["Protocol", "IsometricTest", "ProtocolFileError", "load_protocol", "builtin_protocols"]
-
-
-class ProtocolFileError(InputError):
-    """A protocol file is invalid or does not fit a participant; the message names the field."""
 
 
 
