@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -124,7 +124,7 @@ class _State:
 
 
 def _initial_values(battery: BatteryData, template: Participant, segment: SegmentInputs) -> dict[str, float]:
-    v = {f.name: float(getattr(template.params, f.name)) for f in fields(KneeParams)}
+    v = {n: float(getattr(template.params, n)) for n in MODEL_FIELDS}
     v.update(m=segment.m, l=segment.l, J=segment.J, m_load=0.0)
     v["I_thr_mA"], v["I_sat_mA"] = template.stimulation.I_thr_mA, template.stimulation.I_sat_mA
     for i, p in enumerate(battery["pendulum"].phases):

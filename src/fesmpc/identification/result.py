@@ -11,7 +11,7 @@ inertia: given, not fitted) and ``template`` (no test for it in the battery).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -152,10 +152,7 @@ class IdentificationResult:
                 "I_max_mA": min(limit, v["I_sat_mA"]),
                 "frequency_Hz": float(data_stim.get("frequency_Hz", t.stimulation.frequency_Hz)),
                 "pulse_width_us": float(data_stim.get("pulse_width_us", t.stimulation.pulse_width_us))}
-        virtual = {"param_scale": dict(t.virtual.param_scale), "param_spread": t.virtual.param_spread,
-                   "static_spread": t.virtual.static_spread, "delay_s": self.delay_s,
-                   "encoder_counts": t.virtual.encoder_counts, "noise_deg": t.virtual.noise_deg,
-                   "tremor_deg": t.virtual.tremor_deg, "tremor_Hz": t.virtual.tremor_Hz, "fatigue": t.virtual.fatigue}
+        virtual = {**asdict(t.virtual), "delay_s": self.delay_s}  # the template's profile, the measured delay
         meta = self.battery.metadata
         ident = {
             "data": str(self.battery.folder),
@@ -182,7 +179,7 @@ class IdentificationResult:
             "stimulation": stim,
             "weights": {"Q": _q_entry(t.Q), "R": float(t.R)},
             "fatigue": {"mu_min": v["mu_min"], "T_fat_s": v["T_fat"], "T_rec_s": v["T_rec"]},
-            "pid": {"kp": t.pid.kp, "ki": t.pid.ki, "kd": t.pid.kd},
+            "pid": asdict(t.pid),
             "virtual": virtual,
             "identification": ident,
         }
