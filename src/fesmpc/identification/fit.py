@@ -22,7 +22,7 @@ from ..errors import InputError
 from ..model import KneeParams, Participant, load_participant
 from .anthropometry import SegmentInputs
 from .data import BatteryData, BatteryDataError
-from .predict import MODEL_FIELDS, release_start, tare_name, torque_baseline
+from .predict import MODEL_FIELDS, nuisance_test, release_start, tare_name, torque_baseline
 from .problem import ACTIVE, DYNAMIC, FATIGUE, PASSIVE, Covariance, Problem, SimulationCounter
 from .result import IdentificationResult, ParameterEstimate
 
@@ -214,9 +214,7 @@ def _flagged(cov: Covariance, names: list[str], values: dict[str, float], opts: 
 
 def _nuisance_of(name: str, tests: tuple[str, ...]) -> bool:
     """Whether ``name`` is a nuisance parameter (a release's initial state, a load cell's tare) of ``tests``."""
-    if name.startswith(("theta0[", "omega0[")):
-        return "pendulum" in tests
-    return name.startswith("tare[") and name[5:name.index(":")] in tests
+    return nuisance_test(name) in tests
 
 
 def _record_collinear(state: _State, cov: Covariance, params: list[str], tests: tuple[str, ...]) -> None:
@@ -328,7 +326,7 @@ def identify(battery: BatteryData, options: FitOptions | None = None) -> Identif
     scale = {n: max(abs(values.get(n, 1.0)), 0.1) for n in (*PASSIVE, *ACTIVE, *DYNAMIC, *FATIGUE)}
     bounds = dict(BOUNDS)
     for n in values:
-        if n.startswith(("theta0[", "omega0[", "tare[")):
+        if nuisance_test(n) is not None:
             kind = n[:n.index("[")]
             scale[n] = {"theta0": 0.1, "omega0": 0.5, "tare": 0.1}[kind]
             bounds[n] = {"theta0": (-0.5, 2.5), "omega0": (-10.0, 10.0), "tare": (-100.0, 100.0)}[kind]
@@ -390,7 +388,7 @@ def _result(state: _State, stages: dict[str, Covariance], segment: SegmentInputs
         for n in FATIGUE:
             estimates[n] = ParameterEstimate(n, state.values[n], None, "template", "no fatigue test in the battery")
     main = final[0]
-    names = [n for n in main.names if not n.startswith(("theta0[", "omega0[", "tare["))]
+    names = [n for n in main.names if nuisance_test(n) is None]
     return IdentificationResult(
         name=state.opts.name, estimates=estimates, values=dict(state.values), delay_s=state.delay_s,
         delay_resolution_s=0.01 / state.opts.substeps, correlation_names=names,

@@ -18,7 +18,7 @@ from ..plant import PlantConfig, SimulatedLeg
 from .data import PhaseData, TestData
 
 __all__ = ["Unit", "units_of", "predict_unit", "MODEL_FIELDS", "release_start", "release_window", "torque_baseline",
-           "tare_name", "measured"]
+           "tare_name", "nuisance_test", "measured"]
 
 #: The :class:`~fesmpc.model.KneeParams` fields (the rest of a parameter dict is the stimulation's).
 MODEL_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(KneeParams))
@@ -73,6 +73,22 @@ def tare_name(test: str, phase: int) -> str:
         Index of the locked phase in the test.
     """
     return f"tare[{test}:{phase}]"
+
+
+def nuisance_test(name: str) -> str | None:
+    """The test a nuisance parameter belongs to (a release's ``theta0[i]`` / ``omega0[i]``: the pendulum; a
+    ``tare[test:i]``: its test), or None for a parameter of the model.
+
+    Parameters
+    ----------
+    name : str
+        A parameter name of the fit.
+    """
+    if name.startswith(("theta0[", "omega0[")):
+        return "pendulum"
+    if name.startswith("tare["):
+        return name[5:name.index(":")]
+    return None
 
 
 def torque_baseline(phase: PhaseData, dt: float) -> float:

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .data import BatteryData
-from .predict import Unit, measured, predict_unit, units_of
+from .predict import Unit, measured, nuisance_test, predict_unit, units_of
 
 __all__ = ["Problem", "Covariance", "PASSIVE", "ACTIVE", "DYNAMIC", "FATIGUE", "SimulationCounter"]
 
@@ -51,7 +51,7 @@ def _acts_on(name: str, unit: Unit, free_leg: bool, stimulated: bool) -> bool:
     if name.startswith(("theta0[", "omega0[")):
         return unit.key == f"pendulum[{name[name.index('[') + 1:-1]}]"
     if name.startswith("tare["):
-        return unit.test == name[5:name.index(":")]
+        return unit.test == nuisance_test(name)
     if name in PASSIVE:
         return free_leg
     if name in DYNAMIC:
