@@ -11,7 +11,7 @@ starts and ends, how the arm was set up, and the sensors' noise, which is what t
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, fields, replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Callable
 
@@ -30,7 +30,7 @@ from ..runtime.loop import SessionOptions, run_session
 from ..runtime.rig import SimulatedRig
 from ..runtime.safety import Supervisor, SupervisorConfig
 from .idprotocols import TESTS, IdentificationProtocol, Phase
-from .provenance import leg_participant, provenance
+from .provenance import common_metadata, leg_participant
 
 __all__ = ["run_identification", "current_scale", "Operator", "join_series", "noise_seed", "check_rig"]
 
@@ -200,23 +200,12 @@ def _metadata(cfg, part: Participant, truth: Participant, proto: IdentificationP
         sensors = {"encoder_counts": c.encoder_counts, "noise_deg": c.noise_deg, "torque_noise_Nm": c.torque_noise_Nm,
                    "delay_s": c.delay_s}
     return {
-        "participant": part.name,
-        "participant_source": part.source,
-        "protocol": proto.name,
-        "protocol_source": proto.source,
-        "plant": cfg.plant if cfg.rig is None else "rig",
-        "plant_participant": truth.name,
+        **common_metadata(cfg, part, proto),
         "plant_participant_source": truth.name if truth.source == "built-in" else truth.source,
-        "rig": cfg.rig or "in-process simulated leg",
-        "realtime": bool(cfg.realtime or cfg.rig),
         "controller": "open-loop",
-        "seed": cfg.seed,
-        "fatigue_in_plant": proto.fatigue,
-        "stimulation": asdict(part.stimulation),
         "identification": {"test": proto.test, "phases": bounds, "sensors": sensors,
                            "current_scale": "u = I / I_max_mA"},
         "windows": {"transient": [], "steady": [], "current": [0.0, bounds[-1]["end_s"] if bounds else 0.0]},
-        **provenance(),
     }
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import platform
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -13,7 +14,7 @@ import numpy as np
 from .._version import __version__
 from ..model import Participant, load_participant
 
-__all__ = ["leg_participant", "provenance"]
+__all__ = ["leg_participant", "provenance", "common_metadata"]
 
 
 def leg_participant(cfg: Any, part: Participant) -> Participant:
@@ -30,6 +31,36 @@ def leg_participant(cfg: Any, part: Participant) -> Participant:
     if p is None:
         return part
     return p if isinstance(p, Participant) else load_participant(p)
+
+
+def common_metadata(cfg: Any, part: Participant, protocol: Any) -> dict[str, Any]:
+    """The metadata every trial has: participant, protocol, plant or rig, whose leg, seed, fatigue in the
+    plant, stimulation settings, and :func:`provenance`.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The trial settings.
+    part : Participant
+        The controller's (or the test's) participant.
+    protocol : Protocol or IdentificationProtocol
+        The protocol (``name``, ``source``, ``fatigue``).
+    """
+    leg = cfg.plant_participant
+    return {
+        "participant": part.name,
+        "participant_source": part.source,
+        "protocol": protocol.name,
+        "protocol_source": protocol.source,
+        "plant": cfg.plant if cfg.rig is None else "rig",
+        "plant_participant": (leg.name if isinstance(leg, Participant) else leg) or part.name,
+        "rig": cfg.rig or "in-process simulated leg",
+        "realtime": bool(cfg.realtime or cfg.rig),
+        "seed": cfg.seed,
+        "fatigue_in_plant": protocol.fatigue,
+        "stimulation": asdict(part.stimulation),
+        **provenance(),
+    }
 
 
 def provenance() -> dict[str, Any]:

@@ -24,7 +24,7 @@ from ..runtime.loop import run_session
 from ..runtime.rig import SimulatedRig
 from ..runtime.safety import Supervisor, SupervisorConfig
 from .protocols import Protocol, load_protocol
-from .provenance import leg_participant, provenance
+from .provenance import common_metadata, leg_participant
 
 __all__ = ["RunConfig", "run", "run_protocol", "CONTROLLERS", "PLANTS"]
 
@@ -131,10 +131,6 @@ class RunConfig:
             raise InputError(f"`seed` must be a non-negative integer, got {self.seed!r}")
 
 
-def _name_of(p: "str | Participant | None") -> str | None:
-    return p.name if isinstance(p, Participant) else p
-
-
 def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: Protocol, dt: float):
     if cfg.controller == "nmpc":
         return NMPC.for_participant(part, model=model, terminal_angle=protocol.terminal_angle,
@@ -155,25 +151,14 @@ def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Contr
     else:
         settings = {"gain_angle_deg": None if ctrl.gain_angle is None else math.degrees(ctrl.gain_angle)}
     return {
-        "participant": part.name,
-        "participant_source": part.source,
-        "protocol": protocol.name,
-        "protocol_source": protocol.source,
-        "plant": cfg.plant if cfg.rig is None else "rig",
-        "plant_participant": _name_of(cfg.plant_participant) or part.name,
-        "rig": cfg.rig or "in-process simulated leg",
-        "realtime": bool(cfg.realtime or cfg.rig),
+        **common_metadata(cfg, part, protocol),
         "controller": cfg.controller,
         "controller_settings": settings,
         "estimator": {"velocity": "backward difference", "velocity_filter_s": cfg.velocity_filter_s,
                       "activation": "activation equation integrated with the stimulation sent"},
-        "seed": cfg.seed,
         "windows": {"transient": [list(w) for w in protocol.transient_windows],
                     "steady": [list(w) for w in protocol.steady_windows], "current": list(protocol.current_window)},
         "load_kg": protocol.load_kg,
-        "fatigue_in_plant": protocol.fatigue,
-        "stimulation": asdict(part.stimulation),
-        **provenance(),
     }
 
 
