@@ -15,9 +15,29 @@ from typing import Literal
 import numpy as np
 
 from ..model.kernels import bind
+from ..model.symbolic import HILL, MuscleModel
 from .ocp import OCP, OCPDefinitionError
 
-__all__ = ["GradientProjection", "SolveStatus", "OCPSolution", "GPMSolver", "solve_ocp", "METHODS"]
+__all__ = ["GradientProjection", "SolveStatus", "OCPSolution", "GPMSolver", "solve_ocp", "METHODS", "solver_kernels"]
+
+
+def solver_kernels(muscle: MuscleModel = HILL, nx: int = 3) -> ModuleType:
+    """The compiled solver for ``muscle``: the iterations (:mod:`fesmpc.control._gpm_kernels`) bound to the
+    stages of the 3-state model (the chapter's) or of the 4-state model with the fitness.
+
+    Parameters
+    ----------
+    muscle : MuscleModel
+        Source of the model's generated kernels.
+    nx : {3, 4}
+        States of the controller's model.
+    """
+    if nx not in (3, 4):
+        raise OCPDefinitionError(f"the solver has 3- and 4-state problems, not {nx!r}")
+    stages = bind(f"fesmpc.control._gpm_stages{nx}", muscle)
+    if stages.__name__ == "fesmpc.control._gpm_stages3":
+        return bind("fesmpc.control._gpm_kernels")
+    return bind("fesmpc.control._gpm_kernels", imports={"fesmpc.control._gpm_stages3": stages.__name__})
 
 
 @dataclass(frozen=True)
@@ -100,8 +120,8 @@ class OCPSolution:
     ----------
     u : ndarray, shape (N,)
         Optimised normalised stimulation over the horizon [-].
-    x : ndarray, shape (N+1, 3)
-        Predicted states under ``u``.
+    x : ndarray, shape (N+1, nx)
+        Predicted states under ``u`` (``nx``: 3, or 4 with the fitness).
     J : float
         The cost of ``u``: exactly the discrete J that is minimised.
     J_initial : float
@@ -143,7 +163,7 @@ class GPMSolver:
     def __init__(self, ocp: OCP, method: GradientProjection | None = None) -> None:
         self.ocp = ocp
         self.method = method or GradientProjection()
-        self._k: ModuleType = bind("fesmpc.control._gpm_kernels", ocp.model.muscle)
+        self._k: ModuleType = solver_kernels(ocp.model.muscle, ocp.nx)
         k = self._k
         N = ocp.N
         self._ws_flat = np.zeros(k.workspace_size(N))
@@ -153,8 +173,9 @@ class GPMSolver:
         self._opt = self._S[k.S_OPT : k.S_LSS]
         self._lss = self._S[k.S_LSS : k.S_DIAG]
         self._diag = self._S[k.S_DIAG : k.N_S]
-        self._X = np.zeros((N + 1, 3))
-        self.p = np.ascontiguousarray(ocp.model.p, dtype=np.float64)
+        self.nx = ocp.nx
+        self._X = np.zeros((N + 1, self.nx))
+        self.p = np.array(ocp.p, dtype=np.float64)  # own copy: an observer updates its disturbances in place
         self._Q = np.array(ocp.cost.Q, dtype=np.float64, order="C")
         self._P = np.array(ocp.cost.P, dtype=np.float64, order="C")  # own copy: replaceable per reference
         self.set_method(self.method)
@@ -177,6 +198,7 @@ class GPMSolver:
         o[k.O_LS_MIN], o[k.O_LS_MAX], o[k.O_LS_ADAPT], o[k.O_LS_TOL] = m.ls_min, m.ls_max, m.ls_adapt, m.ls_tol
         o[k.O_LS_INIT], o[k.O_LS_IVL] = m.ls_init, m.ls_interval
         o[k.O_BB_MIN], o[k.O_BB_MAX] = m.bb_min, m.bb_max
+        o[k.O_WFAT] = self.ocp.fatigue_weight or 0.0
 
     def set_terminal_weight(self, P: np.ndarray) -> None:
         """Replace the terminal weight in place (e.g. P re-linearised at a new reference).
@@ -205,15 +227,15 @@ class GPMSolver:
 
     def _check_x0(self, x0: np.ndarray) -> np.ndarray:
         x0 = np.ascontiguousarray(x0, dtype=np.float64)
-        if x0.shape != (3,):
-            raise OCPDefinitionError(f"`x0` must have shape (3,), got {x0.shape}")
+        if x0.shape != (self.nx,):
+            raise OCPDefinitionError(f"`x0` must have shape ({self.nx},) (the model's states), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
             raise OCPDefinitionError(f"`x0` must be finite, got {x0.tolist()}")
         return x0
 
     @property
     def x0_buffer(self) -> np.ndarray:
-        """The solver's initial-state buffer (3,): the controller writes the estimate here before
+        """The solver's initial-state buffer (``nx``,): the controller writes the estimate here before
         :meth:`solve_inplace` (saves a copy per step)."""
         return self._x0
 
@@ -245,8 +267,9 @@ class GPMSolver:
 
         Parameters
         ----------
-        x0 : ndarray, shape (3,)
-            Initial state ``[theta, omega, a]`` [rad, rad/s, -].
+        x0 : ndarray, shape (nx,)
+            Initial state ``[theta, omega, a]`` [rad, rad/s, -] (and the fitness ``mu`` [-] for the 4-state
+            problem).
         xdes : ndarray, shape (N+1, 3)
             State reference per stage [rad, rad/s, -].
         udes : ndarray, shape (N+1,)
@@ -286,8 +309,9 @@ class GPMSolver:
 
         Parameters
         ----------
-        x0 : ndarray, shape (3,)
-            Initial state ``[theta, omega, a]`` [rad, rad/s, -].
+        x0 : ndarray, shape (nx,)
+            Initial state ``[theta, omega, a]`` [rad, rad/s, -] (and the fitness ``mu`` [-] for the 4-state
+            problem).
         xdes : ndarray, shape (N+1, 3)
             State reference per stage [rad, rad/s, -].
         udes : ndarray, shape (N+1,)
@@ -302,20 +326,22 @@ class GPMSolver:
             raise OCPDefinitionError(f"`u` must have shape ({self.ocp.N},), got {u.shape}")
         g = np.empty(self.ocp.N)
         X, _, J1, J2, _ = self._ws
-        J = self._k.gradient(x0, u, xdes, udes, self.p, self._Q, self._P, self.ocp.cost.R, self.ocp.dt, X, J1, J2, g)
+        J = self._k.gradient(x0, u, xdes, udes, self.p, self._Q, self._P, self.ocp.cost.R,
+                             self.ocp.fatigue_weight or 0.0, self.ocp.dt, X, J1, J2, g)
         return float(J), g
 
     def predict(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """States (N+1, 3) predicted by the controller's Heun model under ``u``.
+        """States (N+1, ``nx``) predicted by the controller's Heun model under ``u``.
 
         Parameters
         ----------
-        x0 : ndarray, shape (3,)
-            Initial state ``[theta, omega, a]`` [rad, rad/s, -].
+        x0 : ndarray, shape (nx,)
+            Initial state ``[theta, omega, a]`` [rad, rad/s, -] (and the fitness ``mu`` [-] for the 4-state
+            problem).
         u : ndarray, shape (N,)
             Normalised stimulation per stage [-], held over each stage.
         """
-        X = np.empty((self.ocp.N + 1, 3))
+        X = np.empty((self.ocp.N + 1, self.nx))
         self._k.simulate(self._check_x0(x0), np.ascontiguousarray(u, dtype=np.float64), self.p, self.ocp.dt, X)
         return X
 
@@ -340,8 +366,9 @@ def solve_ocp(
     ----------
     ocp : OCP
         The problem.
-    x0 : ndarray, shape (3,)
-        Initial state ``[theta, omega, a]`` [rad, rad/s, -].
+    x0 : ndarray, shape (nx,)
+        Initial state ``[theta, omega, a]`` [rad, rad/s, -] (and the fitness ``mu`` [-] for the 4-state
+        problem).
     xdes : ndarray, shape (N+1, 3)
         State reference per stage [rad, rad/s, -].
     udes : ndarray, shape (N+1,)

@@ -79,6 +79,11 @@ class OCP:
         Number of stages N (the chapter: 50).
     dt : float
         Stage length = control period [s] (the chapter: 0.01).
+    fatigue_weight : float or None
+        None (the chapter): the 3-state model ``[theta, omega, a]``, the fitness a parameter. A number >= 0:
+        the 4-state model ``[theta, omega, a, mu]`` with the fitness evolving by the participant's fatigue
+        dynamics over the horizon, and ``fatigue_weight * (mu_0 - mu_N)`` added to the cost (the predicted
+        loss of fitness over the horizon; in units of J per unit of fitness).
     """
 
     model: KneeModel
@@ -86,6 +91,7 @@ class OCP:
     bounds: InputBox = field(default_factory=InputBox)
     horizon: int = HORIZON
     dt: float = DT_S
+    fatigue_weight: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, KneeModel):
@@ -94,6 +100,8 @@ class OCP:
             raise OCPDefinitionError(f"`horizon` must be an integer in [2, 10000] stages, got {self.horizon!r}")
         if not (np.isfinite(self.dt) and 1e-5 <= self.dt <= 1.0):
             raise OCPDefinitionError(f"`dt` must be in [1e-5, 1] s, got {self.dt!r}")
+        if self.fatigue_weight is not None and not (np.isfinite(self.fatigue_weight) and self.fatigue_weight >= 0):
+            raise OCPDefinitionError(f"`fatigue_weight` must be None or a finite number >= 0, got {self.fatigue_weight!r}")
         # Heun is only stable for dt well below the fastest time constant of the model
         if self.dt > 0.5 * self.model.params.Ta:
             raise OCPDefinitionError(
@@ -105,6 +113,16 @@ class OCP:
     def N(self) -> int:
         """Number of stages."""
         return int(self.horizon)
+
+    @property
+    def nx(self) -> int:
+        """States of the controller's model: 3, or 4 with the fitness (``fatigue_weight`` set)."""
+        return 3 if self.fatigue_weight is None else 4
+
+    @property
+    def p(self) -> np.ndarray:
+        """The parameter vector of the controller's model (with the fatigue rates for the 4-state model)."""
+        return self.model.p if self.fatigue_weight is None else self.model.fatigue_p(fatigue=True)
 
     @property
     def T(self) -> float:

@@ -99,6 +99,54 @@ def fjac3(theta, omega, a, u_in, p):
 
 
 @numba.njit(cache=True)
+def fjacd3(theta, omega, a, u_in, p):
+    p_J = p[0]
+    p_m = p[1]
+    p_l = p[2]
+    p_k1 = p[3]
+    p_k2 = p[4]
+    p_k3 = p[5]
+    p_B1 = p[6]
+    p_B2 = p[7]
+    p_B3 = p[8]
+    p_Fmax = p[9]
+    p_theta_opt = p[10]
+    p_w = p[11]
+    p_Ta = p[12]
+    p_r0 = p[13]
+    p_r1 = p[14]
+    p_r2 = p[15]
+    p_c1 = p[16]
+    p_c2 = p[17]
+    p_g = p[18]
+    p_m_load = p[19]
+    p_L_load = p[20]
+    p_tau_d = p[21]
+    p_mu = p[22]
+    inv0 = 1/(p_J + p_L_load**2*p_m_load)
+    inv1 = 1/p_w
+    inv2 = 1/p_Ta
+    c0 = p_g*math.cos(theta)
+    c1 = p_L_load*p_m_load
+    c2 = p_l*p_m
+    c3 = _tanh(omega*p_B2)
+    c4 = -theta
+    c5 = p_k1*math.exp(-p_k2*theta)
+    c6 = c5*(c4 + p_k3)
+    c7 = _tanh(omega*p_c2)
+    c8 = c7*p_c1 + 1
+    c9 = p_r0 + p_r1*theta + p_r2*theta**2
+    c10 = inv1**2
+    c11 = c4 + p_theta_opt
+    c12 = math.exp(-c10*c11**2)
+    c13 = p_g*math.sin(theta)
+    c14 = a*c12*c8*p_Fmax*p_mu
+    c15 = c12*c9*p_Fmax*p_mu
+    c16 = c8*inv0
+    return (omega, -inv0*(a*c12*c8*c9*p_Fmax*p_mu - c0*c1 - c0*c2 + c3*p_B1 - c6 + omega*p_B3 - p_tau_d), -inv2*(a - u_in), 0.0, 1.0, 0.0, -inv0*(c1*c13 + 2*c10*c11*c14*c9 + c13*c2 + c14*(p_r1 + 2*p_r2*theta) + c5 + c6*p_k2), -inv0*(-a*c15*p_c1*p_c2*(c7**2 - 1) - p_B1*p_B2*(c3**2 - 1) + p_B3), -c15*c16, 0.0, 0.0, -inv2, 0.0, 0.0, inv2, 0.0, inv0, 0.0, 0.0, -a*c12*c16*c9*p_Fmax, 0.0,)
+
+
+@numba.njit(cache=True)
 def rhs3(x, u, p, out):
     r = f3(x[0], x[1], x[2], u, p)
     for i in range(3):
@@ -201,6 +249,59 @@ def fjac4(theta, omega, a, mu, u_in, p):
     c18 = c12*c9*mu*p_Fmax
     c19 = c8*inv0
     return (omega, -inv0*(a*c12*c8*c9*mu*p_Fmax - c0*c1 - c0*c2 + c3*p_B1 - c6 + omega*p_B3 - p_tau_d), -inv2*(a - u_in), -a*c13 + c14*c15*p_rec_rate, 0.0, 1.0, 0.0, 0.0, -inv0*(c1*c16 + 2*c10*c11*c17*c9 + c16*c2 + c17*(p_r1 + 2*p_r2*theta) + c5 + c6*p_k2), -inv0*(-a*c18*p_c1*p_c2*(c7**2 - 1) - p_B1*p_B2*(c3**2 - 1) + p_B3), -c18*c19, -a*c12*c19*c9*p_Fmax, 0.0, 0.0, -inv2, 0.0, 0.0, 0.0, -c13 + c15*p_rec_rate, -a*p_fat_rate + c14*p_rec_rate, 0.0, 0.0, inv2, 0.0,)
+
+
+@numba.njit(cache=True)
+def fjacd4(theta, omega, a, mu, u_in, p):
+    p_J = p[0]
+    p_m = p[1]
+    p_l = p[2]
+    p_k1 = p[3]
+    p_k2 = p[4]
+    p_k3 = p[5]
+    p_B1 = p[6]
+    p_B2 = p[7]
+    p_B3 = p[8]
+    p_Fmax = p[9]
+    p_theta_opt = p[10]
+    p_w = p[11]
+    p_Ta = p[12]
+    p_r0 = p[13]
+    p_r1 = p[14]
+    p_r2 = p[15]
+    p_c1 = p[16]
+    p_c2 = p[17]
+    p_g = p[18]
+    p_m_load = p[19]
+    p_L_load = p[20]
+    p_tau_d = p[21]
+    p_mu_min = p[23]
+    p_fat_rate = p[24]
+    p_rec_rate = p[25]
+    inv0 = 1/(p_J + p_L_load**2*p_m_load)
+    inv1 = 1/p_w
+    inv2 = 1/p_Ta
+    c0 = p_g*math.cos(theta)
+    c1 = p_L_load*p_m_load
+    c2 = p_l*p_m
+    c3 = _tanh(omega*p_B2)
+    c4 = -theta
+    c5 = p_k1*math.exp(-p_k2*theta)
+    c6 = c5*(c4 + p_k3)
+    c7 = _tanh(omega*p_c2)
+    c8 = c7*p_c1 + 1
+    c9 = p_r0 + p_r1*theta + p_r2*theta**2
+    c10 = inv1**2
+    c11 = c4 + p_theta_opt
+    c12 = math.exp(-c10*c11**2)
+    c13 = p_fat_rate*(mu - p_mu_min)
+    c14 = a - 1
+    c15 = mu - 1
+    c16 = p_g*math.sin(theta)
+    c17 = a*c12*c8*mu*p_Fmax
+    c18 = c12*c9*mu*p_Fmax
+    c19 = c8*inv0
+    return (omega, -inv0*(a*c12*c8*c9*mu*p_Fmax - c0*c1 - c0*c2 + c3*p_B1 - c6 + omega*p_B3 - p_tau_d), -inv2*(a - u_in), -a*c13 + c14*c15*p_rec_rate, 0.0, 1.0, 0.0, 0.0, -inv0*(c1*c16 + 2*c10*c11*c17*c9 + c16*c2 + c17*(p_r1 + 2*p_r2*theta) + c5 + c6*p_k2), -inv0*(-a*c18*p_c1*p_c2*(c7**2 - 1) - p_B1*p_B2*(c3**2 - 1) + p_B3), -c18*c19, -a*c12*c19*c9*p_Fmax, 0.0, 0.0, -inv2, 0.0, 0.0, 0.0, -c13 + c15*p_rec_rate, -a*p_fat_rate + c14*p_rec_rate, 0.0, 0.0, inv2, 0.0, 0.0, inv0, 0.0, 0.0,)
 
 
 @numba.njit(cache=True)

@@ -17,6 +17,11 @@ Every generated module defines:
     ``out[:] = f(x, u)`` for the 3-state model (fitness ``mu`` a parameter) / 4-state model (fatigue state).
 ``rhs_jac3(x, u, p, out, A, B)`` / ``rhs_jac4``
     ``f`` together with ``A = df/dx`` and ``B = df/du``, sharing the transcendental evaluations.
+``fjacd3(...)`` / ``fjacd4``
+    As ``fjac3`` / ``fjac4``, followed by the derivatives of ``f`` with respect to the disturbance parameters
+    (:data:`~fesmpc.model.symbolic.DISTURBANCE_PARAMS`: the torque offset ``tau_d``, and for the 3-state model
+    the fitness ``mu``, a parameter there), one column after the other: what an observer of those
+    disturbances linearises.
 ``muscle_torque(theta, omega, a, p)``
     The quadriceps extension torque [N m] before the fitness factor (what a load cell sees, times ``mu``).
 ``N_PARAMS``
@@ -31,7 +36,7 @@ from pathlib import Path
 import sympy as sp
 from sympy.printing.pycode import pycode
 
-from .symbolic import HILL, MuscleModel, SymbolicModel, knee_dynamics
+from .symbolic import DISTURBANCE_PARAMS, HILL, MuscleModel, SymbolicModel, knee_dynamics
 
 __all__ = ["generate_source", "GENERATED_HILL_PATH"]
 
@@ -118,6 +123,9 @@ def _state_functions(model: SymbolicModel, suffix: str) -> str:
     n = len(model.states)
     f = [model.f[i] for i in range(n)]
     jac = f + [model.A[i, j] for i in range(n) for j in range(n)] + [model.B[i, 0] for i in range(n)]
+    names = {s.name: s for s in model.params}
+    dist = [names[f"p_{d}"] for d in DISTURBANCE_PARAMS if f"p_{d}" in names and model.f.has(names[f"p_{d}"])]
+    jacd = jac + [model.f[i].diff(d) for d in dist for i in range(n)]
     states = ", ".join(f"x[{i}]" for i in range(n))
     rhs = [
         "@numba.njit(cache=True)",
@@ -140,6 +148,7 @@ def _state_functions(model: SymbolicModel, suffix: str) -> str:
         [
             _scalar_function(f"f{suffix}", model, f),
             _scalar_function(f"fjac{suffix}", model, jac),
+            _scalar_function(f"fjacd{suffix}", model, jacd),
             "\n".join(rhs) + "\n",
             "\n".join(rhs_jac) + "\n",
         ]

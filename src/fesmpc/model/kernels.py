@@ -18,6 +18,7 @@ import re
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Mapping
 
 from ..errors import InputError
 from .symbolic import HILL, MuscleModel
@@ -70,16 +71,37 @@ def load_kernels(muscle: MuscleModel = HILL) -> ModuleType:
     return _import_file(name, path)
 
 
-def bind(template: str, muscle: MuscleModel = HILL) -> ModuleType:
-    """Return kernel module ``template`` (a dotted name) with its model import bound to ``muscle``."""
-    if muscle is HILL:
+def bind(template: str, muscle: MuscleModel = HILL, *, imports: Mapping[str, str] | None = None) -> ModuleType:
+    """Return kernel module ``template`` (a dotted name) with its model import bound to ``muscle``.
+
+    Parameters
+    ----------
+    template : str
+        Dotted name of a kernel module that imports ``fesmpc.model._kernels_hill`` (or one of ``imports``).
+    muscle : MuscleModel
+        The muscle model whose generated kernels it is to call.
+    imports : mapping of str to str, optional
+        Other kernel modules to swap: ``from KEY import ...`` becomes ``from VALUE import ...`` (e.g. the
+        solver's iterations bound to the stages of another model, :func:`fesmpc.control.gpm.solver_kernels`).
+    """
+    imports = dict(imports or {})
+    if muscle is HILL and not imports:
         return importlib.import_module(template)
-    model_module = load_kernels(muscle)
     src_path = Path(importlib.util.find_spec(template).origin)  # type: ignore[union-attr, arg-type]
     source = src_path.read_text()
-    if not _MODEL_IMPORT.search(source):
-        raise RuntimeError(f"{template} does not import fesmpc.model._kernels_hill; cannot bind it")
-    source = _MODEL_IMPORT.sub(lambda m: f"from {model_module.__name__} import {m.group(1)}", source)
+    original = source
+    if muscle is not HILL and _MODEL_IMPORT.search(source):
+        model_module = load_kernels(muscle)
+        source = _MODEL_IMPORT.sub(lambda m: f"from {model_module.__name__} import {m.group(1)}", source)
+    for old, new in imports.items():
+        pattern = re.compile(rf"^from {re.escape(old)} import (.*)$", re.MULTILINE)
+        if not pattern.search(source):
+            raise RuntimeError(f"{template} does not import {old}; cannot bind it to {new}")
+        source = pattern.sub(lambda m: f"from {new} import {m.group(1)}", source)
+    if source == original:
+        if muscle is not HILL:
+            raise RuntimeError(f"{template} does not import fesmpc.model._kernels_hill; cannot bind it")
+        return importlib.import_module(template)
     digest = hashlib.sha256(source.encode()).hexdigest()[:12]
     name = f"{template.replace('.', '_')}_{muscle.name}_{digest}"
     path = cache_dir() / f"{name}.py"

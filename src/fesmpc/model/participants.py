@@ -308,6 +308,10 @@ class Participant:
         ``built-in`` or the file it was read from.
     identification : dict or None
         The ``[identification]`` table of a file ``fesmpc identify`` wrote (data, standard errors, statuses).
+    has_fatigue_table : bool
+        Whether the file gave a ``[fatigue]`` table; without one the fatigue parameters in ``params``
+        (``mu_min``, ``T_fat``, ``T_rec``) are defaults, not this person's (a fatigue-aware controller refuses
+        them).
     """
 
     name: str
@@ -320,6 +324,7 @@ class Participant:
     description: str = ""
     source: str = "built-in"
     identification: dict[str, Any] | None = None
+    has_fatigue_table: bool = True
 
     def current_mA(self, u: np.ndarray | float) -> np.ndarray:
         """Stimulation current [mA] for normalised stimulation ``u``."""
@@ -362,6 +367,7 @@ def participant_from_dict(data: dict[str, Any], source: str = "<dict>") -> Parti
         description=f.description,
         source=source,
         identification=f.identification,
+        has_fatigue_table="fatigue" in data,
     )
 
 

@@ -19,7 +19,12 @@ import sympy as sp
 from ..errors import InputError
 from .params import PARAM_NAMES
 
-__all__ = ["MuscleModel", "HILL", "SIGMOID", "knee_dynamics", "SymbolicModel"]
+__all__ = ["MuscleModel", "HILL", "SIGMOID", "knee_dynamics", "SymbolicModel", "DISTURBANCE_PARAMS"]
+
+#: Parameters an observer may estimate as disturbances, in the order the generated ``fjacd`` kernels give their
+#: derivatives: the torque offset on the knee ``tau_d`` [N m] and the fitness ``mu`` [-] (a parameter of the
+#: 3-state model only: in the 4-state model it is the fourth state).
+DISTURBANCE_PARAMS: tuple[str, ...] = ("tau_d", "mu")
 
 TorqueFn = Callable[[sp.Symbol, sp.Symbol, sp.Symbol, Mapping[str, sp.Symbol]], sp.Expr]
 
