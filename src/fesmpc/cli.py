@@ -168,7 +168,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = RunConfig(
         protocol=args.protocol, participant=args.participant, plant=args.plant, controller=args.controller,
         iterations=args.iterations, step=args.step, terminal=args.terminal, seed=args.seed,
-        preview=args.preview, rig=args.rig, rig_spin_ms=args.rig_spin_ms, realtime=args.realtime, log=args.log,
+        preview=args.preview, observer=args.observer, fatigue_weight=args.fatigue_weight, rig=args.rig,
+        rig_spin_ms=args.rig_spin_ms, realtime=args.realtime, log=args.log,
         stop_file=args.stop_file, fallback=args.fallback, lsl=args.lsl, realtime_priority=args.realtime_priority,
         plant_participant=args.plant_participant, encoder_counts=args.encoder_counts,
         torque_noise_Nm=args.torque_noise_nm,
@@ -573,6 +574,11 @@ def _add_session_commands(sub: Any) -> None:
     p.add_argument("--terminal", choices=("fixed", "per_reference"), default="fixed",
                    help="NMPC terminal weight: the protocol's angle (40 deg) or re-linearised per reference")
     p.add_argument("--preview", action="store_true", help="NMPC sees reference changes over its horizon")
+    p.add_argument("--observer", choices=("none", "offset", "fatigue"), default="none",
+                   help="NMPC's observer: none (the chapter's estimator), offset (EKF of a torque offset: offset-free "
+                        "NMPC) or fatigue (EKF of the fitness and a torque offset: fatigue-aware NMPC)")
+    p.add_argument("--fatigue-weight", type=float, default=None, metavar="W",
+                   help="with --observer fatigue: weight on the predicted loss of fitness (default 0: track only)")
     p.add_argument("--seed", type=int, default=0, help="seed of the virtual participant")
     p.add_argument("--out", default=None, help="write time series, metadata, summary and figure here")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")

@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import InputError
 from .reference import ReferenceTrajectory
 
-__all__ = ["Controller", "StepInfo", "InvalidEstimateError", "check_estimate"]
+__all__ = ["Controller", "StepInfo", "InvalidEstimateError", "check_estimate", "DisturbanceSource"]
 
 
 class InvalidEstimateError(InputError):
@@ -81,3 +81,23 @@ class Controller(Protocol):
     def info(self) -> StepInfo:
         """Diagnostics of the last step (the session loop records ``J`` and ``iterations`` of every
         controller; those without them return the :class:`StepInfo` defaults)."""
+
+
+@runtime_checkable
+class DisturbanceSource(Protocol):
+    """What the offset-free and fatigue-aware NMPC read from their observer every step (the observer is also
+    the session's estimator; :class:`~fesmpc.estimation.DisturbanceEKF` is one).
+
+    Attributes
+    ----------
+    kind : str
+        ``"offset"`` or ``"fatigue"``.
+    """
+
+    kind: str
+
+    def model_disturbance(self) -> tuple[float, float, float]:
+        """``(tau_d [N m], mu parameter [-], fitness [-])`` for the controller's model now."""
+
+    def check_references(self, angles: "list[float]") -> None:
+        """Raise if offset-free tracking is impossible at these reference angles [rad]."""

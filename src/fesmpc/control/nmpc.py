@@ -10,12 +10,16 @@ from typing import Literal
 import numpy as np
 
 from ..model import KneeModel, Participant
-from .base import StepInfo, check_estimate
+from ..model.kernels import bind
+from ..model.params import PARAM_INDEX
+from .base import DisturbanceSource, StepInfo, check_estimate
 from .gpm import GPMSolver, GradientProjection
 from .ocp import OCP, InputBox, OCPDefinitionError, QuadraticCost
 from .reference import ReferenceTrajectory
 
 __all__ = ["NMPC"]
+
+_TAU, _MU = PARAM_INDEX["tau_d"], PARAM_INDEX["mu"]
 
 
 class NMPC:
@@ -42,6 +46,16 @@ class NMPC:
         True: the reference is evaluated at every stage of the horizon (the controller sees reference
         changes up to a horizon ahead). False (the chapter's and GRAMPC's setting): the reference at the
         current time is held constant over the horizon.
+    observer : DisturbanceSource or None
+        None: the chapter's NMPC. An observer (:class:`~fesmpc.estimation.DisturbanceEKF`, which must also be
+        the session's estimator): every step, the controller's model takes its estimated torque offset (and
+        fitness), and the steady-state target (equilibrium activation and input of each reference angle) is
+        recomputed under them, so the angle is held without offset (offset-free NMPC). With the ``"fatigue"``
+        observer the model has the fitness as a fourth state, predicted over the horizon from the estimate.
+    fatigue_weight : float or None
+        Weight on the predicted loss of fitness over the horizon [J per unit of fitness] (the 4-state problem,
+        :class:`~fesmpc.control.ocp.OCP`); needs the fatigue observer, and is 0 with it by default (track only,
+        knowing the fitness).
     """
 
     name = "nmpc"
@@ -56,10 +70,22 @@ class NMPC:
         method: GradientProjection | None = None,
         terminal: Literal["fixed", "per_reference"] = "fixed",
         preview: bool = False,
+        observer: DisturbanceSource | None = None,
+        fatigue_weight: float | None = None,
     ) -> None:
         if terminal not in ("fixed", "per_reference"):
             raise OCPDefinitionError(f"`terminal` must be 'fixed' or 'per_reference', got {terminal!r}")
-        self.ocp = OCP(model, cost, bounds or InputBox(), horizon, dt)
+        kind = None if observer is None else getattr(observer, "kind", None)
+        if observer is not None and kind not in ("offset", "fatigue"):
+            raise OCPDefinitionError(f"`observer` must be an offset or fatigue observer, got {observer!r}")
+        if fatigue_weight is not None and kind != "fatigue":
+            raise OCPDefinitionError("`fatigue_weight` needs the fatigue observer (the controller must know the "
+                                     "fitness to weigh its loss): use observer 'fatigue', or drop the weight")
+        if kind == "fatigue" and fatigue_weight is None:
+            fatigue_weight = 0.0
+        self.observer = observer
+        self.fatigue_weight = fatigue_weight
+        self.ocp = OCP(model, cost, bounds or InputBox(), horizon, dt, fatigue_weight)
         self.model = model
         self.dt = float(dt)
         self.terminal = terminal
@@ -77,6 +103,10 @@ class NMPC:
         self._warm = False
         self._t_solve = 0.0
         self._diag = np.full(self.solver._k.N_DIAG, math.nan)
+        if observer is not None:  # the target recomputed under the estimated disturbance, every step
+            self._targets = bind("fesmpc.control._target_kernels", model.muscle).targets
+            self._xtarget = np.zeros((N + 1, 3))
+            self._utarget = np.zeros(N + 1)
 
     @classmethod
     def for_participant(
@@ -91,6 +121,8 @@ class NMPC:
         dt: float = 0.01,
         terminal: Literal["fixed", "per_reference"] = "fixed",
         preview: bool = False,
+        observer: DisturbanceSource | None = None,
+        fatigue_weight: float | None = None,
     ) -> "NMPC":
         """The chapter's NMPC for ``participant``: its Q, R, P of ``terminal_angle``, bounds from its current
         limit, ``iterations`` gradient iterations per step.
@@ -115,13 +147,17 @@ class NMPC:
             As for :class:`NMPC`.
         preview : bool
             As for :class:`NMPC`.
+        observer : DisturbanceSource or None
+            As for :class:`NMPC`.
+        fatigue_weight : float or None
+            As for :class:`NMPC`.
         """
         model = model or KneeModel(participant.params)
         P = model.terminal_weight(terminal_angle, participant.Q, participant.R)
         cost = QuadraticCost(participant.Q, participant.R, P)
         bounds = InputBox(0.0, min(1.0, participant.stimulation.u_max))
         method = GradientProjection(max_iter=iterations, step=step)
-        return cls(model, cost, bounds, horizon, dt, method, terminal, preview)
+        return cls(model, cost, bounds, horizon, dt, method, terminal, preview, observer, fatigue_weight)
 
     # ------------------------------------------------------------------ Controller interface
     def reset(self) -> None:
@@ -141,6 +177,8 @@ class NMPC:
             raise OCPDefinitionError(f"reference provides {reference.horizon} horizon stages, NMPC needs {self.ocp.N}")
         if abs(reference.dt - self.dt) > 1e-12:
             raise OCPDefinitionError(f"reference sampled at dt = {reference.dt} s, NMPC runs at {self.dt} s")
+        if self.observer is not None:
+            self.observer.check_references(reference.angles)
         self._reference = reference
         self._held_k = -1
 
@@ -150,7 +188,10 @@ class NMPC:
         theta = self.model.rest_angle
         a, _ = self.model.equilibrium(theta * 0.5)
         xdes = np.tile([theta * 0.5, 0.0, a], (N + 1, 1))
-        self.solver.solve(np.array([theta, 0.0, 0.0]), xdes, np.full(N + 1, a))
+        x0 = np.array([theta, 0.0, 0.0, 1.0][: self.ocp.nx])
+        self.solver.solve(x0, xdes, np.full(N + 1, a))
+        if self.observer is not None:
+            self._targets(xdes, np.zeros(N + 1), self.solver.p, self.ocp.bounds.upper)
         self.solver.reset_line_search()
         self._warm = False
 
@@ -210,6 +251,8 @@ class NMPC:
                 xdes[:] = ref.xdes[k]
                 udes[:] = ref.udes[k]
                 self._held_k = k
+        if self.observer is not None:
+            xdes, udes = self._observed_targets(xdes)
         if self.terminal == "per_reference":
             self._update_terminal(float(xdes[N, 0]))
         u = self._u
@@ -222,6 +265,20 @@ class NMPC:
         u0 = float(u[0])
         self._t_solve = time.perf_counter() - t0
         return u0
+
+    def _observed_targets(self, xdes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Put the observer's estimates into the controller's model and the initial state, and recompute the
+        target of each reference angle of ``xdes`` under them."""
+        tau_d, mu, fitness = self.observer.model_disturbance()  # type: ignore[union-attr]
+        p = self.solver.p
+        p[_TAU] = tau_d
+        p[_MU] = mu  # the 4-state model's dynamics ignore it; its target is the equilibrium at this fitness
+        if self.ocp.nx == 4:
+            self._x0[3] = fitness
+        xt, ut = self._xtarget, self._utarget
+        xt[:, 0] = xdes[:, 0]
+        self._targets(xt, ut, p, self.ocp.bounds.upper)
+        return xt, ut
 
     def info(self) -> StepInfo:
         """Diagnostics of the last step."""
@@ -242,7 +299,8 @@ class NMPC:
     def with_iterations(self, iterations: int) -> "NMPC":
         """A new NMPC like this one but with ``iterations`` gradient iterations per step; this one is unchanged.
 
-        The new controller has the same model, cost, bounds, horizon, options and reference (if one is set),
+        The new controller has the same model, cost, bounds, horizon, options, observer and reference (if one
+        is set),
         and starts cold: no warm start, the initial step sizes. To change this controller's iterations, use
         :meth:`set_method`.
 
@@ -253,7 +311,7 @@ class NMPC:
         """
         method = replace(self.solver.method, max_iter=iterations)
         new = NMPC(self.model, self.ocp.cost, self.ocp.bounds, self.ocp.N, self.dt, method, self.terminal,
-                   self.preview)
+                   self.preview, self.observer, self.fatigue_weight)
         if self._reference is not None:
             new.set_reference(self._reference)
         return new

@@ -15,7 +15,7 @@ from ..control.defaults import DT_S, HORIZON
 from ..control.pid import PID
 from ..control.reference import ReferenceSchedule, ReferenceTrajectory
 from ..errors import InputError
-from ..estimation import StateEstimator
+from ..estimation import OBSERVERS, DisturbanceEKF, StateEstimator
 from ..model import KneeModel, Participant, load_participant
 from ..plant import make_plant
 from ..results import TrialResult
@@ -84,6 +84,12 @@ class RunConfig:
         Seed of the virtual participant (parameter errors, noise).
     velocity_filter_s : float or None
         Low-pass time constant of the velocity estimate [s] (None: plain discrete derivative).
+    observer : {"none", "offset", "fatigue"}
+        NMPC only: the chapter's estimator (none), or an extended Kalman filter of a torque offset (offset-free
+        NMPC) or of the fitness and a torque offset (fatigue-aware NMPC); see :mod:`fesmpc.estimation.ekf`.
+    fatigue_weight : float or None
+        With the fatigue observer: weight on the predicted loss of fitness over the horizon [J per unit of
+        fitness] (None: 0, track only).
     """
 
     protocol: str = "regulation"
@@ -107,8 +113,20 @@ class RunConfig:
     plant_participant: "str | Participant | None" = None
     encoder_counts: int | None = None
     torque_noise_Nm: float = 0.0
+    observer: Literal["none", "offset", "fatigue"] = "none"
+    fatigue_weight: float | None = None
 
     def __post_init__(self) -> None:
+        if self.observer not in OBSERVERS:
+            raise InputError(f"`observer` must be one of {', '.join(OBSERVERS)}, got {self.observer!r}")
+        if self.observer != "none" and self.controller != "nmpc":
+            raise InputError(f"the {self.observer} observer feeds the NMPC; controller {self.controller!r} uses the "
+                             "chapter's estimator (drop --observer or use --controller nmpc)")
+        if self.fatigue_weight is not None and self.observer != "fatigue":
+            raise InputError("`fatigue_weight` needs the fatigue observer (--observer fatigue)")
+        if self.fatigue_weight is not None and not (isinstance(self.fatigue_weight, (int, float))
+                                                    and math.isfinite(self.fatigue_weight) and self.fatigue_weight >= 0):
+            raise InputError(f"`fatigue_weight` must be a finite number >= 0, got {self.fatigue_weight!r}")
         if self.fallback not in ("none", "pid"):
             raise InputError(f"`fallback` must be 'none' or 'pid', got {self.fallback!r}")
         if self.plant not in PLANTS:
@@ -132,20 +150,27 @@ class RunConfig:
 
 
 def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: Protocol, dt: float):
+    """The trial's controller and its observer (None: the chapter's estimator)."""
     if cfg.controller == "nmpc":
-        return NMPC.for_participant(part, model=model, terminal_angle=protocol.terminal_angle,
+        observer = None
+        if cfg.observer != "none":
+            observer = DisturbanceEKF.for_participant(part, model, dt, cfg.observer)
+        ctrl = NMPC.for_participant(part, model=model, terminal_angle=protocol.terminal_angle,
                                     iterations=cfg.iterations, step=cfg.step, dt=dt, terminal=cfg.terminal,
-                                    preview=cfg.preview)
+                                    preview=cfg.preview, observer=observer, fatigue_weight=cfg.fatigue_weight)
+        return ctrl, observer
     if cfg.controller == "pid":
-        return PID.for_participant(part, dt=dt)
-    return LQR.for_participant(part, model=model, dt=dt)
+        return PID.for_participant(part, dt=dt), None
+    return LQR.for_participant(part, model=model, dt=dt), None
 
 
-def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Controller) -> dict:
+def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Controller,
+              observer: DisturbanceEKF | None) -> dict:
     if isinstance(ctrl, NMPC):  # the settings of the controller actually built
         settings = {"iterations": cfg.iterations, "step": cfg.step, "terminal": cfg.terminal,
                     "preview": cfg.preview, "terminal_angle_deg": math.degrees(protocol.terminal_angle),
-                    "horizon": ctrl.ocp.N, "dt_s": ctrl.dt}
+                    "horizon": ctrl.ocp.N, "dt_s": ctrl.dt, "observer": cfg.observer,
+                    "fatigue_weight": ctrl.fatigue_weight, "states": ctrl.ocp.nx}
     elif isinstance(ctrl, PID):
         settings = asdict(part.pid)
     else:
@@ -154,8 +179,10 @@ def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Contr
         **common_metadata(cfg, part, protocol),
         "controller": cfg.controller,
         "controller_settings": settings,
-        "estimator": {"velocity": "backward difference", "velocity_filter_s": cfg.velocity_filter_s,
-                      "activation": "activation equation integrated with the stimulation sent"},
+        "estimator": ({"velocity": "backward difference", "velocity_filter_s": cfg.velocity_filter_s,
+                       "activation": "activation equation integrated with the stimulation sent"} if observer is None
+                      else {"kind": f"extended Kalman filter ({observer.kind})", "disturbance": observer.disturbance,
+                            "measured_torque": observer.measured_torque, "noise": asdict(observer.noise)}),
         "windows": {"transient": [list(w) for w in protocol.transient_windows],
                     "steady": [list(w) for w in protocol.steady_windows], "current": list(protocol.current_window)},
         "load_kg": protocol.load_kg,
@@ -175,6 +202,8 @@ def run_protocol(
     velocity_filter_s: float | None = 0.02,
     preview: bool = False,
     plant_participant: "str | Participant | None" = None,
+    observer: Literal["none", "offset", "fatigue"] = "none",
+    fatigue_weight: float | None = None,
 ) -> TrialResult:
     """Run one protocol in simulation and return its :class:`~fesmpc.results.TrialResult`.
 
@@ -202,11 +231,15 @@ def run_protocol(
         Let the NMPC see reference changes over its horizon.
     plant_participant : str, Participant or None
         The simulated leg follows this participant (built-in name, file or object): a model-mismatch study.
+    observer : {"none", "offset", "fatigue"}
+        NMPC only: the chapter's estimator, or the offset-free / fatigue-aware NMPC's observer.
+    fatigue_weight : float or None
+        With the fatigue observer: weight on the predicted loss of fitness [J per unit of fitness].
     """
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
     part = participant if isinstance(participant, Participant) else load_participant(participant)
     cfg = RunConfig(proto.name, part.name, plant, controller, iterations, step, terminal, seed, velocity_filter_s,
-                    preview, plant_participant=plant_participant)
+                    preview, plant_participant=plant_participant, observer=observer, fatigue_weight=fatigue_weight)
     return _run(cfg, part, proto)
 
 
@@ -290,24 +323,24 @@ def _run(cfg: RunConfig, part: Participant, proto, operator=None) -> TrialResult
     n = int(round(proto.duration_s / dt))
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, HORIZON)
     grants: list = []
-    ctrl = _controller(cfg, part, model, proto, dt)
+    ctrl, observer = _controller(cfg, part, model, proto, dt)
     ctrl.warmup()  # compiled code loaded before a rig is connected (a network rig streams, and watches, at once)
     rig, leg, rig_kind = _open_rig(cfg, part, proto, dt, grants)
     try:
-        return _run_on(cfg, part, proto, model, ref, n, dt, rig, leg, rig_kind, grants, ctrl)
+        return _run_on(cfg, part, proto, model, ref, n, dt, rig, leg, rig_kind, grants, ctrl, observer)
     finally:
         if rig_kind != "simulated":
             rig.close()
 
 
 def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel, ref: ReferenceTrajectory,
-            n: int, dt: float, rig, leg, rig_kind: str, grants: list, ctrl) -> TrialResult:
+            n: int, dt: float, rig, leg, rig_kind: str, grants: list, ctrl, observer) -> TrialResult:
     options = _session_options(cfg, rig_kind)
     fallback = PID.for_participant(part, dt=dt) if cfg.fallback == "pid" else None
     u_limit = min(1.0, part.stimulation.u_max, getattr(rig, "u_max", 1.0))  # the stricter of file and rig
     supervisor = Supervisor(SupervisorConfig(u_max=u_limit), dt=dt)
-    estimator = StateEstimator(model.params.Ta, dt, cfg.velocity_filter_s)
-    events = []
+    estimator = StateEstimator(model.params.Ta, dt, cfg.velocity_filter_s)  # the isometric tests' (and the
+    events = []  # regulation's, without an observer: the observer would read the locked arm's torque as external)
     pre = post = None
     t_reg = 0.0
     if proto.isometric is not None:
@@ -320,7 +353,7 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
         pre, events = rec.series, events + rec.events
         leg.unlock()
         t_reg = leg.t
-    meta = _metadata(cfg, part, proto, ctrl)
+    meta = _metadata(cfg, part, proto, ctrl, observer)
     if rig_kind == "hardware":
         meta["rig_devices"] = rig.metadata()  # the stimulator's own period beside the control period
         meta["control_period_s"] = dt
@@ -338,7 +371,7 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
 
         log = SessionLog(cfg.log, meta)  # its windows let `fesmpc log convert` compute the metrics
     try:
-        rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation, supervisor=supervisor,
+        rec = run_session(rig, observer or estimator, ctrl, ref, n, part.stimulation, supervisor=supervisor,
                           fallback=fallback, log=log, options=options, taps=_taps(cfg))
     finally:
         if loop_grant is not None:

@@ -35,6 +35,8 @@ COLUMNS: tuple[tuple[str, str, float], ...] = (
     ("iterations", "iterations", 1.0),
     ("lateness", "lateness_us", 1e6),
     ("latency", "read_to_write_us", 1e6),
+    ("d_est", "d_est_Nm", 1.0),
+    ("mu_est", "mu_est", 1.0),
 )
 
 
@@ -59,6 +61,8 @@ class TimeSeries:
     iterations : solver iterations of the step
     lateness : how late the sample started after its deadline [s] (0 when not paced in real time)
     latency : time from reading the sensors to sending the stimulation [s]
+    d_est : the observer's torque-offset estimate [N m] (NaN without an offset or fatigue observer)
+    mu_est : the fatigue observer's fitness estimate [-] (NaN without one)
     """
 
     t: np.ndarray
@@ -78,6 +82,8 @@ class TimeSeries:
     iterations: np.ndarray
     lateness: np.ndarray | None = None
     latency: np.ndarray | None = None
+    d_est: np.ndarray | None = None
+    mu_est: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.t)

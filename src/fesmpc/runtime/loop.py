@@ -290,9 +290,10 @@ def _prepare(controller: Controller, fallback: Controller | None, rig: Rig, esti
             ctrl.set_reference(reference)
             ctrl.warmup()
             ctrl.reset()
-    warmup = getattr(rig, "warmup", None)  # optional: rigs with compiled code (the simulated leg)
-    if warmup is not None:
-        warmup()
+    for role in (rig, estimator):  # optional: rigs and estimators with compiled code (leg, observers)
+        warmup = getattr(role, "warmup", None)
+        if warmup is not None:
+            warmup()
     estimator.reset()
 
 
@@ -328,7 +329,8 @@ class _Session:
         sup, k, r = self.sup, s.k, s.reading
         t = self.t_offset + k * self.reference.dt
         ok = sup.check_reading(r, k, t)
-        x = self.estimator.update(r.angle_rad, self.u_prev) if ok else self.estimator.invalidate(self.u_prev)
+        est = self.estimator
+        x = est.update(r.angle_rad, self.u_prev, r.torque_Nm) if ok else est.invalidate(self.u_prev)
         if sup.using_fallback and not self.using_fallback:
             self.using_fallback = True
             assert self.fallback is not None  # the supervisor switches only when a fallback was given
@@ -340,7 +342,8 @@ class _Session:
         self.rig.write(u)
         written = self.timer.clock.now()
         row = _row(t, r, x, u_cmd, u, self.thr + u * self.span if u > 0.0 else 0.0, step_time, active.info(),
-                   s.late, written - s.started, self.reference, k, self.rig.true_state())
+                   s.late, written - s.started, self.reference, k, self.rig.true_state(),
+                   getattr(est, "disturbance_Nm", math.nan), getattr(est, "fitness", math.nan))
         self.rec.add(row)
         if self.rec.failed_taps:
             for reason in self.rec.failed_taps:
@@ -383,7 +386,9 @@ def run_session(
         Sensors and stimulator (simulated, or a real rig over the network). Events the rig reports in an
         ``events`` list (e.g. malformed datagrams) are copied into the supervisor's events and the log.
     estimator : StateEstimator
-        Velocity and activation estimation from the measured angle and the stimulation sent.
+        Velocity and activation estimation from the measured angle and the stimulation sent (or an observer
+        with the same interface, :class:`~fesmpc.estimation.DisturbanceEKF`, which also gets the reading's
+        torque; its ``disturbance_Nm`` and ``fitness`` are recorded as ``d_est`` and ``mu_est``).
     controller : Controller
         The feedback law; its reference is set to ``reference``.
     reference : ReferenceTrajectory
@@ -471,7 +476,7 @@ def run_session(
 
 def _row(t: float, r: Reading, x: np.ndarray, u_cmd: float, u: float, current_mA: float, step_time: float,
          info: StepInfo, late: float, latency: float, reference: ReferenceTrajectory, k: int,
-         truth: np.ndarray | None) -> dict[str, float]:
+         truth: np.ndarray | None, d_est: float, mu_est: float) -> dict[str, float]:
     """One sample's values by :class:`TimeSeries` field name."""
     nan = math.nan
     return {
@@ -480,6 +485,7 @@ def _row(t: float, r: Reading, x: np.ndarray, u_cmd: float, u: float, current_mA
         "a_true": truth[2] if truth is not None else nan, "mu_true": truth[3] if truth is not None else nan,
         "u_cmd": u_cmd, "u": u, "current_mA": current_mA, "torque": r.torque_Nm, "step_time": step_time,
         "cost": info.J, "iterations": float(info.iterations), "lateness": late, "latency": latency,
+        "d_est": d_est, "mu_est": mu_est,
     }
 
 

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["StateEstimator", "InvalidMeasurementError"]
 
@@ -54,9 +54,19 @@ class StateEstimator:
         self.x[:] = (math.nan, 0.0, a0)
         self._theta_prev = math.nan
 
-    def update(self, theta_meas: float, u_sent: float) -> np.ndarray:
+    def update(self, theta_meas: float, u_sent: float, torque_Nm: float = math.nan) -> np.ndarray:
         """Estimate at a new sample, given the measured angle [rad] and the stimulation held since the last
-        sample [-]. Returns the estimate ``[theta, omega, a]`` (a view, overwritten by the next update)."""
+        sample [-]. Returns the estimate ``[theta, omega, a]`` (a view, overwritten by the next update).
+
+        Parameters
+        ----------
+        theta_meas : float
+            Measured angle [rad].
+        u_sent : float
+            Normalised stimulation held since the last sample [-].
+        torque_Nm : float
+            The rig's torque reading [N m]; unused (the chapter's estimator measures only the angle).
+        """
         if not math.isfinite(theta_meas):
             raise InvalidMeasurementError(f"measured angle must be finite, got {theta_meas!r}")
         x = self.x

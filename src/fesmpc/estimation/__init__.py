@@ -1,0 +1,9 @@
+"""State estimation: the chapter's estimator (angle measured, velocity differentiated, activation integrated;
+:mod:`~fesmpc.estimation.derivative`) and the extended Kalman filters that also estimate a disturbance and the
+muscle's fitness for the offset-free and fatigue-aware NMPC (:mod:`~fesmpc.estimation.ekf`)."""
+
+from .derivative import InvalidMeasurementError, StateEstimator
+from .ekf import DisturbanceEKF, EKFNoise, OBSERVERS, UnobservableDisturbanceError, check_offset_free
+
+__all__ = ["StateEstimator", "InvalidMeasurementError", "DisturbanceEKF", "EKFNoise", "OBSERVERS",
+           "UnobservableDisturbanceError", "check_offset_free"]
