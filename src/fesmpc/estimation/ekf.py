@@ -117,7 +117,7 @@ def _rank_deficient(M: np.ndarray) -> bool:
 def _augmented(model: KneeModel, kind: str, disturbance: str, theta: float) -> tuple[np.ndarray, np.ndarray]:
     """Continuous augmented ``(A_aug, C_aug)`` linearised at the equilibrium holding ``theta``."""
     k = load_kernels(model.muscle)
-    a = 0.0 if abs(theta - model.rest_angle) < 1e-6 else model.equilibrium(theta)[0]
+    a, _ = model.equilibrium(theta)
     if kind == "offset":
         n, p = 3, model.p
         r = k.fjacd3(theta, 0.0, a, a, p)

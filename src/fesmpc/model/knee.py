@@ -188,7 +188,7 @@ class KneeModel:
         if not np.isfinite(theta):
             raise UnreachableAngleError(f"angle must be finite, got {theta}")
         f0, f1 = self._omega_dot(theta, 0.0), self._omega_dot(theta, 1.0)
-        if f0 == 0.0:
+        if abs(f0) <= 1e-9:  # the rest angle [rad/s^2]: held without stimulation (up to rounding)
             return 0.0, 0.0
         if np.sign(f0) == np.sign(f1) or f0 < 0.0:
             lo, hi = np.rad2deg(self.reachable_range)

@@ -13,7 +13,7 @@ product, each identified by a stable key.
     [[controller]]
     name = "nmpc-5"                  # optional label (default: kind and settings)
     kind = "nmpc"                    # nmpc | pid | lqr
-    iterations = 5                   # nmpc: iterations, step, terminal, preview
+    iterations = 5                   # nmpc: iterations, step, terminal, preview, observer, fatigue_weight
     [tolerances]                     # optional: the report's "fraction within"
     ssrms_max_deg = 2.0
     [output]
@@ -41,7 +41,8 @@ from ..experiments.protocols import load_protocol
 from ..model.validation import StrictModel, read_toml, validated
 from .population import Population, population_from_dict
 
-__all__ = ["Study", "TrialSpec", "ControllerSpec", "StudyFileError", "load_study", "METRICS", "EXAMPLE"]
+__all__ = ["Study", "TrialSpec", "ControllerSpec", "StudyFileError", "load_study", "METRICS", "EXAMPLE",
+           "NMPC_SETTINGS"]
 
 #: Metrics a trial row can keep.
 METRICS: tuple[str, ...] = ("ssrms_max_deg", "ssrms_mean_deg", "transient_rms_max_deg", "transient_rms_mean_deg",
@@ -53,6 +54,10 @@ class StudyFileError(InputError):
     """A study file is invalid; the message names the field."""
 
 
+#: The NMPC's settings a study's controller may give.
+NMPC_SETTINGS: tuple[str, ...] = ("iterations", "step", "terminal", "preview", "observer", "fatigue_weight")
+
+
 class _Controller(StrictModel):
     name: str | None = Field(default=None, min_length=1)
     kind: Literal["nmpc", "pid", "lqr"]
@@ -60,13 +65,27 @@ class _Controller(StrictModel):
     step: Literal["adaptive", "bb"] = "adaptive"
     terminal: Literal["fixed", "per_reference"] = "fixed"
     preview: bool = False
+    observer: Literal["none", "offset", "fatigue"] = "none"
+    fatigue_weight: float | None = Field(default=None, ge=0, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _nmpc_only(self) -> "_Controller":
-        extra = sorted(self.model_fields_set & {"iterations", "step", "terminal", "preview"})
+        extra = sorted(self.model_fields_set & set(NMPC_SETTINGS))
         if self.kind != "nmpc" and extra:
             raise InputError(f"`{extra[0]}` is an NMPC setting; a {self.kind!r} controller has none")
+        if self.fatigue_weight is not None and self.observer != "fatigue":
+            raise InputError("`fatigue_weight` needs observer = \"fatigue\"")
         return self
+
+    def settings(self) -> dict[str, Any]:
+        """The settings a trial runs with (the observer's only where one is set: the keys of studies written
+        before observers existed stay the same)."""
+        d = self.model_dump(exclude={"name"})
+        if d["observer"] == "none":
+            del d["observer"]
+        if d["fatigue_weight"] is None:
+            del d["fatigue_weight"]
+        return d
 
 
 class _Output(StrictModel):
@@ -102,7 +121,7 @@ class _StudyFile(StrictModel):
         for name, items in (("seeds", self.seeds), ("protocols", self.protocols)):
             if len(set(items)) != len(items):
                 raise InputError(f"`{name}` lists an entry twice ({items}): each trial would run twice")
-        settings = [json.dumps(c.model_dump(exclude={"name"}), sort_keys=True) for c in self.controller]
+        settings = [json.dumps(c.settings(), sort_keys=True) for c in self.controller]
         if len(set(settings)) != len(settings):
             raise InputError("`controller`: two controllers have the same settings (under different names)")
         for m in self.tolerances:
@@ -114,7 +133,10 @@ class _StudyFile(StrictModel):
 def _label(c: _Controller) -> str:
     if c.name:
         return c.name
-    return f"nmpc-{c.iterations}-{c.step}" if c.kind == "nmpc" else c.kind
+    if c.kind != "nmpc":
+        return c.kind
+    return f"nmpc-{c.iterations}-{c.step}" + ("" if c.observer == "none" else f"-{c.observer}") + (
+        "" if c.fatigue_weight is None else f"-w{c.fatigue_weight:g}")
 
 
 @dataclass(frozen=True)
@@ -126,7 +148,8 @@ class ControllerSpec:
     label : str
         Its name in the results.
     settings : dict
-        ``kind`` and, for the NMPC, ``iterations``, ``step``, ``terminal``, ``preview``.
+        ``kind`` and, for the NMPC, ``iterations``, ``step``, ``terminal``, ``preview`` (and ``observer``,
+        ``fatigue_weight`` where set).
     """
 
     label: str
@@ -268,7 +291,7 @@ def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | N
         if not 0 <= i < pop.size:
             raise StudyFileError(f"study {source}: field `output.series_participants`: {i} is not a member "
                                  f"(0 to {pop.size - 1})")
-    controllers = tuple(ControllerSpec(_label(c), c.model_dump(exclude={"name"}) if c.kind == "nmpc"
+    controllers = tuple(ControllerSpec(_label(c), c.settings() if c.kind == "nmpc"
                                        else {"kind": c.kind}) for c in f.controller)
     if f.model == "nominal" and pop.base is None:
         raise StudyFileError(f"study {source}: field `model`: a degenerate population (participants = [...]) has "
