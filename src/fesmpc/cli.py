@@ -297,10 +297,18 @@ def _cmd_devices(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .workflows.reproduce import ReproduceConfig, reproduce
 
-    cfg = ReproduceConfig(
-        participants=tuple(args.participants.split(",")), iterations=args.iterations, seed=args.seed,
-        overwrite=args.overwrite,
-    )
+    from .workflows.compare import ComparisonConfig
+
+    participants = tuple(args.participants.split(","))
+    observers = None
+    if args.observers:
+        if args.seeds < 1 or args.jobs < 1:
+            raise InputError(f"--seeds and --jobs must be >= 1, got {args.seeds} and {args.jobs}")
+        observers = ComparisonConfig(participants=participants, seeds=tuple(range(args.seeds)),
+                                     iterations=args.iterations, jobs=args.jobs,
+                                     example_participant=participants[min(1, len(participants) - 1)])
+    cfg = ReproduceConfig(participants=participants, iterations=args.iterations, seed=args.seed,
+                          overwrite=args.overwrite, observers=observers)
     paths = reproduce(args.out, cfg, progress=not args.no_progress)
     print(f"report: {paths['report_md']}\n        {paths['report_html']}")
     _report_compilation()
@@ -645,6 +653,12 @@ def _add_reproduce_command(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the virtual participants")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--observers", action="store_true",
+                   help="also compare the chapter's NMPC, the offset-free and fatigue-aware NMPC and the PID on the "
+                        "virtual participant over --seeds seeds, with the fatigue trade-off (a section after the "
+                        "chapter's; several minutes)")
+    p.add_argument("--seeds", type=int, default=10, help="with --observers: seeds 0..N-1 (default 10)")
+    p.add_argument("--jobs", type=int, default=2, help="with --observers: worker processes (default 2)")
     p.set_defaults(func=_cmd_reproduce)
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import matplotlib
 import numpy as np
@@ -22,7 +22,8 @@ from matplotlib.figure import Figure, FigureBase
 from ..errors import InputError
 from ..results import TimeSeries, TrialResult, ntt_integral_s
 
-__all__ = ["PLANT_LABELS", "plot_trial", "plot_comparison", "plot_fatigue", "save_figure"]
+__all__ = ["PLANT_LABELS", "plot_trial", "plot_comparison", "plot_fatigue", "plot_contenders",
+           "plot_fatigue_tradeoff", "save_figure"]
 
 #: Display names of the plants (``metadata["plant"]``): the chapter's "simulation" and "experiment" curves.
 PLANT_LABELS: dict[str, str] = {"exact": "exact model", "virtual": "virtual participant"}
@@ -317,6 +318,85 @@ def plot_fatigue(nmpc: TrialResult, pid: TrialResult) -> Figure:
     _legends((a_pre, a_reg, a_post))
     participant = nmpc.metadata.get("participant")
     fig.suptitle(f"Fatigue: {' vs '.join(labels)}" + (f", {participant}" if participant else ""))
+    return fig
+
+
+def plot_contenders(rows: Sequence[Mapping[str, Any]], labels: Sequence[str]) -> Figure:
+    """The worst steady-state window of every trial, per protocol and controller (one dot per participant and
+    seed, the median as a bar), on a log scale.
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        One per trial: ``protocol_name``, ``label`` (the controller) and ``ssrms_deg`` (per window) [deg].
+    labels : sequence of str
+        The controllers, in the order to draw them.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One panel per protocol: SSRMS of the trial's worst window [deg] against the controller.
+    """
+    protocols = list(dict.fromkeys(r["protocol_name"] for r in rows))
+    if not protocols:
+        raise InputError("plot_contenders needs at least one row, got none")
+    fig = Figure(figsize=(3.0 * len(protocols) + 1.0, 4.0), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(protocols), sharey=True))
+    rng = np.random.default_rng(0)  # horizontal jitter of the dots only
+    for ax, proto in zip(axes, protocols):
+        for i, label in enumerate(labels):
+            worst = [max(r["ssrms_deg"]) for r in rows if r["protocol_name"] == proto and r["label"] == label
+                     and r["ssrms_deg"]]
+            if not worst:
+                continue
+            ax.scatter(i + rng.uniform(-0.15, 0.15, len(worst)), worst, s=10, color=f"C{i}", alpha=0.7)
+            ax.hlines(float(np.median(worst)), i - 0.3, i + 0.3, color="black", linewidth=1.5)
+        ax.set_yscale("log")
+        ax.set_xticks(range(len(labels)), [lab.replace(" NMPC", "\nNMPC") for lab in labels], fontsize=8)
+        ax.set_title(proto)
+        ax.grid(True, axis="y", linewidth=0.5, alpha=0.5)
+    axes[0].set_ylabel("SSRMS of the worst window [deg]")
+    return fig
+
+
+def plot_fatigue_tradeoff(points: Sequence[Mapping[str, Any]]) -> Figure:
+    """The fatigue protocol's trade-off: steady-state RMS error against the NT-T integral, the fatigue-aware
+    NMPC as a curve over its fatigue weight, the chapter's NMPC and the PID as points.
+
+    Parameters
+    ----------
+    points : sequence of mapping
+        One per point: ``participant_name``, ``label``, ``fatigue_weight`` (None for the points), ``ssrms_deg``
+        [deg] and ``ntt_s`` [s] (medians over seeds).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One panel per participant: SSRMS [deg] (log) against NT-T [s]; each weight annotated.
+    """
+    parts = list(dict.fromkeys(p["participant_name"] for p in points))
+    if not parts:
+        raise InputError("plot_fatigue_tradeoff needs at least one point, got none")
+    fig = Figure(figsize=(3.6 * len(parts) + 0.6, 3.8), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(parts)))
+    for ax, part in zip(axes, parts):
+        curve = sorted((p for p in points if p["participant_name"] == part and p["fatigue_weight"] is not None),
+                       key=lambda p: p["fatigue_weight"])
+        ax.plot([p["ntt_s"] for p in curve], [p["ssrms_deg"] for p in curve], "o-", color="C2",
+                label="fatigue-aware NMPC")
+        for p in curve:
+            ax.annotate(f"{p['fatigue_weight']:g}", (p["ntt_s"], p["ssrms_deg"]), textcoords="offset points",
+                        xytext=(4, -10), fontsize=7, color="C2")
+        for label, marker, color in (("chapter NMPC", "s", "C0"), ("PID", "^", "C3")):
+            for p in points:
+                if p["participant_name"] == part and p["label"] == label:
+                    ax.plot(p["ntt_s"], p["ssrms_deg"], marker, color=color, markersize=8, label=label)
+        ax.set_yscale("log")
+        ax.set_xlabel("NT-T integral [s]")
+        ax.set_title(f"fatigue protocol, {part}")
+        ax.grid(True, linewidth=0.5, alpha=0.5)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("SSRMS [deg]")
     return fig
 
 

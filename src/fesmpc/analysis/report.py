@@ -136,7 +136,8 @@ def _timing_blocks(sec: TimingSection) -> list[_Block]:
 
 
 def write_report(out_dir: str | Path, results: Sequence[TrialResult], *, timing: Mapping[str, Any] | None = None,
-                 figures: Mapping[str, Sequence[str | Path]] | None = None) -> tuple[Path, Path]:
+                 figures: Mapping[str, Sequence[str | Path]] | None = None,
+                 extra: Sequence[_Block] = ()) -> tuple[Path, Path]:
     """Write ``report.md`` and ``report.html`` comparing the results with the chapter.
 
     Parameters
@@ -152,6 +153,8 @@ def write_report(out_dir: str | Path, results: Sequence[TrialResult], *, timing:
         Caption to the files of one saved figure (e.g. from :func:`~fesmpc.analysis.save_figure`). PNGs are
         embedded, other files (SVG) linked, all by paths relative to ``out_dir``. A relative path is read as
         relative to ``out_dir`` where the file is there, else to the working directory.
+    extra : sequence of Block
+        Sections after the chapter's (e.g. :func:`~fesmpc.analysis.comparison.comparison_blocks`).
 
     Returns
     -------
@@ -176,6 +179,7 @@ def write_report(out_dir: str | Path, results: Sequence[TrialResult], *, timing:
         *_fatigue_blocks(data.fatigue),
         *_timing_blocks(data.timing),
         *_figure_blocks(figures or {}, out),
+        *extra,
     ]
     title = blocks[0].text if isinstance(blocks[0], _Heading) else "fesmpc report"
     md_path, html_path = out / "report.md", out / "report.html"

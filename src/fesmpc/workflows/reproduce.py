@@ -14,6 +14,7 @@ from ..analysis.report import write_report
 from ..experiments.protocols import load_protocol
 from ..experiments.run import run_protocol
 from ..results import TrialResult, prepare_output_dir
+from .compare import ComparisonConfig
 
 __all__ = ["ReproduceConfig", "reproduce", "jobs"]
 
@@ -37,6 +38,9 @@ class ReproduceConfig:
         Seed of the virtual participants.
     overwrite : bool
         Allow a non-empty output folder.
+    observers : ComparisonConfig or None
+        Also run the comparison beyond the chapter (chapter NMPC, offset-free and fatigue-aware NMPC, PID;
+        :mod:`fesmpc.workflows.compare`) and add its section after the chapter's (None: the chapter only).
     """
 
     participants: tuple[str, ...] = ("P1", "P2", "P3")
@@ -45,6 +49,7 @@ class ReproduceConfig:
     iterations: int = 5
     seed: int = 0
     overwrite: bool = False
+    observers: ComparisonConfig | None = None
 
 
 def jobs(cfg: ReproduceConfig) -> list[dict[str, Any]]:
@@ -77,6 +82,37 @@ def jobs(cfg: ReproduceConfig) -> list[dict[str, Any]]:
                     out.append({"protocol": proto, "protocol_name": name, "participant": part, "plant": plant,
                                 "controller": ctrl})
     return out
+
+
+def _comparison_section(cfg: ComparisonConfig, out: Path, fig_dir: Path, progress: bool) -> list:
+    """Run the comparison beyond the chapter; its figures go to ``fig_dir``, its rows to
+    ``observers/trials.json``; returns the report section."""
+    import json
+
+    from ..analysis.comparison import comparison_blocks, tradeoff_points
+    from ..analysis.figures import plot_contenders, plot_fatigue_tradeoff
+    from .compare import CONTENDERS, run_comparison
+
+    data = run_comparison(cfg, progress=progress)
+    labels = [c[0] for c in CONTENDERS]
+    figs: dict[str, list[Path]] = {
+        "Steady-state RMS error of every trial, worst window (virtual participant)":
+            save_figure(plot_contenders(data.rows, labels), fig_dir / "observers_ssrms"),
+    }
+    for proto in dict.fromkeys(r["protocol_name"] for r in data.rows):
+        runs = [(lab, data.examples[(proto, lab)]) for lab in labels if (proto, lab) in data.examples]
+        if runs:
+            part = runs[0][1].metadata["participant"]
+            figs[f"{proto}: the four controllers, {part}, virtual participant seed {cfg.seeds[0]}"] = save_figure(
+                plot_comparison([r for _, r in runs], labels=[lab for lab, _ in runs],
+                                title=f"{proto}: {part}, virtual participant"), fig_dir / f"observers_{proto}")
+    if data.tradeoff:
+        figs["Fatigue protocol: tracking against fatigue as the weight varies"] = save_figure(
+            plot_fatigue_tradeoff(tradeoff_points(data.tradeoff)), fig_dir / "fatigue_tradeoff")
+    (out / "observers").mkdir(exist_ok=True)
+    (out / "observers" / "trials.json").write_text(
+        json.dumps({"rows": data.rows, "tradeoff": data.tradeoff}, indent=1), encoding="utf-8")
+    return comparison_blocks(data.rows, data.tradeoff, labels, cfg.seeds, figures=figs, out_dir=out)
 
 
 def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True) -> dict[str, Path]:
@@ -130,7 +166,8 @@ def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, 
                     key = f"{names.get(proto, proto)} ({proto}, {part})"
                     figures[key] = save_figure(
                         plot_comparison(runs, title=f"{proto}: participant {part}"), fig_dir / f"{proto}_{part}")
-    md, html = write_report(out, results, figures=figures)
+    extra = [] if cfg.observers is None else _comparison_section(cfg.observers, out, fig_dir, progress)
+    md, html = write_report(out, results, figures=figures, extra=extra)
     elapsed = time.perf_counter() - t0
     (out / "README.txt").write_text(
         f"fesmpc reproduce: {len(results)} trials in {elapsed:.1f} s.\n"
