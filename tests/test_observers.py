@@ -220,3 +220,45 @@ def test_offset_free_nmpc_over_the_udp_rig(tmp_path):
     assert np.all(np.isfinite(s.d_est[s.t > 1.0]))
     assert np.allclose(read_log(tmp_path / "rig.jsonl").series.d_est, s.d_est, equal_nan=True)
     assert abs(np.degrees(s.theta[-1]) - 40.0) < 1.0
+
+
+# ------------------------------------------------------------------------------------ the report's comparison
+def _point(part, label, w, ss, ntt):
+    return {"participant_name": part, "label": label, "fatigue_weight": w, "ssrms_deg": [ss], "ntt_s": ntt,
+            "rms_current_mA": 50.0}
+
+
+def test_trade_off_positions_are_computed_from_the_curve():
+    from fesmpc.analysis.comparison import comparison_summary
+
+    curve = [_point("P1", "fatigue-aware NMPC", w, ss, ntt)
+             for w, ss, ntt in ((0.0, 0.05, 21.0), (100.0, 2.0, 22.0), (1000.0, 8.0, 24.0))]
+    pts = [_point("P1", "chapter NMPC", None, 6.0, 22.5),  # the curve has 2 * 4^0.25 = 2.83 deg at 22.5 s: above
+           _point("P1", "PID", None, 0.04, 21.01),  # at the curve's low end (within 0.2 %), with less error
+           _point("P1", "other", None, 1.0, 30.0)]  # beyond the curve
+    pos = comparison_summary([], curve + pts)["positions"]
+    assert pos["P1 chapter NMPC"]["where"] == "above"
+    assert pos["P1 chapter NMPC"]["curve_ssrms_deg"] == pytest.approx(2.0 * 4.0 ** 0.25, rel=1e-9)
+    assert pos["P1 PID"]["where"] == "below" and pos["P1 PID"]["curve_ssrms_deg"] == 0.05
+    assert pos["P1 other"]["where"] == "outside"
+
+
+def test_reproduce_with_observers_adds_the_comparison_section(tmp_path):
+    from fesmpc.workflows.compare import ComparisonConfig
+    from fesmpc.workflows.reproduce import ReproduceConfig, reproduce
+
+    cmp = ComparisonConfig(participants=("P2",), protocols=("regulation",), seeds=(0,), jobs=1,
+                           example_participant="P2")
+    paths = reproduce(tmp_path / "out", ReproduceConfig(participants=("P2",), protocols=("regulation",),
+                                                        plants=("exact",), observers=cmp), progress=False)
+    md = paths["report_md"].read_text()
+    chapter, beyond = md.split("## Beyond the chapter: offset-free and fatigue-aware NMPC")
+    assert "Table 4.1" in chapter
+    assert "| regulation P2 |" in beyond and "offset-free NMPC" in beyond
+    rows = __import__("json").loads((tmp_path / "out" / "observers" / "trials.json").read_text())["rows"]
+    by = {r["label"]: r for r in rows}
+    assert set(by) == {"chapter NMPC", "offset-free NMPC", "fatigue-aware NMPC", "PID"}
+    assert max(by["offset-free NMPC"]["ssrms_deg"]) < 0.5 < max(by["chapter NMPC"]["ssrms_deg"])
+    assert "(below the 0.5 deg target)" in beyond
+    for name in ("observers_ssrms.png", "observers_regulation.png"):
+        assert (tmp_path / "out" / "figures" / name).stat().st_size > 1000

@@ -180,12 +180,10 @@ def comparison_blocks(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Mapp
             f"over all trials ({'below' if ok else 'NOT below'} the {_TARGET_DEG} deg target); the chapter's NMPC "
             f"on the same legs: {fmt(s['chapter_worst_ssrms_deg'], 3)} deg.")
     for k, v in s["transient_ratio"].items():
+        note = ("" if k.endswith(" window 1") else " (a window after a reference change: the chapter's NMPC "
+                "starts it from its offset, which may lie nearer the next reference)")
         findings.append(f"Transient RMS, offset-free / chapter, {k}: median {v:.3f}, worst "
-                        f"{s['transient_ratio_worst'][k]:.3f} (a window after a step: the chapter's NMPC starts it "
-                        "from its offset, which can be nearer the next reference)." if "steps window" in k
-                        and not k.endswith("1") else
-                        f"Transient RMS, offset-free / chapter, {k}: median {v:.3f}, worst "
-                        f"{s['transient_ratio_worst'][k]:.3f}.")
+                        f"{s['transient_ratio_worst'][k]:.3f}{note}.")
     for name, pos in s["positions"].items():
         if pos["where"] == "outside":
             findings.append(f"Fatigue trade-off, {name}: SSRMS {fmt(pos['ssrms_deg'], 3)} deg at NT-T "
