@@ -41,6 +41,8 @@ _EXPORTS = {
     "SimulatedLeg": "fesmpc.plant",
     "make_plant": "fesmpc.plant",
     "StateEstimator": "fesmpc.estimation",
+    "DisturbanceEKF": "fesmpc.estimation",
+    "EKFNoise": "fesmpc.estimation",
 }
 
 __all__ = ["__version__", *_EXPORTS]
