@@ -13,10 +13,22 @@ def test_converged_closed_loops_agree_through_reference_changes():
     res = run_benchmark(BenchConfig(steps=120, repeats=1))
     # (the closed-loop cost is not monotone in the per-step accuracy: a few iterations may come out a little
     # below the converged loop, so only the size of the difference is checked)
-    for rule in ("adaptive", "bb"):
+    for rule in ("adaptive", "bb", "newton"):
         for it in ("5", "10"):
             assert abs(res[rule][it]["cost_rel"]) < 1e-2, (rule, it)
+    # the second-order rule at one iteration is as good as IPOPT's converged loop, to 1e-4
+    assert abs(res["newton"]["1"]["cost_rel"]) < 1e-4
     assert set(res["speedup_vs_ipopt"]) == {"2", "5"}
+    # time to accuracy picks, per solver, the cheapest setting within each level
+    tta = res["time_to_accuracy"]
+    assert list(tta) == ["+0.5%", "+0.1%", "+0.01%", "+0.001%"]
+    for level, row in zip((5e-3, 1e-3, 1e-4, 1e-5), tta.values()):
+        for solver, best in row.items():
+            if best is None or solver == "ipopt":
+                continue
+            rule = solver.split(" ")[1]
+            within = [r["median_us"] for r in res[rule].values() if r["cost_rel"] <= level]
+            assert best["median_us"] == min(within) and best["cost_rel"] <= level
 
 
 def test_table_names_the_participant_benchmarked():

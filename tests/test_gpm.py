@@ -63,7 +63,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("case", CASES)
-@pytest.mark.parametrize("step", ["bb", "adaptive"])
+@pytest.mark.parametrize("step", ["bb", "adaptive", "newton"])
 def test_converged_solution_equals_ipopt(p1, case, step):
     from fesmpc.control.reference_nlp import IpoptOCP
 
@@ -74,14 +74,20 @@ def test_converged_solution_equals_ipopt(p1, case, step):
     ip = IpoptOCP(ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0, u_max=umax)
     ref_sol = ip.solve(x0, xdes, udes)
     assert ref_sol.success
-    max_iter = 3000 if step == "bb" else 40000
+    max_iter = {"bb": 3000, "adaptive": 40000, "newton": 200}[step]
     sol = solve_ocp(ocp, x0, xdes, udes, options=GradientProjection(max_iter=max_iter, tol=1e-9, step=step))
     assert sol.J == pytest.approx(ref_sol.J, rel=1e-6)
     assert np.abs(sol.u - ref_sol.u).max() < 1e-4
     # the reported J is the J of the returned inputs
     assert sol.J == pytest.approx(ip.cost(x0, xdes, udes, sol.u), rel=1e-12)
-    if step == "bb":
+    if step != "adaptive":
         assert sol.status is SolveStatus.CONVERGED
+    if step == "newton":  # second order: a few tens of iterations at most, and IPOPT's inputs (IPOPT to 1e-12)
+        assert sol.iterations <= 40, sol.iterations
+        tight = IpoptOCP(ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0,
+                         u_max=umax, tol=1e-12).solve(x0, xdes, udes)
+        assert np.abs(sol.u - tight.u).max() < 1e-6
+        assert sol.J <= tight.J * (1 + 1e-12)
 
 
 def test_bounds_active_in_cases(p1):
@@ -170,8 +176,10 @@ def test_bad_weights_and_bounds(p1):
         QuadraticCost(p1.Q, 1.0, -np.eye(3))
     with pytest.raises(OCPDefinitionError, match=r"0 <= lower < upper <= 1, got \[0.5, 0.2\]"):
         InputBox(0.5, 0.2)
-    with pytest.raises(OCPDefinitionError, match="`step` must be 'adaptive' or 'bb'"):
-        GradientProjection(step="newton")
+    with pytest.raises(OCPDefinitionError, match="`step` must be one of adaptive, bb, newton"):
+        GradientProjection(step="lbfgs")
+    with pytest.raises(OCPDefinitionError, match="`newton_sigma` must be in"):
+        GradientProjection(step="newton", newton_sigma=0.7)
     with pytest.raises(OCPDefinitionError, match="`max_iter` must be an integer >= 1"):
         GradientProjection(max_iter=0)
 
@@ -247,3 +255,46 @@ def test_collapsed_adaptive_line_search_hands_over_and_restarts_its_interval(p1)
     # by rounding only, it shrank its interval to ls_min and then the remaining steps were Barzilai-Borwein ones
     # (and the interval restarted for the next solve, instead of starting it collapsed)
     assert np.array_equal(solver.line_search_state[:4], initial)
+
+
+@pytest.mark.parametrize("participant", ["P1", "P3"], indirect=True)
+def test_newton_steps_never_raise_the_cost(participant, rng):
+    """Each Gauss-Newton iteration lowers J (line search on the true cost), from random warm starts with
+    bounds active, and six of them reach the optimum (to 1e-6 of J)."""
+    ocp = _ocp(participant, 40 * DEG, InputBox(0.0, 0.6))
+    xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N)
+    x0 = np.array([70 * DEG, 0.0, 0.05])
+    best = GPMSolver(ocp, GradientProjection(max_iter=200, tol=1e-10, step="newton")).solve(x0, xdes, udes)
+    for _ in range(3):
+        u = rng.uniform(0.0, 0.6, ocp.N)
+        Js = []
+        s = GPMSolver(ocp, GradientProjection(max_iter=1, step="newton"))
+        for _ in range(6):
+            sol = s.solve(x0, xdes, udes, u)
+            Js.append(sol.J)
+            u = sol.u
+        assert all(b <= a for a, b in zip(Js, Js[1:])), Js
+        assert np.all((u >= 0.0) & (u <= 0.6))
+        assert Js[-1] - best.J < 1e-6 * best.J
+
+
+def test_first_bb_iteration_takes_the_gauss_newton_cauchy_step(p1):
+    """The first BB iteration of a solve minimises the Gauss-Newton model along the gradient: its step is
+    g'd / d'Hd with d the gradient per unit time and H = 2 G'WG + 2 dt R I, where G d (the trajectory's
+    response to d) comes here from finite differences of independent simulations."""
+    ocp = _ocp(p1, 40 * DEG)
+    xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N)
+    x0 = np.array([60 * DEG, 0.0, 0.1])
+    s = GPMSolver(ocp, GradientProjection(max_iter=1, step="bb"))
+    u = np.full(ocp.N, 0.3)  # no bound active
+    J0, g = s.cost_and_gradient(x0, xdes, udes, u)
+    dt, N = ocp.dt, ocp.N
+    d = g / dt
+    h = 1e-6
+    Gd = (s.predict(x0, u + h * d) - s.predict(x0, u - h * d)) / (2 * h)  # (N+1, 3)
+    Q, P = np.asarray(ocp.cost.Q), np.asarray(ocp.cost.P)
+    W = [dt * Q] * (N - 1) + [dt / 2 * Q + P]
+    dHd = 2 * sum(Gd[k + 1] @ W[k] @ Gd[k + 1] for k in range(N)) + 2 * dt * ocp.cost.R * (d @ d)
+    sol = s.solve(x0, xdes, udes, u)
+    assert sol.step == pytest.approx(float(g @ d) / dHd, rel=1e-6)
+    assert sol.J < J0

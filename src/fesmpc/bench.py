@@ -2,9 +2,13 @@
 
 Problem: the nonlinear model of one participant (P1 by default), N = 50, dt = 10 ms, closed loop of 1200
 control steps from rest through references 40 / 20 / 60 / 40 deg (3 s each); the plant is the controller's own
-model integrated with RK4 at 1 kHz. For each step rule (adaptive line search, Barzilai-Borwein) and 1, 2, 5,
-10 gradient iterations per step it measures the time of ``NMPC.step`` (median, 99th percentile) and the closed-loop cost
-``sum_k dt * l(x_k, u_k)`` relative to the closed loop of the converged solver (IPOPT, warm started).
+model integrated with RK4 at 1 kHz. For each step rule (adaptive line search, Barzilai-Borwein,
+projected Gauss-Newton, and for comparison the BB rule whose first iteration takes the previous control step's
+pair, as before its Cauchy start) and 1, 2, 5, 10 iterations per step it measures the time of ``NMPC.step``
+(median, 99th percentile) and the closed-loop cost ``sum_k dt * l(x_k, u_k)`` relative to the closed loop of
+the converged solver (IPOPT, warm started). Where acados is installed (:mod:`fesmpc.bench_acados`) its
+SQP-RTI and 2-iteration SQP run the same OCP and closed loop. Time to accuracy: for each solver, the time per
+step of its cheapest setting within +0.5 %, +0.1 %, +0.01 % and +0.001 % of the converged closed loop.
 Every controller here sees the reference over its horizon (``preview=True``), so that the gradient projection
 and IPOPT solve the same OCP at every step.
 """
@@ -14,7 +18,7 @@ from __future__ import annotations
 import gc
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -25,9 +29,14 @@ from .control.reference import ReferenceSchedule, ReferenceTrajectory
 from .model import KneeModel, load_participant
 from .plant import SimulatedLeg
 
-__all__ = ["BenchConfig", "run_benchmark", "closed_loop", "format_table"]
+__all__ = ["BenchConfig", "run_benchmark", "closed_loop", "format_table", "RULES", "ACCURACY_LEVELS"]
 
 ITERATIONS = (1, 2, 5, 10)
+#: The gradient-projection settings benchmarked, by name: the step rule and its options.
+RULES: dict[str, dict[str, str]] = {"adaptive": {"step": "adaptive"}, "bb": {"step": "bb"},
+                                    "newton": {"step": "newton"}, "bb_pair": {"step": "bb", "bb_first": "pair"}}
+#: Accuracy levels of the time-to-accuracy table: closed-loop cost relative to the converged one.
+ACCURACY_LEVELS: tuple[float, ...] = (5e-3, 1e-3, 1e-4, 1e-5)
 
 
 @dataclass(frozen=True)
@@ -47,6 +56,8 @@ class BenchConfig:
     repeats : int
         Closed loops per configuration; timings are pooled over repeats (the first, which may compile, is
         discarded).
+    acados : bool
+        Also run acados SQP-RTI and SQP (2 iterations) where it is installed (:mod:`fesmpc.bench_acados`).
     """
 
     participant: str = "P1"
@@ -54,6 +65,7 @@ class BenchConfig:
     horizon: int = 50
     ipopt: bool = True
     repeats: int = 2
+    acados: bool = True
 
 
 def _problem(cfg: BenchConfig) -> tuple[Any, KneeModel, ReferenceTrajectory]:
@@ -147,14 +159,15 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
     result: dict[str, Any] = {"problem": {"participant": cfg.participant, "N": cfg.horizon, "dt_s": 0.01,
                                           "steps": cfg.steps, "references_deg": [40, 20, 60, 40]}}
     loops: dict[str, dict[int, dict[str, Any]]] = {}
-    for rule in ("adaptive", "bb"):
+    for rule, options in RULES.items():
         loops[rule] = {}
         for it in ITERATIONS:
             say(f"gradient projection, {rule} step, {it} iteration(s)")
             times = []
             for rep in range(cfg.repeats + 1):
-                ctrl = NMPC.for_participant(part, model=model, iterations=it, step=rule, horizon=cfg.horizon,
-                                            preview=True)
+                ctrl = NMPC.for_participant(part, model=model, iterations=it, step=options["step"],
+                                            horizon=cfg.horizon, preview=True)
+                ctrl.set_method(replace(ctrl.solver.method, **options))
                 ctrl.set_reference(ref)
                 run = closed_loop(ctrl.step, part, ref, cfg.steps)
                 if rep > 0:
@@ -190,6 +203,24 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
                 "upper_bound_active_frac": float(np.mean(run["u"] >= 1.0 - 1e-9)),
                 "lower_bound_active_frac": float(np.mean(run["u"] <= 1e-9)),
             }
+    if cfg.acados:
+        try:
+            from .bench_acados import acados_loop, acados_status
+
+            reason = acados_status()
+        except ImportError as err:  # pragma: no cover - the module ships with fesmpc
+            reason = str(err)
+        result["acados"] = {}
+        for mode in ("rti", "sqp2"):
+            if reason is not None:
+                result["acados"][mode] = {"skipped": reason}
+                continue
+            say(f"acados {mode}")
+            ac = acados_loop(cfg, part, model, ref, mode)
+            med, p99 = _stats(ac["t_ns"])
+            result["acados"][mode] = {"median_us": med, "p99_us": p99, "cost": ac["cost"],
+                                      "cost_rel": ac["cost"] / converged_cost - 1.0}
+    result["time_to_accuracy"] = time_to_accuracy(result)
     if "median_us" in result.get("ipopt", {}):
         result["speedup_vs_ipopt"] = {
             str(it): result["ipopt"]["median_us"] / result["adaptive"][str(it)]["median_us"] for it in (2, 5)
@@ -198,6 +229,45 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
             str(it): result["ipopt"]["median_us"] / result["bb"][str(it)]["median_us"] for it in (2, 5)
         }
     return result
+
+
+def _settings(res: dict[str, Any]) -> dict[str, list[tuple[str, float, float]]]:
+    """Per solver, its settings as ``(label, median_us, cost_rel)``."""
+    out: dict[str, list[tuple[str, float, float]]] = {}
+    for rule in RULES:
+        if rule == "bb_pair":
+            continue
+        out[f"fesmpc {rule}"] = [(f"{it} it", r["median_us"], r["cost_rel"]) for it, r in res.get(rule, {}).items()]
+    for mode, r in res.get("acados", {}).items():
+        if "median_us" in r:
+            out.setdefault("acados", []).append((mode, r["median_us"], r["cost_rel"]))
+    if "median_us" in res.get("ipopt", {}):
+        out["ipopt"] = [("converged", res["ipopt"]["median_us"], 0.0)]
+    return out
+
+
+def time_to_accuracy(res: dict[str, Any]) -> dict[str, dict[str, dict[str, Any]]]:
+    """For each accuracy level and solver, the cheapest setting (median time per step) within it.
+
+    Parameters
+    ----------
+    res : dict
+        The figures of :func:`run_benchmark` so far (its rules, ``ipopt`` and ``acados`` entries).
+
+    Returns
+    -------
+    dict
+        ``{"+0.5%": {solver: {"setting", "median_us", "cost_rel"} or None}, ...}`` for :data:`ACCURACY_LEVELS`.
+    """
+    table: dict[str, dict[str, dict[str, Any]]] = {}
+    for level in ACCURACY_LEVELS:
+        row: dict[str, Any] = {}
+        for solver, settings in _settings(res).items():
+            ok = [s for s in settings if s[2] <= level]
+            best = min(ok, key=lambda s: s[1]) if ok else None
+            row[solver] = None if best is None else {"setting": best[0], "median_us": best[1], "cost_rel": best[2]}
+        table[f"+{level * 100:g}%"] = row
+    return table
 
 
 def format_table(res: dict[str, Any]) -> str:
@@ -213,8 +283,8 @@ def format_table(res: dict[str, Any]) -> str:
         f"{prob['participant']} nonlinear, N = {prob['N']}, {prob['steps']} closed-loop steps through 40/20/60/40 deg",
         f"{'step rule':<10} {'iter':>4} {'median [us]':>12} {'p99 [us]':>10} {'p99/med':>8} {'cost rel.':>10}",
     ]
-    for rule in ("adaptive", "bb"):
-        for it, r in res[rule].items():
+    for rule in RULES:
+        for it, r in res.get(rule, {}).items():
             lines.append(
                 f"{rule:<10} {it:>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
                 f"{r['p99_us'] / r['median_us']:>8.2f} {r['cost_rel']:>+10.2%}"
@@ -228,5 +298,19 @@ def format_table(res: dict[str, Any]) -> str:
         lines.append(f"speed-up vs IPOPT (BB):       {s['2']:.0f}x at 2 iterations, {s['5']:.0f}x at 5")
     elif ip:
         lines.append(f"IPOPT: {ip['skipped']}")
+    for mode, r in res.get("acados", {}).items():
+        if "median_us" in r:
+            lines.append(f"{'acados ' + mode:<10} {'':>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
+                         f"{r['p99_us'] / r['median_us']:>8.2f} {r['cost_rel']:>+10.5%}")
+        else:
+            lines.append(f"acados {mode}: {r['skipped']}")
+    tta = res.get("time_to_accuracy", {})
+    if tta:
+        solvers = list(next(iter(tta.values())))
+        lines.append("time to accuracy: median us per step of the cheapest setting within the level")
+        lines.append(f"{'level':<10}" + "".join(f"{s:>22}" for s in solvers))
+        for level, row in tta.items():
+            cells = ["-" if row[s] is None else f"{row[s]['median_us']:.1f} ({row[s]['setting']})" for s in solvers]
+            lines.append(f"{level:<10}" + "".join(f"{c:>22}" for c in cells))
     lines.append("chapter (Simulink, 2014): 2.0 ms average per step")
     return "\n".join(lines)

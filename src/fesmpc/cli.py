@@ -550,7 +550,7 @@ def _add_model_commands(sub: Any) -> None:
     p.add_argument("--ref", type=float, default=40.0, help="reference angle held over the horizon [deg]")
     p.add_argument("--iterations", type=int, default=None, help="gradient iterations (default 10; with --tol: the cap)")
     p.add_argument("--tol", type=float, default=None, help="iterate until the projected gradient norm <= TOL")
-    p.add_argument("--step", choices=("adaptive", "bb"), default="adaptive", help="step-size rule")
+    p.add_argument("--step", choices=("adaptive", "bb", "newton"), default="adaptive", help="step rule (newton: projected Gauss-Newton)")
     p.add_argument("--horizon", type=int, default=HORIZON, help="stages N (default %(default)s)")
     p.add_argument("--dt", type=float, default=DT_S, help="stage length [s] (default %(default)s)")
     p.add_argument("--terminal-angle", type=float, default=None, help="angle of the CARE terminal weight [deg] (default: --ref)")
@@ -578,7 +578,8 @@ def _add_session_commands(sub: Any) -> None:
                    help="feedback law (identification protocols, id-*, are open loop and ignore it)")
     _add_sensor_options(p)
     p.add_argument("--iterations", type=int, default=5, help="NMPC gradient iterations per step (default 5)")
-    p.add_argument("--step", choices=("adaptive", "bb"), default="adaptive", help="NMPC step-size rule")
+    p.add_argument("--step", choices=("adaptive", "bb", "newton"), default="adaptive",
+                   help="NMPC step rule (adaptive: the chapter's; newton: projected Gauss-Newton)")
     p.add_argument("--terminal", choices=("fixed", "per_reference"), default="fixed",
                    help="NMPC terminal weight: the protocol's angle (40 deg) or re-linearised per reference")
     p.add_argument("--preview", action="store_true", help="NMPC sees reference changes over its horizon")

@@ -23,7 +23,9 @@ O_DT, O_UMIN, O_UMAX, O_R, O_MAXIT, O_TOL, O_METHOD = 0, 1, 2, 3, 4, 5, 6
 O_LS_MIN, O_LS_MAX, O_LS_ADAPT, O_LS_TOL, O_BB_MIN, O_BB_MAX = 7, 8, 9, 10, 11, 12
 O_LS_INIT, O_LS_IVL = 13, 14  # the initial interval: middle, relative half-width
 O_WFAT = 15  # weight on the predicted loss of fitness (4-state problem only)
-N_OPT = 16
+O_NT_SIGMA, O_NT_TRIALS = 16, 17  # Newton rule: Armijo constant, most trial steps of its backtracking
+O_BB_CAUCHY = 18  # BB rule: the first iteration of a solve takes the Gauss-Newton Cauchy step (1) or the pair (0)
+N_OPT = 19
 # indices into the persistent line-search state `lss`
 S_LO, S_MID, S_HI, S_FIT, S_BB = 0, 1, 2, 3, 4
 N_LSS = 5
@@ -38,14 +40,23 @@ S_DIAG = S_LSS + N_LSS
 N_S = S_DIAG + N_DIAG
 
 
+# columns of the Newton rule's per-stage storage KG: the feedback gain K (NX), the feed-forward kappa, and
+# whether the stage's input is free (1) or held at an active bound (0)
+NK = NX + 2
+# the Newton rule's scratch: S, A'S (NX x NX each), s, S B, A'S B (NX each)
+N_SCRATCH = 2 * NX * NX + 3 * NX
+
+
 def workspace_size(N):
     """Length of the flat workspace of :func:`gpm_solve` for horizon ``N``."""
-    return 2 * (N + 1) * NX + 2 * N * NJ + 7 * N
+    return 2 * (N + 1) * NX + 3 * N * NJ + 7 * N + N * NK + N_SCRATCH
 
 
 @numba.njit(cache=True)
 def workspace_views(ws, N):
-    """Views ``X (N+1, NX), Xt (N+1, NX), J1 (N, NJ), J2 (N, NJ), V (7, N)`` of the flat workspace."""
+    """Views ``X (N+1, NX), Xt (N+1, NX), J1 (N, NJ), J2 (N, NJ), V (7, N), GM (N, NJ), KG (N, NK), SC
+    (N_SCRATCH,)`` of the flat workspace (``GM``: the Heun map's Jacobians per stage, ``KG`` the gains and
+    ``SC`` the scratch of the Newton rule)."""
     o = 0
     X = ws[o:o + (N + 1) * NX].reshape((N + 1, NX))
     o += (N + 1) * NX
@@ -56,7 +67,13 @@ def workspace_views(ws, N):
     J2 = ws[o:o + N * NJ].reshape((N, NJ))
     o += N * NJ
     V = ws[o:o + 7 * N].reshape((7, N))
-    return X, Xt, J1, J2, V
+    o += 7 * N
+    GM = ws[o:o + N * NJ].reshape((N, NJ))
+    o += N * NJ
+    KG = ws[o:o + N * NK].reshape((N, NK))
+    o += N * NK
+    SC = ws[o:o + N_SCRATCH]
+    return X, Xt, J1, J2, V, GM, KG, SC
 
 
 @numba.njit(cache=True)
@@ -190,20 +207,75 @@ def _adaptive_step(x0, u, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, 
 
 
 @numba.njit(cache=True)
-def _bb_step(x0, u, d, up, dp, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2, opt, lss):
+def _cauchy_step(u, d, Q, P, R, dt, umin, umax, J1, J2, SC):
+    """The step along ``-d`` that minimises the Gauss-Newton model of the cost, ``g'd_f / (d_f' H d_f)``, with
+    ``d_f`` the components of ``d`` not blocked by an active bound and ``g = dt d`` the gradient; ``H d_f``
+    from one pass of the linearised Heun map (the model's Jacobians at both Heun points, as ``forward_jac``
+    stored them): no model evaluation. 0 where the curvature is not positive. ``SC``: scratch (3 NX)."""
+    N = u.shape[0]
+    h2 = 0.5 * dt
+    nn = NX * NX
+    dx = SC[0:NX]
+    v1 = SC[NX:2 * NX]
+    nx_ = SC[2 * NX:3 * NX]
+    for i in range(NX):
+        dx[i] = 0.0
+    gd = 0.0
+    curv = 0.0
+    for k in range(N):
+        dk = d[k]
+        if (u[k] <= umin and dk > 0.0) or (u[k] >= umax and dk < 0.0):
+            dk = 0.0
+        gd += dt * dk * dk
+        curv += 2.0 * dt * R * dk * dk
+        for i in range(NX):  # v1 = A1 dx + B1 dk
+            t = J1[k, nn + i] * dk
+            for j in range(NX):
+                t += J1[k, NX * i + j] * dx[j]
+            v1[i] = t
+        for i in range(NX):  # dx+ = dx + h2 (v1 + A2 (dx + dt v1) + B2 dk)
+            t = J2[k, nn + i] * dk
+            for j in range(NX):
+                t += J2[k, NX * i + j] * (dx[j] + dt * v1[j])
+            nx_[i] = dx[i] + h2 * (v1[i] + t)
+        for i in range(NX):
+            dx[i] = nx_[i]
+        # the state weight of x_{k+1}: dt Q inside the horizon, dt/2 Q + P at its end
+        w = 0.0
+        for i in range(3):
+            for j in range(3):
+                wij = dt * Q[i, j] if k < N - 1 else h2 * Q[i, j] + P[i, j]
+                w += dx[i] * wij * dx[j]
+        curv += 2.0 * w
+    if curv > 0.0 and gd > 0.0:
+        return gd / curv
+    return 0.0
+
+
+@numba.njit(cache=True)
+def _bb_step(x0, u, d, up, dp, first, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2, SC, opt, lss):
     """One Barzilai-Borwein step (BB2: s'y / y'y, from the previous iterate ``up`` and direction ``dp``) on
-    ``u`` in place; without a usable pair the last step ``lss[S_BB]``. Returns ``(J, step)``."""
+    ``u`` in place; without a usable pair the last step ``lss[S_BB]``. The first iteration of a solve takes
+    the Gauss-Newton Cauchy step instead (:func:`_cauchy_step`): its pair would span two problems (the
+    previous control step's, shifted, and this one), and after a change of the reference or of the state the
+    BB2 quotient of such a pair is no curvature of either (it collapses to tiny steps). Returns
+    ``(J, step)``."""
     N = u.shape[0]
     a = lss[S_BB]
-    sy = 0.0
-    yy = 0.0
-    for k in range(N):
-        sk = u[k] - up[k]
-        yk = d[k] - dp[k]
-        sy += sk * yk
-        yy += yk * yk
-    if sy > 0.0 and yy > 0.0:
-        a = sy / yy
+    if first:
+        c = _cauchy_step(u, d, Q, P, R, dt, umin, umax, J1, J2, SC)
+        if c > 0.0:
+            a = c
+    else:
+        sy = 0.0
+        yy = 0.0
+        for k in range(N):
+            sk = u[k] - up[k]
+            yk = d[k] - dp[k]
+            sy += sk * yk
+            yy += yk * yk
+        if sy > 0.0 and yy > 0.0:
+            a = sy / yy
     if a < opt[O_BB_MIN]:
         a = opt[O_BB_MIN]
     elif a > opt[O_BB_MAX]:
@@ -232,14 +304,185 @@ def _hand_over(u, d, up, dp, lss, opt):
 
 
 @numba.njit(cache=True)
+def _heun_jacobians(J1, J2, dt, GM):
+    """The Jacobians of the Heun map per stage, ``A_k = I + dt/2 (A1 + A2 (I + dt A1))`` and
+    ``B_k = dt/2 (B1 + B2 + dt A2 B1)``, from the model's Jacobians at its two evaluation points (stored by
+    ``forward_jac``), into ``GM`` (A row-major, then B)."""
+    h2 = 0.5 * dt
+    nn = NX * NX
+    for k in range(J1.shape[0]):
+        for i in range(NX):
+            for j in range(NX):
+                s = 0.0
+                for m in range(NX):
+                    s += J2[k, NX * i + m] * J1[k, NX * m + j]
+                v = h2 * (J1[k, NX * i + j] + J2[k, NX * i + j] + dt * s)
+                if i == j:
+                    v += 1.0
+                GM[k, NX * i + j] = v
+            s = 0.0
+            for m in range(NX):
+                s += J2[k, NX * i + m] * J1[k, nn + m]
+            GM[k, nn + i] = h2 * (J1[k, nn + i] + J2[k, nn + i] + dt * s)
+
+
+@numba.njit(cache=True)
+def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG, SC, d):
+    """The Gauss-Newton step of the OCP with the inputs at an active bound held (projected Newton): a Riccati
+    sweep backward over the linearised stages (the cost's exact quadratic weights), then the step forward.
+    Writes ``d = -(step)`` (so that ``clip(u - alpha d)`` moves along it) and returns ``g' (step)`` (< 0:
+    a descent direction). The weights act on the first three states; a fourth (the fitness) enters only the
+    linear term ``-wf`` of the terminal cost."""
+    N = u.shape[0]
+    nn = NX * NX
+    h2 = 0.5 * dt
+    S = SC[0:nn]
+    AS = SC[nn:2 * nn]
+    s = SC[2 * nn:2 * nn + NX]
+    SB = SC[2 * nn + NX:2 * nn + 2 * NX]
+    ASB = SC[2 * nn + 2 * NX:2 * nn + 3 * NX]
+    # V_N(dx) = dx' S dx + 2 s' dx: the terminal weight h2 Q + P on the tracked states, -wf/2 on the fitness
+    for i in range(nn):
+        S[i] = 0.0
+    for i in range(NX):
+        s[i] = 0.0
+    for i in range(3):
+        e = 0.0
+        for j in range(3):
+            w = h2 * Q[i, j] + P[i, j]
+            S[NX * i + j] = w
+            e += w * (X[N, j] - xdes[N, j])
+        s[i] = e
+    if NX > 3:
+        s[3] = -0.5 * wf
+    q = dt * R  # the input's weight: r(u + du) = r(u) + 2 rho du + q du^2
+    for k in range(N - 1, -1, -1):
+        free = not ((u[k] <= umin and g[k] > 0.0) or (u[k] >= umax and g[k] < 0.0))
+        # SB = S B, AS = A' S, ASB = A' S B, H = q + B' S B, bs = B' s
+        H = q
+        bs = 0.0
+        for i in range(NX):
+            t = 0.0
+            for j in range(NX):
+                t += S[NX * i + j] * GM[k, nn + j]
+            SB[i] = t
+            H += GM[k, nn + i] * t
+            bs += GM[k, nn + i] * s[i]
+        for i in range(NX):
+            for j in range(NX):
+                t = 0.0
+                for m in range(NX):
+                    t += GM[k, NX * m + i] * S[NX * m + j]
+                AS[NX * i + j] = t
+        for i in range(NX):
+            t = 0.0
+            for m in range(NX):
+                t += GM[k, NX * m + i] * SB[m]
+            ASB[i] = t
+        rho = h2 * R * (2.0 * u[k] - udes[k] - udes[k + 1])
+        if free:
+            KG[k, NX] = -(rho + bs) / H
+            for i in range(NX):
+                KG[k, i] = -ASB[i] / H
+            KG[k, NX + 1] = 1.0
+        else:
+            KG[k, NX] = 0.0
+            for i in range(NX):
+                KG[k, i] = 0.0
+            KG[k, NX + 1] = 0.0
+        if k == 0:
+            break
+        # s <- A' s - free A'SB (rho + B's) / H + W e_k ; S <- A' S A - free A'SB B'SA / H + W  (W = dt Q)
+        for i in range(NX):
+            t = 0.0
+            for m in range(NX):
+                t += GM[k, NX * m + i] * s[m]
+            SB[i] = t  # A' s (SB reused)
+        for i in range(NX):
+            for j in range(NX):
+                t = 0.0
+                for m in range(NX):
+                    t += AS[NX * i + m] * GM[k, NX * m + j]
+                if free:
+                    t -= ASB[i] * ASB[j] / H
+                S[NX * i + j] = t
+            s[i] = SB[i] + (KG[k, NX] * ASB[i] if free else 0.0)
+        for i in range(3):
+            e = 0.0
+            for j in range(3):
+                w = dt * Q[i, j]
+                S[NX * i + j] += w
+                e += w * (X[k, j] - xdes[k, j])
+            s[i] += e
+    # forward: dx_0 = 0, du_k = kappa_k + K_k dx_k, dx_{k+1} = A dx + B du  (dx kept in SB)
+    for i in range(NX):
+        SB[i] = 0.0
+    gd = 0.0
+    for k in range(N):
+        du = 0.0
+        if KG[k, NX + 1] > 0.0:
+            du = KG[k, NX]
+            for i in range(NX):
+                du += KG[k, i] * SB[i]
+        d[k] = -du
+        gd += g[k] * du
+        for i in range(NX):
+            t = GM[k, nn + i] * du
+            for j in range(NX):
+                t += GM[k, NX * i + j] * SB[j]
+            ASB[i] = t
+        for i in range(NX):
+            SB[i] = ASB[i]
+    return gd
+
+
+@numba.njit(cache=True)
+def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, GM, KG,
+                 SC, opt):
+    """One projected Gauss-Newton iteration on ``u`` in place (``X``, ``J1``, ``J2``: the model at ``u``;
+    ``g``: the gradient there), with a backtracking line search on the true cost along the projected path
+    ``clip(u + alpha step)``, Armijo's condition on the projected change: the cost never rises (beyond the
+    rounding of J, where the full step of the quadratic model is taken). Returns ``(J, step, forward
+    simulations)``."""
+    _heun_jacobians(J1, J2, dt, GM)
+    gd = _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG, SC, d)
+    if not gd < -1e-16 * abs(J):  # no predicted decrease at all: converged
+        return J, 0.0, 0
+    # near the optimum the predicted decrease falls below the rounding of J, where comparing costs tells
+    # nothing: there the full step of the (accurate) quadratic model is taken unless J rose beyond rounding
+    rounding = gd > -1e-10 * abs(J)
+    sigma = opt[O_NT_SIGMA]
+    alpha = 1.0
+    nfwd = 0
+    for _ in range(int(opt[O_NT_TRIALS])):
+        project_step(u, d, alpha, umin, umax, ut)
+        lin = 0.0
+        for k in range(u.shape[0]):
+            lin += g[k] * (ut[k] - u[k])
+        Jn = forward_cost(x0, ut, xdes, udes, p, Q, P, R, wf, dt, Xt)
+        nfwd += 1
+        if (Jn <= J + sigma * lin and Jn < J) or (rounding and Jn <= J + 1e-14 * abs(J)):
+            _copy(ut, u)
+            if last:
+                _copy_states(Xt, X)
+                return Jn, alpha, nfwd
+            Jn = forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2)
+            return Jn, alpha, nfwd + 1
+        alpha *= 0.5
+    return J, 0.0, nfwd
+
+
+@numba.njit(cache=True)
 def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
     """Run the gradient iterations on ``u`` in place (``u`` is the warm start).
 
     ``S`` packs (few arguments keep the call cheap) the initial state ``x0`` (NX), the settings ``opt``
     (O_* indices), the step-size state ``lss`` that persists across control steps (S_* indices) and the
     diagnostics ``diag`` it writes (D_* indices); ``ws`` is the flat workspace (:func:`workspace_size`). Method 0:
-    adaptive line search (:func:`_adaptive_step`); method 1: Barzilai-Borwein step (:func:`_bb_step`).
-    Real-time mode (``opt[O_TOL] <= 0``): exactly ``opt[O_MAXIT]`` iterations. Offline mode: until the
+    adaptive line search (:func:`_adaptive_step`); method 1: Barzilai-Borwein step (:func:`_bb_step`); method 2:
+    projected Gauss-Newton step with a Riccati sweep (:func:`_newton_step`).
+    Real-time mode (``opt[O_TOL] <= 0``): exactly ``opt[O_MAXIT]`` iterations (the Newton rule stops early once
+    its step finds no decrease at the rounding of J: converged). Offline mode: until the
     projected gradient norm is at most ``opt[O_TOL]``; there, once the adaptive line search has collapsed
     (near the optimum the cost changes of its trial steps fall below the rounding of J, it sees no decrease,
     shrinks its interval to ``ls_min`` and would stay put), the remaining iterations take Barzilai-Borwein
@@ -251,7 +494,7 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
     opt = S[S_OPT:S_LSS]
     lss = S[S_LSS:S_DIAG]
     diag = S[S_DIAG:N_S]
-    X, Xt, J1, J2, V = workspace_views(ws, N)
+    X, Xt, J1, J2, V, GM, KG, SC = workspace_views(ws, N)
     dt = opt[O_DT]
     umin = opt[O_UMIN]
     umax = opt[O_UMAX]
@@ -259,7 +502,7 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
     wf = opt[O_WFAT]
     max_iter = int(opt[O_MAXIT])
     tol = opt[O_TOL]
-    adaptive = int(opt[O_METHOD]) == 0
+    method = int(opt[O_METHOD])
     inv_dt = 1.0 / dt
     g = V[0]
     d = V[1]
@@ -288,15 +531,28 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
             converged = 1.0
             break
         last = it == max_iter - 1 and tol <= 0.0
-        if adaptive:
+        if method == 0:
             J, alpha, n, collapsed = _adaptive_step(x0, u, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax,
                                                     X, Xt, J1, J2, opt, lss)
             nfwd += n
             if collapsed and tol > 0.0:
                 _hand_over(u, d, up, dp, lss, opt)
-                adaptive = False
+                method = 1
+        elif method == 2:
+            J, alpha, n = _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt,
+                                       J1, J2, GM, KG, SC, opt)
+            nfwd += n
+            if alpha == 0.0:  # no decrease at the rounding of J
+                if tol <= 0.0:  # real-time mode: converged, the remaining iterations would find nothing
+                    it += 1
+                    break
+                for k in range(N):  # offline mode: go on with BB steps to reach tol, as the adaptive rule does
+                    d[k] = g[k] * inv_dt
+                _hand_over(u, d, up, dp, lss, opt)
+                method = 1
         else:
-            J, alpha = _bb_step(x0, u, d, up, dp, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2, opt, lss)
+            J, alpha = _bb_step(x0, u, d, up, dp, it == 0 and opt[O_BB_CAUCHY] > 0.0, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2,
+                                SC, opt, lss)
             nfwd += 1
         it += 1
     diag[D_J] = J

@@ -18,7 +18,11 @@ from ..model.kernels import bind
 from ..model.symbolic import HILL, MuscleModel
 from .ocp import OCP, OCPDefinitionError
 
-__all__ = ["GradientProjection", "SolveStatus", "OCPSolution", "GPMSolver", "solve_ocp", "METHODS", "solver_kernels"]
+__all__ = ["GradientProjection", "SolveStatus", "OCPSolution", "GPMSolver", "solve_ocp", "METHODS", "solver_kernels",
+           "STEP_RULES"]
+
+#: The step rules, in the order of the kernel's method numbers.
+STEP_RULES: tuple[str, ...] = ("adaptive", "bb", "newton")
 
 
 def solver_kernels(muscle: MuscleModel = HILL, nx: int = 3) -> ModuleType:
@@ -52,9 +56,12 @@ class GradientProjection:
     tol : float or None
         Offline mode: stop when the norm of the projected gradient (per unit time, GRAMPC's ``dH/du``
         scaling) is at most ``tol``. ``None``: real-time mode.
-    step : {"adaptive", "bb"}
-        Step-size rule: GRAMPC's adaptive line search (three trial steps, quadratic fit, interval adapted
-        across iterations and control steps) or the Barzilai-Borwein step. Offline mode, ``"adaptive"``: near
+    step : {"adaptive", "bb", "newton"}
+        Step rule: GRAMPC's adaptive line search (three trial steps, quadratic fit, interval adapted
+        across iterations and control steps), the Barzilai-Borwein step, or a second-order step: projected
+        Gauss-Newton (the exact discrete OCP linearised stage by stage, its exact quadratic cost, solved by a
+        Riccati sweep with the inputs at an active bound held), then a backtracking line search on the true
+        cost along the projected path (the cost never rises). Offline mode, ``"adaptive"``: near
         the optimum the cost changes of the trial steps fall below the rounding of J, the line search sees no
         decrease and shrinks its interval; once it has shrunk to ``ls_min`` and still sees none (collapsed),
         the remaining iterations take Barzilai-Borwein steps, so that ``tol`` is reached (real-time mode is
@@ -71,11 +78,21 @@ class GradientProjection:
         Limits of the trial steps [-].
     bb_init, bb_min, bb_max : float
         First Barzilai-Borwein step and its limits [-].
+    bb_first : {"cauchy", "pair"}
+        The BB rule's first iteration of each solve: the Gauss-Newton Cauchy step (the step along the
+        gradient that minimises the Gauss-Newton model, from one linearised pass: no model evaluation), or
+        the BB2 quotient of the pair left by the previous control step (shifted), which spans two problems and
+        after a change of the reference collapses to tiny steps (+49 % closed-loop cost at one iteration per
+        step in ``fesmpc bench``; kept for comparison).
+    newton_sigma : float
+        Newton rule: Armijo's constant of the line search, in (0, 0.5) [-].
+    newton_trials : int
+        Newton rule: most trial steps of the backtracking (1, 1/2, 1/4, ...) [-].
     """
 
     max_iter: int = 2
     tol: float | None = None
-    step: Literal["adaptive", "bb"] = "adaptive"
+    step: Literal["adaptive", "bb", "newton"] = "adaptive"
     ls_init: float = 1e-2
     ls_interval: float = 0.85
     ls_adapt: float = 1.5
@@ -85,14 +102,24 @@ class GradientProjection:
     bb_init: float = 1e-2
     bb_min: float = 1e-10
     bb_max: float = 1.0
+    bb_first: Literal["cauchy", "pair"] = "cauchy"
+    newton_sigma: float = 1e-4
+    newton_trials: int = 12
 
     def __post_init__(self) -> None:
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 1:
             raise OCPDefinitionError(f"`max_iter` must be an integer >= 1, got {self.max_iter!r}")
         if self.tol is not None and not (np.isfinite(self.tol) and self.tol > 0):
             raise OCPDefinitionError(f"`tol` must be None or a number > 0, got {self.tol!r}")
-        if self.step not in ("adaptive", "bb"):
-            raise OCPDefinitionError(f"`step` must be 'adaptive' or 'bb', got {self.step!r}")
+        if self.step not in STEP_RULES:
+            raise OCPDefinitionError(f"`step` must be one of {', '.join(STEP_RULES)}, got {self.step!r}")
+        if self.bb_first not in ("cauchy", "pair"):
+            raise OCPDefinitionError(f"`bb_first` must be 'cauchy' or 'pair', got {self.bb_first!r}")
+        if not 0 < self.newton_sigma < 0.5:
+            raise OCPDefinitionError(f"`newton_sigma` must be in (0, 0.5), got {self.newton_sigma!r}")
+        if isinstance(self.newton_trials, bool) or not isinstance(self.newton_trials, (int, np.integer)) \
+                or not 1 <= self.newton_trials <= 60:
+            raise OCPDefinitionError(f"`newton_trials` must be an integer in [1, 60], got {self.newton_trials!r}")
         if not 0 < self.ls_interval < 1:
             raise OCPDefinitionError(f"`ls_interval` must be in (0, 1), got {self.ls_interval!r}")
         if not self.ls_adapt > 1:
@@ -194,7 +221,9 @@ class GPMSolver:
         o[k.O_DT], o[k.O_UMIN], o[k.O_UMAX] = self.ocp.dt, self.ocp.bounds.lower, self.ocp.bounds.upper
         o[k.O_R], o[k.O_MAXIT] = self.ocp.cost.R, m.max_iter
         o[k.O_TOL] = -1.0 if m.tol is None else m.tol
-        o[k.O_METHOD] = 0 if m.step == "adaptive" else 1
+        o[k.O_METHOD] = STEP_RULES.index(m.step)
+        o[k.O_NT_SIGMA], o[k.O_NT_TRIALS] = m.newton_sigma, m.newton_trials
+        o[k.O_BB_CAUCHY] = 1.0 if m.bb_first == "cauchy" else 0.0
         o[k.O_LS_MIN], o[k.O_LS_MAX], o[k.O_LS_ADAPT], o[k.O_LS_TOL] = m.ls_min, m.ls_max, m.ls_adapt, m.ls_tol
         o[k.O_LS_INIT], o[k.O_LS_IVL] = m.ls_init, m.ls_interval
         o[k.O_BB_MIN], o[k.O_BB_MAX] = m.bb_min, m.bb_max
@@ -325,7 +354,7 @@ class GPMSolver:
         if u.shape != (self.ocp.N,):
             raise OCPDefinitionError(f"`u` must have shape ({self.ocp.N},), got {u.shape}")
         g = np.empty(self.ocp.N)
-        X, _, J1, J2, _ = self._ws
+        X, J1, J2 = self._ws[0], self._ws[2], self._ws[3]
         J = self._k.gradient(x0, u, xdes, udes, self.p, self._Q, self._P, self.ocp.cost.R,
                              self.ocp.fatigue_weight or 0.0, self.ocp.dt, X, J1, J2, g)
         return float(J), g

@@ -116,7 +116,7 @@ class NMPC:
         model: KneeModel | None = None,
         terminal_angle: float = math.radians(40.0),
         iterations: int = 2,
-        step: Literal["adaptive", "bb"] = "adaptive",
+        step: Literal["adaptive", "bb", "newton"] = "adaptive",
         horizon: int = 50,
         dt: float = 0.01,
         terminal: Literal["fixed", "per_reference"] = "fixed",
@@ -137,8 +137,8 @@ class NMPC:
             Angle at which the terminal weight P is linearised [rad].
         iterations : int
             Gradient iterations per control step [-].
-        step : {"adaptive", "bb"}
-            Step-size rule.
+        step : {"adaptive", "bb", "newton"}
+            Step rule (see :class:`~fesmpc.control.gpm.GradientProjection`).
         horizon : int
             Stages N [-].
         dt : float

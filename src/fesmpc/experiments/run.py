@@ -48,8 +48,8 @@ class RunConfig:
         Feedback law.
     iterations : int
         NMPC gradient iterations per step.
-    step : {"adaptive", "bb"}
-        NMPC step-size rule.
+    step : {"adaptive", "bb", "newton"}
+        NMPC step rule (adaptive: the chapter's; newton: projected Gauss-Newton).
     terminal : {"fixed", "per_reference"}
         NMPC terminal weight: the protocol's terminal angle (the chapter: 40 deg), or per reference.
     preview : bool
@@ -97,7 +97,7 @@ class RunConfig:
     plant: Literal["exact", "virtual"] = "exact"
     controller: Literal["nmpc", "pid", "lqr"] = "nmpc"
     iterations: int = 5
-    step: Literal["adaptive", "bb"] = "adaptive"
+    step: Literal["adaptive", "bb", "newton"] = "adaptive"
     terminal: Literal["fixed", "per_reference"] = "fixed"
     seed: int = 0
     velocity_filter_s: float | None = 0.02
@@ -196,7 +196,7 @@ def run_protocol(
     plant: Literal["exact", "virtual"] = "exact",
     controller: Literal["nmpc", "pid", "lqr"] = "nmpc",
     iterations: int = 5,
-    step: Literal["adaptive", "bb"] = "adaptive",
+    step: Literal["adaptive", "bb", "newton"] = "adaptive",
     terminal: Literal["fixed", "per_reference"] = "fixed",
     seed: int = 0,
     velocity_filter_s: float | None = 0.02,
@@ -219,8 +219,8 @@ def run_protocol(
         Feedback law.
     iterations : int
         NMPC gradient iterations per 10 ms step.
-    step : {"adaptive", "bb"}
-        NMPC step-size rule.
+    step : {"adaptive", "bb", "newton"}
+        NMPC step rule (adaptive: the chapter's; newton: projected Gauss-Newton).
     terminal : {"fixed", "per_reference"}
         NMPC terminal weight: the protocol's terminal angle, or re-linearised per reference.
     seed : int

@@ -62,7 +62,7 @@ class _Controller(StrictModel):
     name: str | None = Field(default=None, min_length=1)
     kind: Literal["nmpc", "pid", "lqr"]
     iterations: int = Field(default=5, ge=1, le=1000)
-    step: Literal["adaptive", "bb"] = "adaptive"
+    step: Literal["adaptive", "bb", "newton"] = "adaptive"
     terminal: Literal["fixed", "per_reference"] = "fixed"
     preview: bool = False
     observer: Literal["none", "offset", "fatigue"] = "none"
