@@ -255,11 +255,10 @@ def _cauchy_step(u, d, Q, P, R, dt, umin, umax, J1, J2, SC):
 @numba.njit(cache=True)
 def _bb_step(x0, u, d, up, dp, first, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2, SC, opt, lss):
     """One Barzilai-Borwein step (BB2: s'y / y'y, from the previous iterate ``up`` and direction ``dp``) on
-    ``u`` in place; without a usable pair the last step ``lss[S_BB]``. The first iteration of a solve takes
-    the Gauss-Newton Cauchy step instead (:func:`_cauchy_step`): its pair would span two problems (the
-    previous control step's, shifted, and this one), and after a change of the reference or of the state the
-    BB2 quotient of such a pair is no curvature of either (it collapses to tiny steps). Returns
-    ``(J, step)``."""
+    ``u`` in place; without a usable pair the last step ``lss[S_BB]``. With ``first`` (the first iteration
+    after a change of the problem) the Gauss-Newton Cauchy step instead (:func:`_cauchy_step`): the pair
+    would span two different problems, and the BB2 quotient of such a pair is no curvature of either (it
+    collapses to tiny steps that the later pairs keep). Returns ``(J, step)``."""
     N = u.shape[0]
     a = lss[S_BB]
     if first:
@@ -473,7 +472,7 @@ def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin,
 
 
 @numba.njit(cache=True)
-def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
+def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
     """Run the gradient iterations on ``u`` in place (``u`` is the warm start).
 
     ``S`` packs (few arguments keep the call cheap) the initial state ``x0`` (NX), the settings ``opt``
@@ -487,7 +486,8 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
     (near the optimum the cost changes of its trial steps fall below the rounding of J, it sees no decrease,
     shrinks its interval to ``ls_min`` and would stay put), the remaining iterations take Barzilai-Borwein
     steps (:func:`_hand_over`). With ``shift`` the warm start is first shifted by one sample (the previous
-    control step's solution).
+    control step's solution). ``fresh``: the problem changed beyond the shift (the BB rule then starts with the
+    Cauchy step, where ``opt[O_BB_CAUCHY]`` says so).
     """
     N = u.shape[0]
     x0 = S[S_X0:S_OPT]
@@ -551,7 +551,7 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift):
                 _hand_over(u, d, up, dp, lss, opt)
                 method = 1
         else:
-            J, alpha = _bb_step(x0, u, d, up, dp, it == 0 and opt[O_BB_CAUCHY] > 0.0, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2,
+            J, alpha = _bb_step(x0, u, d, up, dp, it == 0 and fresh and opt[O_BB_CAUCHY] > 0.0, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2,
                                 SC, opt, lss)
             nfwd += 1
         it += 1

@@ -79,11 +79,12 @@ class GradientProjection:
     bb_init, bb_min, bb_max : float
         First Barzilai-Borwein step and its limits [-].
     bb_first : {"cauchy", "pair"}
-        The BB rule's first iteration of each solve: the Gauss-Newton Cauchy step (the step along the
-        gradient that minimises the Gauss-Newton model, from one linearised pass: no model evaluation), or
-        the BB2 quotient of the pair left by the previous control step (shifted), which spans two problems and
-        after a change of the reference collapses to tiny steps (+49 % closed-loop cost at one iteration per
-        step in ``fesmpc bench``; kept for comparison).
+        The BB rule's first iteration after a change of the problem (a new reference entering the horizon, a
+        cold start; ``fresh`` of :meth:`GPMSolver.solve_inplace`): the Gauss-Newton Cauchy step (the step
+        along the gradient that minimises the Gauss-Newton model, from one linearised pass: no model
+        evaluation), or, as before, the BB2 quotient of the pair left by the previous control step, which then
+        spans two different problems: its quotient is no curvature of either, the steps collapse and stay
+        tiny (+49 % closed-loop cost at one iteration per step in ``fesmpc bench``; kept for comparison).
     newton_sigma : float
         Newton rule: Armijo's constant of the line search, in (0, 0.5) [-].
     newton_trials : int
@@ -268,7 +269,8 @@ class GPMSolver:
         :meth:`solve_inplace` (saves a copy per step)."""
         return self._x0
 
-    def solve_inplace(self, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray, shift: bool = False) -> np.ndarray:
+    def solve_inplace(self, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray, shift: bool = False,
+                      fresh: bool = True) -> np.ndarray:
         """Fast path for the controller: iterate on ``u`` (contiguous float64, shape (N,)) in place, from the
         state in :attr:`x0_buffer`.
 
@@ -285,8 +287,12 @@ class GPMSolver:
             Warm start, overwritten with the optimised normalised stimulation [-].
         shift : bool
             First shift the warm start by one sample (last input held).
+        fresh : bool
+            The problem changed beyond the shift (a new reference entered the horizon, a cold start): the BB
+            rule's first iteration takes the Gauss-Newton Cauchy step (``bb_first="cauchy"``). False: the
+            previous control step's problem, shifted, with a new initial state.
         """
-        self._k.gpm_solve(self._S, u, xdes, udes, self.p, self._Q, self._P, self._ws_flat, shift)
+        self._k.gpm_solve(self._S, u, xdes, udes, self.p, self._Q, self._P, self._ws_flat, shift, fresh)
         return self._diag
 
     def solve(

@@ -244,10 +244,13 @@ class NMPC:
         if self.preview:
             xdes = ref.xdes[k : k + N + 1]
             udes = ref.udes[k : k + N + 1]
+            # the problem changed beyond the shift: a new reference value entered the end of the horizon
+            fresh = k == 0 or ref.xdes[k + N, 0] != ref.xdes[k + N - 1, 0]
         else:
             xdes, udes = self._xhold, self._uhold
             held = self._held_k
-            if held < 0 or ref.xdes[held, 0] != ref.xdes[k, 0] or ref.udes[held] != ref.udes[k]:
+            fresh = held < 0 or ref.xdes[held, 0] != ref.xdes[k, 0] or ref.udes[held] != ref.udes[k]
+            if fresh:
                 xdes[:] = ref.xdes[k]
                 udes[:] = ref.udes[k]
                 self._held_k = k
@@ -257,10 +260,10 @@ class NMPC:
             self._update_terminal(float(xdes[N, 0]))
         u = self._u
         if self._warm:
-            self._diag = self.solver.solve_inplace(xdes, udes, u, True)
+            self._diag = self.solver.solve_inplace(xdes, udes, u, True, fresh)
         else:
             u[:] = udes[:N]
-            self._diag = self.solver.solve_inplace(xdes, udes, u, False)
+            self._diag = self.solver.solve_inplace(xdes, udes, u, False, True)
             self._warm = True
         u0 = float(u[0])
         self._t_solve = time.perf_counter() - t0
