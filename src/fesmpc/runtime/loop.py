@@ -3,7 +3,7 @@
 Every sample: wait for the deadline (real time only), read the rig, check the reading (safety supervisor),
 estimate the state, ask the controller (or the fallback), check and limit the command, write the rig, record
 and log. Stimulation is set to zero on every way out of the loop (``finally``): normal end, supervisor abort,
-Ctrl-C, SIGTERM, a stop file, or any exception.
+Ctrl-C, SIGTERM, a stop file, a stop source (the live monitor's STOP), or any exception.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -32,11 +32,30 @@ from .rig import Rig
 from .safety import Event, RigFault, SessionAbort, Supervisor, SupervisorConfig
 from .taps import Tap
 
-__all__ = ["SessionRecord", "SessionOptions", "EmergencyStop", "run_session"]
+__all__ = ["SessionRecord", "SessionOptions", "EmergencyStop", "StopSource", "run_session"]
 
 
 class EmergencyStop(Exception):
-    """The operator stopped the session (SIGTERM or a stop file); stimulation is off."""
+    """The operator stopped the session (SIGTERM, a stop file or a stop source); stimulation is off."""
+
+
+@runtime_checkable
+class StopSource(Protocol):
+    """One more way for the operator to stop a session, beside SIGTERM and the stop file (the live monitor's
+    STOP button). Both methods are called from the loop's thread and must return at once.
+
+    The loop asks :meth:`stop_requested` before every sample and again when the sample's deadline has come,
+    before the controller runs: a request that reached the loop is obeyed within one control period (the
+    sample in progress, if any, is the last one), by an :class:`EmergencyStop` with the reason given, which
+    sets stimulation to zero on the way out. :meth:`drain_events` hands over the source's own incidents (a
+    refused connection, a dropped message), which become events in the log.
+    """
+
+    def stop_requested(self) -> str | None:
+        """The reason to stop now (e.g. ``"stopped from the monitor"``), or None to go on."""
+
+    def drain_events(self) -> Sequence[tuple[str, str]]:
+        """The incidents since the last call, as ``(kind, detail)`` pairs (empty: nothing new)."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +74,9 @@ class SessionOptions:
         Handling of missed deadlines.
     stop_file : Path or None
         The session stops (stimulation off) as soon as this file exists.
+    stop_sources : tuple of StopSource
+        More ways to stop (the live monitor): asked before every sample and again when its deadline has
+        come; a reason they give ends the session like the stop file, with that reason in the log.
     handle_signals : bool
         Turn SIGTERM into an emergency stop while the loop runs (main thread only). Ctrl-C (SIGINT) always
         stops the loop.
@@ -70,6 +92,7 @@ class SessionOptions:
     clock: Clock | None = None
     overrun: OverrunPolicy = field(default_factory=OverrunPolicy)
     stop_file: Path | None = None
+    stop_sources: tuple[StopSource, ...] = ()
     handle_signals: bool = True
     sync_to_rig: bool = False
 
@@ -316,12 +339,29 @@ class _Session:
         self.pacing.start()
         k = 0
         while k < n_steps:
-            if self.opts.stop_file is not None and self.opts.stop_file.exists():
-                raise EmergencyStop(f"stop file {self.opts.stop_file} found")
+            self.check_stop()
             s = self.pacing.acquire(k)
             if s.k >= n_steps:
                 break
+            self.check_stop()  # a stop that came while waiting for this sample: no command is computed for it
             k = self.sample(s)
+
+    def check_stop(self) -> None:
+        """Raise :class:`EmergencyStop` if the stop file exists or a stop source asks to stop (its incidents,
+        such as who pressed STOP, logged first)."""
+        if self.opts.stop_file is not None and self.opts.stop_file.exists():
+            raise EmergencyStop(f"stop file {self.opts.stop_file} found")
+        for src in self.opts.stop_sources:
+            reason = src.stop_requested()
+            if reason is not None:
+                self.source_events(self.rec.n, self.t_offset + self.rec.n * self.reference.dt)
+                raise EmergencyStop(reason)
+
+    def source_events(self, k: int, t: float) -> None:
+        """Copy the stop sources' incidents to the supervisor's events (and so to the log)."""
+        for src in self.opts.stop_sources:
+            for kind, detail in src.drain_events():
+                self.sup.event(k, t, kind, detail)
 
     def sample(self, s: _Sample) -> int:
         """Check the reading, estimate, control (supervised), write the rig, record; the next sample index."""
@@ -348,6 +388,8 @@ class _Session:
             self.rec.failed_taps.clear()
         self.u_prev = u
         _collect_rig_events(self.rig, sup, k, t)
+        if self.opts.stop_sources:
+            self.source_events(k, t)
         self.rec.events(sup.events)
         if self.on_sample is not None:
             self.on_sample(k, row)
@@ -456,6 +498,7 @@ def run_session(
         try:
             rig.stop_stimulation()
             _collect_rig_events(rig, sup, rec.n, t_offset + rec.n * dt)  # e.g. whether the stop was acknowledged
+            session.source_events(rec.n, t_offset + rec.n * dt)
         finally:
             if gc_paused:
                 gc.enable()
