@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 from typing import Any, Sequence
 
 from ._version import __version__
@@ -162,7 +163,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------------- run / reproduce
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .experiments.run import RunConfig, run
+    from .experiments.run import RunConfig
     from .results import prepare_output_dir
 
     cfg = RunConfig(
@@ -187,20 +188,81 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         if not isinstance(load_protocol(args.protocol), Protocol):  # an identification test on a rig
             _confirm_on_rig(args.participant, [args.protocol])
+    monitor = _monitor_for(args)
     out = prepare_output_dir(args.out, overwrite=args.overwrite) if args.out else None
+    if monitor is None:
+        return _run_and_print(args, cfg, out)
+    import tempfile
+    from dataclasses import replace
+
+    with tempfile.TemporaryDirectory(prefix="fesmpc-monitor-") as tmp:
+        if cfg.log is None:  # a stopped session's result folder is made from its log
+            cfg = replace(cfg, log=str(Path(tmp) / "session.jsonl"))
+        try:
+            monitor.start()
+            print(f"fesmpc run: live monitor at {monitor.url}" + (" (connections without this token are "
+                  "refused)" if monitor.token else " (this machine only)"), file=sys.stderr)
+            return _run_and_print(args, cfg, out, monitor, Path(tmp))
+        finally:
+            monitor.shutdown()
+
+
+def _monitor_for(args: argparse.Namespace) -> Any:
+    """The live monitor ``fesmpc run --monitor`` asked for (not started yet), or None; its options checked."""
+    if args.monitor is None:
+        return None
+    from .experiments.protocols import Protocol, load_protocol
+    from .runtime.monitor import MonitorConfig, MonitorServer
+
+    if not (math.isfinite(args.monitor_linger) and args.monitor_linger >= 0):
+        raise InputError(f"--monitor-linger must be a number of seconds >= 0, got {args.monitor_linger!r}")
+    config = MonitorConfig.from_address(args.monitor)
+    if not isinstance(load_protocol(args.protocol), Protocol):
+        raise InputError("the live monitor does not show identification tests yet (each test's folder holds its "
+                         "data); leave out --monitor")
+    return MonitorServer(config, report=lambda line: print(f"fesmpc run: {line}", file=sys.stderr))
+
+
+def _save_result(result: Any, folder: Path) -> None:
+    """The result folder of ``fesmpc run --out``: time series, metadata, summary and the figure."""
+    result.save(folder, overwrite=True)
+    from .analysis.figures import plot_trial, save_figure
+
+    save_figure(plot_trial(result), folder / "figure")
+
+
+def _offer(monitor: Any, args: argparse.Namespace, reason: str, folder: Path | None, log: str | None) -> None:
+    """The session is over: the monitor's page offers the result folder (and the log) until the linger ends."""
+    monitor.end(reason, folder, [log] if log else [])
+    if args.monitor_linger > 0:
+        print(f"fesmpc run: the session ended ({reason}); its result folder is offered on the monitor's page for "
+              f"{args.monitor_linger:g} s (Ctrl-C closes it)", file=sys.stderr)
+        monitor.linger(args.monitor_linger)
+
+
+def _run_and_print(args: argparse.Namespace, cfg: Any, out: Path | None, monitor: Any = None,
+                   tmp: Path | None = None) -> int:
+    """Run ``cfg`` (with the monitor, when given), save and print the result; the exit code."""
+    from .experiments.run import run
     from .runtime.loop import EmergencyStop
 
     try:
-        result = run(cfg, operator=_operator_prompt if args.rig is not None else None)
+        result = run(cfg, operator=_operator_prompt if args.rig is not None else None, monitor=monitor)
     except EmergencyStop as err:
         print(f"fesmpc run: emergency stop ({err}); stimulation is off", file=sys.stderr)
+        if monitor is not None and tmp is not None:
+            from .runtime.log import log_to_result
+
+            folder = tmp / "result"
+            log_to_result(cfg.log, folder)  # what the log holds up to the stop
+            if "SIGTERM" in str(err):  # told to end: the monitor goes too
+                monitor.end(f"emergency stop: {err}", folder, [cfg.log])
+            else:
+                _offer(monitor, args, f"emergency stop: {err}", folder, cfg.log)
         return 143
     metrics = result.metrics.to_dict()
     if out is not None:
-        result.save(out, overwrite=True)
-        from .analysis.figures import plot_trial, save_figure
-
-        save_figure(plot_trial(result), out / "figure")
+        _save_result(result, out)
     if args.json:
         print(_dump(metrics))
     else:
@@ -224,7 +286,45 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if result.metadata.get("stop_reason", "completed") != "completed":
             print(f"session stopped early: {result.metadata['stop_reason']}")
     _report_compilation()
-    return 0 if result.metadata.get("stop_reason", "completed") == "completed" else 3
+    stop_reason = result.metadata.get("stop_reason", "completed")
+    if monitor is not None and tmp is not None:
+        folder = out
+        if folder is None:
+            folder = tmp / "result"
+            _save_result(result, folder)
+        sys.stdout.flush()
+        _offer(monitor, args, stop_reason, folder, cfg.log)
+    return 0 if stop_reason == "completed" else 3
+
+
+def _cmd_monitor(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from .runtime.log import log_to_result, read_log
+    from .runtime.monitor import MonitorConfig, MonitorServer
+    from .runtime.replay import check_speed, replay_log
+
+    check_speed(args.speed)
+    if not (math.isfinite(args.linger) and args.linger >= 0):
+        raise InputError(f"--linger must be a number of seconds >= 0, got {args.linger!r}")
+    config = MonitorConfig.from_address(args.listen)
+    log = read_log(args.replay)  # a missing or broken log is said before anything listens
+    with MonitorServer(config, report=lambda line: print(f"fesmpc monitor: {line}", file=sys.stderr)) as mon:
+        print(f"fesmpc monitor: replay of {args.replay} at {mon.url}", file=sys.stderr)
+        if not args.no_wait:
+            print("fesmpc monitor: the replay starts when a page connects (Ctrl-C quits)", file=sys.stderr)
+            if not mon.wait_for_page():
+                return 130
+        replay_log(log, mon, speed=args.speed)
+        stop = log.overview()["stop_reason"]
+        with tempfile.TemporaryDirectory(prefix="fesmpc-replay-") as tmp:
+            folder = Path(tmp) / "result"
+            log_to_result(args.replay, folder)
+            mon.end(f"replay of {Path(args.replay).name} ended (the session: {stop})", folder, [args.replay])
+        print(f"fesmpc monitor: replay ended ({len(log.series)} samples)" + (
+            f"; the page stays up for {args.linger:g} s (Ctrl-C closes it)" if args.linger > 0 else ""), file=sys.stderr)
+        mon.linger(args.linger)
+    return 0
 
 
 def _cmd_log(args: argparse.Namespace) -> int:
@@ -557,7 +657,7 @@ def _add_model_commands(sub: Any) -> None:
 
 
 def _add_session_commands(sub: Any) -> None:
-    """``run``, ``log show|convert``, ``rig-sim``."""
+    """``run``, ``monitor``, ``log show|convert``, ``rig-sim``."""
     p = sub.add_parser("run", help="run one protocol in simulation and print its metrics")
     p.add_argument("protocol", help="built-in protocol (regulation, steps, disturbance, fatigue) or a .toml file")
     p.add_argument("--participant", default="P1", help="built-in name or path to a .toml file")
@@ -590,7 +690,23 @@ def _add_session_commands(sub: Any) -> None:
     p.add_argument("--stop-file", default=None, help="stop (stimulation off) as soon as this file exists")
     p.add_argument("--fallback", choices=("none", "pid"), default="none",
                    help="controller taking over if the main one fails (default: stop the session)")
+    p.add_argument("--monitor", default=None, metavar="[HOST:]PORT",
+                   help="serve a live page of the session with a STOP button (host default 127.0.0.1: this "
+                        "machine only; any other address prints a token that every connection needs)")
+    p.add_argument("--monitor-linger", type=float, default=300.0, metavar="S",
+                   help="with --monitor: after the session, keep its page and the result folder's download up "
+                        "for S seconds (default 300; 0: close at once; Ctrl-C closes it sooner)")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("monitor", help="replay a session log on the live monitor's page")
+    p.add_argument("--replay", required=True, metavar="LOG", help="session log (JSON lines, from fesmpc run --log)")
+    p.add_argument("--speed", type=float, default=1.0, help="x real time (default 1; up to 1000)")
+    p.add_argument("--listen", default="127.0.0.1:8765", metavar="[HOST:]PORT",
+                   help="where the page is served (default 127.0.0.1:8765; any other host needs the printed token)")
+    p.add_argument("--linger", type=float, default=300.0, metavar="S",
+                   help="keep the page up S seconds after the replay (default 300; Ctrl-C closes it sooner)")
+    p.add_argument("--no-wait", action="store_true", help="start at once (default: when the first page connects)")
+    p.set_defaults(func=_cmd_monitor)
 
     p = sub.add_parser("log", help="inspect or convert a session log")
     logsub = p.add_subparsers(dest="log_command", metavar="ACTION", required=True)

@@ -210,7 +210,7 @@ def run_protocol(
     return _run(cfg, part, proto)
 
 
-def run(cfg: RunConfig, *, operator=None) -> TrialResult:
+def run(cfg: RunConfig, *, operator=None, monitor=None) -> TrialResult:
     """Run the trial described by ``cfg`` (on the in-process leg, or on a network rig).
 
     Parameters
@@ -220,17 +220,22 @@ def run(cfg: RunConfig, *, operator=None) -> TrialResult:
     operator : callable, optional
         For an identification test on a rig: asked ``operator(index, phase)`` before each phase, to have the
         experimenter set the arm up (see :func:`~fesmpc.experiments.idrun.run_identification`).
+    monitor : MonitorServer, optional
+        A started live monitor (:class:`~fesmpc.runtime.monitor.MonitorServer`): the session is streamed to
+        its page, and its STOP button is one more stop source (an :class:`~fesmpc.runtime.loop.EmergencyStop`
+        with the reason ``"stopped from the monitor"``). Ending it (:meth:`~fesmpc.runtime.monitor.MonitorServer.end`,
+        with the result folder) is the caller's.
     """
-    return _run(cfg, load_participant(cfg.participant), load_protocol(cfg.protocol), operator)
+    return _run(cfg, load_participant(cfg.participant), load_protocol(cfg.protocol), operator, monitor)
 
 
-def _session_options(cfg: RunConfig, rig_kind: str):
+def _session_options(cfg: RunConfig, rig_kind: str, stop_sources: tuple = ()):
     from pathlib import Path
 
     from ..runtime.loop import SessionOptions
 
     return SessionOptions(realtime=cfg.realtime or rig_kind != "simulated", sync_to_rig=rig_kind == "udp",
-                          stop_file=Path(cfg.stop_file) if cfg.stop_file else None)
+                          stop_file=Path(cfg.stop_file) if cfg.stop_file else None, stop_sources=stop_sources)
 
 
 def _open_rig(cfg: RunConfig, part: Participant, proto: Protocol, dt: float, grants: list) -> tuple:
@@ -277,8 +282,11 @@ def _taps(cfg: RunConfig) -> list:
     return [LslTap()]
 
 
-def _run(cfg: RunConfig, part: Participant, proto, operator=None) -> TrialResult:
+def _run(cfg: RunConfig, part: Participant, proto, operator=None, monitor=None) -> TrialResult:
     if not isinstance(proto, Protocol):  # an identification test: open loop, phase by phase
+        if monitor is not None:
+            raise InputError("the live monitor does not show identification tests yet (each test's folder holds "
+                             "its data); leave out --monitor")
         from .idrun import run_identification
 
         return run_identification(cfg, part, proto, operator)
@@ -294,15 +302,14 @@ def _run(cfg: RunConfig, part: Participant, proto, operator=None) -> TrialResult
     ctrl.warmup()  # compiled code loaded before a rig is connected (a network rig streams, and watches, at once)
     rig, leg, rig_kind = _open_rig(cfg, part, proto, dt, grants)
     try:
-        return _run_on(cfg, part, proto, model, ref, n, dt, rig, leg, rig_kind, grants, ctrl)
+        return _run_on(cfg, part, proto, model, ref, n, dt, rig, leg, rig_kind, grants, ctrl, monitor)
     finally:
         if rig_kind != "simulated":
             rig.close()
 
 
 def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel, ref: ReferenceTrajectory,
-            n: int, dt: float, rig, leg, rig_kind: str, grants: list, ctrl) -> TrialResult:
-    options = _session_options(cfg, rig_kind)
+            n: int, dt: float, rig, leg, rig_kind: str, grants: list, ctrl, monitor=None) -> TrialResult:
     fallback = PID.for_participant(part, dt=dt) if cfg.fallback == "pid" else None
     u_limit = min(1.0, part.stimulation.u_max, getattr(rig, "u_max", 1.0))  # the stricter of file and rig
     supervisor = Supervisor(SupervisorConfig(u_max=u_limit), dt=dt)
@@ -324,6 +331,14 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
     if rig_kind == "hardware":
         meta["rig_devices"] = rig.metadata()  # the stimulator's own period beside the control period
         meta["control_period_s"] = dt
+    taps = _taps(cfg)
+    stop_sources: tuple = ()
+    if monitor is not None:  # the page watches this session, and its STOP is one more stop source
+        meta["monitor"] = monitor.describe()
+        feed = monitor.begin(meta)
+        taps.append(feed)
+        stop_sources = (feed,)
+    options = _session_options(cfg, rig_kind, stop_sources)
     loop_grant = None
     if cfg.realtime_priority or grants:  # asked for, or by the rig file ([realtime]: the I/O thread has it)
         from ..priority import request_realtime
@@ -339,7 +354,7 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
         log = SessionLog(cfg.log, meta)  # its windows let `fesmpc log convert` compute the metrics
     try:
         rec = run_session(rig, estimator, ctrl, ref, n, part.stimulation, supervisor=supervisor,
-                          fallback=fallback, log=log, options=options, taps=_taps(cfg))
+                          fallback=fallback, log=log, options=options, taps=taps)
     finally:
         if loop_grant is not None:
             loop_grant.release()
