@@ -240,7 +240,7 @@ class MonitorProcess:
         self.end_msg: str | None = None
         self.zip_data: bytes | None = None
         self.zip_name = "fesmpc-result.zip"
-        self.throttle: dict[str, tuple[float, int]] = {}
+        self.throttle: dict[tuple[str, str], tuple[float, int, str]] = {}
         self.assets: dict[str, tuple[bytes, str]] = {}
         self.closing: asyncio.Event | None = None
         self.logger = logging.getLogger("fesmpc.monitor_server")
@@ -256,8 +256,8 @@ class MonitorProcess:
             if self.closing is not None:
                 self.closing.set()
 
-    def incident(self, kind: str, detail: str, *, throttle: bool = True) -> None:
-        """An incident for the session's log: at most one per kind and second (the rest are counted).
+    def incident(self, kind: str, detail: str, *, key: str = "", throttle: bool = True) -> None:
+        """An incident for the session's log: at most one per kind and cause a second (the rest counted).
 
         Parameters
         ----------
@@ -265,25 +265,27 @@ class MonitorProcess:
             Event kind (``monitor_...``).
         detail : str
             What happened.
+        key : str
+            The cause within the kind (e.g. ``"size"``, ``"json"``): each cause is held back on its own.
         throttle : bool
             False: never held back (STOP).
         """
         now = time.monotonic()
         if throttle:
-            last, suppressed = self.throttle.get(kind, (-math.inf, 0))
+            last, suppressed, _ = self.throttle.get((kind, key), (-math.inf, 0, ""))
             if now - last < 1.0:
-                self.throttle[kind] = (last, suppressed + 1)
+                self.throttle[(kind, key)] = (last, suppressed + 1, detail)
                 return
-            self.throttle[kind] = (now, 0)
-            if suppressed:
-                detail += f" (and {suppressed} more of these in the second before)"
+            self.throttle[(kind, key)] = (now, 0, detail)
         self.send_back({"type": "incident", "kind": kind, "detail": detail})
 
     def _flush_throttled(self, now: float) -> None:
-        for kind, (last, suppressed) in list(self.throttle.items()):
+        """Count the incidents held back, once their second has passed (with the last one's detail)."""
+        for (kind, key), (last, suppressed, detail) in list(self.throttle.items()):
             if suppressed and now - last >= 1.0:
-                self.throttle[kind] = (-math.inf, 0)
-                self.incident(kind, f"{suppressed} more of these in the second before")
+                self.throttle[(kind, key)] = (now, 0, detail)
+                self.send_back({"type": "incident", "kind": kind,
+                                "detail": f"{suppressed} more in the last second, the last: {detail}"})
 
     # ------------------------------------------------------------------ the pipes
     def _read_data(self) -> None:
@@ -432,12 +434,12 @@ class MonitorProcess:
         what = "websocket" if upgrade else f"request for {url.path[:60]!r}"
         if self.loopback and not is_loopback(urlsplit("//" + host).hostname or ""):
             self.incident("monitor_refused", f"{what} from {peer} for host {host[:80]!r} refused (the monitor "
-                                             "answers to loopback names only)")
+                                             "answers to loopback names only)", key="host")
             return self._refuse(403, "forbidden: this monitor answers to 127.0.0.1 and localhost only")
         if self.token is not None:
             given = parse_qs(url.query).get("token", [""])[0]
             if not hmac.compare_digest(given.encode(), self.token.encode()):
-                self.incident("monitor_refused", f"{what} from {peer} without a valid token refused")
+                self.incident("monitor_refused", f"{what} from {peer} without a valid token refused", key="token")
                 return self._refuse(403, "forbidden: open the address printed when the monitor started (it has "
                                          "the token)")
         if url.path == "/ws":
@@ -446,11 +448,11 @@ class MonitorProcess:
             origin = request.headers.get("Origin")
             if origin is not None and urlsplit(origin).netloc != host:
                 self.incident("monitor_refused", f"websocket from {peer} with origin {origin[:80]!r} refused "
-                                                 "(another site's page)")
+                                                 "(another site's page)", key="origin")
                 return self._refuse(403, "forbidden: another site's page")
             if len(self.clients) >= self.cfg["max_clients"]:
                 self.incident("monitor_refused", f"websocket from {peer} refused: {self.cfg['max_clients']} "
-                                                 "pages are connected already")
+                                                 "pages are connected already", key="clients")
                 return self._refuse(503, "too many pages connected")
             return None
         if url.path == "/result.zip" and not upgrade:
@@ -491,9 +493,11 @@ class MonitorProcess:
             self.clients.discard(client)
             sender.cancel()
             code = ws.close_code
-            if code == 1009:
+            sent = getattr(ws.protocol, "close_sent", None)  # what this side closed with: 1009, message too big
+            if sent is not None and sent.code == 1009:
                 self.incident("monitor_message_dropped", f"message from page at {peer} larger than "
-                                                         f"{c['max_frame_bytes']} bytes: dropped, connection closed")
+                                                         f"{c['max_frame_bytes']} bytes: dropped, connection closed",
+                              key="frame")
             self.incident("monitor_page_disconnected", f"page at {peer} disconnected (code {code})")
 
     async def _send(self, client: _Client) -> None:
@@ -511,7 +515,7 @@ class MonitorProcess:
         if not client.allow(time.monotonic(), c["messages_per_s"]):
             client.dropped_in_a_row += 1
             self.incident("monitor_message_dropped", f"page at {peer} sends more than {c['messages_per_s']:g} "
-                                                     "messages/s: message dropped")
+                                                     "messages/s: message dropped", key="rate")
             if client.dropped_in_a_row >= 100:
                 self.incident("monitor_page_disconnected", f"page at {peer} kept flooding; disconnected")
                 client.ws.transport.abort()
@@ -519,25 +523,26 @@ class MonitorProcess:
         client.dropped_in_a_row = 0
         if not isinstance(message, str):
             self.incident("monitor_message_dropped", f"binary message of {len(message)} bytes from page at "
-                                                     f"{peer} dropped (a page only sends STOP)")
+                                                     f"{peer} dropped (a page only sends STOP)", key="binary")
             return
         size = len(message.encode("utf-8", "replace"))
         if size > c["max_message_bytes"]:
             self.incident("monitor_message_dropped", f"message of {size} bytes from page at {peer} dropped "
-                                                     f"(limit {c['max_message_bytes']} bytes)")
+                                                     f"(limit {c['max_message_bytes']} bytes)", key="size")
             return
         try:
             obj = json.loads(message)
         except ValueError:
             self.incident("monitor_message_dropped", f"malformed message (not JSON) from page at {peer} "
-                                                     f"dropped: {message[:60]!r}")
+                                                     f"dropped: {message[:60]!r}", key="json")
             return
         if obj != {"type": "stop"}:
             self.incident("monitor_message_dropped", f"message {message[:60]!r} from page at {peer} dropped: "
-                                                     "a page can only stop the session")
+                                                     "a page can only stop the session", key="type")
             return
         if self.mode == "replay" or self.state == "ended":
-            self.incident("monitor_message_dropped", f"STOP from page at {peer} dropped: no session is running")
+            self.incident("monitor_message_dropped", f"STOP from page at {peer} dropped: no session is running",
+                          key="idle")
             client.push('{"type":"stop_ack","accepted":false}')
             return
         if not self.stop_sent:
