@@ -23,7 +23,7 @@ requests whose ``Host`` is a loopback name (no DNS rebinding). On any other addr
 its files, the websocket, the download) is refused. A websocket from another site's page (its ``Origin``)
 is refused; messages are limited in size (``max_message_bytes``: dropped; ``max_frame_bytes``: the
 connection is closed) and rate (``messages_per_s``), and at most ``max_clients`` pages are connected. Every
-refusal and dropped message is an event in the session's log (at most one per kind and second, with a
+refusal and dropped message is an event in the session's log (at most one per kind and cause a second, with a
 count of the rest).
 """
 

@@ -465,8 +465,9 @@ class MonitorProcess:
             return self._refuse(404, "not found")
         extra = []
         if url.path == "/":
+            ws_self = f" ws://{host}" if re.fullmatch(r"[A-Za-z0-9.:\[\]-]{1,300}", host) else ""
             extra = [("Content-Security-Policy", "default-src 'none'; script-src 'self'; style-src 'self'; "
-                      f"img-src 'self' data:; connect-src 'self' ws://{host}; frame-ancestors 'none'; "
+                      f"img-src 'self' data:; connect-src 'self'{ws_self}; frame-ancestors 'none'; "
                       "base-uri 'none'; form-action 'none'")]
         return self._response(200, asset[0], asset[1], extra)
 
