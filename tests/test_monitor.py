@@ -208,6 +208,27 @@ def test_a_stop_source_stops_the_session_before_the_next_command(tmp_path):
     assert seen2[-1] == 20
 
 
+def test_the_feed_drops_samples_rather_than_wait_for_a_stalled_server():
+    """The loop's side of the monitor never waits: with the server's process frozen, the pipe fills and
+    samples are dropped (counted, reported once a second), each hand-over still a few microseconds."""
+    with MonitorServer(MonitorConfig(port=0)) as mon:
+        feed = mon.begin({})
+        os.kill(mon.pid, signal.SIGSTOP)
+        try:
+            row = {f: 0.5 for f in feed._fields}
+            longest = 0.0
+            for k in range(5000):  # more than the pipe holds (~1700 samples)
+                t0 = time.perf_counter()
+                feed.sample(k, row)
+                longest = max(longest, time.perf_counter() - t0)
+            assert feed.dropped_samples > 1000 and longest < 0.005
+            behind = [d for kind, d in feed.drain_events() if kind == "monitor_behind"]
+            assert behind and behind[0].startswith(f"{feed.dropped_samples} sample(s) not handed to the monitor")
+            assert feed.drain_events() == ()  # once a second at most
+        finally:
+            os.kill(mon.pid, signal.SIGCONT)
+
+
 def test_addresses_and_limits_are_checked():
     assert parse_address("8765") == ("127.0.0.1", 8765)
     assert parse_address("0.0.0.0:0") == ("0.0.0.0", 0)
@@ -423,6 +444,9 @@ def test_fesmpc_run_with_monitor_offers_the_result_folder_and_lingers(page, tmp_
             page.click("#download")
         names = {n.split("/", 1)[1] for n in zipfile.ZipFile(dl.value.path()).namelist()}
         assert {"timeseries.csv", "metadata.json", "summary.json", "figure.png", "session.jsonl"} <= names
+        meta = json.loads(zipfile.ZipFile(dl.value.path()).read(next(n for n in zipfile.ZipFile(dl.value.path())
+                                                                      .namelist() if n.endswith("metadata.json"))))
+        assert meta["monitor"]["token_required"] is False and meta["monitor"]["port"] > 0
         assert "offered on the monitor's page for 60 s" in proc.stderr.readline()
         proc.send_signal(signal.SIGINT)  # Ctrl-C closes the monitor; the exit code is the session's
         out, _ = proc.communicate(timeout=10)
