@@ -305,7 +305,7 @@ def test_live_page_stop_button_and_bad_messages(page, tmp_path):
             assert latency_ms < 500  # the benchmark measures it (median of 20 runs)
             assert isinstance(s.error, EmergencyStop) and str(s.error) == STOP_REASON
             assert not s.rig.stimulating and all(t <= s.rig.stopped_at for t, _ in s.rig.writes)
-            _wait(page, "STOPPING", 2)
+            _wait(page, "ENDED", 2)  # the session's loop is over (its reason and folder follow)
 
             log = read_log(tmp_path / "live.jsonl")
             assert log.summary["stop_reason"] == "emergency stop: stopped from the monitor"
@@ -326,8 +326,9 @@ def test_live_page_stop_button_and_bad_messages(page, tmp_path):
             folder.mkdir()
             (folder / "summary.json").write_text("{}")
             mon.end("emergency stop: stopped from the monitor", folder, [tmp_path / "live.jsonl"])
-            _wait(page, "ENDED", 2)
-            assert "stopped from the monitor" in page.inner_text("#banner")
+            page.locator("#download-box").wait_for(state="visible", timeout=2000)
+            assert page.evaluate(STATUS.format("ENDED"))
+            assert "Session ended: emergency stop: stopped from the monitor" in page.inner_text("#banner")
             assert page.is_disabled("#stop")
             with page.expect_download() as dl:
                 page.click("#download")
@@ -439,7 +440,8 @@ def test_fesmpc_run_with_monitor_offers_the_result_folder_and_lingers(page, tmp_
         assert "live monitor at http://127.0.0.1:" in line, line
         page.goto(line.split(" at ", 1)[1].split()[0])
         _wait(page, "ENDED", 30)
-        assert "completed" in page.inner_text("#banner")
+        page.locator("#download-box").wait_for(state="visible", timeout=10_000)  # after the folder was written
+        assert "Session ended: completed" in page.inner_text("#banner")
         with page.expect_download() as dl:
             page.click("#download")
         names = {n.split("/", 1)[1] for n in zipfile.ZipFile(dl.value.path()).namelist()}

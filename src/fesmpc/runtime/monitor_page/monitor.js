@@ -178,11 +178,12 @@
 
   function showState() {
     const stop = $("stop");
-    const canStop = S.mode === "live" && !S.ended;
+    const over = Boolean(S.ended) || S.state === "ended";
+    const canStop = S.mode === "live" && !over;
     stop.disabled = !canStop;
     stop.classList.toggle("unavailable", canStop && !S.connected);
     stop.title = S.mode === "replay" ? "a replay has nothing to stop" :
-      S.ended ? "the session has ended" : "Stop the session: stimulation off";
+      over ? "the session has ended" : "Stop the session: stimulation off";
     $("main").classList.toggle("stale", !S.connected);
     if (!S.connected && S.firstTry) {
       setStatus("CONNECTING", "connecting");
@@ -196,9 +197,10 @@
       showValues();
       return;
     }
-    if (S.ended) {
+    if (over) {  // the session's loop has ended (the reason and the result folder follow with "end")
       setStatus(S.mode === "replay" ? "REPLAY ENDED" : "ENDED", "ended");
-      banner((S.mode === "replay" ? "Replay ended: " : "Session ended: ") + S.ended.reason, "info");
+      banner(S.ended ? (S.mode === "replay" ? "Replay ended: " : "Session ended: ") + S.ended.reason
+        : (S.mode === "replay" ? "Replay ended." : "Session ended; its result folder is being prepared…"), "info");
     } else if (S.mode === "replay") {
       setStatus("REPLAY " + S.speed + "x", "replay");
       banner("Replay of a session log: nothing here is live.", "info");
