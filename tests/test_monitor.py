@@ -229,6 +229,23 @@ def test_the_feed_drops_samples_rather_than_wait_for_a_stalled_server():
             os.kill(mon.pid, signal.SIGCONT)
 
 
+def test_a_stop_pressed_before_the_session_begins_keeps_it_from_stimulating():
+    model = KneeModel(P1.params)
+    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0.0, 40.0)]), 0.01, 50, 50)
+    with MonitorServer(MonitorConfig(port=0)) as mon:
+        with _ws(mon) as ws:
+            ws.send(json.dumps({"type": "stop"}))
+            while json.loads(ws.recv(timeout=2))["type"] != "stop_ack":
+                pass
+        feed = mon.begin({})
+        assert feed.stop_requested() == STOP_REASON
+        rig = RecordingRig(SimulatedLeg(P1.params))
+        with pytest.raises(EmergencyStop, match=STOP_REASON):
+            run_session(rig, StateEstimator(P1.params.Ta, 0.01), PID.for_participant(P1), ref, 50, P1.stimulation,
+                        taps=[feed], options=SessionOptions(stop_sources=(feed,), handle_signals=False))
+        assert rig.writes == [] and rig.stopped_at is not None
+
+
 def test_addresses_and_limits_are_checked():
     assert parse_address("8765") == ("127.0.0.1", 8765)
     assert parse_address("0.0.0.0:0") == ("0.0.0.0", 0)
