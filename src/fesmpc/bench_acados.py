@@ -298,8 +298,10 @@ _C_SOURCE = """\
 
    xdes is the (N+1, 3) row-major state reference of the horizon, udes the (N+1,) input reference; stage i
    gets the parameters [xd_i, ud_i, xd_{{i+1}}, ud_{{i+1}}] (the terminal stage its own reference twice). */
+#define _POSIX_C_SOURCE 199309L  /* clock_gettime under -std=c99 */
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 #include "fesmpc_step.h"
 
 #define FS_N {N}
@@ -359,6 +361,8 @@ int {name}_fesmpc_step({name}_solver_capsule* capsule, const double* x0, const d
     ocp_nlp_dims* dims = capsule->nlp_dims;
     ocp_nlp_out* nlp_out = capsule->nlp_out;
     double buf[FS_NX];
+    struct timespec t0, t1;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
     ocp_nlp_constraints_model_set(config, dims, capsule->nlp_in, 0, "lbx", (void*)x0);
     ocp_nlp_constraints_model_set(config, dims, capsule->nlp_in, 0, "ubx", (void*)x0);
     {name}_fesmpc_set_references(capsule, xdes, udes);
@@ -384,6 +388,8 @@ int {name}_fesmpc_step({name}_solver_capsule* capsule, const double* x0, const d
     int iterations = 1;
     {get_iterations}
     out[2] = (double)iterations;
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    out[3] = (double)(t1.tv_sec - t0.tv_sec) + 1e-9 * (double)(t1.tv_nsec - t0.tv_nsec);
     return status;
 }}
 """
@@ -490,7 +496,10 @@ class AcadosNMPC:
     last_status : int
         acados' status of the last step.
     last_solve_time_s : float
-        acados' own time (``time_tot``) of the last step [s].
+        acados' own time (``time_tot``) of the solve of the last step [s].
+    last_step_time_s : float
+        Time of the last step's C function: the bounds, references and shift set, the solve, the result read
+        [s] (the rest of :meth:`step`'s time is the Python call).
     last_iterations : int
         SQP iterations of the last step [-].
     status_counts : dict of int to int
@@ -543,9 +552,12 @@ class AcadosNMPC:
         self._reference: ReferenceTrajectory | None = None
         self._warm = False
         self._x0 = np.zeros(3)
-        self._out = np.zeros(3)
+        self._out = np.zeros(4)
+        self._x0_addr = self._x0.ctypes.data  # the buffers live as long as the object: addresses fixed
+        self._out_addr = self._out.ctypes.data
         self.last_status = 0
         self.last_solve_time_s = math.nan
+        self.last_step_time_s = math.nan
         self.last_iterations = 0
         self.status_counts: dict[int, int] = {}
         # one solve at rest: acados evaluates the terminal cost only once it has run
@@ -650,7 +662,7 @@ class AcadosNMPC:
                                      text=True)
                 lib = directory / f"libacados_ocp_solver_{name}.so"
                 if res.returncode != 0 or not lib.exists():
-                    tail = ((res.stderr or "") + (res.stdout or ""))[-2000:]
+                    tail = ((res.stdout or "") + (res.stderr or ""))[-2000:]  # the compiler's error last
                     raise FesmpcError(
                         f"acados' generated solver did not build in {directory} (make exited "
                         f"{res.returncode}); a C compiler (cc) and make are needed:\n{tail}")
@@ -702,6 +714,7 @@ class AcadosNMPC:
         self.last_status = status
         self.last_solve_time_s = float(self._out[1])
         self.last_iterations = int(self._out[2])
+        self.last_step_time_s = float(self._out[3])
         self.status_counts[status] = self.status_counts.get(status, 0) + 1
 
     # -------------------------------------------------------------------------------- public
@@ -848,8 +861,8 @@ class AcadosNMPC:
         x0[2] = x[2]
         if not self._warm:
             self._set_iterate(x0, np.clip(self._udes[k : k + self.N], 0.0, self.u_max))
-        status = self._c_step(self._capsule, x0.ctypes.data, self._xdes_addr + 24 * k,
-                              self._udes_addr + 8 * k, 1 if self._warm else 0, self._out.ctypes.data)
+        status = self._c_step(self._capsule, self._x0_addr, self._xdes_addr + 24 * k,
+                              self._udes_addr + 8 * k, 1 if self._warm else 0, self._out_addr)
         self._warm = True
         self._record(status)
         u0 = self._out[0]
