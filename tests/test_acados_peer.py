@@ -123,8 +123,8 @@ def _cases(model):
 def test_converged_acados_equals_ipopt(p1, converged, rti, ipopt, case, solver):
     """acados' SQP to convergence, and 40 RTI iterations on the same problem, give IPOPT's optimum: bound
     active (upper, lower) and inactive."""
-    part, model = p1
-    name, x0, xdes, udes = next(c for c in _cases(model) if c[0] == case)
+    _, model = p1
+    _, x0, xdes, udes = next(c for c in _cases(model) if c[0] == case)
     ref = ipopt.solve(x0, xdes, udes)
     assert ref.success
     at_upper = ref.u >= converged.u_max - 1e-6
@@ -180,7 +180,7 @@ def test_code_goes_to_the_cache_not_the_working_directory(p1, tmp_path, monkeypa
 
 @needs_acados
 def test_step_follows_the_controller_interface(p1, rti):
-    part, model = p1
+    _, model = p1
     cfg = BenchConfig(steps=20, repeats=1)
     _, _, ref = _problem(cfg)
     rti.set_reference(ref)

@@ -62,7 +62,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -527,6 +526,8 @@ class AcadosNMPC:
             raise InputError(f"`dt` must be a positive finite number of seconds, got {dt!r}")
         model = model or KneeModel(participant.params)
         Q = np.array(participant.Q, dtype=float)
+        if Q.shape != (3, 3) or not np.all(np.isfinite(Q)):
+            raise InputError(f"the participant's `Q` must be a finite 3 x 3 matrix, got shape {Q.shape}")
         R = float(np.asarray(participant.R, dtype=float).reshape(()))
         if P is None:
             P = model.terminal_weight(math.radians(40.0), participant.Q, participant.R)
@@ -659,7 +660,7 @@ class AcadosNMPC:
                 (directory / "fesmpc_step.c").write_text(
                     _C_SOURCE.format(name=name, N=self.N, NP=_NP, get_iterations=get_it))
                 res = subprocess.run(["make", "ocp_shared_lib"], cwd=directory, capture_output=not verbose,
-                                     text=True)
+                                     text=True, check=False)
                 lib = directory / f"libacados_ocp_solver_{name}.so"
                 if res.returncode != 0 or not lib.exists():
                     tail = ((res.stdout or "") + (res.stderr or ""))[-2000:]  # the compiler's error last
@@ -923,7 +924,7 @@ def acados_loop(
         ctrl.reset()
         solver_t = np.zeros(steps)
 
-        def step(x: np.ndarray, k: int) -> float:
+        def step(x: np.ndarray, k: int, solver_t: np.ndarray = solver_t) -> float:
             u = ctrl.step(x, k)
             solver_t[k] = ctrl.last_solve_time_s * 1e9
             iterations[k] = ctrl.last_iterations
@@ -946,7 +947,7 @@ def acados_loop(
 def _pip(args: Sequence[str]) -> None:
     cmd = [sys.executable, "-m", "pip", *args]
     print("$ " + " ".join(cmd), flush=True)
-    res = subprocess.run(cmd)
+    res = subprocess.run(cmd, check=False)
     if res.returncode != 0:
         raise FesmpcError(f"`{' '.join(cmd)}` failed with exit code {res.returncode}")
 
@@ -978,7 +979,7 @@ def install(casadi_version: str | None = None) -> None:
     _pip(["install", _WHEEL])
     _pip(["install", "--force-reinstall", "--no-deps", "casadi" if casadi_version is None
           else f"casadi=={casadi_version}"])
-    res = subprocess.run([sys.executable, "-m", "fesmpc.bench_acados", "--check"])
+    res = subprocess.run([sys.executable, "-m", "fesmpc.bench_acados", "--check"], check=False)
     if res.returncode != 0:
         raise FesmpcError("the installation check failed (see above)")
 
