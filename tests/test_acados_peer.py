@@ -37,6 +37,12 @@ def test_status_names_the_install_command_when_acados_is_missing(monkeypatch):
         AcadosNMPC(part, mode="rti")
 
 
+def test_command_line_reports_the_status(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "acados", None)
+    assert bench_acados.main([]) == 1
+    assert INSTALL_COMMAND in capsys.readouterr().out
+
+
 def test_settings_are_checked():
     for bad in (dict(mode="newton"), dict(mode="rti", max_iter=3), dict(mode="sqp2", max_iter=5),
                 dict(mode="sqp", max_iter=0), dict(tol=0.0), dict(hpipm_mode="FAST")):
