@@ -159,7 +159,8 @@ def test_closed_loop_of_the_benchmark(p1, mode):
     cfg = BenchConfig(steps=300, repeats=1)
     part, model, ref = _problem(cfg)
     run = acados_loop(cfg, part, model, ref, mode, closed_loop)
-    assert set(run) >= {"t_ns", "u", "x", "cost", "N", "solver_t_ns", "iterations", "status_counts"}
+    assert set(run) >= {"t_ns", "u", "x", "cost", "N", "mode", "settings", "solver_t_ns", "iterations", "status_counts"}
+    assert run["mode"] == mode and run["settings"]["mode"] == mode
     assert run["t_ns"].shape == (300,) and run["N"] == N
     assert math.isfinite(run["cost"]) and run["cost"] > 0.0
     assert np.all((run["u"] >= 0.0) & (run["u"] <= 1.0))

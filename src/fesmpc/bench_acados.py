@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import hashlib
 import importlib
 import io
@@ -878,7 +879,7 @@ def acados_loop(
     part: Any,
     model: KneeModel,
     ref: ReferenceTrajectory,
-    mode: str,
+    mode: str | AcadosSettings,
     closed_loop: Callable[..., dict[str, Any]],
 ) -> dict[str, Any]:
     """The benchmark's closed loop with acados as the controller (the peer beside ``bench._ipopt_loop``).
@@ -898,8 +899,9 @@ def acados_loop(
         The controller's model.
     ref : ReferenceTrajectory
         The reference (10 ms samples, horizon at least ``cfg.horizon``).
-    mode : {"rti", "sqp2", "sqp"}
-        acados' mode (:class:`AcadosSettings`).
+    mode : {"rti", "sqp2", "sqp"} or AcadosSettings
+        acados' mode, with acados' default QP settings, or the settings in full (e.g.
+        ``AcadosSettings("rti", hpipm_mode="SPEED_ABS")``).
     closed_loop : callable
         ``fesmpc.bench.closed_loop`` (``closed_loop(step, part, ref, steps) -> dict``): passed in, because
         this module lies below :mod:`fesmpc.bench` in the layers.
@@ -909,11 +911,12 @@ def acados_loop(
     dict
         As ``bench._ipopt_loop``: ``t_ns`` (ndarray, step times of all repeats [ns]), ``u`` (inputs [-]),
         ``x`` (plant states [rad, rad/s, -]) and ``cost`` (closed-loop cost [-]) of the last loop, ``N``
-        [-]; and ``mode``, ``solver_t_ns`` (acados' own time per step, ``time_tot``, of all repeats [ns]),
+        [-]; and ``mode`` (str), ``settings`` (dict of the :class:`AcadosSettings`), ``solver_t_ns`` (acados' own time per step, ``time_tot``, of all repeats [ns]),
         ``iterations`` (SQP iterations per step of the last loop [-]) and ``status_counts`` (steps per acados
         status over all repeats).
     """
-    ctrl = AcadosNMPC(part, model, horizon=cfg.horizon, dt=0.01, mode=mode)
+    settings = mode if isinstance(mode, AcadosSettings) else AcadosSettings(mode=mode)
+    ctrl = AcadosNMPC(part, model, horizon=cfg.horizon, dt=0.01, mode=settings)
     ctrl.set_reference(ref)
     ctrl.status_counts.clear()  # not the solve at rest of the construction
     steps = int(cfg.steps)
@@ -936,7 +939,8 @@ def acados_loop(
         solver_times.append(solver_t)
     run["t_ns"] = np.concatenate(times)
     run["N"] = cfg.horizon
-    run["mode"] = mode
+    run["mode"] = settings.mode
+    run["settings"] = dataclasses.asdict(settings)
     run["solver_t_ns"] = np.concatenate(solver_times)
     run["iterations"] = iterations
     run["status_counts"] = {str(k): v for k, v in sorted(ctrl.status_counts.items())}
