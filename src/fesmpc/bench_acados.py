@@ -206,7 +206,10 @@ class AcadosSettings:
     qp_solver : str
         acados' QP solver (default ``PARTIAL_CONDENSING_HPIPM``: HPIPM's Riccati-based interior point method).
     hpipm_mode : str
-        HPIPM's mode: ``BALANCE`` (acados' default), ``SPEED``, ``SPEED_ABS`` or ``ROBUST``.
+        HPIPM's mode: ``BALANCE`` (acados' default: each QP solved to HPIPM's relative tolerances), ``SPEED``,
+        ``SPEED_ABS`` or ``ROBUST``. On the benchmark's closed loop ``SPEED_ABS`` is 1.5 to 1.7x faster per
+        RTI step with a closed-loop cost as close to the converged one, but its QP solutions are inexact: SQP
+        stalls above a tolerance of 1e-10 and 40 RTI iterations leave inputs 5e-4 from the optimum.
     qp_iter_max : int
         Iteration limit of the QP solver [-].
     """
