@@ -26,8 +26,8 @@ def test_converged_closed_loops_agree_through_reference_changes():
         for solver, best in row.items():
             if best is None or solver == "ipopt":
                 continue
-            rule = solver.split(" ")[1]
-            within = [r["median_us"] for r in res[rule].values() if r["cost_rel"] <= level]
+            runs = res["acados"] if solver == "acados" else res[solver.split(" ")[1]]
+            within = [r["median_us"] for r in runs.values() if r.get("cost_rel", 1.0) <= level]
             assert best["median_us"] == min(within) and best["cost_rel"] <= level
 
 

@@ -216,7 +216,7 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
                 result["acados"][mode] = {"skipped": reason}
                 continue
             say(f"acados {mode}")
-            ac = acados_loop(cfg, part, model, ref, mode)
+            ac = acados_loop(cfg, part, model, ref, mode, closed_loop)
             med, p99 = _stats(ac["t_ns"])
             result["acados"][mode] = {"median_us": med, "p99_us": p99, "cost": ac["cost"],
                                       "cost_rel": ac["cost"] / converged_cost - 1.0}

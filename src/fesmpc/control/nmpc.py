@@ -100,6 +100,7 @@ class NMPC:
         self._P_cache: dict[float, np.ndarray] = {}
         self._P_angle = math.nan
         self._reference: ReferenceTrajectory | None = None
+        self._entering: list[bool] = []
         self._warm = False
         self._t_solve = 0.0
         self._diag = np.full(self.solver._k.N_DIAG, math.nan)
@@ -181,6 +182,11 @@ class NMPC:
             self.observer.check_references(reference.angles)
         self._reference = reference
         self._held_k = -1
+        # per sample: whether a new reference value enters the end of the (previewed) horizon, so the problem
+        # changes beyond the shift (a plain list: read every step, cheaper than indexing the array)
+        N = self.ocp.N
+        theta = reference.xdes[:, 0]
+        self._entering = [True] + [bool(theta[k + N] != theta[k + N - 1]) for k in range(1, len(theta) - N)]
 
     def warmup(self) -> None:
         """Run the solver once (loading the compiled kernels), so that the first real-time step is not late."""
@@ -245,7 +251,7 @@ class NMPC:
             xdes = ref.xdes[k : k + N + 1]
             udes = ref.udes[k : k + N + 1]
             # the problem changed beyond the shift: a new reference value entered the end of the horizon
-            fresh = k == 0 or ref.xdes[k + N, 0] != ref.xdes[k + N - 1, 0]
+            fresh = self._entering[k]
         else:
             xdes, udes = self._xhold, self._uhold
             held = self._held_k
