@@ -453,7 +453,8 @@ def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin,
     sigma = opt[O_NT_SIGMA]
     alpha = 1.0
     nfwd = 0
-    for _ in range(int(opt[O_NT_TRIALS])):
+    trials = int(opt[O_NT_TRIALS]) if opt[O_TOL] <= 0.0 else 30  # real time: bounded; offline: thorough
+    for _ in range(trials):
         project_step(u, d, alpha, umin, umax, ut)
         lin = 0.0
         for k in range(u.shape[0]):

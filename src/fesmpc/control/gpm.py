@@ -88,7 +88,11 @@ class GradientProjection:
     newton_sigma : float
         Newton rule: Armijo's constant of the line search, in (0, 0.5) [-].
     newton_trials : int
-        Newton rule: most trial steps of the backtracking (1, 1/2, 1/4, ...) [-].
+        Newton rule, real-time mode: most trial steps of the backtracking (1, 1/2, 1/4, ...) [-]. Two by
+        default: a Gauss-Newton step that needs more halvings is rare (a change of the active set far from the
+        optimum), and each trial costs a simulation, which the worst control steps would pay (the 99th
+        percentile of the step time); without a decrease the control step keeps its inputs and stops. Offline
+        mode backtracks up to 30 halvings, then goes on with Barzilai-Borwein steps.
     """
 
     max_iter: int = 2
@@ -105,7 +109,7 @@ class GradientProjection:
     bb_max: float = 1.0
     bb_first: Literal["cauchy", "pair"] = "cauchy"
     newton_sigma: float = 1e-4
-    newton_trials: int = 12
+    newton_trials: int = 2
 
     def __post_init__(self) -> None:
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 1:
