@@ -459,16 +459,21 @@ def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin,
         lin = 0.0
         for k in range(u.shape[0]):
             lin += g[k] * (ut[k] - u[k])
-        Jn = forward_cost(x0, ut, xdes, udes, p, Q, P, R, wf, dt, Xt)
+        # a trial of the last iteration needs only J; otherwise its Jacobians too, for the next iteration (the
+        # current point's are no longer needed once the step is known: restored below if no trial is taken)
+        if last:
+            Jn = forward_cost(x0, ut, xdes, udes, p, Q, P, R, wf, dt, Xt)
+        else:
+            Jn = forward_jac(x0, ut, xdes, udes, p, Q, P, R, wf, dt, Xt, J1, J2)
         nfwd += 1
         if (Jn <= J + sigma * lin and Jn < J) or (rounding and Jn <= J + 1e-14 * abs(J)):
             _copy(ut, u)
-            if last:
-                _copy_states(Xt, X)
-                return Jn, alpha, nfwd
-            Jn = forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2)
-            return Jn, alpha, nfwd + 1
+            _copy_states(Xt, X)
+            return Jn, alpha, nfwd
         alpha *= 0.5
+    if not last:  # no trial taken: the model's Jacobians at u again, for whatever comes next
+        forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2)
+        nfwd += 1
     return J, 0.0, nfwd
 
 
