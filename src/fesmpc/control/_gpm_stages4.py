@@ -15,6 +15,7 @@ with ``e = x[:3] - xd`` and ``l`` the stage cost of the 3-state problem.
 
 import numba
 
+from fesmpc.control._gpm_stages3 import _clip, _quad  # model-free: the tracking cost and the bound are the same
 from fesmpc.model._kernels_hill import f4 as f, fjac4 as fjac
 
 #: States of the model.
@@ -24,29 +25,12 @@ NJ = NX * NX + NX
 
 
 @numba.njit(cache=True, inline="always")
-def _quad(e0, e1, e2, W):
-    return (
-        W[0, 0] * e0 * e0 + W[1, 1] * e1 * e1 + W[2, 2] * e2 * e2
-        + 2.0 * (W[0, 1] * e0 * e1 + W[0, 2] * e0 * e2 + W[1, 2] * e1 * e2)
-    )
-
-
-@numba.njit(cache=True, inline="always")
 def _heun(th, om, a, mu, u, p, dt, h2):
     """One Heun step of the model (input held): the next state."""
     r1 = f(th, om, a, mu, u, p)
     r2 = f(th + dt * r1[0], om + dt * r1[1], a + dt * r1[2], mu + dt * r1[3], u, p)
     return (th + h2 * (r1[0] + r2[0]), om + h2 * (r1[1] + r2[1]), a + h2 * (r1[2] + r2[2]),
             mu + h2 * (r1[3] + r2[3]))
-
-
-@numba.njit(cache=True)
-def _clip(v, lo, hi):
-    if v < lo:
-        return lo
-    if v > hi:
-        return hi
-    return v
 
 
 @numba.njit(cache=True)

@@ -45,6 +45,7 @@ from ..errors import InputError
 from ..model import KneeModel, Participant
 from ..model.kernels import bind, load_kernels
 from ..model.params import PARAM_INDEX
+from .derivative import InvalidMeasurementError
 
 __all__ = ["DisturbanceEKF", "EKFNoise", "OBSERVERS", "DISTURBANCES", "UnobservableDisturbanceError",
            "check_offset_free"]
@@ -127,9 +128,8 @@ def _augmented(model: KneeModel, kind: str, disturbance: str, theta: float) -> t
         r = k.fjacd4(theta, 0.0, a, 1.0, a, p)
         scale = 1.0
     A = np.zeros((n + 1, n + 1))
-    A[:n, :n] = np.array(r[n : n + n * n]).reshape(n, n)
-    off = n + n * n + n + _COL[disturbance] * n
-    A[:n, n] = scale * np.array(r[off : off + n])
+    # the filter's own layout of the augmented Jacobian
+    bind("fesmpc.estimation._ekf_kernels", model.muscle)._augment(r, n, _COL[disturbance], scale, A)
     C = np.zeros((1, n + 1))
     C[0, 0] = 1.0
     return A, C
@@ -335,8 +335,6 @@ class DisturbanceEKF:
             ``[theta, omega, a]`` (a view, overwritten by the next update).
         """
         if not math.isfinite(theta_meas):
-            from .derivative import InvalidMeasurementError
-
             raise InvalidMeasurementError(f"measured angle must be finite, got {theta_meas!r}")
         if not self._started:
             self.z[0] = theta_meas

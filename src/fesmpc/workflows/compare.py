@@ -104,7 +104,7 @@ def _trial(job: dict[str, Any]) -> tuple[dict[str, Any], TrialResult | None]:
     row.update(protocol_name=res.metadata["protocol"], participant_name=res.metadata["participant"],
                fatigue_weight=job.get("fatigue_weight"), ssrms_deg=list(m.ssrms_deg),
                transient_rms_deg=list(m.transient_rms_deg), rms_current_mA=m.rms_current_mA,
-               ntt_s=m.ntt_s if m.ntt_s is not None else None)
+               ntt_s=m.ntt_s)
     return row, (res if job["keep"] else None)
 
 
