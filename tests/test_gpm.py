@@ -259,8 +259,8 @@ def test_collapsed_adaptive_line_search_hands_over_and_restarts_its_interval(p1)
 
 @pytest.mark.parametrize("participant", ["P1", "P3"], indirect=True)
 def test_newton_steps_never_raise_the_cost(participant, rng):
-    """Each Gauss-Newton iteration lowers J (line search on the true cost), from random warm starts with
-    bounds active, and six of them reach the optimum (to 1e-6 of J)."""
+    """No Gauss-Newton iteration raises J (line search on the true cost; beyond J's rounding), from random
+    warm starts with bounds active, and six of them reach the optimum (to 1e-6 of J)."""
     ocp = _ocp(participant, 40 * DEG, InputBox(0.0, 0.6))
     xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N)
     x0 = np.array([70 * DEG, 0.0, 0.05])
@@ -273,9 +273,33 @@ def test_newton_steps_never_raise_the_cost(participant, rng):
             sol = s.solve(x0, xdes, udes, u)
             Js.append(sol.J)
             u = sol.u
-        assert all(b <= a for a, b in zip(Js, Js[1:])), Js
+        # never rises: beyond the rounding of J, where the rule takes the quadratic model's full step
+        assert all(b <= a + 1e-14 * abs(a) for a, b in zip(Js, Js[1:])), Js
         assert np.all((u >= 0.0) & (u <= 0.6))
         assert Js[-1] - best.J < 1e-6 * best.J
+
+
+def test_newton_real_time_stops_once_its_step_is_below_the_input_tolerance(p1):
+    """Real-time Newton iterations stop when the Gauss-Newton step would move no input by more than
+    ``newton_du_tol``: the step it declines is that small (one more iteration without the test moves no input
+    further), the inputs it returns are the optimum's to that order, and from the optimum it takes no step."""
+    ocp = _ocp(p1, 40 * DEG, InputBox(0.0, 0.6))
+    xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N, varying=True)
+    x0 = np.array([70 * DEG, 0.0, 0.05])
+    best = GPMSolver(ocp, GradientProjection(max_iter=200, tol=1e-10, step="newton")).solve(x0, xdes, udes)
+    u0 = np.clip(best.u + 0.02 * np.sin(np.arange(ocp.N)), 0.0, 0.6)
+    tol = 1e-6
+    sol = GPMSolver(ocp, GradientProjection(max_iter=10, step="newton", newton_du_tol=tol)).solve(x0, xdes, udes, u0)
+    assert 1 < sol.iterations < 10
+    once_more = GPMSolver(ocp, GradientProjection(max_iter=1, step="newton", newton_du_tol=0.0))
+    nxt = once_more.solve(x0, xdes, udes, sol.u)
+    assert np.max(np.abs(nxt.u - sol.u)) <= tol
+    assert np.max(np.abs(sol.u - best.u)) < 1e-4 and sol.J - best.J <= 1e-8 * best.J
+    at_opt = GPMSolver(ocp, GradientProjection(max_iter=10, step="newton", newton_du_tol=tol)).solve(x0, xdes, udes,
+                                                                                                   best.u)
+    assert at_opt.iterations == 1 and np.array_equal(at_opt.u, best.u)
+    with pytest.raises(OCPDefinitionError, match=r"`newton_du_tol` must be a number in \[0, 1\)"):
+        GradientProjection(step="newton", newton_du_tol=-1e-6)
 
 
 def test_first_bb_iteration_takes_the_gauss_newton_cauchy_step(p1):

@@ -25,7 +25,8 @@ O_LS_INIT, O_LS_IVL = 13, 14  # the initial interval: middle, relative half-widt
 O_WFAT = 15  # weight on the predicted loss of fitness (4-state problem only)
 O_NT_SIGMA, O_NT_TRIALS = 16, 17  # Newton rule: Armijo constant, most trial steps of its backtracking
 O_BB_CAUCHY = 18  # BB rule: the first iteration of a solve takes the Gauss-Newton Cauchy step (1) or the pair (0)
-N_OPT = 19
+O_NT_DUTOL = 19  # Newton rule, real-time mode: converged once its step changes no input by more than this
+N_OPT = 20
 # indices into the persistent line-search state `lss`
 S_LO, S_MID, S_HI, S_FIT, S_BB = 0, 1, 2, 3, 4
 N_LSS = 5
@@ -41,8 +42,11 @@ N_S = S_DIAG + N_DIAG
 
 
 # columns of the Newton rule's per-stage storage KG: the feedback gain K (NX), the feed-forward kappa, and
-# whether the stage's input is free (1) or held at an active bound (0)
+# whether the stage's input is free (1) or fixed: held at an active bound (0) or clamped at one its step crossed
+# (-1); a fixed stage's kappa column holds its fixed step
 NK = NX + 2
+# the Newton rule's most Riccati sweeps per iteration (each after the last one's forward pass clamped an input)
+N_PASSES = 4
 # the Newton rule's scratch: S, A'S (NX x NX each), s, S B, A'S B (NX each)
 N_SCRATCH = 2 * NX * NX + 3 * NX
 
@@ -327,11 +331,39 @@ def _heun_jacobians(J1, J2, dt, GM):
 
 @numba.njit(cache=True)
 def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG, SC, d):
-    """The Gauss-Newton step of the OCP with the inputs at an active bound held (projected Newton): a Riccati
+    """The Gauss-Newton step of the OCP within the input box (projected Newton with an active set): a Riccati
     sweep backward over the linearised stages (the cost's exact quadratic weights), then the step forward.
-    Writes ``d = -(step)`` (so that ``clip(u - alpha d)`` moves along it) and returns ``g' (step)`` (< 0:
-    a descent direction). The weights act on the first three states; a fourth (the fitness) enters only the
+
+    The inputs at a bound whose gradient points outward are held (their step is 0). The forward pass clamps a
+    free input whose step would leave the box at the bound it crosses; the stages after it follow with their
+    feedback gains from the state that results, which is their optimal response (Bellman), but the stages
+    before it planned for an unclamped input. So the clamped stages are then fixed at their bound (their step
+    a constant ``bound - u_k``) and the sweep is repeated, at most ``N_PASSES`` times in all, until no free
+    input leaves the box. Writes ``d`` such that ``clip(u - d)`` is that step: a clamped stage keeps in
+    ``d`` the step that crossed its bound, so that the line search's shorter trials ``clip(u - alpha d)``
+    follow the projection arc (a clamped input stays at its bound while the step along it still crosses it,
+    rather than going back half way); returns ``g' (step)`` of the full step (< 0: a descent direction). The weights act on the first three states; a fourth (the fitness) enters only the
     linear term ``-wf`` of the terminal cost."""
+    N = u.shape[0]
+    # KG[k, NX + 1]: 1 free, 0 held, -1 clamped; KG[k, NX]: a free stage's feed-forward kappa, a fixed stage's
+    # step; KG[k, 0] of a clamped stage: the step that crossed its bound
+    for k in range(N):
+        held = (u[k] <= umin and g[k] > 0.0) or (u[k] >= umax and g[k] < 0.0)
+        KG[k, NX + 1] = 0.0 if held else 1.0
+        KG[k, NX] = 0.0
+    gd = 0.0
+    for _ in range(N_PASSES):
+        _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC)
+        gd, clamped = _riccati_forward(u, g, umin, umax, GM, KG, SC, d)
+        if clamped == 0:
+            break
+    return gd
+
+
+@numba.njit(cache=True)
+def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
+    """The backward sweep of :func:`_riccati_direction`: the gains ``K_k``, ``kappa_k`` of the free stages
+    into ``KG``; a fixed stage's step ``c_k`` (``KG[k, NX]``) enters the value function as a known input."""
     N = u.shape[0]
     nn = NX * NX
     h2 = 0.5 * dt
@@ -356,7 +388,7 @@ def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG,
         s[3] = -0.5 * wf
     q = dt * R  # the input's weight: r(u + du) = r(u) + 2 rho du + q du^2
     for k in range(N - 1, -1, -1):
-        free = not ((u[k] <= umin and g[k] > 0.0) or (u[k] >= umax and g[k] < 0.0))
+        free = KG[k, NX + 1] > 0.0
         # SB = S B, AS = A' S, ASB = A' S B, H = q + B' S B, bs = B' s
         H = q
         bs = 0.0
@@ -383,15 +415,10 @@ def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG,
             KG[k, NX] = -(rho + bs) / H
             for i in range(NX):
                 KG[k, i] = -ASB[i] / H
-            KG[k, NX + 1] = 1.0
-        else:
-            KG[k, NX] = 0.0
-            for i in range(NX):
-                KG[k, i] = 0.0
-            KG[k, NX + 1] = 0.0
         if k == 0:
             break
-        # s <- A' s - free A'SB (rho + B's) / H + W e_k ; S <- A' S A - free A'SB B'SA / H + W  (W = dt Q)
+        # s <- A' s + c A'SB (c: kappa of a free stage, the fixed step of a fixed one)
+        # S <- A' S A - free A'SB B'SA / H + W  (W = dt Q)
         for i in range(NX):
             t = 0.0
             for m in range(NX):
@@ -405,7 +432,7 @@ def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG,
                 if free:
                     t -= ASB[i] * ASB[j] / H
                 S[NX * i + j] = t
-            s[i] = SB[i] + (KG[k, NX] * ASB[i] if free else 0.0)
+            s[i] = SB[i] + KG[k, NX] * ASB[i]
         for i in range(3):
             e = 0.0
             for j in range(3):
@@ -413,17 +440,37 @@ def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG,
                 S[NX * i + j] += w
                 e += w * (X[k, j] - xdes[k, j])
             s[i] += e
-    # forward: dx_0 = 0, du_k = kappa_k + K_k dx_k, dx_{k+1} = A dx + B du  (dx kept in SB)
+
+
+@numba.njit(cache=True)
+def _riccati_forward(u, g, umin, umax, GM, KG, SC, d):
+    """The forward pass of :func:`_riccati_direction`: ``dx_0 = 0``, ``du_k = kappa_k + K_k dx_k`` for a free
+    stage (clamped at a bound it would cross; the stage is then marked fixed at that step for the next
+    sweep), ``c_k`` for a fixed one, ``dx_{k+1} = A dx + B du``. Writes ``d = -du`` (a clamped stage: minus
+    the step that crossed its bound); returns ``(g' du, number of stages clamped in this pass)``."""
+    nn = NX * NX
+    SB = SC[2 * nn + NX:2 * nn + 2 * NX]
+    ASB = SC[2 * nn + 2 * NX:2 * nn + 3 * NX]
     for i in range(NX):
         SB[i] = 0.0
     gd = 0.0
-    for k in range(N):
-        du = 0.0
+    clamped = 0
+    for k in range(u.shape[0]):
+        du = KG[k, NX]
+        dk = -du
         if KG[k, NX + 1] > 0.0:
-            du = KG[k, NX]
             for i in range(NX):
                 du += KG[k, i] * SB[i]
-        d[k] = -du
+            dk = -du
+            if u[k] + du > umax or u[k] + du < umin:
+                KG[k, 0] = du
+                du = (umax if u[k] + du > umax else umin) - u[k]
+                KG[k, NX + 1] = -1.0
+                KG[k, NX] = du
+                clamped += 1
+        elif KG[k, NX + 1] < 0.0:
+            dk = -KG[k, 0]
+        d[k] = dk
         gd += g[k] * du
         for i in range(NX):
             t = GM[k, nn + i] * du
@@ -432,7 +479,7 @@ def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG,
             ASB[i] = t
         for i in range(NX):
             SB[i] = ASB[i]
-    return gd
+    return gd, clamped
 
 
 @numba.njit(cache=True)
@@ -447,6 +494,12 @@ def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin,
     gd = _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG, SC, d)
     if not gd < -1e-16 * abs(J):  # no predicted decrease at all: converged
         return J, 0.0, 0
+    if opt[O_TOL] <= 0.0:  # real-time mode: converged once the step is below the inputs' tolerance
+        dmax = 0.0
+        for k in range(u.shape[0]):
+            dmax = max(dmax, abs(d[k]))
+        if dmax <= opt[O_NT_DUTOL]:
+            return J, 0.0, 0
     # near the optimum the predicted decrease falls below the rounding of J, where comparing costs tells
     # nothing: there the full step of the (accurate) quadratic model is taken unless J rose beyond rounding
     rounding = gd > -1e-10 * abs(J)
@@ -487,7 +540,8 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
     adaptive line search (:func:`_adaptive_step`); method 1: Barzilai-Borwein step (:func:`_bb_step`); method 2:
     projected Gauss-Newton step with a Riccati sweep (:func:`_newton_step`).
     Real-time mode (``opt[O_TOL] <= 0``): exactly ``opt[O_MAXIT]`` iterations (the Newton rule stops early once
-    its step finds no decrease at the rounding of J: converged). Offline mode: until the
+    its step finds no decrease at the rounding of J, or changes no input by more than ``opt[O_NT_DUTOL]``:
+    converged). Offline mode: until the
     projected gradient norm is at most ``opt[O_TOL]``; there, once the adaptive line search has collapsed
     (near the optimum the cost changes of its trial steps fall below the rounding of J, it sees no decrease,
     shrinks its interval to ``ls_min`` and would stay put), the remaining iterations take Barzilai-Borwein

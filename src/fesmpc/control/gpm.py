@@ -93,6 +93,15 @@ class GradientProjection:
         optimum), and each trial costs a simulation, which the worst control steps would pay (the 99th
         percentile of the step time); without a decrease the control step keeps its inputs and stops. Offline
         mode backtracks up to 30 halvings, then goes on with Barzilai-Borwein steps.
+    newton_du_tol : float
+        Newton rule, real-time mode: the iterations stop once a Gauss-Newton step would change no input by more
+        than this [-], in units of the normalised stimulation (the step is not taken). The default, 1e-6 of the
+        input range, is three orders below what a stimulator resolves (about 1e-3: 1 us of pulse width,
+        0.1 mA); iterating further changes the closed-loop cost by less than 1e-8 relative in ``fesmpc bench``,
+        and without the test the converged control steps spend an iteration and a simulation on steps lost in
+        the rounding of J (the 99th percentile of the solver's step time, each step's fastest of four repeats,
+        was 1.6 times its median at 5 and 10 iterations; with the test 1.13). 0: iterate until no decrease is
+        found.
     """
 
     max_iter: int = 2
@@ -110,6 +119,7 @@ class GradientProjection:
     bb_first: Literal["cauchy", "pair"] = "cauchy"
     newton_sigma: float = 1e-4
     newton_trials: int = 2
+    newton_du_tol: float = 1e-6
 
     def __post_init__(self) -> None:
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 1:
@@ -129,6 +139,10 @@ class GradientProjection:
             raise OCPDefinitionError(f"`ls_interval` must be in (0, 1), got {self.ls_interval!r}")
         if not self.ls_adapt > 1:
             raise OCPDefinitionError(f"`ls_adapt` must be > 1, got {self.ls_adapt!r}")
+        if not (isinstance(self.newton_du_tol, (int, float, np.floating)) and not isinstance(self.newton_du_tol, bool)
+                and 0.0 <= self.newton_du_tol < 1.0):
+            raise OCPDefinitionError(f"`newton_du_tol` must be a number in [0, 1) [normalised stimulation], "
+                                     f"got {self.newton_du_tol!r}")
         if not 0 < self.ls_tol < 0.5:
             raise OCPDefinitionError(f"`ls_tol` must be in (0, 0.5), got {self.ls_tol!r}")
         for lo, mid, hi, name in ((self.ls_min, self.ls_init, self.ls_max, "ls"), (self.bb_min, self.bb_init, self.bb_max, "bb")):
@@ -227,7 +241,7 @@ class GPMSolver:
         o[k.O_R], o[k.O_MAXIT] = self.ocp.cost.R, m.max_iter
         o[k.O_TOL] = -1.0 if m.tol is None else m.tol
         o[k.O_METHOD] = STEP_RULES.index(m.step)
-        o[k.O_NT_SIGMA], o[k.O_NT_TRIALS] = m.newton_sigma, m.newton_trials
+        o[k.O_NT_SIGMA], o[k.O_NT_TRIALS], o[k.O_NT_DUTOL] = m.newton_sigma, m.newton_trials, m.newton_du_tol
         o[k.O_BB_CAUCHY] = 1.0 if m.bb_first == "cauchy" else 0.0
         o[k.O_LS_MIN], o[k.O_LS_MAX], o[k.O_LS_ADAPT], o[k.O_LS_TOL] = m.ls_min, m.ls_max, m.ls_adapt, m.ls_tol
         o[k.O_LS_INIT], o[k.O_LS_IVL] = m.ls_init, m.ls_interval
