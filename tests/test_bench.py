@@ -3,7 +3,9 @@
 import casadi  # noqa: F401 - a test dependency (the IPOPT peer): missing, it is a failure, not a skip
 import pytest
 
-from fesmpc.bench import BenchConfig, format_table, run_benchmark
+import numpy as np
+
+from fesmpc.bench import BenchConfig, format_table, run_benchmark, step_time_stats
 
 
 def test_converged_closed_loops_agree_through_reference_changes():
@@ -38,3 +40,25 @@ def test_table_names_the_participant_benchmarked():
     head = format_table(res).splitlines()[0]
     assert head.startswith("P2 nonlinear, N = 10, 8 closed-loop steps")
     assert "P1" not in format_table(res)
+
+
+def test_solver_spread_takes_each_steps_fastest_repeat():
+    """The solver's own spread: per step, its fastest time over the repeats of the same closed loop, so that
+    an interruption in one repeat drops out while a step that is slow in every repeat (more iterations) stays."""
+    rng = np.random.default_rng(3)
+    steps = 200
+    base = 10_000.0 + rng.uniform(0.0, 500.0, steps)  # 10 us per step
+    base[[40, 90, 120, 180]] = 30_000.0  # four steps (2 %) that are slow every time: the solver's own
+    repeats = np.tile(base, (3, 1))
+    repeats[0, 5:15] += 50_000.0  # interruptions, each in one repeat only
+    repeats[1, 60:70] += 50_000.0
+    repeats[2, 150:160] += 50_000.0
+    st = step_time_stats(repeats.ravel(), steps)
+    assert st["p99_us"] > 55.0  # as measured, the interruptions set the 99th percentile
+    assert st["solver_median_us"] == pytest.approx(np.median(base) / 1e3)
+    assert st["solver_p99_us"] == pytest.approx(np.percentile(base, 99) / 1e3)  # the slow steps, not 60 us
+    assert 29.0 < st["solver_p99_us"] < 31.0
+    one = step_time_stats(base, steps)
+    assert one["p99_us"] == one["solver_p99_us"]
+    with pytest.raises(ValueError, match="whole closed loops of 200 steps, got 299"):
+        step_time_stats(repeats.ravel()[:299], steps)

@@ -29,7 +29,7 @@ from .control.reference import ReferenceSchedule, ReferenceTrajectory
 from .model import KneeModel, load_participant
 from .plant import SimulatedLeg
 
-__all__ = ["BenchConfig", "run_benchmark", "closed_loop", "format_table", "RULES", "ACCURACY_LEVELS"]
+__all__ = ["BenchConfig", "run_benchmark", "closed_loop", "format_table", "step_time_stats", "RULES", "ACCURACY_LEVELS"]
 
 ITERATIONS = (1, 2, 5, 10)
 #: The gradient-projection settings benchmarked, by name: the step rule and its options.
@@ -55,7 +55,7 @@ class BenchConfig:
         Also run CasADi + IPOPT (needs the ``bench`` extra).
     repeats : int
         Closed loops per configuration; timings are pooled over repeats (the first, which may compile, is
-        discarded).
+        discarded), and each step's fastest over them gives the solver's own spread (:func:`step_time_stats`).
     acados : bool
         Also run acados SQP-RTI and SQP (2 iterations) where it is installed (:mod:`fesmpc.bench_acados`).
     """
@@ -64,7 +64,7 @@ class BenchConfig:
     steps: int = 1200
     horizon: int = 50
     ipopt: bool = True
-    repeats: int = 2
+    repeats: int = 3
     acados: bool = True
 
 
@@ -116,8 +116,32 @@ def closed_loop(
     return {"t_ns": ts, "u": us, "x": xs, "cost": cost}
 
 
-def _stats(t_ns: np.ndarray) -> tuple[float, float]:
-    return float(np.median(t_ns) / 1e3), float(np.percentile(t_ns, 99) / 1e3)
+def step_time_stats(t_ns: np.ndarray, steps: int) -> dict[str, float]:
+    """Median and 99th percentile of the time per control step [us], as measured and the solver's own.
+
+    Parameters
+    ----------
+    t_ns : ndarray
+        Times of every control step of ``R`` repeats of the same closed loop, one after the other [ns].
+    steps : int
+        Control steps per closed loop [-].
+
+    Returns
+    -------
+    dict
+        ``median_us``, ``p99_us``: over all the steps of all the repeats, as measured. ``solver_median_us``,
+        ``solver_p99_us``: over the steps of each step's fastest time across the repeats. The closed loop is
+        deterministic, so every repeat computes the same at each step; the minimum drops what the machine
+        added (an interrupt, another process) and leaves the solver's own spread (more iterations or trial
+        steps after a reference change). With one repeat both are the same.
+    """
+    t = np.asarray(t_ns, dtype=float)
+    if steps < 1 or t.size == 0 or t.size % steps:
+        raise ValueError(f"`t_ns` must hold whole closed loops of {steps} steps, got {t.size} times")
+    fastest = t.reshape(-1, steps).min(axis=0)
+    return {"median_us": float(np.median(t) / 1e3), "p99_us": float(np.percentile(t, 99) / 1e3),
+            "solver_median_us": float(np.median(fastest) / 1e3),
+            "solver_p99_us": float(np.percentile(fastest, 99) / 1e3)}
 
 
 def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTrajectory) -> dict[str, Any]:
@@ -179,8 +203,7 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
         try:
             say("CasADi + IPOPT, warm started")
             ip = _ipopt_loop(cfg, part, model, ref)
-            med, p99 = _stats(ip["t_ns"])
-            result["ipopt"] = {"median_us": med, "p99_us": p99, "cost": ip["cost"]}
+            result["ipopt"] = {**step_time_stats(ip["t_ns"], cfg.steps), "cost": ip["cost"]}
             converged_cost = ip["cost"]
         except ImportError as err:
             result["ipopt"] = {"skipped": str(err)}
@@ -194,10 +217,8 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
     for rule, runs in loops.items():
         result[rule] = {}
         for it, run in runs.items():
-            med, p99 = _stats(run["t_ns"])
             result[rule][str(it)] = {
-                "median_us": med,
-                "p99_us": p99,
+                **step_time_stats(run["t_ns"], cfg.steps),
                 "cost": run["cost"],
                 "cost_rel": run["cost"] / converged_cost - 1.0,
                 "upper_bound_active_frac": float(np.mean(run["u"] >= 1.0 - 1e-9)),
@@ -217,8 +238,7 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
                 continue
             say(f"acados {mode}")
             ac = acados_loop(cfg, part, model, ref, mode, closed_loop)
-            med, p99 = _stats(ac["t_ns"])
-            result["acados"][mode] = {"median_us": med, "p99_us": p99, "cost": ac["cost"],
+            result["acados"][mode] = {**step_time_stats(ac["t_ns"], cfg.steps), "cost": ac["cost"],
                                       "cost_rel": ac["cost"] / converged_cost - 1.0}
     result["time_to_accuracy"] = time_to_accuracy(result)
     if "median_us" in result.get("ipopt", {}):
@@ -281,13 +301,16 @@ def format_table(res: dict[str, Any]) -> str:
     prob = res["problem"]
     lines = [
         f"{prob['participant']} nonlinear, N = {prob['N']}, {prob['steps']} closed-loop steps through 40/20/60/40 deg",
-        f"{'step rule':<10} {'iter':>4} {'median [us]':>12} {'p99 [us]':>10} {'p99/med':>8} {'cost rel.':>10}",
+        "p99/med: as measured; solver: of each step's fastest over the repeats (the machine's interruptions out)",
+        f"{'step rule':<10} {'iter':>4} {'median [us]':>12} {'p99 [us]':>10} {'p99/med':>8} {'solver':>7} "
+        f"{'cost rel.':>10}",
     ]
     for rule in RULES:
         for it, r in res.get(rule, {}).items():
             lines.append(
                 f"{rule:<10} {it:>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
-                f"{r['p99_us'] / r['median_us']:>8.2f} {r['cost_rel']:>+10.2%}"
+                f"{r['p99_us'] / r['median_us']:>8.2f} {r['solver_p99_us'] / r['solver_median_us']:>7.2f} "
+                f"{r['cost_rel']:>+10.2%}"
             )
     ip = res.get("ipopt", {})
     if "median_us" in ip:
@@ -301,7 +324,8 @@ def format_table(res: dict[str, Any]) -> str:
     for mode, r in res.get("acados", {}).items():
         if "median_us" in r:
             lines.append(f"{'acados ' + mode:<10} {'':>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
-                         f"{r['p99_us'] / r['median_us']:>8.2f} {r['cost_rel']:>+10.5%}")
+                         f"{r['p99_us'] / r['median_us']:>8.2f} {r['solver_p99_us'] / r['solver_median_us']:>7.2f} "
+                         f"{r['cost_rel']:>+10.5%}")
         else:
             lines.append(f"acados {mode}: {r['skipped']}")
     tta = res.get("time_to_accuracy", {})
