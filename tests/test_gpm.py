@@ -290,7 +290,7 @@ def test_newton_real_time_stops_once_its_step_is_below_the_input_tolerance(p1):
     u0 = np.clip(best.u + 0.02 * np.sin(np.arange(ocp.N)), 0.0, 0.6)
     tol = 1e-6
     sol = GPMSolver(ocp, GradientProjection(max_iter=10, step="newton", newton_du_tol=tol)).solve(x0, xdes, udes, u0)
-    assert 1 < sol.iterations < 10
+    assert 1 < sol.iterations < 10 and sol.status is SolveStatus.STOPPED_EARLY
     once_more = GPMSolver(ocp, GradientProjection(max_iter=1, step="newton", newton_du_tol=0.0))
     nxt = once_more.solve(x0, xdes, udes, sol.u)
     assert np.max(np.abs(nxt.u - sol.u)) <= tol

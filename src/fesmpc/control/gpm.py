@@ -155,6 +155,8 @@ class SolveStatus(Enum):
 
     CONVERGED = "converged: projected gradient norm below tol"
     FIXED_ITERATIONS = "real-time mode: ran the fixed number of iterations"
+    STOPPED_EARLY = ("real-time mode, Newton rule: stopped before max_iter, converged (its step moved no input by "
+                     "more than newton_du_tol, or found no decrease)")
     MAX_ITER = "hit max_iter before tol; increase max_iter or warm-start"
 
 
@@ -349,7 +351,7 @@ class GPMSolver:
         if d[k.D_CONV]:
             status = SolveStatus.CONVERGED
         elif self.method.tol is None:
-            status = SolveStatus.FIXED_ITERATIONS
+            status = SolveStatus.STOPPED_EARLY if iters < self.method.max_iter else SolveStatus.FIXED_ITERATIONS
         else:
             status = SolveStatus.MAX_ITER
         return OCPSolution(
