@@ -5,7 +5,7 @@ import pytest
 
 import numpy as np
 
-from fesmpc.bench import BenchConfig, format_table, run_benchmark, step_time_stats
+from fesmpc.bench import BenchConfig, _fixed_work, fixed_work_iterations, format_table, run_benchmark, step_time_stats
 
 
 def test_converged_closed_loops_agree_through_reference_changes():
@@ -62,3 +62,16 @@ def test_solver_spread_takes_each_steps_fastest_repeat():
     assert one["p99_us"] == one["solver_p99_us"]
     with pytest.raises(ValueError, match="whole closed loops of 200 steps, got 299"):
         step_time_stats(repeats.ravel()[:299], steps)
+
+
+def test_fixed_work_peer_does_its_chain_of_work():
+    """The machine's floor is measured with real work: ``n`` dependent multiply-adds, whose result is the
+    closed form of the affine recursion (not a loop the compiler dropped)."""
+    a, b = 0.9999999, 1e-7  # x <- a x + b
+    for n in (1, 1000, 200_000):  # from 3.0 toward the fixed point 1.0 (2e-2 of the way after 200,000)
+        expected = a**n * 3.0 + b * (1 - a**n) / (1 - a)
+        assert _fixed_work(n, 3.0) == pytest.approx(expected, rel=1e-9)
+    assert _fixed_work(200_000, 3.0) < 2.97
+    for bad in (0.0, -5.0, float("nan")):
+        with pytest.raises(ValueError, match="`median_us` must be a finite number > 0"):
+            fixed_work_iterations(bad)

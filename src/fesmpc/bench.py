@@ -9,6 +9,10 @@ pair, as before its Cauchy start) and 1, 2, 5, 10 iterations per step it measure
 the converged solver (IPOPT, warm started). Where acados is installed (:mod:`fesmpc.bench_acados`) its
 SQP-RTI and 2-iteration SQP run the same OCP and closed loop. Time to accuracy: for each solver, the time per
 step of its cheapest setting within +0.5 %, +0.1 %, +0.01 % and +0.001 % of the converged closed loop.
+Spread: the measured p99 / median, the solver's own (each step's fastest over the repeats of the
+deterministic closed loop) and, timed right after each configuration, that of a fixed-work kernel of the
+same median time timed beside every step (:func:`fixed_work_iterations`): the floor the machine puts under
+any computation of that length at the same moments.
 Every controller here sees the reference over its horizon (``preview=True``), so that the gradient projection
 and IPOPT solve the same OCP at every step.
 """
@@ -19,8 +23,10 @@ import gc
 import math
 import time
 from dataclasses import dataclass, replace
+from functools import partial
 from typing import Any, Callable
 
+import numba
 import numpy as np
 
 from .control.gpm import GradientProjection
@@ -29,7 +35,8 @@ from .control.reference import ReferenceSchedule, ReferenceTrajectory
 from .model import KneeModel, load_participant
 from .plant import SimulatedLeg
 
-__all__ = ["BenchConfig", "run_benchmark", "closed_loop", "format_table", "step_time_stats", "RULES", "ACCURACY_LEVELS"]
+__all__ = ["BenchConfig", "run_benchmark", "closed_loop", "format_table", "step_time_stats", "fixed_work_iterations", "RULES",
+           "ACCURACY_LEVELS"]
 
 ITERATIONS = (1, 2, 5, 10)
 #: The gradient-projection settings benchmarked, by name: the step rule and its options.
@@ -77,7 +84,8 @@ def _problem(cfg: BenchConfig) -> tuple[Any, KneeModel, ReferenceTrajectory]:
 
 
 def closed_loop(
-    step: Callable[[np.ndarray, int], float], part: Any, ref: ReferenceTrajectory, steps: int
+    step: Callable[[np.ndarray, int], float], part: Any, ref: ReferenceTrajectory, steps: int,
+    peer_us: float | None = None,
 ) -> dict[str, Any]:
     """Run ``step(x, k) -> u`` against the RK4 plant from rest; return timings [ns], inputs and the cost.
 
@@ -92,11 +100,16 @@ def closed_loop(
         The reference, sampled at 10 ms.
     steps : int
         Control steps to run [-].
+    peer_us : float, optional
+        Also time, right after each step, a fixed-work kernel calibrated to this many microseconds
+        (:func:`fixed_work_iterations`): returned as ``peer_ns``, the machine's spread at the same moments.
     """
     leg = SimulatedLeg(part.params)
     xs = np.zeros((steps, 3))
     us = np.zeros(steps)
     ts = np.zeros(steps)
+    n_peer = 0 if peer_us is None else fixed_work_iterations(peer_us)
+    ps = np.zeros(steps if n_peer else 0)
     gc_was = gc.isenabled()
     gc.disable()
     try:
@@ -105,6 +118,10 @@ def closed_loop(
             t0 = time.perf_counter_ns()
             u = step(x, k)
             ts[k] = time.perf_counter_ns() - t0
+            if n_peer:
+                t0 = time.perf_counter_ns()
+                _fixed_work(n_peer, 1.0)
+                ps[k] = time.perf_counter_ns() - t0
             leg.write(u)
             xs[k] = x
             us[k] = u
@@ -113,7 +130,7 @@ def closed_loop(
             gc.enable()
     e = xs - ref.xdes[:steps]
     cost = 0.01 * float(np.sum(np.einsum("ki,ij,kj->k", e, part.Q, e) + part.R * (us - ref.udes[:steps]) ** 2))
-    return {"t_ns": ts, "u": us, "x": xs, "cost": cost}
+    return {"t_ns": ts, "u": us, "x": xs, "cost": cost, "peer_ns": ps}
 
 
 def step_time_stats(t_ns: np.ndarray, steps: int) -> dict[str, float]:
@@ -142,6 +159,46 @@ def step_time_stats(t_ns: np.ndarray, steps: int) -> dict[str, float]:
     return {"median_us": float(np.median(t) / 1e3), "p99_us": float(np.percentile(t, 99) / 1e3),
             "solver_median_us": float(np.median(fastest) / 1e3),
             "solver_p99_us": float(np.percentile(fastest, 99) / 1e3)}
+
+
+@numba.njit(cache=True)
+def _fixed_work(n: int, x: float) -> float:
+    """``n`` multiply-adds in a dependent chain: the same work on every call, no branch, no memory."""
+    for _ in range(n):
+        x = x * 0.9999999 + 1e-7
+    return x
+
+
+def fixed_work_iterations(median_us: float) -> int:
+    """The length ``n`` of :func:`_fixed_work` that takes ``median_us`` on this machine (calibrated now).
+
+    Timed beside each control step (``closed_loop(..., peer_us=)``), its work is the same on every call, so
+    the spread of its times is what the machine adds to any deterministic computation of that length at that
+    moment (interrupts, other processes, the hypervisor): the floor under a solver's measured p99 / median.
+
+    Parameters
+    ----------
+    median_us : float
+        The time per call to calibrate to [us] (> 0).
+    """
+    if not (isinstance(median_us, (int, float)) and math.isfinite(median_us) and median_us > 0):
+        raise ValueError(f"`median_us` must be a finite number > 0, got {median_us!r}")
+    _fixed_work(10, 1.0)
+    probe = 100_000
+    per = min(_timed(lambda: _fixed_work(probe, 1.0)) for _ in range(20)) / probe  # ns per multiply-add
+    return max(1, int(round(median_us * 1e3 / per)))
+
+
+def _peer_stats(peer_ns: np.ndarray) -> dict[str, float]:
+    """The fixed-work peer's median [us] and its p99 / median [-]."""
+    med = float(np.median(peer_ns))
+    return {"fixed_work_median_us": med / 1e3, "fixed_work_p99_over_median": float(np.percentile(peer_ns, 99)) / med}
+
+
+def _timed(fn: Callable[[], Any]) -> float:
+    t0 = time.perf_counter_ns()
+    fn()
+    return float(time.perf_counter_ns() - t0)
 
 
 def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTrajectory) -> dict[str, Any]:
@@ -187,16 +244,20 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
         loops[rule] = {}
         for it in ITERATIONS:
             say(f"gradient projection, {rule} step, {it} iteration(s)")
-            times = []
+            times, peers = [], []
+            peer_us = None  # the first loop (which may compile) calibrates the fixed-work peer of the others
             for rep in range(cfg.repeats + 1):
                 ctrl = NMPC.for_participant(part, model=model, iterations=it, step=options["step"],
                                             horizon=cfg.horizon, preview=True)
                 ctrl.set_method(replace(ctrl.solver.method, **options))
                 ctrl.set_reference(ref)
-                run = closed_loop(ctrl.step, part, ref, cfg.steps)
+                run = closed_loop(ctrl.step, part, ref, cfg.steps, peer_us)
                 if rep > 0:
                     times.append(run["t_ns"])
+                    peers.append(run["peer_ns"])
+                peer_us = float(np.median(run["t_ns"]) / 1e3)
             run["t_ns"] = np.concatenate(times)
+            run["peer_ns"] = np.concatenate(peers)
             loops[rule][it] = run
     converged_cost = None
     if cfg.ipopt:
@@ -219,6 +280,7 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
         for it, run in runs.items():
             result[rule][str(it)] = {
                 **step_time_stats(run["t_ns"], cfg.steps),
+                **_peer_stats(run["peer_ns"]),
                 "cost": run["cost"],
                 "cost_rel": run["cost"] / converged_cost - 1.0,
                 "upper_bound_active_frac": float(np.mean(run["u"] >= 1.0 - 1e-9)),
@@ -237,9 +299,12 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
                 result["acados"][mode] = {"skipped": reason}
                 continue
             say(f"acados {mode}")
-            ac = acados_loop(cfg, part, model, ref, mode, closed_loop)
-            result["acados"][mode] = {**step_time_stats(ac["t_ns"], cfg.steps), "cost": ac["cost"],
-                                      "cost_rel": ac["cost"] / converged_cost - 1.0}
+            # one loop calibrates the fixed-work peer timed beside the steps of the measured ones
+            first = acados_loop(replace(cfg, repeats=1), part, model, ref, mode, closed_loop)
+            peer_us = float(np.median(first["t_ns"]) / 1e3)
+            ac = acados_loop(cfg, part, model, ref, mode, partial(closed_loop, peer_us=peer_us))
+            result["acados"][mode] = {**step_time_stats(ac["t_ns"], cfg.steps), **_peer_stats(ac["peer_ns"]),
+                                      "cost": ac["cost"], "cost_rel": ac["cost"] / converged_cost - 1.0}
     result["time_to_accuracy"] = time_to_accuracy(result)
     if "median_us" in result.get("ipopt", {}):
         result["speedup_vs_ipopt"] = {
@@ -301,16 +366,17 @@ def format_table(res: dict[str, Any]) -> str:
     prob = res["problem"]
     lines = [
         f"{prob['participant']} nonlinear, N = {prob['N']}, {prob['steps']} closed-loop steps through 40/20/60/40 deg",
-        "p99/med: as measured; solver: of each step's fastest over the repeats (the machine's interruptions out)",
+        "p99/med: as measured; solver: of each step's fastest over the repeats (the machine's interruptions out);",
+        "fixed: of a fixed-work kernel of the same median timed beside each step (what the machine adds to any work)",
         f"{'step rule':<10} {'iter':>4} {'median [us]':>12} {'p99 [us]':>10} {'p99/med':>8} {'solver':>7} "
-        f"{'cost rel.':>10}",
+        f"{'fixed':>6} {'cost rel.':>10}",
     ]
     for rule in RULES:
         for it, r in res.get(rule, {}).items():
             lines.append(
                 f"{rule:<10} {it:>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
                 f"{r['p99_us'] / r['median_us']:>8.2f} {r['solver_p99_us'] / r['solver_median_us']:>7.2f} "
-                f"{r['cost_rel']:>+10.2%}"
+                f"{r['fixed_work_p99_over_median']:>6.2f} {r['cost_rel']:>+10.2%}"
             )
     ip = res.get("ipopt", {})
     if "median_us" in ip:
@@ -325,7 +391,7 @@ def format_table(res: dict[str, Any]) -> str:
         if "median_us" in r:
             lines.append(f"{'acados ' + mode:<10} {'':>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
                          f"{r['p99_us'] / r['median_us']:>8.2f} {r['solver_p99_us'] / r['solver_median_us']:>7.2f} "
-                         f"{r['cost_rel']:>+10.5%}")
+                         f"{r['fixed_work_p99_over_median']:>6.2f} {r['cost_rel']:>+10.5%}")
         else:
             lines.append(f"acados {mode}: {r['skipped']}")
     tta = res.get("time_to_accuracy", {})

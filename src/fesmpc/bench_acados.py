@@ -907,12 +907,14 @@ def acados_loop(
         ``AcadosSettings("rti", hpipm_mode="SPEED_ABS")``).
     closed_loop : callable
         ``fesmpc.bench.closed_loop`` (``closed_loop(step, part, ref, steps) -> dict``): passed in, because
-        this module lies below :mod:`fesmpc.bench` in the layers.
+        this module lies below :mod:`fesmpc.bench` in the layers (a ``peer_ns`` it returns, the times of the
+        fixed-work peer beside each step, is pooled over the repeats like ``t_ns``).
 
     Returns
     -------
     dict
-        As ``bench._ipopt_loop``: ``t_ns`` (ndarray, step times of all repeats [ns]), ``u`` (inputs [-]),
+        As ``bench._ipopt_loop``: ``t_ns`` (ndarray, step times of all repeats [ns]), ``peer_ns`` (the
+        fixed-work peer's times beside them, empty without a peer [ns]), ``u`` (inputs [-]),
         ``x`` (plant states [rad, rad/s, -]) and ``cost`` (closed-loop cost [-]) of the last loop, ``N``
         [-]; and ``mode`` (str), ``settings`` (dict of the :class:`AcadosSettings`), ``solver_t_ns`` (acados' own time per step, ``time_tot``, of all repeats [ns]),
         ``iterations`` (SQP iterations per step of the last loop [-]) and ``status_counts`` (steps per acados
@@ -923,7 +925,7 @@ def acados_loop(
     ctrl.set_reference(ref)
     ctrl.status_counts.clear()  # not the solve at rest of the construction
     steps = int(cfg.steps)
-    times, solver_times = [], []
+    times, solver_times, peers = [], [], []
     run: dict[str, Any] = {}
     iterations = np.zeros(steps, dtype=int)
     for _ in range(max(1, int(getattr(cfg, "repeats", 1)))):
@@ -939,8 +941,10 @@ def acados_loop(
         with _c_stdout_silenced():
             run = closed_loop(step, part, ref, steps)
         times.append(run["t_ns"])
+        peers.append(run.get("peer_ns", np.zeros(0)))
         solver_times.append(solver_t)
     run["t_ns"] = np.concatenate(times)
+    run["peer_ns"] = np.concatenate(peers)
     run["N"] = cfg.horizon
     run["mode"] = settings.mode
     run["settings"] = dataclasses.asdict(settings)
