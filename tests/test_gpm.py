@@ -302,6 +302,81 @@ def test_newton_real_time_stops_once_its_step_is_below_the_input_tolerance(p1):
         GradientProjection(step="newton", newton_du_tol=-1e-6)
 
 
+def _gauss_newton_model(solver, x0, xdes, udes, u, h=1e-6):
+    """The Gauss-Newton model of J at ``u`` built independently of the solver's sweeps: the exact gradient, and
+    the Hessian from a central-difference Jacobian of the predicted trajectory (the cost's stage weights)."""
+    ocp = solver.ocp
+    _, g = solver.cost_and_gradient(x0, xdes, udes, u)
+    N, dt = ocp.N, ocp.dt
+    G = np.zeros((N + 1, 3, N))
+    for j in range(N):
+        up, um = u.copy(), u.copy()
+        up[j] += h
+        um[j] -= h
+        G[:, :, j] = (solver.predict(x0, up)[:, :3] - solver.predict(x0, um)[:, :3]) / (2 * h)
+    H = 2 * dt * ocp.cost.R * np.eye(N)
+    for k in range(1, N + 1):
+        W = dt * ocp.cost.Q if k < N else 0.5 * dt * ocp.cost.Q + solver._P
+        H += 2 * G[k].T @ W @ G[k]
+    return g, H
+
+
+@pytest.mark.parametrize("name,box,fatigue_weight", [("P1", (0.0, 0.3), None), ("P3", (0.1, 0.25), None),
+                                                     ("P2", (0.0, 0.3), 5.0)])
+def test_newton_step_is_the_box_constrained_gauss_newton_minimiser(name, box, fatigue_weight, rng):
+    """One Newton iteration's step (taken in full) is the minimiser of the Gauss-Newton model within the box,
+    as scipy's bounded least squares (BVLS) finds it on the condensed model, from warm starts with many inputs
+    at a bound: the active set of the Riccati sweeps is the right one."""
+    from scipy.optimize import lsq_linear
+
+    part = load_participant(name)
+    ocp = OCP(KneeModel(part.params), QuadraticCost(part.Q, part.R, np.diag([5.0, 0.1, 0.0])), InputBox(*box), 30,
+              0.01, fatigue_weight=fatigue_weight)
+    xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N, varying=True)
+    solver = GPMSolver(ocp, GradientProjection(max_iter=1, step="newton", newton_du_tol=0.0, newton_trials=1))
+    full_steps = 0
+    for _ in range(6):
+        x0 = np.array([rng.uniform(0.4, 1.5), rng.uniform(-2.0, 2.0), rng.uniform(0.0, 0.6)])
+        if fatigue_weight is not None:
+            x0 = np.append(x0, rng.uniform(0.5, 1.0))
+        u = rng.choice([box[0], box[1], 0.5 * (box[0] + box[1])], ocp.N)
+        g, H = _gauss_newton_model(solver, x0, xdes, udes, u)
+        L = np.linalg.cholesky(H)
+        du_qp = lsq_linear(L.T, -np.linalg.solve(L, g), bounds=(box[0] - u, box[1] - u), method="bvls",
+                           tol=1e-15).x
+        sol = solver.solve(x0, xdes, udes, u)
+        if sol.step == 1.0:  # the full step was accepted: u moved by exactly the step
+            full_steps += 1
+            assert np.max(np.abs((sol.u - u) - du_qp)) < 1e-6
+    assert full_steps >= 4
+
+
+@pytest.mark.parametrize("r_scale", [1e-2, 1e-3])
+def test_newton_real_time_never_stops_short_of_the_optimum(r_scale, rng):
+    """With a weak input weight the box-constrained step needs its active set right (a clamped input released
+    when its multiplier points back into the box) and a fallback where its search fails: a real-time Newton
+    solve that says it converged is at the optimum (to 1e-6 of J), from random warm starts at the bounds."""
+    part = load_participant("P2")
+    for box, wf in [((0.1, 0.25), 5.0), ((0.0, 0.3), None)]:
+        model = KneeModel(part.params)
+        R = part.R * r_scale
+        ocp = OCP(model, QuadraticCost(part.Q, R, model.terminal_weight(40 * DEG, part.Q, R)), InputBox(*box), 20,
+                  0.01, fatigue_weight=wf)
+        xdes, udes = _refs(model, 40 * DEG, ocp.N, varying=True)
+        rt = GPMSolver(ocp, GradientProjection(step="newton", max_iter=20))
+        off = GPMSolver(ocp, GradientProjection(step="newton", max_iter=2000, tol=1e-9))
+        for _ in range(12):
+            x0 = np.array([rng.uniform(0.2, 1.55), rng.uniform(-3.0, 3.0), rng.uniform(0.0, 1.0)])
+            if wf is not None:
+                x0 = np.append(x0, rng.uniform(0.3, 1.0))
+            u = rng.choice(box, ocp.N)
+            best = off.solve(x0, xdes, udes, u)
+            sol = rt.solve(x0, xdes, udes, u)
+            assert sol.status in (SolveStatus.STOPPED_EARLY, SolveStatus.FIXED_ITERATIONS)
+            if sol.status is SolveStatus.STOPPED_EARLY:
+                assert sol.J - best.J <= 1e-6 * abs(best.J), (box, wf, sol.J, best.J)
+
+
 def test_first_bb_iteration_takes_the_gauss_newton_cauchy_step(p1):
     """The first BB iteration of a solve minimises the Gauss-Newton model along the gradient: its step is
     g'd / d'Hd with d the gradient per unit time and H = 2 G'WG + 2 dt R I, where G d (the trajectory's

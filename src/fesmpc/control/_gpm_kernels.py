@@ -31,8 +31,11 @@ N_OPT = 20
 S_LO, S_MID, S_HI, S_FIT, S_BB = 0, 1, 2, 3, 4
 N_LSS = 5
 # indices into the diagnostics output `diag`
-D_J, D_ITER, D_GNORM, D_STEP, D_J0, D_NFWD, D_CONV = 0, 1, 2, 3, 4, 5, 6
-N_DIAG = 7
+D_J, D_ITER, D_GNORM, D_STEP, D_J0, D_NFWD, D_CONV, D_STOP = 0, 1, 2, 3, 4, 5, 6, 7
+N_DIAG = 8
+# D_STOP, why a real-time Newton solve stopped before max_iter (0: it did not): its step below the inputs'
+# tolerance or predicting no decrease (converged), or no decrease found along its step or the gradient
+NT_SMALL, NT_NO_DECREASE = 1, 2
 # layout of the small-vector argument `S` of gpm_solve: x0 | opt | lss | diag
 S_X0 = 0
 S_OPT = S_X0 + NX
@@ -41,12 +44,11 @@ S_DIAG = S_LSS + N_LSS
 N_S = S_DIAG + N_DIAG
 
 
-# columns of the Newton rule's per-stage storage KG: the feedback gain K (NX), the feed-forward kappa, and
-# whether the stage's input is free (1) or fixed: held at an active bound (0) or clamped at one its step crossed
-# (-1); a fixed stage's kappa column holds its fixed step
-NK = NX + 2
-# the Newton rule's most Riccati sweeps per iteration (each after the last one's forward pass clamped an input)
-N_PASSES = 4
+# columns of the Newton rule's per-stage storage KG: the feedback law's gain K (NX) and feed-forward kappa, the
+# stage's status (0 free, -1 fixed at the lower bound, 1 at the upper) and its step when fixed
+NK = NX + 3
+# the Newton rule's most Riccati sweeps per iteration (its primal-dual active set: one per guess)
+N_PASSES = 6
 # the Newton rule's scratch: S, A'S (NX x NX each), s, S B, A'S B (NX each)
 N_SCRATCH = 2 * NX * NX + 3 * NX
 
@@ -331,39 +333,49 @@ def _heun_jacobians(J1, J2, dt, GM):
 
 @numba.njit(cache=True)
 def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG, SC, d):
-    """The Gauss-Newton step of the OCP within the input box (projected Newton with an active set): a Riccati
-    sweep backward over the linearised stages (the cost's exact quadratic weights), then the step forward.
+    """The Gauss-Newton step of the OCP within the input box: the box-constrained quadratic model solved by a
+    primal-dual active set, each guess of the active set by a Riccati sweep.
 
-    The inputs at a bound whose gradient points outward are held (their step is 0). The forward pass clamps a
-    free input whose step would leave the box at the bound it crosses; the stages after it follow with their
-    feedback gains from the state that results, which is their optimal response (Bellman), but the stages
-    before it planned for an unclamped input. So the clamped stages are then fixed at their bound (their step
-    a constant ``bound - u_k``) and the sweep is repeated, at most ``N_PASSES`` times in all, until no free
-    input leaves the box. Writes ``d`` such that ``clip(u - d)`` is that step: a clamped stage keeps in
-    ``d`` the step that crossed its bound, so that the line search's shorter trials ``clip(u - alpha d)``
-    follow the projection arc (a clamped input stays at its bound while the step along it still crosses it,
-    rather than going back half way); returns ``g' (step)`` of the full step (< 0: a descent direction). The weights act on the first three states; a fourth (the fitness) enters only the
-    linear term ``-wf`` of the terminal cost."""
+    The first guess fixes the inputs at a bound whose gradient points outward. A sweep backward over the
+    linearised stages (the cost's exact quadratic weights) gives every stage's feedback law ``kappa_k + K_k dx``,
+    the minimiser of its Q-function given the later stages' status (whatever the stage's own); the fixed
+    stages enter the value function with their fixed step. The pass forward then applies each law clipped to
+    the box from the state that results: a stage whose law leaves the box is fixed at the bound it crosses (its
+    multiplier points outward), one whose law lies inside is free (a fixed stage whose multiplier points back
+    into the box is released). When no stage changed status the step satisfies the model's KKT conditions: it
+    is the box-constrained minimiser, so ``g' step < 0`` unless it is 0. Otherwise the sweep is repeated with
+    the new guess, at most ``N_PASSES`` times in all; the step of the last pass is feasible but may then be no
+    descent direction (the caller checks ``g' step``).
+
+    Writes ``d`` such that ``clip(u - d)`` is the step (a clamped stage keeps in ``d`` its law's step, so that
+    the line search's shorter trials ``clip(u - alpha d)`` follow the projection arc: a clamped input stays at
+    its bound while the law still crosses it). Returns ``(g' step, largest |step_k|, exact)``, ``exact``: the
+    active set was consistent (the step is the box-constrained minimiser). The weights act on the first three
+    states; a fourth (the fitness) enters only the linear term ``-wf`` of the terminal cost."""
     N = u.shape[0]
-    # KG[k, NX + 1]: 1 free, 0 held, -1 clamped; KG[k, NX]: a free stage's feed-forward kappa, a fixed stage's
-    # step; KG[k, 0] of a clamped stage: the step that crossed its bound
     for k in range(N):
-        held = (u[k] <= umin and g[k] > 0.0) or (u[k] >= umax and g[k] < 0.0)
-        KG[k, NX + 1] = 0.0 if held else 1.0
-        KG[k, NX] = 0.0
+        if u[k] <= umin and g[k] > 0.0:
+            KG[k, NX + 1] = -1.0
+        elif u[k] >= umax and g[k] < 0.0:
+            KG[k, NX + 1] = 1.0
+        else:
+            KG[k, NX + 1] = 0.0
+        KG[k, NX + 2] = 0.0
     gd = 0.0
+    dmax = 0.0
+    changed = 1
     for _ in range(N_PASSES):
         _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC)
-        gd, clamped = _riccati_forward(u, g, umin, umax, GM, KG, SC, d)
-        if clamped == 0:
+        gd, dmax, changed = _riccati_forward(u, g, umin, umax, GM, KG, SC, d)
+        if changed == 0:
             break
-    return gd
+    return gd, dmax, changed == 0
 
 
 @numba.njit(cache=True)
 def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
-    """The backward sweep of :func:`_riccati_direction`: the gains ``K_k``, ``kappa_k`` of the free stages
-    into ``KG``; a fixed stage's step ``c_k`` (``KG[k, NX]``) enters the value function as a known input."""
+    """The backward sweep of :func:`_riccati_direction`: every stage's feedback law ``K_k``, ``kappa_k`` into
+    ``KG``; a fixed stage (``KG[k, NX + 1]`` nonzero) enters the value function with its step ``KG[k, NX + 2]``."""
     N = u.shape[0]
     nn = NX * NX
     h2 = 0.5 * dt
@@ -388,7 +400,7 @@ def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
         s[3] = -0.5 * wf
     q = dt * R  # the input's weight: r(u + du) = r(u) + 2 rho du + q du^2
     for k in range(N - 1, -1, -1):
-        free = KG[k, NX + 1] > 0.0
+        free = KG[k, NX + 1] == 0.0
         # SB = S B, AS = A' S, ASB = A' S B, H = q + B' S B, bs = B' s
         H = q
         bs = 0.0
@@ -411,14 +423,14 @@ def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
                 t += GM[k, NX * m + i] * SB[m]
             ASB[i] = t
         rho = h2 * R * (2.0 * u[k] - udes[k] - udes[k + 1])
-        if free:
-            KG[k, NX] = -(rho + bs) / H
-            for i in range(NX):
-                KG[k, i] = -ASB[i] / H
+        KG[k, NX] = -(rho + bs) / H
+        for i in range(NX):
+            KG[k, i] = -ASB[i] / H
         if k == 0:
             break
         # s <- A' s + c A'SB (c: kappa of a free stage, the fixed step of a fixed one)
         # S <- A' S A - free A'SB B'SA / H + W  (W = dt Q)
+        c = KG[k, NX] if free else KG[k, NX + 2]
         for i in range(NX):
             t = 0.0
             for m in range(NX):
@@ -432,7 +444,7 @@ def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
                 if free:
                     t -= ASB[i] * ASB[j] / H
                 S[NX * i + j] = t
-            s[i] = SB[i] + KG[k, NX] * ASB[i]
+            s[i] = SB[i] + c * ASB[i]
         for i in range(3):
             e = 0.0
             for j in range(3):
@@ -444,34 +456,38 @@ def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
 
 @numba.njit(cache=True)
 def _riccati_forward(u, g, umin, umax, GM, KG, SC, d):
-    """The forward pass of :func:`_riccati_direction`: ``dx_0 = 0``, ``du_k = kappa_k + K_k dx_k`` for a free
-    stage (clamped at a bound it would cross; the stage is then marked fixed at that step for the next
-    sweep), ``c_k`` for a fixed one, ``dx_{k+1} = A dx + B du``. Writes ``d = -du`` (a clamped stage: minus
-    the step that crossed its bound); returns ``(g' du, number of stages clamped in this pass)``."""
+    """The forward pass of :func:`_riccati_direction`: ``dx_0 = 0``; at each stage its law ``kappa_k + K_k dx_k``
+    clipped to the box (the stage's new status: free inside, fixed at the bound it crosses, with that step);
+    ``dx_{k+1} = A dx + B du``. Writes ``d`` (minus the law's step at a clamped stage, minus the step
+    elsewhere); returns ``(g' du, largest |du_k|, stages whose status changed)``."""
     nn = NX * NX
     SB = SC[2 * nn + NX:2 * nn + 2 * NX]
     ASB = SC[2 * nn + 2 * NX:2 * nn + 3 * NX]
     for i in range(NX):
         SB[i] = 0.0
     gd = 0.0
-    clamped = 0
+    dmax = 0.0
+    changed = 0
     for k in range(u.shape[0]):
-        du = KG[k, NX]
-        dk = -du
-        if KG[k, NX + 1] > 0.0:
-            for i in range(NX):
-                du += KG[k, i] * SB[i]
-            dk = -du
-            if u[k] + du > umax or u[k] + du < umin:
-                KG[k, 0] = du
-                du = (umax if u[k] + du > umax else umin) - u[k]
-                KG[k, NX + 1] = -1.0
-                KG[k, NX] = du
-                clamped += 1
-        elif KG[k, NX + 1] < 0.0:
-            dk = -KG[k, 0]
-        d[k] = dk
+        law = KG[k, NX]
+        for i in range(NX):
+            law += KG[k, i] * SB[i]
+        if u[k] + law > umax:
+            du = umax - u[k]
+            status = 1.0
+        elif u[k] + law < umin:
+            du = umin - u[k]
+            status = -1.0
+        else:
+            du = law
+            status = 0.0
+        if status != KG[k, NX + 1]:
+            changed += 1
+        KG[k, NX + 1] = status
+        KG[k, NX + 2] = du
+        d[k] = -law if status != 0.0 else -du
         gd += g[k] * du
+        dmax = max(dmax, abs(du))
         for i in range(NX):
             t = GM[k, nn + i] * du
             for j in range(NX):
@@ -479,41 +495,27 @@ def _riccati_forward(u, g, umin, umax, GM, KG, SC, d):
             ASB[i] = t
         for i in range(NX):
             SB[i] = ASB[i]
-    return gd, clamped
+    return gd, dmax, changed
 
 
 @numba.njit(cache=True)
-def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, GM, KG,
-                 SC, opt):
-    """One projected Gauss-Newton iteration on ``u`` in place (``X``, ``J1``, ``J2``: the model at ``u``;
-    ``g``: the gradient there), with a backtracking line search on the true cost along the projected path
-    ``clip(u + alpha step)``, Armijo's condition on the projected change: the cost never rises (beyond the
-    rounding of J, where the full step of the quadratic model is taken). Returns ``(J, step, forward
-    simulations)``."""
-    _heun_jacobians(J1, J2, dt, GM)
-    gd = _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG, SC, d)
-    if not gd < -1e-16 * abs(J):  # no predicted decrease at all: converged
-        return J, 0.0, 0
-    if opt[O_TOL] <= 0.0:  # real-time mode: converged once the step is below the inputs' tolerance
-        dmax = 0.0
-        for k in range(u.shape[0]):
-            dmax = max(dmax, abs(d[k]))
-        if dmax <= opt[O_NT_DUTOL]:
-            return J, 0.0, 0
-    # near the optimum the predicted decrease falls below the rounding of J, where comparing costs tells
-    # nothing: there the full step of the (accurate) quadratic model is taken unless J rose beyond rounding
-    rounding = gd > -1e-10 * abs(J)
+def _armijo_search(x0, u, g, d, ut, J, last, trials, rounding, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt,
+                   J1, J2, opt):
+    """Backtracking (steps 1, 1/2, 1/4, ..., at most ``trials``) along the projection arc ``clip(u - alpha d)``
+    with Armijo's condition on the projected change; with ``rounding`` (the predicted decrease is below the
+    rounding of J, where comparing costs tells nothing) the full step is also taken unless J rose beyond
+    rounding. The accepted point replaces ``u`` and its trajectory ``X`` (with its Jacobians unless ``last``).
+    Returns ``(J, step, forward simulations)``, step 0: none accepted (``u``, ``X`` unchanged)."""
     sigma = opt[O_NT_SIGMA]
     alpha = 1.0
     nfwd = 0
-    trials = int(opt[O_NT_TRIALS]) if opt[O_TOL] <= 0.0 else 30  # real time: bounded; offline: thorough
     for _ in range(trials):
         project_step(u, d, alpha, umin, umax, ut)
         lin = 0.0
         for k in range(u.shape[0]):
             lin += g[k] * (ut[k] - u[k])
         # a trial of the last iteration needs only J; otherwise its Jacobians too, for the next iteration (the
-        # current point's are no longer needed once the step is known: restored below if no trial is taken)
+        # current point's are no longer needed once the step is known: restored by the caller if none is taken)
         if last:
             Jn = forward_cost(x0, ut, xdes, udes, p, Q, P, R, wf, dt, Xt)
         else:
@@ -524,10 +526,52 @@ def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin,
             _copy_states(Xt, X)
             return Jn, alpha, nfwd
         alpha *= 0.5
-    if not last:  # no trial taken: the model's Jacobians at u again, for whatever comes next
+    return J, 0.0, nfwd
+
+
+@numba.njit(cache=True)
+def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, GM, KG,
+                 SC, opt):
+    """One projected Gauss-Newton iteration on ``u`` in place (``X``, ``J1``, ``J2``: the model at ``u``;
+    ``g``: the gradient there): the box-constrained Gauss-Newton step (:func:`_riccati_direction`), then a
+    backtracking line search on the true cost along its projection arc (:func:`_armijo_search`): the cost never
+    rises beyond the rounding of J. Where the step is no descent direction (its active set did not settle) or
+    its search finds no decrease, the Gauss-Newton Cauchy step along the gradient is searched instead, which
+    always descends for a short enough step. Returns ``(J, step, forward simulations, stop)``, ``stop``: 0 go
+    on; ``NT_SMALL`` (real-time mode) the step moves no input by more than ``opt[O_NT_DUTOL]``, or the exact
+    box-constrained step predicts no decrease: converged; ``NT_NO_DECREASE`` neither step decreased J."""
+    _heun_jacobians(J1, J2, dt, GM)
+    gd, dmax, exact = _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG, SC, d)
+    realtime = opt[O_TOL] <= 0.0
+    trials = int(opt[O_NT_TRIALS]) if realtime else 30  # real time: bounded; offline: thorough
+    descent = gd < -1e-16 * abs(J)
+    if exact and (not descent or (realtime and dmax <= opt[O_NT_DUTOL])):
+        return J, 0.0, 0, NT_SMALL
+    nfwd = 0
+    if descent:
+        # near the optimum the predicted decrease falls below the rounding of J: the full step of the
+        # (accurate) quadratic model is then taken unless J rose beyond rounding
+        Jn, alpha, nfwd = _armijo_search(x0, u, g, d, ut, J, last, trials, gd > -1e-10 * abs(J), xdes, udes, p, Q, P,
+                                         R, wf, dt, umin, umax, X, Xt, J1, J2, opt)
+        if alpha > 0.0:
+            return Jn, alpha, nfwd, 0
+    # the Gauss-Newton Cauchy step along the gradient (per unit time, GRAMPC's scaling)
+    inv_dt = 1.0 / dt
+    for k in range(u.shape[0]):
+        d[k] = g[k] * inv_dt
+    c = _cauchy_step(u, d, Q, P, R, dt, umin, umax, J1, J2, SC)
+    if c > 0.0:
+        for k in range(u.shape[0]):
+            d[k] *= c
+        Jn, alpha, n = _armijo_search(x0, u, g, d, ut, J, last, trials, False, xdes, udes, p, Q, P, R, wf, dt, umin,
+                                      umax, X, Xt, J1, J2, opt)
+        nfwd += n
+        if alpha > 0.0:
+            return Jn, alpha * c, nfwd, 0
+    if not last and nfwd > 0:  # no trial taken: the model's Jacobians at u again, for whatever comes next
         forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2)
         nfwd += 1
-    return J, 0.0, nfwd
+    return J, 0.0, nfwd, NT_NO_DECREASE
 
 
 @numba.njit(cache=True)
@@ -581,6 +625,7 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
     gnorm = 0.0
     alpha = 0.0
     converged = 0.0
+    stopped = 0
     while it < max_iter:
         backward_gradient(u, xdes, udes, Q, P, R, wf, dt, X, J1, J2, g)
         # search direction: the gradient per unit time (GRAMPC's dH/du scaling)
@@ -599,12 +644,13 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
                 _hand_over(u, d, up, dp, lss, opt)
                 method = 1
         elif method == 2:
-            J, alpha, n = _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt,
-                                       J1, J2, GM, KG, SC, opt)
+            J, alpha, n, stop = _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax,
+                                             X, Xt, J1, J2, GM, KG, SC, opt)
             nfwd += n
-            if alpha == 0.0:  # no decrease at the rounding of J
-                if tol <= 0.0:  # real-time mode: converged, the remaining iterations would find nothing
+            if stop != 0:  # converged, or no decrease found
+                if tol <= 0.0:  # real-time mode: the remaining iterations would find nothing new
                     it += 1
+                    stopped = stop
                     break
                 for k in range(N):  # offline mode: go on with BB steps to reach tol, as the adaptive rule does
                     d[k] = g[k] * inv_dt
@@ -621,6 +667,7 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
     diag[D_STEP] = alpha
     diag[D_NFWD] = nfwd
     diag[D_CONV] = converged
+    diag[D_STOP] = stopped
 
 
 @numba.njit(cache=True)

@@ -59,9 +59,11 @@ class GradientProjection:
     step : {"adaptive", "bb", "newton"}
         Step rule: GRAMPC's adaptive line search (three trial steps, quadratic fit, interval adapted
         across iterations and control steps), the Barzilai-Borwein step, or a second-order step: projected
-        Gauss-Newton (the exact discrete OCP linearised stage by stage, its exact quadratic cost, solved by a
-        Riccati sweep with the inputs at an active bound held), then a backtracking line search on the true
-        cost along the projected path (the cost never rises). Offline mode, ``"adaptive"``: near
+        Gauss-Newton (the exact discrete OCP linearised stage by stage, its exact quadratic cost, minimised
+        within the input box by a primal-dual active set with a Riccati sweep per guess), then a backtracking
+        line search on the true cost along its projection arc (the cost never rises beyond the rounding of J);
+        where that step finds no decrease, the Gauss-Newton Cauchy step along the gradient. Offline mode,
+        ``"adaptive"``: near
         the optimum the cost changes of the trial steps fall below the rounding of J, the line search sees no
         decrease and shrinks its interval; once it has shrunk to ``ls_min`` and still sees none (collapsed),
         the remaining iterations take Barzilai-Borwein steps, so that ``tol`` is reached (real-time mode is
@@ -91,17 +93,19 @@ class GradientProjection:
         Newton rule, real-time mode: most trial steps of the backtracking (1, 1/2, 1/4, ...) [-]. Two by
         default: a Gauss-Newton step that needs more halvings is rare (a change of the active set far from the
         optimum), and each trial costs a simulation, which the worst control steps would pay (the 99th
-        percentile of the step time); without a decrease the control step keeps its inputs and stops. Offline
-        mode backtracks up to 30 halvings, then goes on with Barzilai-Borwein steps.
+        percentile of the step time); without a decrease the Cauchy step gets as many, and without one either
+        the control step keeps its inputs and stops (``SolveStatus.NO_DECREASE``). Offline mode backtracks up
+        to 30 halvings, then goes on with Barzilai-Borwein steps.
     newton_du_tol : float
         Newton rule, real-time mode: the iterations stop once a Gauss-Newton step would change no input by more
         than this [-], in units of the normalised stimulation (the step is not taken). The default, 1e-6 of the
         input range, is three orders below what a stimulator resolves (about 1e-3: 1 us of pulse width,
         0.1 mA); iterating further changes the closed-loop cost by less than 1e-8 relative in ``fesmpc bench``,
         and without the test the converged control steps spend an iteration and a simulation on steps lost in
-        the rounding of J (the 99th percentile of the solver's step time, each step's fastest of four repeats,
-        was 1.6 times its median at 5 and 10 iterations; with the test 1.13). 0: iterate until no decrease is
-        found.
+        the rounding of J (the 99th percentile of the solver's step time, each step's fastest of three
+        repeats, was 1.6 times its median at 5 and 10 iterations; with the test 1.13). It bounds the step
+        declined, not the distance to the optimum, which is about as small where the iterations converge
+        quadratically. 0: iterate until no decrease is predicted.
     """
 
     max_iter: int = 2
@@ -155,8 +159,10 @@ class SolveStatus(Enum):
 
     CONVERGED = "converged: projected gradient norm below tol"
     FIXED_ITERATIONS = "real-time mode: ran the fixed number of iterations"
-    STOPPED_EARLY = ("real-time mode, Newton rule: stopped before max_iter, converged (its step moved no input by "
-                     "more than newton_du_tol, or found no decrease)")
+    STOPPED_EARLY = ("real-time mode, Newton rule: converged before max_iter (its box-constrained step would move "
+                     "no input by more than newton_du_tol, or predicts no decrease)")
+    NO_DECREASE = ("real-time mode, Newton rule: stopped, no decrease of J found along its step or the gradient "
+                   "(the inputs are kept; the next control step tries again from there)")
     MAX_ITER = "hit max_iter before tol; increase max_iter or warm-start"
 
 
@@ -351,7 +357,8 @@ class GPMSolver:
         if d[k.D_CONV]:
             status = SolveStatus.CONVERGED
         elif self.method.tol is None:
-            status = SolveStatus.STOPPED_EARLY if iters < self.method.max_iter else SolveStatus.FIXED_ITERATIONS
+            status = {k.NT_SMALL: SolveStatus.STOPPED_EARLY, k.NT_NO_DECREASE: SolveStatus.NO_DECREASE}.get(
+                int(d[k.D_STOP]), SolveStatus.FIXED_ITERATIONS)
         else:
             status = SolveStatus.MAX_ITER
         return OCPSolution(
