@@ -85,7 +85,7 @@ def _problem(cfg: BenchConfig) -> tuple[Any, KneeModel, ReferenceTrajectory]:
 
 def closed_loop(
     step: Callable[[np.ndarray, int], float], part: Any, ref: ReferenceTrajectory, steps: int,
-    peer_us: float | None = None,
+    peer_n: int = 0,
 ) -> dict[str, Any]:
     """Run ``step(x, k) -> u`` against the RK4 plant from rest; return timings [ns], inputs and the cost.
 
@@ -100,16 +100,17 @@ def closed_loop(
         The reference, sampled at 10 ms.
     steps : int
         Control steps to run [-].
-    peer_us : float, optional
-        Also time, right after each step, a fixed-work kernel calibrated to this many microseconds
-        (:func:`fixed_work_iterations`): returned as ``peer_ns``, the machine's spread at the same moments.
+    peer_n : int
+        If > 0, also time, right after each step, the fixed-work kernel of this length
+        (:func:`fixed_work_iterations` calibrates it): returned as ``peer_ns``, the machine's spread at the
+        same moments.
     """
     leg = SimulatedLeg(part.params)
     xs = np.zeros((steps, 3))
     us = np.zeros(steps)
     ts = np.zeros(steps)
-    n_peer = 0 if peer_us is None else fixed_work_iterations(peer_us)
-    ps = np.zeros(steps if n_peer else 0)
+    n_peer = int(peer_n)
+    ps = np.zeros(steps if n_peer > 0 else 0)
     gc_was = gc.isenabled()
     gc.disable()
     try:
@@ -118,7 +119,7 @@ def closed_loop(
             t0 = time.perf_counter_ns()
             u = step(x, k)
             ts[k] = time.perf_counter_ns() - t0
-            if n_peer:
+            if n_peer > 0:
                 t0 = time.perf_counter_ns()
                 _fixed_work(n_peer, 1.0)
                 ps[k] = time.perf_counter_ns() - t0
@@ -139,7 +140,7 @@ def step_time_stats(t_ns: np.ndarray, steps: int) -> dict[str, float]:
     Parameters
     ----------
     t_ns : ndarray
-        Times of every control step of ``R`` repeats of the same closed loop, one after the other [ns].
+        Times of every control step of several repeats of the same closed loop, one after the other [ns].
     steps : int
         Control steps per closed loop [-].
 
@@ -172,7 +173,7 @@ def _fixed_work(n: int, x: float) -> float:
 def fixed_work_iterations(median_us: float) -> int:
     """The length ``n`` of :func:`_fixed_work` that takes ``median_us`` on this machine (calibrated now).
 
-    Timed beside each control step (``closed_loop(..., peer_us=)``), its work is the same on every call, so
+    Timed beside each control step (``closed_loop(..., peer_n=)``), its work is the same on every call, so
     the spread of its times is what the machine adds to any deterministic computation of that length at that
     moment (interrupts, other processes, the hypervisor): the floor under a solver's measured p99 / median.
 
@@ -185,14 +186,16 @@ def fixed_work_iterations(median_us: float) -> int:
         raise ValueError(f"`median_us` must be a finite number > 0, got {median_us!r}")
     _fixed_work(10, 1.0)
     probe = 100_000
-    per = min(_timed(lambda: _fixed_work(probe, 1.0)) for _ in range(20)) / probe  # ns per multiply-add
+    per = float(np.median([_timed(lambda: _fixed_work(probe, 1.0)) for _ in range(21)])) / probe  # ns per step
     return max(1, int(round(median_us * 1e3 / per)))
 
 
-def _peer_stats(peer_ns: np.ndarray) -> dict[str, float]:
-    """The fixed-work peer's median [us] and its p99 / median [-]."""
-    med = float(np.median(peer_ns))
-    return {"fixed_work_median_us": med / 1e3, "fixed_work_p99_over_median": float(np.percentile(peer_ns, 99)) / med}
+def _peer_stats(peer_ns: np.ndarray, steps: int) -> dict[str, float]:
+    """The fixed-work peer's median [us] and p99 / median [-], as measured and, like the solver's own, of each
+    step's fastest over the repeats (its floor under that estimator)."""
+    st = step_time_stats(peer_ns, steps)
+    return {"fixed_work_median_us": st["median_us"], "fixed_work_p99_over_median": st["p99_us"] / st["median_us"],
+            "fixed_work_fastest_p99_over_median": st["solver_p99_us"] / st["solver_median_us"]}
 
 
 def _timed(fn: Callable[[], Any]) -> float:
@@ -245,17 +248,18 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
         for it in ITERATIONS:
             say(f"gradient projection, {rule} step, {it} iteration(s)")
             times, peers = [], []
-            peer_us = None  # the first loop (which may compile) calibrates the fixed-work peer of the others
+            peer_n = 0  # the first loop (which may compile) calibrates the fixed-work peer of the others
             for rep in range(cfg.repeats + 1):
                 ctrl = NMPC.for_participant(part, model=model, iterations=it, step=options["step"],
                                             horizon=cfg.horizon, preview=True)
                 ctrl.set_method(replace(ctrl.solver.method, **options))
                 ctrl.set_reference(ref)
-                run = closed_loop(ctrl.step, part, ref, cfg.steps, peer_us)
+                run = closed_loop(ctrl.step, part, ref, cfg.steps, peer_n)
                 if rep > 0:
                     times.append(run["t_ns"])
                     peers.append(run["peer_ns"])
-                peer_us = float(np.median(run["t_ns"]) / 1e3)
+                else:
+                    peer_n = fixed_work_iterations(float(np.median(run["t_ns"]) / 1e3))
             run["t_ns"] = np.concatenate(times)
             run["peer_ns"] = np.concatenate(peers)
             loops[rule][it] = run
@@ -280,7 +284,7 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
         for it, run in runs.items():
             result[rule][str(it)] = {
                 **step_time_stats(run["t_ns"], cfg.steps),
-                **_peer_stats(run["peer_ns"]),
+                **_peer_stats(run["peer_ns"], cfg.steps),
                 "cost": run["cost"],
                 "cost_rel": run["cost"] / converged_cost - 1.0,
                 "upper_bound_active_frac": float(np.mean(run["u"] >= 1.0 - 1e-9)),
@@ -301,9 +305,9 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
             say(f"acados {mode}")
             # one loop calibrates the fixed-work peer timed beside the steps of the measured ones
             first = acados_loop(replace(cfg, repeats=1), part, model, ref, mode, closed_loop)
-            peer_us = float(np.median(first["t_ns"]) / 1e3)
-            ac = acados_loop(cfg, part, model, ref, mode, partial(closed_loop, peer_us=peer_us))
-            result["acados"][mode] = {**step_time_stats(ac["t_ns"], cfg.steps), **_peer_stats(ac["peer_ns"]),
+            peer_n = fixed_work_iterations(float(np.median(first["t_ns"]) / 1e3))
+            ac = acados_loop(cfg, part, model, ref, mode, partial(closed_loop, peer_n=peer_n))
+            result["acados"][mode] = {**step_time_stats(ac["t_ns"], cfg.steps), **_peer_stats(ac["peer_ns"], cfg.steps),
                                       "cost": ac["cost"], "cost_rel": ac["cost"] / converged_cost - 1.0}
     result["time_to_accuracy"] = time_to_accuracy(result)
     if "median_us" in result.get("ipopt", {}):
@@ -366,18 +370,22 @@ def format_table(res: dict[str, Any]) -> str:
     prob = res["problem"]
     lines = [
         f"{prob['participant']} nonlinear, N = {prob['N']}, {prob['steps']} closed-loop steps through 40/20/60/40 deg",
-        "p99/med: as measured; solver: of each step's fastest over the repeats (the machine's interruptions out);",
-        "fixed: of a fixed-work kernel of the same median timed beside each step (what the machine adds to any work)",
-        f"{'step rule':<10} {'iter':>4} {'median [us]':>12} {'p99 [us]':>10} {'p99/med':>8} {'solver':>7} "
-        f"{'fixed':>6} {'cost rel.':>10}",
+        "p99/med: as measured; fixed: the same of a fixed-work kernel of the same median timed beside each step",
+        "(what the machine alone adds); solver: p99/med of each step's fastest over the repeats (the solver's own",
+        "spread; the fixed-work kernel's under the same estimator is given below the table)",
+        f"{'step rule':<10} {'iter':>4} {'median [us]':>12} {'p99 [us]':>10} {'p99/med':>8} {'fixed':>6} "
+        f"{'solver':>7} {'cost rel.':>10}",
     ]
     for rule in RULES:
         for it, r in res.get(rule, {}).items():
             lines.append(
                 f"{rule:<10} {it:>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
-                f"{r['p99_us'] / r['median_us']:>8.2f} {r['solver_p99_us'] / r['solver_median_us']:>7.2f} "
-                f"{r['fixed_work_p99_over_median']:>6.2f} {r['cost_rel']:>+10.2%}"
+                f"{r['p99_us'] / r['median_us']:>8.2f} {r['fixed_work_p99_over_median']:>6.2f} "
+                f"{r['solver_p99_us'] / r['solver_median_us']:>7.2f} {r['cost_rel']:>+10.2%}"
             )
+    floor = [r["fixed_work_fastest_p99_over_median"] for rule in RULES for r in res.get(rule, {}).values()]
+    if floor:
+        lines.append(f"fixed-work kernel, each step's fastest over the repeats: p99/med {min(floor):.2f}-{max(floor):.2f}")
     ip = res.get("ipopt", {})
     if "median_us" in ip:
         lines.append(f"{'IPOPT':<10} {'':>4} {ip['median_us']:>12.1f} {ip['p99_us']:>10.1f}")
@@ -390,8 +398,8 @@ def format_table(res: dict[str, Any]) -> str:
     for mode, r in res.get("acados", {}).items():
         if "median_us" in r:
             lines.append(f"{'acados ' + mode:<10} {'':>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
-                         f"{r['p99_us'] / r['median_us']:>8.2f} {r['solver_p99_us'] / r['solver_median_us']:>7.2f} "
-                         f"{r['fixed_work_p99_over_median']:>6.2f} {r['cost_rel']:>+10.5%}")
+                         f"{r['p99_us'] / r['median_us']:>8.2f} {r['fixed_work_p99_over_median']:>6.2f} "
+                         f"{r['solver_p99_us'] / r['solver_median_us']:>7.2f} {r['cost_rel']:>+10.5%}")
         else:
             lines.append(f"acados {mode}: {r['skipped']}")
     tta = res.get("time_to_accuracy", {})
