@@ -160,13 +160,15 @@ def dask_cluster(tmp_path_factory):
             client.wait_for_workers(2, timeout=90)
         yield address
     finally:
+        # the workers first, each gone before the scheduler is stopped: a worker whose scheduler has already
+        # left spends seconds trying to reach it before it exits
         for p in reversed(procs):
             p.terminate()
-        for p in procs:
             try:
                 p.wait(10)
             except subprocess.TimeoutExpired:
                 p.kill()
+                p.wait()
 
 
 def test_one_process_two_workers_and_dask_give_identical_rows(tmp_path, dask_cluster):
