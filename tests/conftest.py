@@ -1,7 +1,13 @@
+import copy
+import inspect
+from typing import Any, Callable
+
 import numpy as np
 import pytest
 
+from fesmpc.experiments.run import run_protocol
 from fesmpc.model import KneeModel, load_participant
+from fesmpc.results import TrialResult
 
 PARTICIPANTS = ("P1", "P2", "P3")
 
@@ -26,3 +32,31 @@ def rng(request):
     # locally seeded per test (deterministic, independent of test order)
     seed = abs(hash(request.node.nodeid)) % (2**32)
     return np.random.default_rng(seed)
+
+
+@pytest.fixture(scope="session")
+def shared_run() -> Callable[..., TrialResult]:
+    """:func:`~fesmpc.experiments.run.run_protocol`, run once per session for each set of arguments.
+
+    The simulations are deterministic (fixed step, fixed iteration count, seeded virtual participants, no
+    wall-clock in the loop), so a second run with the same arguments gives the same bits: tests that only
+    assert on a trial's result share one run (each gets its own deep copy, free to modify). The arguments are
+    keyed with run_protocol's defaults filled in, so ``("regulation", "P1")`` and ``("regulation", "P1",
+    plant="exact", seed=0)`` are one trial; protocols and participants are named (built-in names or paths).
+    Not for a test that checks that two runs agree: that one must run twice.
+    """
+    signature = inspect.signature(run_protocol)
+    runs: dict[tuple[tuple[str, Any], ...], TrialResult] = {}
+
+    def run(*args: Any, **kwargs: Any) -> TrialResult:
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        key = tuple(bound.arguments.items())
+        for name, value in key:
+            if not isinstance(value, (str, int, float, bool, type(None))):
+                raise TypeError(f"shared_run keys on named arguments only; {name} is a {type(value).__name__}")
+        if key not in runs:
+            runs[key] = run_protocol(*bound.args, **bound.kwargs)
+        return copy.deepcopy(runs[key])
+
+    return run

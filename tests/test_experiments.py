@@ -40,8 +40,8 @@ def recorded(value, want):
 
 @pytest.mark.parametrize("name", PARTICIPANTS)
 @pytest.mark.parametrize("protocol", ["regulation", "steps"])
-def test_exact_plant_ssrms_below_0_1_deg(name, protocol):
-    r = run_protocol(protocol, name, plant="exact")
+def test_exact_plant_ssrms_below_0_1_deg(shared_run, name, protocol):
+    r = shared_run(protocol, name, plant="exact")
     assert len(r.metrics.ssrms_deg) == (1 if protocol == "regulation" else 3)
     assert max(r.metrics.ssrms_deg) < 0.1, r.metrics.ssrms_deg  # the exact model settles on its equilibrium
     want = RECORDED[protocol][name]["exact"]
@@ -53,12 +53,12 @@ def test_exact_plant_ssrms_below_0_1_deg(name, protocol):
 
 
 @pytest.mark.parametrize("name", PARTICIPANTS)
-def test_virtual_participant_regulation_is_the_recorded_one_and_worse_than_exact(name):
-    r = run_protocol("regulation", name, plant="virtual", seed=0)
+def test_virtual_participant_regulation_is_the_recorded_one_and_worse_than_exact(shared_run, name):
+    r = shared_run("regulation", name, plant="virtual", seed=0)
     want = RECORDED["regulation"][name]["virtual"]
     assert recorded(r.metrics.ssrms_deg, want["ssrms_deg"])
     assert recorded(r.metrics.transient_rms_deg, want["transient_rms_deg"])
-    exact = run_protocol("regulation", name, plant="exact")
+    exact = shared_run("regulation", name, plant="exact")
     assert r.metrics.ssrms_deg[0] > 3 * exact.metrics.ssrms_deg[0]  # mismatch costs accuracy
 
 
@@ -70,8 +70,8 @@ def test_virtual_participant_reproducible_and_seed_dependent():
     assert not np.allclose(a.series.theta, c.series.theta)
 
 
-def test_disturbance_shows_two_impulses():
-    r = run_protocol("disturbance", "P1", plant="exact")
+def test_disturbance_shows_two_impulses(shared_run):
+    r = shared_run("disturbance", "P1", plant="exact")
     s = r.series
     err = np.abs(np.rad2deg(s.theta - s.theta_ref))
     quiet = err[(s.t >= 12) & (s.t < 14.9)].max()
@@ -89,9 +89,9 @@ def test_disturbance_shows_two_impulses():
 
 
 @pytest.mark.parametrize("name", PARTICIPANTS)
-def test_fatigue_findings(name):
-    nmpc = run_protocol("fatigue", name, plant="exact", controller="nmpc")
-    pid = run_protocol("fatigue", name, plant="exact", controller="pid")
+def test_fatigue_findings(shared_run, name):
+    nmpc = shared_run("fatigue", name, plant="exact", controller="nmpc")
+    pid = shared_run("fatigue", name, plant="exact", controller="pid")
     n, p = nmpc.metrics, pid.metrics
     assert p.ssrms_deg[0] < n.ssrms_deg[0]  # PID keeps the angle better...
     assert p.rms_current_mA > n.rms_current_mA  # ...by raising the current...

@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from framecheck import check_sm2_frame, check_sm4_frame
 
-import fesmpc
 from fesmpc.devices.emulators.device_sim import DeviceSim
 from fesmpc.devices.emulators.p24 import SM4_COMMANDS
 from fesmpc.model import KneeModel, load_participant
@@ -71,12 +70,12 @@ def _steady_offset_bound_deg(device: str) -> float:
     return math.degrees(abs(gain) * du) + 360.0 / 4000
 
 
-def test_regulation_matches_the_in_process_leg(sim, device, tmp_path):
+def test_regulation_matches_the_in_process_leg(sim, device, tmp_path, shared_run):
     proc = _session(tmp_path, "regulation_hw.toml")
     out, err = proc.communicate(timeout=90)
     assert proc.returncode == 0, err
     hw = json.loads(out)
-    ref = fesmpc.run_protocol(str(DATA / "regulation_hw.toml"), "P1").metrics
+    ref = shared_run(str(DATA / "regulation_hw.toml"), "P1").metrics
     bound = _steady_offset_bound_deg(device)
     assert hw["ssrms_deg"][0] <= ref.ssrms_deg[0] + bound, (hw["ssrms_deg"], ref.ssrms_deg, bound)
     # the transient and the current are the same movement, sampled at the pulse rate, within 10 %

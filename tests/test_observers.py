@@ -167,8 +167,8 @@ def test_offset_free_removes_the_offset_of_a_10_percent_static_mismatch(name, se
     assert np.all(np.isnan(chapter.series.d_est))
 
 
-def test_offset_free_changes_nothing_on_the_exact_plant():
-    a = run_protocol("regulation", "P2", plant="exact")
+def test_offset_free_changes_nothing_on_the_exact_plant(shared_run):
+    a = shared_run("regulation", "P2", plant="exact")
     b = run_protocol("regulation", "P2", plant="exact", observer="offset")
     assert max(b.metrics.ssrms_deg) < 0.1
     assert abs(b.metrics.transient_rms_deg[0] - a.metrics.transient_rms_deg[0]) < 0.02 * a.metrics.transient_rms_deg[0]

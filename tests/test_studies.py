@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from fesmpc.experiments.run import run_protocol
 from fesmpc.model import KneeModel, UnreachableAngleError
 from fesmpc.studies import ResultStore, load_study, population_from_dict, run_study, study_from_dict
 from fesmpc.errors import InputError
@@ -256,7 +255,7 @@ def test_a_trial_that_raises_is_one_failed_row(tmp_path):
 
 
 @pytest.mark.parametrize("protocols, plant", [(("regulation", "disturbance"), "virtual"), (("fatigue",), "exact")])
-def test_the_chapters_participants_reproduce_reproduce(tmp_path, protocols, plant):
+def test_the_chapters_participants_reproduce_reproduce(tmp_path, shared_run, protocols, plant):
     """The degenerate population of P1-P3 gives, trial for trial, the numbers of the trials `fesmpc reproduce`
     runs (its job list: the NMPC, and on the fatigue protocol the PID too, with its isometric tests)."""
     cfg = ReproduceConfig(protocols=protocols, plants=(plant,))
@@ -269,8 +268,8 @@ def test_the_chapters_participants_reproduce_reproduce(tmp_path, protocols, plan
     rows = {(r["member"], r["protocol"], r["controller"].split("-")[0]): r for r in ResultStore(tmp_path / "out").rows()}
     assert len(rows) == len(jobs(cfg))
     for job in jobs(cfg):
-        ref = run_protocol(job["protocol"], job["participant"], plant=job["plant"], controller=job["controller"],
-                           iterations=cfg.iterations, seed=cfg.seed).metrics
+        ref = shared_run(job["protocol"], job["participant"], plant=job["plant"], controller=job["controller"],
+                         iterations=cfg.iterations, seed=cfg.seed).metrics
         r = rows[(job["participant"], job["protocol"], job["controller"])]
         assert r["ssrms_deg"] == list(ref.ssrms_deg) and r["transient_rms_deg"] == list(ref.transient_rms_deg)
         assert r["rms_current_mA"] == ref.rms_current_mA
