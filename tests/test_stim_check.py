@@ -70,7 +70,10 @@ def _is_stop(raw: bytes) -> bool:
 @pytest.mark.parametrize("device", ["rehastim2", "p24"])
 def test_a_refused_command_fails_the_check(tmp_path, device):
     with EMULATORS[device]() as emu:
-        emu.inject("error_ack", after_s=0.6, count=1000)
+        # every command refused, from the first one on (the check's first command came later than 0.6 s after
+        # the injection, which this test used to time it by, until the check started faster: the refusal then
+        # landed on whichever command the start-up had reached)
+        emu.inject("error_ack", count=1000)
         r = _check(_rig(tmp_path, device, emu.port), 20.0, duration=3.0)
         assert r.returncode == 3 and "refused" in r.stderr, r.stderr
 
