@@ -11,13 +11,15 @@ with the fatigue state, ``[theta, omega, a, mu]`` (fitness [-]). Input ``u``: no
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
+from typing import TYPE_CHECKING, Callable, Mapping, TypeAlias
 
 import numpy as np
-import sympy as sp
 
 from ..errors import InputError
 from .params import PARAM_NAMES
+
+if TYPE_CHECKING:
+    import sympy as sp
 
 __all__ = ["MuscleModel", "HILL", "SIGMOID", "knee_dynamics", "SymbolicModel", "DISTURBANCE_PARAMS"]
 
@@ -26,7 +28,9 @@ __all__ = ["MuscleModel", "HILL", "SIGMOID", "knee_dynamics", "SymbolicModel", "
 #: 3-state model only: in the 4-state model it is the fourth state).
 DISTURBANCE_PARAMS: tuple[str, ...] = ("tau_d", "mu")
 
-TorqueFn = Callable[[sp.Symbol, sp.Symbol, sp.Symbol, Mapping[str, sp.Symbol]], sp.Expr]
+# SymPy is imported where an expression is built, not with the module: a session runs the compiled kernels of the
+# built-in model and never builds one, and importing SymPy is a third of its start-up.
+TorqueFn: TypeAlias = "Callable[[sp.Symbol, sp.Symbol, sp.Symbol, Mapping[str, sp.Symbol]], sp.Expr]"
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,8 @@ class MuscleModel:
 
 
 def _hill_torque(theta, omega, a, p):
+    import sympy as sp
+
     f_length = sp.exp(-(((theta - p["theta_opt"]) / p["w"]) ** 2))
     f_velocity = 1 + p["c1"] * sp.tanh(p["c2"] * omega)
     moment_arm = p["r0"] + p["r1"] * theta + p["r2"] * theta**2
@@ -87,6 +93,8 @@ def _hill_torque(theta, omega, a, p):
 def _sigmoid_torque(theta, omega, a, p):
     # A phenomenological recruitment curve in activation on the Hill force-length/moment-arm geometry:
     # torque saturates smoothly with activation (steepness s_k, midpoint s_a).
+    import sympy as sp
+
     s = 1 / (1 + sp.exp(-p["s_k"] * (a - p["s_a"]))) - 1 / (1 + sp.exp(p["s_k"] * p["s_a"]))
     f_length = sp.exp(-(((theta - p["theta_opt"]) / p["w"]) ** 2))
     moment_arm = p["r0"] + p["r1"] * theta + p["r2"] * theta**2
@@ -139,6 +147,8 @@ def knee_dynamics(muscle: MuscleModel = HILL, *, fatigue_state: bool = False) ->
         If True the state has a fourth entry, the fitness ``mu`` with Riener-type dynamics
         ``mu_dot = (mu_min - mu) a fat_rate + (1 - mu) (1 - a) rec_rate``; otherwise ``mu`` is a parameter.
     """
+    import sympy as sp
+
     names = PARAM_NAMES + tuple(muscle.extra_params)
     psyms = tuple(sp.Symbol(f"p_{n}", real=True) for n in names)
     p = dict(zip(names, psyms))
