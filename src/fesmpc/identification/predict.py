@@ -210,7 +210,8 @@ def predict_unit(values: dict[str, float], data: TestData, unit: Unit, *, delay_
             leg.unlock(to_rest=False)
             leg.x[0], leg.x[1] = th0, om0
             out.append(leg.simulate(u[s0:s1])[0])
-            leg.simulate(u[s1:])
+            if i != unit.phases[-1]:  # the rest of the phase only carries the state into the next one
+                leg.simulate(u[s1:])
         else:
             if leg.locked_angle is not None:
                 leg.unlock(to_rest=False)
