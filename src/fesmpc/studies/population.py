@@ -158,9 +158,11 @@ class _PopulationFile(StrictModel):
         return self
 
 
-def _truncated(spec: tuple[Any, float, float], u: float) -> float:
-    """The ``u``-quantile (0 < u < 1) of a distribution truncated to ``[lo, hi]``, computed from the tail it
-    lies in (the survival function above the median), so that a window far in a tail stays inside it."""
+def _truncated(spec: tuple[Any, float, float], u: np.ndarray) -> np.ndarray:
+    """The ``u``-quantiles (each 0 < u < 1) of a distribution truncated to ``[lo, hi]``, computed from the tail
+    the window lies in (the survival function above the median), so that a window far in a tail stays inside
+    it. The window's probabilities are computed once for all of ``u``; each quantile is the same elementwise
+    computation as for one ``u`` alone."""
     dist, lo, hi = spec
     if dist.cdf(lo) > 0.5:  # upper tail: work with the survival function, which keeps its precision there
         slo, shi = dist.sf(lo), dist.sf(hi)
@@ -168,7 +170,7 @@ def _truncated(spec: tuple[Any, float, float], u: float) -> float:
     else:
         flo, fhi = dist.cdf(lo), dist.cdf(hi)
         x = dist.ppf(flo + u * (fhi - flo))
-    return float(min(max(x, lo), hi))
+    return np.minimum(np.maximum(x, lo), hi)
 
 
 @dataclass(frozen=True)
@@ -290,11 +292,13 @@ class Population:
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x5EED]))
         e = rng.standard_normal((self.size, len(names)))
         z = e @ np.linalg.cholesky(self.correlation).T if names else e
+        u = stats.norm.cdf(z)
+        columns = [_truncated(self.distributions[n], u[:, j]) for j, n in enumerate(names)]
         out = []
         for i in range(self.size):
             values = dict(self.constants)
-            for j, n in enumerate(names):
-                values[n] = _truncated(self.distributions[n], float(stats.norm.cdf(z[i, j])))
+            for n, column in zip(names, columns):
+                values[n] = float(column[i])
             out.append(SampledParticipant(i, values, self.base, f"{self.name}-{i:04d}"))  # type: ignore[arg-type]
         return tuple(out)
 
