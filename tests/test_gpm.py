@@ -62,17 +62,37 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("case", CASES)
-@pytest.mark.parametrize("step", ["bb", "adaptive", "newton"])
-def test_converged_solution_equals_ipopt(p1, case, step):
+@pytest.fixture(scope="module")
+def ipopt_case():
+    """A case's OCP, references, initial state, IPOPT problem and IPOPT's solution, built and solved once for
+    the module: the three step rules are each checked against the same reference solution of the same case."""
     from fesmpc.control.reference_nlp import IpoptOCP
 
-    th0, om0, a0, ref, umax = case
-    ocp = _ocp(p1, ref * DEG, InputBox(0.0, umax))
-    xdes, udes = _refs(ocp.model, ref * DEG, ocp.N)
-    x0 = np.array([th0 * DEG, om0, a0])
-    ip = IpoptOCP(ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0, u_max=umax)
-    ref_sol = ip.solve(x0, xdes, udes)
+    p1 = load_participant("P1")
+    solved = {}
+
+    def get(case):
+        if case not in solved:
+            th0, om0, a0, ref, umax = case
+            ocp = _ocp(p1, ref * DEG, InputBox(0.0, umax))
+            xdes, udes = _refs(ocp.model, ref * DEG, ocp.N)
+            x0 = np.array([th0 * DEG, om0, a0])
+            ip = IpoptOCP(ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0,
+                          u_max=umax)
+            solved[case] = (ocp, xdes, udes, x0, ip, ip.solve(x0, xdes, udes))
+        ocp, xdes, udes, x0, ip, ref_sol = solved[case]
+        return ocp, xdes.copy(), udes.copy(), x0.copy(), ip, ref_sol
+
+    return get
+
+
+@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("step", ["bb", "adaptive", "newton"])
+def test_converged_solution_equals_ipopt(ipopt_case, case, step):
+    from fesmpc.control.reference_nlp import IpoptOCP
+
+    umax = case[4]
+    ocp, xdes, udes, x0, ip, ref_sol = ipopt_case(case)
     assert ref_sol.success
     max_iter = {"bb": 3000, "adaptive": 40000, "newton": 200}[step]
     sol = solve_ocp(ocp, x0, xdes, udes, options=GradientProjection(max_iter=max_iter, tol=1e-9, step=step))
