@@ -4,6 +4,7 @@ recorded ones (tests/data/report_regression.json, written by tests/data/make_rep
 from __future__ import annotations
 
 import html
+import importlib
 import importlib.util
 import math
 import re
@@ -166,14 +167,18 @@ def test_short_report_fatigue_cells_and_findings_are_the_trials(short_run):
 
 
 # ----------------------------------------------------------------------------------------- full regression
-def test_full_report_numbers_are_the_recorded_ones(tmp_path):
+def test_full_report_numbers_are_the_recorded_ones(tmp_path, monkeypatch, shared_run):
     """Every number of our columns of Tables 4.1-4.3 and the fatigue tables, against the recorded run.
 
     Tolerance: relative ``REL_TOL`` = 1e-6 (with an absolute floor of 1e-12 for numbers near zero). The
     simulations are deterministic, so a rerun on one machine gives the same bits; the tolerance leaves room only
     for floating-point noise of another CPU or library build, and any change of an experiment moves its numbers
     by far more. To regenerate (only for an intended change of the numbers), see the script's docstring.
+
+    The reproduce's trials go through the session's ``shared_run``: run_protocol with the arguments the
+    reproduce passes, run once per session (test_experiments runs 16 of these 30 trials already).
     """
+    monkeypatch.setattr(importlib.import_module("fesmpc.workflows.reproduce"), "run_protocol", shared_run)
     reg = _regression()
     recorded = reg.load()
     assert recorded["config"] == reg.CONFIG  # the file records the run this test repeats
