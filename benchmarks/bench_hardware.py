@@ -28,8 +28,10 @@ PY = sys.executable
 
 def _protocol(folder: Path, seconds: float) -> str:
     path = folder / "long_regulation.toml"
-    path.write_text(f'name = "regulation_{seconds:g}s"\nduration_s = {seconds}\nreference = [[2.0, 40.0]]\n'
-                    f"[windows]\ntransient = [[2.0, 4.0]]\nsteady = [[{min(8.0, seconds / 2)}, {seconds}]]\n")
+    path.write_text(
+        f'name = "regulation_{seconds:g}s"\nduration_s = {seconds}\nreference = [[2.0, 40.0]]\n'
+        f"[windows]\ntransient = [[2.0, 4.0]]\nsteady = [[{min(8.0, seconds / 2)}, {seconds}]]\n"
+    )
     return str(path)
 
 
@@ -40,22 +42,41 @@ def _busy(n: int) -> list[subprocess.Popen]:
 def _session(proto: str, rig: str, folder: Path, priority: bool) -> dict:
     log = folder / f"s{time.monotonic_ns()}.jsonl"
     out = folder / f"o{time.monotonic_ns()}"
-    cmd = [PY, "-m", "fesmpc.cli", "run", proto, "--participant", "P1", "--rig", rig, "--log", str(log),
-           "--out", str(out), "--json"] + (["--realtime-priority"] if priority else [])
+    cmd = [
+        PY,
+        "-m",
+        "fesmpc.cli",
+        "run",
+        proto,
+        "--participant",
+        "P1",
+        "--rig",
+        rig,
+        "--log",
+        str(log),
+        "--out",
+        str(out),
+        "--json",
+    ] + (["--realtime-priority"] if priority else [])
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode not in (0, 3):
         raise RuntimeError(f"session failed ({r.returncode}): {r.stderr[-2000:]}")
     meta = json.loads((out / "metadata.json").read_text())
     kinds = [e["kind"] for e in read_log(log).events]
-    res = {"missed_deadlines": int(meta["timing"]["overruns"]), "stale_samples": kinds.count("sensor_stale"),
-           "stop_reason": meta["stop_reason"],
-           "priority_granted": bool(meta.get("realtime_priority")) and all(
-               g["sched_fifo_priority"] is not None for g in meta["realtime_priority"])}
+    res = {
+        "missed_deadlines": int(meta["timing"]["overruns"]),
+        "stale_samples": kinds.count("sensor_stale"),
+        "stop_reason": meta["stop_reason"],
+        "priority_granted": bool(meta.get("realtime_priority"))
+        and all(g["sched_fifo_priority"] is not None for g in meta["realtime_priority"]),
+    }
     if "rig_io" in meta:
         io = meta["rig_io"]
-        res |= {"decision_to_written_median_us": io["decision_to_written"]["median_us"],
-                "decision_to_written_p99_us": io["decision_to_written"]["p99_us"],
-                "io_max_gap_s": io["max_gap_s"]}
+        res |= {
+            "decision_to_written_median_us": io["decision_to_written"]["median_us"],
+            "decision_to_written_p99_us": io["decision_to_written"]["p99_us"],
+            "io_max_gap_s": io["max_gap_s"],
+        }
     return res
 
 
@@ -63,8 +84,21 @@ def _device_run(proto: str, folder: Path, stimulator: str, priority: bool) -> di
     rig = folder / "rig.toml"
     # the emulated devices always run at real-time priority: they stand in for stimulators and encoders with
     # processors of their own, which the processes competing for this machine's cores do not slow down
-    sim = subprocess.Popen([PY, "-m", "fesmpc.cli", "device-sim", "--stimulator", stimulator, "--rig-file", str(rig),
-                            "--realtime-priority"], stdout=subprocess.PIPE, text=True)
+    sim = subprocess.Popen(
+        [
+            PY,
+            "-m",
+            "fesmpc.cli",
+            "device-sim",
+            "--stimulator",
+            stimulator,
+            "--rig-file",
+            str(rig),
+            "--realtime-priority",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         while True:
             line = sim.stdout.readline()
@@ -78,13 +112,20 @@ def _device_run(proto: str, folder: Path, stimulator: str, priority: bool) -> di
         out, _ = sim.communicate(timeout=10)
     stats = json.loads(out.strip().splitlines()[-1].split("stats ", 1)[1])
     # a trip after the session ended (the port closed) stops nothing: count those that stopped stimulation
-    return res | {"watchdog_trips": stats["watchdog_stops"], "device_max_gap_s": stats["max_gap_s"],
-                  "bad_frames": stats["bad_frames"]}
+    return res | {
+        "watchdog_trips": stats["watchdog_stops"],
+        "device_max_gap_s": stats["max_gap_s"],
+        "bad_frames": stats["bad_frames"],
+    }
 
 
 def _udp_run(proto: str, folder: Path, priority: bool) -> dict:
-    sim = subprocess.Popen([PY, "-m", "fesmpc.runtime.rigsim", "--listen", "127.0.0.1:0", "--quiet"]
-                           + (["--realtime-priority"] if priority else []), stdout=subprocess.PIPE, text=True)
+    sim = subprocess.Popen(
+        [PY, "-m", "fesmpc.runtime.rigsim", "--listen", "127.0.0.1:0", "--quiet"]
+        + (["--realtime-priority"] if priority else []),
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         port = int(sim.stdout.readline().rsplit(":", 1)[1])
         res = _session(proto, f"udp://127.0.0.1:{port}", folder, priority)
@@ -110,8 +151,9 @@ def main() -> None:
             try:
                 for priority in (False, True):
                     tag = f"{load}, {'realtime priority' if priority else 'normal priority'}"
-                    results[f"device ({args.stimulator}), {tag}"] = _device_run(proto, folder, args.stimulator,
-                                                                                priority)
+                    results[f"device ({args.stimulator}), {tag}"] = _device_run(
+                        proto, folder, args.stimulator, priority
+                    )
                     results[f"UDP rig-sim, {tag}"] = _udp_run(proto, folder, priority)
             finally:
                 for h in hogs:
@@ -120,10 +162,18 @@ def main() -> None:
     if args.json:
         print(json.dumps(results, indent=2))
         return
-    print(f"{args.seconds:g} s at 100 Hz, NMPC (5 adaptive iterations), P1; busy = {os.cpu_count()} processes "
-          "spinning beside the session")
-    keys = ("missed_deadlines", "stale_samples", "watchdog_trips", "decision_to_written_median_us",
-            "decision_to_written_p99_us", "priority_granted")
+    print(
+        f"{args.seconds:g} s at 100 Hz, NMPC (5 adaptive iterations), P1; busy = {os.cpu_count()} processes "
+        "spinning beside the session"
+    )
+    keys = (
+        "missed_deadlines",
+        "stale_samples",
+        "watchdog_trips",
+        "decision_to_written_median_us",
+        "decision_to_written_p99_us",
+        "priority_granted",
+    )
     print(f"{'run':52}" + "".join(f"{k.replace('decision_to_written', 'dec->pty'):>18}" for k in keys))
     for name, r in results.items():
         cells = []

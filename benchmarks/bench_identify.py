@@ -60,25 +60,42 @@ def main() -> None:
                 r = identify(battery, FitOptions(segment=seg, sparse_jacobian=sparse))
                 runs.append(r)
             times = [r.elapsed_s for r in runs]
-            rows[label] = {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times),
-                           "simulations": runs[-1].simulations, "samples": runs[-1].samples_simulated,
-                           "Fmax": runs[-1].estimates["Fmax"].value}
+            rows[label] = {
+                "median_s": statistics.median(times),
+                "min_s": min(times),
+                "max_s": max(times),
+                "simulations": runs[-1].simulations,
+                "samples": runs[-1].samples_simulated,
+                "Fmax": runs[-1].estimates["Fmax"].value,
+            }
         one = _one_simulation_s(battery, runs[-1].values)
-    out = {"participant": args.participant, "battery_samples": sum(td.n_samples for td in battery.tests.values()),
-           "fit": rows["sparse"], "dense_jacobian_peer": rows["dense"], "one_battery_simulation_s": one,
-           "ratio_dense_over_sparse": rows["dense"]["median_s"] / rows["sparse"]["median_s"],
-           "fit_in_battery_simulations": rows["sparse"]["median_s"] / one}
+    out = {
+        "participant": args.participant,
+        "battery_samples": sum(td.n_samples for td in battery.tests.values()),
+        "fit": rows["sparse"],
+        "dense_jacobian_peer": rows["dense"],
+        "one_battery_simulation_s": one,
+        "ratio_dense_over_sparse": rows["dense"]["median_s"] / rows["sparse"]["median_s"],
+        "fit_in_battery_simulations": rows["sparse"]["median_s"] / one,
+    }
     if args.json:
         print(json.dumps(out, indent=2))
         return
     f, d = rows["sparse"], rows["dense"]
     print(f"battery: {out['battery_samples']} samples (6 tests, {args.participant}, exact leg with sensor noise)")
-    print(f"fesmpc identify fit: median {f['median_s']:.2f} s (min {f['min_s']:.2f}, max {f['max_s']:.2f}) over "
-          f"{args.repeats} runs; {f['simulations']} model simulations of a test unit, {f['samples'] / 1e6:.2f} M samples")
-    print(f"peer, dense finite-difference Jacobian: median {d['median_s']:.2f} s; {d['simulations']} simulations; "
-          f"ratio dense/sparse {out['ratio_dense_over_sparse']:.2f}x (same estimate: Fmax {f['Fmax']:.3f} vs {d['Fmax']:.3f} N)")
-    print(f"one simulation of the whole battery: {1e3 * one:.1f} ms median; the fit costs "
-          f"{out['fit_in_battery_simulations']:.0f} of them")
+    print(
+        f"fesmpc identify fit: median {f['median_s']:.2f} s (min {f['min_s']:.2f}, max {f['max_s']:.2f}) over "
+        f"{args.repeats} runs; {f['simulations']} model simulations of a test unit, {f['samples'] / 1e6:.2f} M samples"
+    )
+    print(
+        f"peer, dense finite-difference Jacobian: median {d['median_s']:.2f} s; {d['simulations']} simulations; "
+        f"ratio dense/sparse {out['ratio_dense_over_sparse']:.2f}x "
+        f"(same estimate: Fmax {f['Fmax']:.3f} vs {d['Fmax']:.3f} N)"
+    )
+    print(
+        f"one simulation of the whole battery: {1e3 * one:.1f} ms median; the fit costs "
+        f"{out['fit_in_battery_simulations']:.0f} of them"
+    )
 
 
 if __name__ == "__main__":

@@ -35,8 +35,15 @@ from fesmpc.runtime.loop import EmergencyStop, SessionOptions, run_session
 from fesmpc.runtime.monitor import MonitorConfig, MonitorServer
 from fesmpc.runtime.rig import SimulatedRig
 
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 class _Rig(SimulatedRig):
@@ -68,8 +75,9 @@ def stop_latency(runs: int) -> dict:
     ctrl = NMPC.for_participant(p1, model=model, iterations=5)
     click_ms, request_ms = [], []
     with MonitorServer(MonitorConfig(port=0)) as mon, sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=shutil.which("chromium") or "/usr/bin/chromium",
-                                     args=CHROMIUM_ARGS)
+        browser = pw.chromium.launch(
+            executable_path=shutil.which("chromium") or "/usr/bin/chromium", args=CHROMIUM_ARGS
+        )
         page = browser.new_page(viewport={"width": 1400, "height": 820})
         page.goto(mon.local_url)
         _status(page, "WAITING")
@@ -78,13 +86,21 @@ def stop_latency(runs: int) -> dict:
             feed = mon.begin({"participant": "P1", "protocol": "bench", "controller": "nmpc"})
             reached = []
             request = feed.request_stop
-            feed.request_stop = lambda reason, _r=request: (reached.append(time.time()), _r(reason))
+            feed.request_stop = lambda reason, _r=request, _seen=reached: (_seen.append(time.time()), _r(reason))
             out = {}
 
-            def session():
+            def session(rig=rig, feed=feed, out=out):
                 try:
-                    run_session(rig, StateEstimator(p1.params.Ta, 0.01, 0.02), ctrl, ref, 3000, p1.stimulation,
-                                taps=[feed], options=SessionOptions(realtime=True, stop_sources=(feed,)))
+                    run_session(
+                        rig,
+                        StateEstimator(p1.params.Ta, 0.01, 0.02),
+                        ctrl,
+                        ref,
+                        3000,
+                        p1.stimulation,
+                        taps=[feed],
+                        options=SessionOptions(realtime=True, stop_sources=(feed,)),
+                    )
                 except EmergencyStop as err:
                     out["stop"] = str(err)
 
@@ -153,9 +169,14 @@ def _figures(res) -> dict:
     s = res.series
     lat = s.lateness[np.isfinite(s.lateness)] * 1e3
     rw = s.latency[np.isfinite(s.latency)] * 1e3
-    return {"samples": len(s), "missed_deadlines": int(res.metadata["timing"]["overruns"]),
-            "lateness_median_ms": float(np.median(lat)), "lateness_p99_ms": float(np.percentile(lat, 99)),
-            "lateness_max_ms": float(np.max(lat)), "read_to_write_p99_ms": float(np.percentile(rw, 99))}
+    return {
+        "samples": len(s),
+        "missed_deadlines": int(res.metadata["timing"]["overruns"]),
+        "lateness_median_ms": float(np.median(lat)),
+        "lateness_p99_ms": float(np.percentile(lat, 99)),
+        "lateness_max_ms": float(np.max(lat)),
+        "read_to_write_p99_ms": float(np.percentile(rw, 99)),
+    }
 
 
 def stalled_page(seconds: float, priority: bool) -> dict:
@@ -163,13 +184,16 @@ def stalled_page(seconds: float, priority: bool) -> dict:
     under SCHED_FIFO, as ``--realtime-priority``)."""
     with tempfile.TemporaryDirectory() as tmp:
         proto = Path(tmp) / "long_regulation.toml"
-        proto.write_text(f'name = "regulation_{seconds:g}s"\nduration_s = {seconds}\nreference = [[5.0, 40.0]]\n'
-                         f"[windows]\ntransient = [[5.0, 10.0]]\nsteady = [[10.0, {seconds}]]\n")
+        proto.write_text(
+            f'name = "regulation_{seconds:g}s"\nduration_s = {seconds}\nreference = [[5.0, 40.0]]\n'
+            f"[windows]\ntransient = [[5.0, 10.0]]\nsteady = [[10.0, {seconds}]]\n"
+        )
         cfg = RunConfig(protocol=str(proto), participant="P1", realtime=True, realtime_priority=priority)
         run(RunConfig(protocol=str(proto), participant="P1"))  # compiled code loaded before either is timed
         with MonitorServer(MonitorConfig(port=0)) as mon:
-            clients = subprocess.Popen([sys.executable, "-c", CLIENTS, str(mon.port), str(seconds + 1)],
-                                       stdout=subprocess.PIPE, text=True)
+            clients = subprocess.Popen(
+                [sys.executable, "-c", CLIENTS, str(mon.port), str(seconds + 1)], stdout=subprocess.PIPE, text=True
+            )
             time.sleep(1.0)  # both clients connected before the session starts
             monitored = run(cfg, monitor=mon)
             client_stats = json.loads(clients.communicate(timeout=seconds + 30)[0])
@@ -180,9 +204,14 @@ def stalled_page(seconds: float, priority: bool) -> dict:
         if e["kind"].startswith("monitor_"):
             kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
     behind = sum(int(e["detail"].split()[0]) for e in monitored.events if e["kind"] == "monitor_behind")
-    return {"with_monitor_and_stalled_page": m, "without_monitor": p,
-            "ratio_lateness_p99": m["lateness_p99_ms"] / p["lateness_p99_ms"], "clients": client_stats,
-            "monitor_events": kinds, "samples_not_handed_to_the_monitor": behind}
+    return {
+        "with_monitor_and_stalled_page": m,
+        "without_monitor": p,
+        "ratio_lateness_p99": m["lateness_p99_ms"] / p["lateness_p99_ms"],
+        "clients": client_stats,
+        "monitor_events": kinds,
+        "samples_not_handed_to_the_monitor": behind,
+    }
 
 
 if __name__ == "__main__":
@@ -191,8 +220,12 @@ if __name__ == "__main__":
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--skip-stop", action="store_true")
     ap.add_argument("--skip-stall", action="store_true")
-    ap.add_argument("--priority", choices=("both", "on", "off"), default="both",
-                    help="(b) with the loop under SCHED_FIFO (--realtime-priority), without, or both")
+    ap.add_argument(
+        "--priority",
+        choices=("both", "on", "off"),
+        default="both",
+        help="(b) with the loop under SCHED_FIFO (--realtime-priority), without, or both",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     res = {}
@@ -207,24 +240,41 @@ if __name__ == "__main__":
     if "stop" in res:
         r = res["stop"]
         print(f"(a) STOP clicked in chromium, {r['runs']} real-time sessions (NMPC, 100 Hz):")
-        for key, label in (("click_to_zero", "click -> zero command"), ("request_to_zero", "request at the session -> zero")):
+        for key, label in (
+            ("click_to_zero", "click -> zero command"),
+            ("request_to_zero", "request at the session -> zero"),
+        ):
             v = r[key]
-            print(f"    {label:32} median {v['median_ms']:6.1f} ms   p99 {v['p99_ms']:6.1f} ms   max {v['max_ms']:6.1f} ms")
+            print(
+                f"    {label:32} median {v['median_ms']:6.1f} ms   p99 {v['p99_ms']:6.1f} ms   "
+                f"max {v['max_ms']:6.1f} ms"
+            )
         print("    targets: click -> zero median < 100 ms; request -> zero within one period (10 ms)")
-    for key, how in (("stall", "default scheduling"), ("stall_fifo", "the loop under SCHED_FIFO (--realtime-priority)")):
+    for key, how in (
+        ("stall", "default scheduling"),
+        ("stall_fifo", "the loop under SCHED_FIFO (--realtime-priority)"),
+    ):
         if key not in res:
             continue
         r = res[key]
         m, p = r["with_monitor_and_stalled_page"], r["without_monitor"]
         print(f"(b) {args.seconds:g} s at 100 Hz, NMPC (5 iterations), P1, in-process leg paced in real time, {how}:")
         print(f"    {'':26}{'monitor + stalled page':>24}{'no monitor':>14}")
-        for k in ("samples", "missed_deadlines", "lateness_median_ms", "lateness_p99_ms", "lateness_max_ms",
-                  "read_to_write_p99_ms"):
+        for k in (
+            "samples",
+            "missed_deadlines",
+            "lateness_median_ms",
+            "lateness_p99_ms",
+            "lateness_max_ms",
+            "read_to_write_p99_ms",
+        ):
             print(f"    {k:26}{m[k]:>24.3f}{p[k]:>14.3f}")
         c = r["clients"]
-        print(f"    lateness p99 ratio (monitor / none): {r['ratio_lateness_p99']:.3g}; the reading client got "
-              f"{c['updates'] / c['seconds']:.1f} updates/s ({c['samples'] / c['seconds']:.0f} samples/s); "
-              f"the stalled client connected {c['stalled_connections']} time(s); samples not handed to the "
-              f"monitor: {r['samples_not_handed_to_the_monitor']}")
+        print(
+            f"    lateness p99 ratio (monitor / none): {r['ratio_lateness_p99']:.3g}; the reading client got "
+            f"{c['updates'] / c['seconds']:.1f} updates/s ({c['samples'] / c['seconds']:.0f} samples/s); "
+            f"the stalled client connected {c['stalled_connections']} time(s); samples not handed to the "
+            f"monitor: {r['samples_not_handed_to_the_monitor']}"
+        )
         print(f"    monitor events in the log: {r['monitor_events']}")
         print("    target: 0 missed deadlines with the stalled page")

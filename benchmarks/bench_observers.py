@@ -69,23 +69,35 @@ def main() -> None:
         t = _loop(part, model, ref, n, obs, args.iterations, args.seed)
         active = t[ref.active[:n]]  # samples where the controller solves (regulation on)
         key = obs if obs not in out else "none (again)"
-        out[key] = {"median_us": float(np.median(active) * 1e6), "p99_us": float(np.percentile(active, 99) * 1e6),
-                    "max_us": float(active.max() * 1e6), "n": int(active.size)}
+        out[key] = {
+            "median_us": float(np.median(active) * 1e6),
+            "p99_us": float(np.percentile(active, 99) * 1e6),
+            "max_us": float(active.max() * 1e6),
+            "n": int(active.size),
+        }
     base = out["none"]["median_us"]
-    for key, v in out.items():
+    for v in out.values():
         v["ratio_median_to_chapter"] = v["median_us"] / base
         v["share_of_period_p99"] = v["p99_us"] * 1e-6 / DT_S
     if args.json:
         print(json.dumps(out, indent=1))
         return
-    print(f"{args.participant}, steps protocol, virtual participant seed {args.seed}, {args.iterations} iterations; "
-          "estimator update + controller step per sample")
-    names = {"none": "chapter NMPC", "offset": "offset-free NMPC", "fatigue": "fatigue-aware NMPC",
-             "none (again)": "chapter NMPC (again)"}
+    print(
+        f"{args.participant}, steps protocol, virtual participant seed {args.seed}, {args.iterations} iterations; "
+        "estimator update + controller step per sample"
+    )
+    names = {
+        "none": "chapter NMPC",
+        "offset": "offset-free NMPC",
+        "fatigue": "fatigue-aware NMPC",
+        "none (again)": "chapter NMPC (again)",
+    }
     for key, v in out.items():
-        print(f"  {names[key]:22s} median {v['median_us']:7.1f} us  p99 {v['p99_us']:7.1f} us  "
-              f"x{v['ratio_median_to_chapter']:.2f} of the chapter's median  "
-              f"p99 = {100 * v['share_of_period_p99']:.2f} % of the {DT_S * 1e3:g} ms period")
+        print(
+            f"  {names[key]:22s} median {v['median_us']:7.1f} us  p99 {v['p99_us']:7.1f} us  "
+            f"x{v['ratio_median_to_chapter']:.2f} of the chapter's median  "
+            f"p99 = {100 * v['share_of_period_p99']:.2f} % of the {DT_S * 1e3:g} ms period"
+        )
 
 
 if __name__ == "__main__":

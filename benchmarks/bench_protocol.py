@@ -29,7 +29,9 @@ if __name__ == "__main__":
     nmpc, st = _time("nmpc", args.repeats)
     pid, _ = _time("pid", args.repeats)
     print("steps protocol (35 s, 3500 samples, P1, exact plant at 1 kHz)")
-    print(f"  NMPC, 5 adaptive iterations: median {statistics.median(nmpc):.3f} s, worst {max(nmpc):.3f} s "
-          f"(target < 1 s); NMPC step median {st['median']:.0f} us, p99 {st['p99']:.0f} us")
+    print(
+        f"  NMPC, 5 adaptive iterations: median {statistics.median(nmpc):.3f} s, worst {max(nmpc):.3f} s "
+        f"(target < 1 s); NMPC step median {st['median']:.0f} us, p99 {st['p99']:.0f} us"
+    )
     print(f"  PID (loop + plant + estimator only): median {statistics.median(pid):.3f} s")
     print(f"  ratio NMPC / PID wall time: {statistics.median(nmpc) / statistics.median(pid):.1f}x")

@@ -26,12 +26,28 @@ from fesmpc.studies import ResultStore, run_study, study_from_dict
 
 
 def _study(n: int, protocol: str, root: Path, name: str):
-    return study_from_dict({
-        "name": name, "protocols": [protocol], "plant": "virtual", "model": "nominal", "seeds": [0],
-        "population": {"name": name, "base": "P1", "size": n, "seed": 11,
-                       "parameters": {"Fmax": {"dist": "normal", "mean": 1161.4, "sd": 80.0, "low": 950.0, "high": 1400.0},
-                                      "Ta": {"dist": "lognormal", "median": 0.16, "sigma": 0.15}}},
-        "controller": [{"kind": "nmpc", "iterations": 5}]}, name, root)
+    return study_from_dict(
+        {
+            "name": name,
+            "protocols": [protocol],
+            "plant": "virtual",
+            "model": "nominal",
+            "seeds": [0],
+            "population": {
+                "name": name,
+                "base": "P1",
+                "size": n,
+                "seed": 11,
+                "parameters": {
+                    "Fmax": {"dist": "normal", "mean": 1161.4, "sd": 80.0, "low": 950.0, "high": 1400.0},
+                    "Ta": {"dist": "lognormal", "median": 0.16, "sigma": 0.15},
+                },
+            },
+            "controller": [{"kind": "nmpc", "iterations": 5}],
+        },
+        name,
+        root,
+    )
 
 
 def _rss_kb(pid: int) -> tuple[int, int]:
@@ -53,15 +69,50 @@ def _children(pid: int) -> list[int]:
 def _cluster(folder: Path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     sched = folder / "scheduler.json"
-    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                               "--port", "0", "--no-dashboard", "--scheduler-file", str(sched)], env=env, cwd=folder,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                "0",
+                "--no-dashboard",
+                "--scheduler-file",
+                str(sched),
+            ],
+            env=env,
+            cwd=folder,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
     while not sched.exists():
         time.sleep(0.1)
     address = json.loads(sched.read_text())["address"]
-    procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
-                                   "--nworkers", "2", "--no-dashboard", "--host", "127.0.0.1"], env=env, cwd=folder,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    procs.append(
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_worker",
+                address,
+                "--nthreads",
+                "1",
+                "--nworkers",
+                "2",
+                "--no-dashboard",
+                "--host",
+                "127.0.0.1",
+            ],
+            env=env,
+            cwd=folder,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    )
     from distributed import Client
 
     with Client(address, timeout=30) as c:
@@ -76,9 +127,15 @@ def _timed(st, out: Path, **kw) -> dict:
     wall = time.perf_counter() - t0
     rows = ResultStore(out).rows()
     busy = sum(r["elapsed_s"] for r in rows)
-    return {"mode": run.mode, "trials": run.ran, "wall_s": wall, "trials_per_s": run.ran / wall,
-            "trial_s_median": sorted(r["elapsed_s"] for r in rows)[len(rows) // 2], "busy_s": busy,
-            "failed": run.failed}
+    return {
+        "mode": run.mode,
+        "trials": run.ran,
+        "wall_s": wall,
+        "trials_per_s": run.ran / wall,
+        "trial_s_median": sorted(r["elapsed_s"] for r in rows)[len(rows) // 2],
+        "busy_s": busy,
+        "failed": run.failed,
+    }
 
 
 def _memory(st, out: Path, address: str, procs: list) -> dict:
@@ -105,11 +162,17 @@ def _memory(st, out: Path, address: str, procs: list) -> dict:
     t.join()
     n = len(samples)
     first, last = samples[max(0, n // 10)], samples[-1]
-    return {"trials": run.ran, "failed": run.failed, "driver_rss_MB_at_10pct": first[1] / 1024,
-            "driver_rss_MB_at_end": last[1] / 1024, "driver_peak_MB": max(s[1] for s in samples) / 1024,
-            "worker_rss_MB_at_10pct": [w / 1024 for w in first[2]], "worker_rss_MB_at_end": [w / 1024 for w in last[2]],
-            "worker_peak_MB": max((max(s[2]) for s in samples if s[2]), default=0) / 1024,
-            "driver_maxrss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {
+        "trials": run.ran,
+        "failed": run.failed,
+        "driver_rss_MB_at_10pct": first[1] / 1024,
+        "driver_rss_MB_at_end": last[1] / 1024,
+        "driver_peak_MB": max(s[1] for s in samples) / 1024,
+        "worker_rss_MB_at_10pct": [w / 1024 for w in first[2]],
+        "worker_rss_MB_at_end": [w / 1024 for w in last[2]],
+        "worker_peak_MB": max((max(s[2]) for s in samples if s[2]), default=0) / 1024,
+        "driver_maxrss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 def main() -> None:
@@ -127,10 +190,12 @@ def main() -> None:
         try:
             res["dask2"] = _timed(st, root / "dask", scheduler=address)
             if args.memory_trials:
-                (root / "short.toml").write_text('name = "short"\nduration_s = 3.0\nreference = [[0.5, 40.0]]\n'
-                                                 "[windows]\nsteady = [[1.5, 3.0]]\n")
-                res["memory"] = _memory(_study(args.memory_trials, "short.toml", root, "long"), root / "long",
-                                        address, procs)
+                (root / "short.toml").write_text(
+                    'name = "short"\nduration_s = 3.0\nreference = [[0.5, 40.0]]\n[windows]\nsteady = [[1.5, 3.0]]\n'
+                )
+                res["memory"] = _memory(
+                    _study(args.memory_trials, "short.toml", root, "long"), root / "long", address, procs
+                )
         finally:
             for p in reversed(procs):
                 p.terminate()
@@ -148,14 +213,19 @@ def main() -> None:
     print(f"single process:  {one:.2f} trials/s (median trial {res['single']['trial_s_median']:.2f} s)")
     for k, name in (("local2", "2 local workers"), ("dask2", "2-worker Dask cluster")):
         r = res[k]
-        print(f"{name}: {r['trials_per_s']:.2f} trials/s, speedup {r['speedup']:.2f}x "
-              f"(efficiency {50 * r['speedup']:.0f} %), overhead {100 * r['overhead_fraction']:.1f} % of the trial time")
+        print(
+            f"{name}: {r['trials_per_s']:.2f} trials/s, speedup {r['speedup']:.2f}x "
+            f"(efficiency {50 * r['speedup']:.0f} %), overhead {100 * r['overhead_fraction']:.1f} % of the trial time"
+        )
     if "memory" in res:
         m = res["memory"]
-        print(f"memory over a {m['trials']}-trial study on the Dask cluster: driver {m['driver_rss_MB_at_10pct']:.0f} MB at "
-              f"10 % -> {m['driver_rss_MB_at_end']:.0f} MB at the end (peak {m['driver_peak_MB']:.0f} MB); workers "
-              f"{', '.join(f'{v:.0f}' for v in m['worker_rss_MB_at_10pct'])} MB -> "
-              f"{', '.join(f'{v:.0f}' for v in m['worker_rss_MB_at_end'])} MB (peak {m['worker_peak_MB']:.0f} MB)")
+        print(
+            f"memory over a {m['trials']}-trial study on the Dask cluster: "
+            f"driver {m['driver_rss_MB_at_10pct']:.0f} MB at "
+            f"10 % -> {m['driver_rss_MB_at_end']:.0f} MB at the end (peak {m['driver_peak_MB']:.0f} MB); workers "
+            f"{', '.join(f'{v:.0f}' for v in m['worker_rss_MB_at_10pct'])} MB -> "
+            f"{', '.join(f'{v:.0f}' for v in m['worker_rss_MB_at_end'])} MB (peak {m['worker_peak_MB']:.0f} MB)"
+        )
 
 
 if __name__ == "__main__":

@@ -65,15 +65,19 @@ def _unescape_payload(frame: bytes, first: int, proto: str) -> bytes:
     while i < end:
         byte = frame[i]
         if byte in (0xF0, 0x0F):
-            raise AssertionError(f"{proto}: byte {i} is a raw 0x{byte:02X} inside the frame "
-                                 f"(must be sent as 81 {byte ^ 0x55:02X}): {frame.hex(' ')}")
+            raise AssertionError(
+                f"{proto}: byte {i} is a raw 0x{byte:02X} inside the frame "
+                f"(must be sent as 81 {byte ^ 0x55:02X}): {frame.hex(' ')}"
+            )
         if byte == 0x81:
             if i + 1 >= end:
                 raise AssertionError(f"{proto}: escape byte 81 at byte {i} has nothing after it: {frame.hex(' ')}")
             value = frame[i + 1] ^ 0x55
             if value not in _SPECIAL:
-                raise AssertionError(f"{proto}: byte {i}: 81 {frame[i + 1]:02X} escapes 0x{value:02X}, which "
-                                     f"needs no escape (a raw 0x81 or a wrong escape): {frame.hex(' ')}")
+                raise AssertionError(
+                    f"{proto}: byte {i}: 81 {frame[i + 1]:02X} escapes 0x{value:02X}, which "
+                    f"needs no escape (a raw 0x81 or a wrong escape): {frame.hex(' ')}"
+                )
             out.append(value)
             i += 2
         else:
@@ -86,8 +90,9 @@ def _check_ends(frame: bytes, minimum: int, proto: str) -> None:
     if not isinstance(frame, (bytes, bytearray)):
         raise AssertionError(f"{proto}: frame must be bytes, got {type(frame).__name__}")  # noqa: TRY004
     if len(frame) < minimum:
-        raise AssertionError(f"{proto}: frame of {len(frame)} bytes is shorter than the minimum {minimum}: "
-                             f"{bytes(frame).hex(' ')}")
+        raise AssertionError(
+            f"{proto}: frame of {len(frame)} bytes is shorter than the minimum {minimum}: {bytes(frame).hex(' ')}"
+        )
     if frame[0] != 0xF0:
         raise AssertionError(f"{proto}: first byte is 0x{frame[0]:02X}, not the start byte F0: {frame.hex(' ')}")
     if frame[-1] != 0x0F:
@@ -96,8 +101,10 @@ def _check_ends(frame: bytes, minimum: int, proto: str) -> None:
 
 def _header_field(frame: bytes, index: int, name: str, proto: str) -> int:
     if frame[index] != 0x81:
-        raise AssertionError(f"{proto}: {name} at byte {index} is not sent stuffed (0x{frame[index]:02X} where "
-                             f"the escape byte 81 must be): {frame.hex(' ')}")
+        raise AssertionError(
+            f"{proto}: {name} at byte {index} is not sent stuffed (0x{frame[index]:02X} where "
+            f"the escape byte 81 must be): {frame.hex(' ')}"
+        )
     return frame[index + 1] ^ 0x55
 
 
@@ -128,12 +135,14 @@ def check_sm2_frame(frame: bytes) -> tuple[int, int, bytes]:
     stuffed = frame[5:-1]
     payload = _unescape_payload(frame, 5, proto)
     if length != len(stuffed):
-        raise AssertionError(f"{proto}: LEN is {length} but the stuffed payload has {len(stuffed)} bytes: "
-                             f"{frame.hex(' ')}")
+        raise AssertionError(
+            f"{proto}: LEN is {length} but the stuffed payload has {len(stuffed)} bytes: {frame.hex(' ')}"
+        )
     expected = _crc8_poly07(stuffed)
     if crc != expected:
-        raise AssertionError(f"{proto}: CRC is 0x{crc:02X}, the stuffed payload's CRC-8 is 0x{expected:02X}: "
-                             f"{frame.hex(' ')}")
+        raise AssertionError(
+            f"{proto}: CRC is 0x{crc:02X}, the stuffed payload's CRC-8 is 0x{expected:02X}: {frame.hex(' ')}"
+        )
     if len(payload) < 2:
         raise AssertionError(f"{proto}: payload of {len(payload)} bytes has no packet number and command")
     return payload[0], payload[1], payload[2:]
@@ -167,12 +176,15 @@ def check_sm4_frame(frame: bytes) -> tuple[int, int, bytes]:
     stuffed = frame[9:-1]
     payload = _unescape_payload(frame, 9, proto)
     if length != len(frame):
-        raise AssertionError(f"{proto}: LEN is {length} but the frame has {len(frame)} bytes "
-                             f"(stuffed payload {len(stuffed)} + 10): {frame.hex(' ')}")
+        raise AssertionError(
+            f"{proto}: LEN is {length} but the frame has {len(frame)} bytes "
+            f"(stuffed payload {len(stuffed)} + 10): {frame.hex(' ')}"
+        )
     expected = _crc16_xmodem(stuffed)
     if crc != expected:
-        raise AssertionError(f"{proto}: CRC is 0x{crc:04X}, the stuffed payload's CRC-16/XMODEM is "
-                             f"0x{expected:04X}: {frame.hex(' ')}")
+        raise AssertionError(
+            f"{proto}: CRC is 0x{crc:04X}, the stuffed payload's CRC-16/XMODEM is 0x{expected:04X}: {frame.hex(' ')}"
+        )
     if len(payload) < 2:
         raise AssertionError(f"{proto}: payload of {len(payload)} bytes has no command word")
     word = payload[0] << 8 | payload[1]
@@ -182,16 +194,16 @@ def check_sm4_frame(frame: bytes) -> tuple[int, int, bytes]:
 def make_sm2_frame(number: int, command: int, data: bytes = b"") -> bytes:
     """Build a ScienceMode2 frame (``number``: packet number 0-255; ``command``: 0-255; ``data``: bytes)."""
     stuffed = _escape(bytes((number, command)) + bytes(data))
-    return (b"\xf0" + bytes((0x81, _crc8_poly07(stuffed) ^ 0x55, 0x81, len(stuffed) ^ 0x55)) + stuffed
-            + b"\x0f")
+    return b"\xf0" + bytes((0x81, _crc8_poly07(stuffed) ^ 0x55, 0x81, len(stuffed) ^ 0x55)) + stuffed + b"\x0f"
 
 
 def make_sm4_frame(command: int, number: int, data: bytes = b"") -> bytes:
     """Build a ScienceMode4 frame (``command``: 0-1023; ``number``: packet number 0-63; ``data``: bytes)."""
     stuffed = _escape(((number << 10) | command).to_bytes(2, "big") + bytes(data))
     length, crc = len(stuffed) + 10, _crc16_xmodem(stuffed)
-    header = bytes((0x81, (length >> 8) ^ 0x55, 0x81, (length & 0xFF) ^ 0x55,
-                    0x81, (crc >> 8) ^ 0x55, 0x81, (crc & 0xFF) ^ 0x55))
+    header = bytes(
+        (0x81, (length >> 8) ^ 0x55, 0x81, (length & 0xFF) ^ 0x55, 0x81, (crc >> 8) ^ 0x55, 0x81, (crc & 0xFF) ^ 0x55)
+    )
     return b"\xf0" + header + stuffed + b"\x0f"
 
 
@@ -221,7 +233,7 @@ def split_frames(stream: bytes) -> tuple[list[bytes], bytes, bytes]:
             outside += stream[start:i]
             start = i
         elif byte == 0x0F:
-            pieces.append(bytes(stream[start:i + 1]))
+            pieces.append(bytes(stream[start : i + 1]))
             start = -1
         i += 1
     return pieces, bytes(outside), (bytes(stream[start:]) if start >= 0 else b"")

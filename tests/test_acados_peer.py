@@ -44,8 +44,14 @@ def test_command_line_reports_the_status(monkeypatch, capsys):
 
 
 def test_settings_are_checked():
-    for bad in (dict(mode="newton"), dict(mode="rti", max_iter=3), dict(mode="sqp2", max_iter=5),
-                dict(mode="sqp", max_iter=0), dict(tol=0.0), dict(hpipm_mode="FAST")):
+    for bad in (
+        dict(mode="newton"),
+        dict(mode="rti", max_iter=3),
+        dict(mode="sqp2", max_iter=5),
+        dict(mode="sqp", max_iter=0),
+        dict(tol=0.0),
+        dict(hpipm_mode="FAST"),
+    ):
         with pytest.raises(InputError):
             AcadosSettings(**bad)
     assert AcadosSettings("sqp2").sqp_iterations == 2 and AcadosSettings("rti").sqp_iterations == 1
@@ -76,8 +82,7 @@ def ipopt(p1, converged):
     from fesmpc.control.reference_nlp import IpoptOCP
 
     part, model = p1
-    return IpoptOCP(model, N=N, dt=DT, Q=part.Q, R=part.R, P=converged.P, u_min=0.0, u_max=converged.u_max,
-                    tol=1e-12)
+    return IpoptOCP(model, N=N, dt=DT, Q=part.Q, R=part.R, P=converged.P, u_min=0.0, u_max=converged.u_max, tol=1e-12)
 
 
 def _references(model, k0=10):
@@ -115,8 +120,11 @@ def _cases(model):
     th40 = math.radians(40.0)
     a40 = model.equilibrium(th40)[0]
     out = []
-    for name, x0, ref_deg in (("upper", [th40 + 0.02, 0.05, a40], 10.0), ("lower", [th40, 0.0, 0.8], 40.0),
-                              ("inactive", [th40 + 0.02, 0.05, a40], 40.0)):
+    for name, x0, ref_deg in (
+        ("upper", [th40 + 0.02, 0.05, a40], 10.0),
+        ("lower", [th40, 0.0, 0.8], 40.0),
+        ("inactive", [th40 + 0.02, 0.05, a40], 40.0),
+    ):
         th = math.radians(ref_deg)
         a = model.equilibrium(th)[0]
         out.append((name, np.array(x0), np.tile([th, 0.0, a], (N + 1, 1)), np.full(N + 1, a)))

@@ -4,23 +4,29 @@ from __future__ import annotations
 
 import math
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
 from fesmpc.analysis import MISSING, plot_comparison, plot_fatigue, plot_trial, save_figure, tables, write_report
-from fesmpc.results.chapter import CHAPTER
 from fesmpc.results import Metrics, TimeSeries, TrialResult
+from fesmpc.results.chapter import CHAPTER
 
 DEG = 180 / math.pi
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 # ----------------------------------------------------------------------------------------- synthetic results
-def series(duration: float = 3.0, *, dt: float = 0.01, ref_deg: float = 40.0, rest: float = 0.5,
-           true_activation: bool = True, phase: float = 0.0) -> TimeSeries:
+def series(
+    duration: float = 3.0,
+    *,
+    dt: float = 0.01,
+    ref_deg: float = 40.0,
+    rest: float = 0.5,
+    true_activation: bool = True,
+    phase: float = 0.0,
+) -> TimeSeries:
     t = np.arange(0.0, duration, dt)
     theta = np.deg2rad(90.0 - 50.0 * (1 - np.exp(-np.clip(t - rest, 0, None))) + np.sin(3 * t + phase))
     theta_ref = np.where(t >= rest, np.deg2rad(ref_deg), np.nan)
@@ -28,9 +34,21 @@ def series(duration: float = 3.0, *, dt: float = 0.01, ref_deg: float = 40.0, re
     a_est = 0.9 * u
     nan = np.full_like(t, np.nan)
     return TimeSeries(
-        t=t, theta=theta, theta_true=theta, theta_ref=theta_ref, omega_est=np.gradient(theta, t), a_est=a_est,
-        a_true=0.95 * u if true_activation else nan, mu_true=np.ones_like(t), u_cmd=u, u=u, current_mA=15 + 55 * u,
-        torque=np.zeros_like(t), step_time=np.full_like(t, 5e-5), cost=nan, iterations=np.full_like(t, 3.0),
+        t=t,
+        theta=theta,
+        theta_true=theta,
+        theta_ref=theta_ref,
+        omega_est=np.gradient(theta, t),
+        a_est=a_est,
+        a_true=0.95 * u if true_activation else nan,
+        mu_true=np.ones_like(t),
+        u_cmd=u,
+        u=u,
+        current_mA=15 + 55 * u,
+        torque=np.zeros_like(t),
+        step_time=np.full_like(t, 5e-5),
+        cost=nan,
+        iterations=np.full_like(t, 3.0),
     )
 
 
@@ -47,21 +65,62 @@ def metrics(transient=(14.0,), ssrms=(1.0,), *, current=40.0, ntt=None, peak=Non
     return Metrics(list(transient), list(ssrms), current, dict(step), ntt, peak)
 
 
-def result(participant="P1", protocol="regulation", plant="virtual", controller="nmpc", seed=0, *, m=None,
-           s=None, pre=None, post=None, **meta) -> TrialResult:
-    md = {"participant": participant, "protocol": protocol, "plant": plant, "controller": controller,
-          "seed": seed, "controller_settings": {}, **meta}
+def result(
+    participant="P1",
+    protocol="regulation",
+    plant="virtual",
+    controller="nmpc",
+    seed=0,
+    *,
+    m=None,
+    s=None,
+    pre=None,
+    post=None,
+    **meta,
+) -> TrialResult:
+    md = {
+        "participant": participant,
+        "protocol": protocol,
+        "plant": plant,
+        "controller": controller,
+        "seed": seed,
+        "controller_settings": {},
+        **meta,
+    }
     return TrialResult(s if s is not None else series(), m if m is not None else metrics(), md, pre, post)
 
 
-def fatigue_pair(participant="P1", *, nmpc_ssrms=6.0, pid_ssrms=3.5, nmpc_current=50.0, pid_current=56.0,
-                 nmpc_ntt=19.0, pid_ntt=14.0, plant="virtual"):
-    nmpc = result(participant, "fatigue", plant, "nmpc", s=series(6.0),
-                  m=metrics(ssrms=(nmpc_ssrms,), current=nmpc_current, ntt=nmpc_ntt, peak=70.0),
-                  pre=isometric(2.0, 70.0, 0.0), post=isometric(30.0, 70.0, 0.03))
-    pid = result(participant, "fatigue", plant, "pid", s=series(6.0, phase=1.0),
-                 m=metrics(ssrms=(pid_ssrms,), current=pid_current, ntt=pid_ntt, peak=74.0),
-                 pre=isometric(2.0, 74.0, 0.0), post=isometric(30.0, 74.0, 0.05))
+def fatigue_pair(
+    participant="P1",
+    *,
+    nmpc_ssrms=6.0,
+    pid_ssrms=3.5,
+    nmpc_current=50.0,
+    pid_current=56.0,
+    nmpc_ntt=19.0,
+    pid_ntt=14.0,
+    plant="virtual",
+):
+    nmpc = result(
+        participant,
+        "fatigue",
+        plant,
+        "nmpc",
+        s=series(6.0),
+        m=metrics(ssrms=(nmpc_ssrms,), current=nmpc_current, ntt=nmpc_ntt, peak=70.0),
+        pre=isometric(2.0, 70.0, 0.0),
+        post=isometric(30.0, 70.0, 0.03),
+    )
+    pid = result(
+        participant,
+        "fatigue",
+        plant,
+        "pid",
+        s=series(6.0, phase=1.0),
+        m=metrics(ssrms=(pid_ssrms,), current=pid_current, ntt=pid_ntt, peak=74.0),
+        pre=isometric(2.0, 74.0, 0.0),
+        post=isometric(30.0, 74.0, 0.05),
+    )
     return nmpc, pid
 
 
@@ -133,8 +192,10 @@ def test_plot_comparison_overlays_with_default_labels():
     assert fig.get_suptitle() == "P1, regulation"
     # labels distinguish results of the same plant; explicit labels are checked
     fig2 = plot_comparison([result(controller="nmpc"), result(controller="pid")], title="T")
-    assert {ln.get_label() for ln in fig2.axes[1].get_lines()} == {"virtual participant, NMPC",
-                                                                   "virtual participant, PID"}
+    assert {ln.get_label() for ln in fig2.axes[1].get_lines()} == {
+        "virtual participant, NMPC",
+        "virtual participant, PID",
+    }
     assert fig2.get_suptitle() == "T"
     with pytest.raises(ValueError, match="one entry per result"):
         plot_comparison([sim, exp], labels=["only one"])
@@ -221,8 +282,12 @@ def test_report_cells(tmp_path):
     assert (md_path.name, html_path.name) == ("report.md", "report.html")
     md = md_path.read_text()
     cols = md_row(md, "Table 4.2", "metric, window")
-    assert cols[:4] == ["metric, window", "P1: chapter (experiment)", "P1: ours (virtual participant)",
-                        "P1: ours (exact model)"]
+    assert cols[:4] == [
+        "metric, window",
+        "P1: chapter (experiment)",
+        "P1: ours (virtual participant)",
+        "P1: ours (exact model)",
+    ]
     assert cols[4:7] == ["P2: chapter (experiment)", "P2: ours (virtual participant)", "P2: ours (exact model)"]
     row = md_row(md, "Table 4.2", "SSRMS 10–15 s [deg]")
     assert row[1:] == ["1.15", MISSING, MISSING, "0.920", "0.810", "0.100"]
@@ -238,8 +303,10 @@ def test_report_cells(tmp_path):
 
 
 def test_report_header_and_html_is_standalone_and_escaped(tmp_path):
-    rs = [result("<P&4>", "regulation", "virtual", versions={"fesmpc": "0.1.0", "numpy": "2.0"}),
-          result("P1", "regulation", "exact", seed=7)]
+    rs = [
+        result("<P&4>", "regulation", "virtual", versions={"fesmpc": "0.1.0", "numpy": "2.0"}),
+        result("P1", "regulation", "exact", seed=7),
+    ]
     md_path, html_path = write_report(tmp_path, rs)
     html_text, md = html_path.read_text(), md_path.read_text()
     assert html_text.startswith("<!DOCTYPE html>") and "<style>" in html_text
@@ -253,18 +320,26 @@ def test_report_header_and_html_is_standalone_and_escaped(tmp_path):
     assert again[0].read_bytes() == md_path.read_bytes() and again[1].read_bytes() == html_path.read_bytes()
 
 
-@pytest.mark.parametrize("case, overall, verdicts", [
-    ("chapter-like", "findings hold for P1, virtual participant: 3 of 3 hold", ["holds"] * 3),
-    ("reversed", "findings do not hold for P1, virtual participant: 1 of 3 hold",
-     ["does not hold", "holds", "does not hold"]),
-])
+@pytest.mark.parametrize(
+    "case, overall, verdicts",
+    [
+        ("chapter-like", "findings hold for P1, virtual participant: 3 of 3 hold", ["holds"] * 3),
+        (
+            "reversed",
+            "findings do not hold for P1, virtual participant: 1 of 3 hold",
+            ["does not hold", "holds", "does not hold"],
+        ),
+    ],
+)
 def test_fatigue_findings_are_computed(tmp_path, case, overall, verdicts):
     if case == "chapter-like":
-        pair = fatigue_pair(nmpc_ssrms=6.0, pid_ssrms=3.5, nmpc_current=50.0, pid_current=56.0,
-                            nmpc_ntt=19.0, pid_ntt=14.0)
+        pair = fatigue_pair(
+            nmpc_ssrms=6.0, pid_ssrms=3.5, nmpc_current=50.0, pid_current=56.0, nmpc_ntt=19.0, pid_ntt=14.0
+        )
     else:
-        pair = fatigue_pair(nmpc_ssrms=3.0, pid_ssrms=4.0, nmpc_current=50.0, pid_current=56.0,
-                            nmpc_ntt=12.0, pid_ntt=14.0)
+        pair = fatigue_pair(
+            nmpc_ssrms=3.0, pid_ssrms=4.0, nmpc_current=50.0, pid_current=56.0, nmpc_ntt=12.0, pid_ntt=14.0
+        )
     t = tables(pair)["fatigue"]["P1"]
     assert t["chapter"]["nmpc"]["ntt_s"] == 19.1 and t["exact"] is None
     assert t["virtual"]["findings"]["all_hold"] is (case == "chapter-like")
@@ -277,7 +352,11 @@ def test_fatigue_findings_are_computed(tmp_path, case, overall, verdicts):
     row = md_row(md, "Fatigue, P1, virtual participant", "NT-T integral, post-regulation test [s]")
     assert row[1:] == (["19.0", "14.0"] if case == "chapter-like" else ["12.0", "14.0"]) + ["19.1", "14.2"]
     assert md_row(md, "Fatigue, P1, virtual participant", "peak torque, pre-regulation test [N m]")[1:] == [
-        "70.0", "74.0", "69.6", "73.9"]
+        "70.0",
+        "74.0",
+        "69.6",
+        "73.9",
+    ]
 
 
 def test_fatigue_without_pid_cannot_be_checked(tmp_path):
@@ -288,15 +367,21 @@ def test_fatigue_without_pid_cannot_be_checked(tmp_path):
 
 
 def test_computation_time(tmp_path):
-    rs = [result(m=metrics(step_us={"mean": 40.0, "median": 30.0, "p99": 100.0, "max": 400.0})),
-          result(plant="exact", m=metrics(step_us={"mean": 60.0, "median": 50.0, "p99": 200.0, "max": 300.0})),
-          result(controller="pid", m=metrics(step_us={"mean": 1.0, "median": 1.0, "p99": 1.0, "max": 1.0}))]
+    rs = [
+        result(m=metrics(step_us={"mean": 40.0, "median": 30.0, "p99": 100.0, "max": 400.0})),
+        result(plant="exact", m=metrics(step_us={"mean": 60.0, "median": 50.0, "p99": 200.0, "max": 300.0})),
+        result(controller="pid", m=metrics(step_us={"mean": 1.0, "median": 1.0, "p99": 1.0, "max": 1.0})),
+    ]
     ct = tables(rs)["computation_time"]
     assert ct["chapter_mean_ms"] == 2.0 and len(ct["trials"]) == 2
     assert ct["summary_us"] == {"mean": 50.0, "median": 40.0, "p99": 200.0, "max": 400.0}
     md = write_report(tmp_path, rs)[0].read_text()
     assert md_row(md, "NMPC time per controller step", "ours: all 2 NMPC trial(s)")[1:] == [
-        "0.0500", "0.0400", "0.200", "0.400"]
+        "0.0500",
+        "0.0400",
+        "0.200",
+        "0.400",
+    ]
     assert md_row(md, "NMPC time per controller step", "chapter (average)")[1:] == ["2.0"] + [MISSING] * 3
     timing = {"mean": 20.0, "median": 18.0, "p99": 35.0, "max": 90.0, "source": "bench, 1200 steps"}
     assert tables(rs, timing=timing)["computation_time"]["summary_us"]["p99"] == 35.0
@@ -325,6 +410,7 @@ def test_every_figure_is_referenced_in_both_files(tmp_path):
 
 def test_save_figure_closes_pyplot_figures(tmp_path):
     import matplotlib.pyplot as plt  # a dependency of fesmpc
+
     fig, axes = plt.subplots(3, 1)
     assert plot_trial(result(), ax=axes) is fig
     assert fig.number in plt.get_fignums()
@@ -342,8 +428,9 @@ def test_step_time_stats_leave_out_samples_without_a_controller_step():
     fields = {name: getattr(s, name) for name in s.__dataclass_fields__} | {"step_time": st}
     stats = step_time_stats_us(TimeSeries(**fields))
     kept = st[on & np.isfinite(st)] * 1e6
-    assert stats == pytest.approx({"mean": kept.mean(), "median": np.median(kept),
-                                   "p99": np.percentile(kept, 99), "max": kept.max()})
+    assert stats == pytest.approx(
+        {"mean": kept.mean(), "median": np.median(kept), "p99": np.percentile(kept, 99), "max": kept.max()}
+    )
 
 
 def test_report_says_the_virtual_participant_is_calibrated(tmp_path):
@@ -352,8 +439,10 @@ def test_report_says_the_virtual_participant_is_calibrated(tmp_path):
 
     from fesmpc.model.participants import builtin_participants, load_participant
 
-    note = ("The virtual participant's 3 % static parameter spread was chosen so that its steady-state offsets are "
-            "of the chapter's order: that column is calibrated to the chapter, not predicted.")
+    note = (
+        "The virtual participant's 3 % static parameter spread was chosen so that its steady-state offsets are "
+        "of the chapter's order: that column is calibrated to the chapter, not predicted."
+    )
     md_path, html_path = write_report(tmp_path, window_results())
     paragraphs = md_path.read_text().split("\n\n")
     intro = next(i for i, p in enumerate(paragraphs) if p.startswith("The chapter's numbers are its experiments"))

@@ -1,9 +1,8 @@
 """The benchmark compares like with like: its gradient projection and IPOPT solve the same OCP each step."""
 
 import casadi  # noqa: F401 - a test dependency (the IPOPT peer): missing, it is a failure, not a skip
-import pytest
-
 import numpy as np
+import pytest
 
 from fesmpc.bench import BenchConfig, _fixed_work, fixed_work_iterations, format_table, run_benchmark, step_time_stats
 

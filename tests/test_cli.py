@@ -33,10 +33,16 @@ def test_solve_json_is_the_apis_solution():
     model = KneeModel(part.params)
     ref = math.radians(30.0)
     a_eq, u_eq = model.equilibrium(ref)
-    ocp = OCP(model, QuadraticCost(part.Q, part.R, model.terminal_weight(ref, part.Q, part.R)),
-              InputBox(0.0, min(1.0, part.stimulation.u_max)), 50, 0.01)
+    ocp = OCP(
+        model,
+        QuadraticCost(part.Q, part.R, model.terminal_weight(ref, part.Q, part.R)),
+        InputBox(0.0, min(1.0, part.stimulation.u_max)),
+        50,
+        0.01,
+    )
     sol = GPMSolver(ocp, GradientProjection(max_iter=25)).solve(
-        np.array([math.radians(60.0), 0.0, 0.0]), np.tile([ref, 0.0, a_eq], (51, 1)), np.full(51, u_eq))
+        np.array([math.radians(60.0), 0.0, 0.0]), np.tile([ref, 0.0, a_eq], (51, 1)), np.full(51, u_eq)
+    )
     assert d["J"] == pytest.approx(sol.J, rel=1e-12) and d["iterations"] == sol.iterations == 25
     assert d["J"] < d["J_initial"] and len(d["u"]) == 50 and len(d["theta_deg"]) == 51
     assert np.allclose(d["u"], sol.u, atol=1e-12) and d["theta_deg"][0] == pytest.approx(60.0)
@@ -44,8 +50,7 @@ def test_solve_json_is_the_apis_solution():
 
 
 def test_solve_to_a_tolerance_reports_convergence():
-    r = _cli("solve", "--participant", "P1", "--theta0", "40", "--ref", "20", "--tol", "1e-6", "--step", "bb",
-             "--json")
+    r = _cli("solve", "--participant", "P1", "--theta0", "40", "--ref", "20", "--tol", "1e-6", "--step", "bb", "--json")
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["status"] == "converged" and d["grad_norm"] <= 1e-6 and d["iterations"] < 10_000
@@ -60,8 +65,7 @@ def test_solve_rejects_an_unreachable_reference():
 def session_log(tmp_path_factory):
     folder = tmp_path_factory.mktemp("log")
     log, out = folder / "s.jsonl", folder / "run"
-    r = _cli("run", str(DATA / "short.toml"), "--participant", "P1", "--log", str(log), "--out", str(out),
-             "--json")
+    r = _cli("run", str(DATA / "short.toml"), "--participant", "P1", "--log", str(log), "--out", str(out), "--json")
     assert r.returncode == 0, r.stderr
     return log, out, json.loads(r.stdout)
 

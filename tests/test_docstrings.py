@@ -22,8 +22,15 @@ MODULES = _modules()
 
 
 def test_discovery_finds_every_layer():
-    for expected in ("fesmpc.cli", "fesmpc.bench", "fesmpc.runtime.udp", "fesmpc.workflows.reproduce",
-                     "fesmpc.control.constant", "fesmpc.results.metrics", "fesmpc.plant.leg"):
+    for expected in (
+        "fesmpc.cli",
+        "fesmpc.bench",
+        "fesmpc.runtime.udp",
+        "fesmpc.workflows.reproduce",
+        "fesmpc.control.constant",
+        "fesmpc.results.metrics",
+        "fesmpc.plant.leg",
+    ):
         assert expected in MODULES
 
 
@@ -60,6 +67,10 @@ def test_parameters_are_documented(qualname, obj):
         params = inspect.signature(fn).parameters
     except (TypeError, ValueError):
         return
-    missing = [p for p in params if p not in ("self", "cls", "args", "kwargs")
-               and not re.search(rf"(^|[\s,`]){re.escape(p)}([\s,:`]|$)", doc, re.MULTILINE)]
+    missing = [
+        p
+        for p in params
+        if p not in ("self", "cls", "args", "kwargs")
+        and not re.search(rf"(^|[\s,`]){re.escape(p)}([\s,:`]|$)", doc, re.MULTILINE)
+    ]
     assert not missing, f"{qualname}: parameters not documented: {missing}"

@@ -12,6 +12,8 @@ import time
 
 import pytest
 import serial
+
+from fesmpc.devices.emulators import FaultSpec, P24Emulator, RehaStim2Emulator
 from framecheck import (
     check_sm2_frame,
     check_sm4_frame,
@@ -19,8 +21,6 @@ from framecheck import (
     make_sm4_frame,
     split_frames,
 )
-
-from fesmpc.devices.emulators import FaultSpec, P24Emulator, RehaStim2Emulator
 
 # ScienceMode2 command numbers (protocol description v1.24, section 3)
 INIT, INIT_ACK, UNKNOWN, WATCHDOG, GET_MODE = 1, 2, 3, 4, 10
@@ -144,8 +144,7 @@ def test_sm2_channel_list_mode_acks_modes_parameters_and_pulses(sm2):
     assert sm2_request(wire, 9, STOP_CLM) == (9, STOP_CLM + 1, b"\x00")
     assert emu.stop_acked and not emu.stimulating and emu.mode == "start" and emu.current_mA == (0.0,) * 8
     # after a stop, the channel list must be initialised again
-    assert sm2_request(wire, 10, START_CLM, clm_start((200, 20), (200, 20))) == (10, START_CLM + 1,
-                                                                                  bytes((s8(-3),)))
+    assert sm2_request(wire, 10, START_CLM, clm_start((200, 20), (200, 20))) == (10, START_CLM + 1, bytes((s8(-3),)))
     pulses = emu.pulse_times
     gaps = [b - a for a, b in itertools.pairwise(pulses)]
     assert len(pulses) >= 6 and all(g == pytest.approx(0.020, abs=1e-9) for g in gaps)
@@ -311,6 +310,7 @@ def test_p24_mid_level_by_hand():
 
 def test_p24_driven_by_science_mode_4():
     import science_mode_4 as sm4  # a dependency of fesmpc
+
     logging.getLogger().setLevel(logging.WARNING)
     seen: list[float] = []
 

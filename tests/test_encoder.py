@@ -9,8 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from fesmpc.devices.base import DeviceError, Sensor
 from fesmpc.devices.emulators.encoder import FAULT_KINDS, EncoderEmulator
@@ -57,13 +56,18 @@ def test_crc8_check_value():
     assert smbus_bitwise(b"12\xb34\xb5\xb678\xb9") == crc8(b"123456789") == crc8_bitwise(b"123456789")
 
 
-@pytest.mark.parametrize("payload, fields", [
-    ("ENC,0,0,0,0", EncoderLine(0, 0, 0, 0)),
-    ("ENC,1,2000,-3,65", EncoderLine(1, 2000, -3, 65)),
-    ("ENC,4294967295,4294967295,-2147483648,127,2147483647",
-     EncoderLine(2**32 - 1, 2**32 - 1, -(2**31), 127, 2**31 - 1)),
-    ("ENC,17,34000,2147483647,1,-5", EncoderLine(17, 34000, 2**31 - 1, 1, -5)),
-])
+@pytest.mark.parametrize(
+    "payload, fields",
+    [
+        ("ENC,0,0,0,0", EncoderLine(0, 0, 0, 0)),
+        ("ENC,1,2000,-3,65", EncoderLine(1, 2000, -3, 65)),
+        (
+            "ENC,4294967295,4294967295,-2147483648,127,2147483647",
+            EncoderLine(2**32 - 1, 2**32 - 1, -(2**31), 127, 2**31 - 1),
+        ),
+        ("ENC,17,34000,2147483647,1,-5", EncoderLine(17, 34000, 2**31 - 1, 1, -5)),
+    ],
+)
 def test_known_lines(payload, fields):
     line = line_by_hand(payload)
     assert parse_line(line) == fields
@@ -75,29 +79,32 @@ def test_a_literal_line():
     assert crc8_bitwise(b"ENC,1,2,-3,65,17") == 0x27
 
 
-@pytest.mark.parametrize("line, why", [
-    (line_by_hand("ENC,1,2,3,0")[:-2] + b"\n", "end"),  # no \r
-    (line_by_hand("ENC,1,2,3,0").replace(b"*", b"#"), "end"),
-    (b"$ENC,1,2,3,0*" + b"%02x" % crc8_bitwise(b"ENC,1,2,3,0") + b"\r\n", "upper-case"),  # 'a'..'f' refused
-    (line_by_hand("ENC,1,2,3"), "fields"),
-    (line_by_hand("ENC,1,2,3,0,4,5"), "fields"),
-    (line_by_hand("ENC,01,2,3,0"), "canonical"),
-    (line_by_hand("ENC,1,2,+3,0"), "canonical"),
-    (line_by_hand("ENC,1,2,-0,0"), "canonical"),
-    (line_by_hand("ENC,1,2, 3,0"), "canonical"),
-    (line_by_hand("ENC,1,2,3_0,0"), "canonical"),
-    (line_by_hand("ENC,4294967296,2,3,0"), "outside"),
-    (line_by_hand("ENC,1,2,2147483648,0"), "outside"),
-    (line_by_hand("ENC,1,2,3,128"), "reserved"),
-    (line_by_hand("ENC,1,2,3,256"), "outside"),
-    (line_by_hand("ENX,1,2,3,0"), "start"),
-    (line_by_hand("ENC,1,2,3,0").replace(b"*", b"*0"), "end"),
-    ("$ENC,1,2,3,0*00\r\n", "bytes"),
-    (b"$ENC,1,2,\xb3,0*00\r\n", "ASCII"),
-    (b"$ENC," + b"1" * 70 + b"*00\r\n", "longer"),
-    (b"", "start"),
-    (b"\r\n", "start"),
-])
+@pytest.mark.parametrize(
+    "line, why",
+    [
+        (line_by_hand("ENC,1,2,3,0")[:-2] + b"\n", "end"),  # no \r
+        (line_by_hand("ENC,1,2,3,0").replace(b"*", b"#"), "end"),
+        (b"$ENC,1,2,3,0*" + b"%02x" % crc8_bitwise(b"ENC,1,2,3,0") + b"\r\n", "upper-case"),  # 'a'..'f' refused
+        (line_by_hand("ENC,1,2,3"), "fields"),
+        (line_by_hand("ENC,1,2,3,0,4,5"), "fields"),
+        (line_by_hand("ENC,01,2,3,0"), "canonical"),
+        (line_by_hand("ENC,1,2,+3,0"), "canonical"),
+        (line_by_hand("ENC,1,2,-0,0"), "canonical"),
+        (line_by_hand("ENC,1,2, 3,0"), "canonical"),
+        (line_by_hand("ENC,1,2,3_0,0"), "canonical"),
+        (line_by_hand("ENC,4294967296,2,3,0"), "outside"),
+        (line_by_hand("ENC,1,2,2147483648,0"), "outside"),
+        (line_by_hand("ENC,1,2,3,128"), "reserved"),
+        (line_by_hand("ENC,1,2,3,256"), "outside"),
+        (line_by_hand("ENX,1,2,3,0"), "start"),
+        (line_by_hand("ENC,1,2,3,0").replace(b"*", b"*0"), "end"),
+        ("$ENC,1,2,3,0*00\r\n", "bytes"),
+        (b"$ENC,1,2,\xb3,0*00\r\n", "ASCII"),
+        (b"$ENC," + b"1" * 70 + b"*00\r\n", "longer"),
+        (b"", "start"),
+        (b"\r\n", "start"),
+    ],
+)
 def test_malformed_lines_are_refused(line, why):
     with pytest.raises(EncoderProtocolError, match=why):
         parse_line(line)
@@ -155,11 +162,11 @@ def test_fuzz_one_character_changed_is_always_caught(line, data):
     how = data.draw(st.sampled_from(["substitute", "insert", "delete"]))
     if how == "substitute":
         c = data.draw(st.integers(0, 255).filter(lambda b: b != line[i]))
-        mutated = line[:i] + bytes([c]) + line[i + 1:]
+        mutated = line[:i] + bytes([c]) + line[i + 1 :]
     elif how == "insert":
         mutated = line[:i] + bytes([data.draw(st.integers(0, 255))]) + line[i:]
     else:
-        mutated = line[:i] + line[i + 1:]
+        mutated = line[:i] + line[i + 1 :]
     with pytest.raises(EncoderProtocolError):
         parse_line(mutated)
 
@@ -218,12 +225,14 @@ def test_serial_encoder_is_a_sensor():
 @pytest.mark.parametrize("offset_deg, invert", [(0.0, False), (10.0, False), (120.0, True)])
 def test_angle_conversion(offset_deg, invert):
     angle = Angle(0.0)
-    with EncoderEmulator(angle, counts_per_rev=CPR, offset_deg=offset_deg, invert=invert) as emu, \
-            SerialEncoder(emu.port, counts_per_rev=CPR, offset_deg=offset_deg, invert=invert) as enc:
+    with (
+        EncoderEmulator(angle, counts_per_rev=CPR, offset_deg=offset_deg, invert=invert) as emu,
+        SerialEncoder(emu.port, counts_per_rev=CPR, offset_deg=offset_deg, invert=invert) as enc,
+    ):
         for deg in (2.0, 30.0, 45.03, 89.99, 110.0):
             angle.rad = math.radians(deg)
             n = enc.lines
-            assert wait_for(lambda: enc.lines >= n + 3)  # lines sent after the change
+            assert wait_for(lambda n=n: enc.lines >= n + 3)  # lines sent after the change
             got = math.degrees(enc.read().value)
             assert abs(got - deg) <= 0.045 + 1e-9  # half a count of 0.09 deg
     res = 360.0 / CPR
@@ -258,8 +267,10 @@ def test_stale_after_the_stream_stops(rig):
 
 def test_a_sample_older_than_stale_after_is_stale():
     angle = Angle(20.0)
-    with EncoderEmulator(angle, rate_hz=10) as emu, \
-            SerialEncoder(emu.port, counts_per_rev=CPR, stale_after_s=0.02) as enc:
+    with (
+        EncoderEmulator(angle, rate_hz=10) as emu,
+        SerialEncoder(emu.port, counts_per_rev=CPR, stale_after_s=0.02) as enc,
+    ):
         assert wait_for(lambda: enc.lines >= 1)
         n = enc.lines
         assert wait_for(lambda: enc.lines > n)
@@ -360,12 +371,15 @@ def test_zero_times_out_without_an_answer(rig):
 
 def test_torque_field():
     torque = [12.5]
-    with EncoderEmulator(Angle(30.0), torque_source=lambda: torque[0], torque_Nm_per_count=0.01,
-                         torque_offset_counts=100) as emu, \
-            SerialEncoder(emu.port, counts_per_rev=CPR, torque_Nm_per_count=0.01, torque_offset_counts=100) as enc:
+    with (
+        EncoderEmulator(
+            Angle(30.0), torque_source=lambda: torque[0], torque_Nm_per_count=0.01, torque_offset_counts=100
+        ) as emu,
+        SerialEncoder(emu.port, counts_per_rev=CPR, torque_Nm_per_count=0.01, torque_offset_counts=100) as enc,
+    ):
         tq = enc.torque()
         assert isinstance(tq, Sensor) and tq.quantity == "torque"
-        assert wait_for(lambda: enc.lines >= 2)
+        assert wait_for(lambda enc=enc: enc.lines >= 2)
         a, t = enc.read(), tq.read()
         assert a.fresh and t.fresh and t.seq == a.seq  # each view has its own freshness
         assert t.value == pytest.approx(12.5, abs=0.005)
@@ -375,8 +389,10 @@ def test_torque_field():
 
 
 def test_sequence_and_device_time_unwrap():
-    with EncoderEmulator(Angle(30.0), seq0=2**32 - 3, t0_us=2**32 - 1000) as emu, \
-            SerialEncoder(emu.port, counts_per_rev=CPR) as enc:
+    with (
+        EncoderEmulator(Angle(30.0), seq0=2**32 - 3, t0_us=2**32 - 1000) as emu,
+        SerialEncoder(emu.port, counts_per_rev=CPR) as enc,
+    ):
         seqs, times = [], []
         deadline = time.monotonic() + 1.0
         while len(seqs) < 8 and time.monotonic() < deadline:
@@ -417,7 +433,7 @@ def test_clean_shutdown_leaks_no_thread_or_fd():
         emu = EncoderEmulator(Angle(30.0)).start()
         enc = SerialEncoder(emu.port, counts_per_rev=CPR)
         enc.start()
-        assert wait_for(lambda: enc.lines >= 2)
+        assert wait_for(lambda enc=enc: enc.lines >= 2)
         enc.close()
         enc.close()  # twice is fine
         emu.stop()
@@ -436,9 +452,24 @@ def test_firmware_lines_on_the_host(tmp_path, torque):
     """The sketch's own decoding, timer path, zero command and line formatting, built with g++ against stub
     Arduino headers (docs/firmware/host_check): every line it writes parses, with the expected fields."""
     exe = tmp_path / "host_check"
-    subprocess.run(["g++", "-std=gnu++17", "-Wall", "-Werror", "-D__IMXRT1062__", f"-DWITH_TORQUE={torque}",
-                    "-I", str(FIRMWARE / "host_check"), str(FIRMWARE / "host_check" / "host_main.cpp"),
-                    "-o", str(exe)], check=True, capture_output=True, timeout=120)
+    subprocess.run(
+        [
+            "g++",
+            "-std=gnu++17",
+            "-Wall",
+            "-Werror",
+            "-D__IMXRT1062__",
+            f"-DWITH_TORQUE={torque}",
+            "-I",
+            str(FIRMWARE / "host_check"),
+            str(FIRMWARE / "host_check" / "host_main.cpp"),
+            "-o",
+            str(exe),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
     out = subprocess.run([str(exe)], check=True, capture_output=True, timeout=10).stdout
     lines = [parse_line(raw) for raw in out.splitlines(keepends=True)]
     assert [(x.seq, x.count) for x in lines[:6]] == [(k, 5 * (k + 1)) for k in range(6)]  # 5 edges a sample

@@ -3,7 +3,6 @@ against the numbers recorded from the full reproduce (tests/data/report_regressi
 
 import importlib.util
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -125,8 +124,26 @@ def test_result_folder_round_trip_and_no_silent_overwrite(tmp_path):
 
 
 def test_cli_run_json(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "run", "steps", "--participant", "P1", "--plant", "exact",
-                        "--controller", "nmpc", "--iterations", "2", "--json"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fesmpc.cli",
+            "run",
+            "steps",
+            "--participant",
+            "P1",
+            "--plant",
+            "exact",
+            "--controller",
+            "nmpc",
+            "--iterations",
+            "2",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert len(d["transient_rms_deg"]) == 3 and len(d["ssrms_deg"]) == 3
@@ -140,8 +157,11 @@ def test_cli_run_json(tmp_path):
 
 def test_cli_run_refuses_non_empty_out(tmp_path):
     (tmp_path / "x").write_text("keep me")
-    r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "run", "regulation", "--out", str(tmp_path)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "fesmpc.cli", "run", "regulation", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "exists and is not empty" in r.stderr and "Traceback" not in r.stderr
     assert (tmp_path / "x").read_text() == "keep me"
 
@@ -154,16 +174,19 @@ def test_cli_run_bad_protocol_file(tmp_path):
     assert "field `reference[0]`" in r.stderr and "cannot hold 100.000 deg" in r.stderr
 
 
-@pytest.mark.parametrize("field, value, message", [
-    ("iterations", 0, r"`iterations` must be an integer in \[1, 1000\], got 0"),
-    ("iterations", True, r"`iterations` must be an integer"),
-    ("seed", -1, r"`seed` must be a non-negative integer, got -1"),
-    ("plant", "rigid", r"`plant` must be one of exact, virtual, got 'rigid'"),
-    ("controller", "mpc", r"`controller` must be one of .*got 'mpc'"),
-    ("fallback", "lqr", r"`fallback` must be 'none' or 'pid', got 'lqr'"),
-    ("rig_spin_ms", 5.0, r"`rig_spin_ms` must be in \[0, 5\) ms .*got 5.0"),
-    ("rig_spin_ms", float("nan"), r"`rig_spin_ms` must be in \[0, 5\) ms"),
-])
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("iterations", 0, r"`iterations` must be an integer in \[1, 1000\], got 0"),
+        ("iterations", True, r"`iterations` must be an integer"),
+        ("seed", -1, r"`seed` must be a non-negative integer, got -1"),
+        ("plant", "rigid", r"`plant` must be one of exact, virtual, got 'rigid'"),
+        ("controller", "mpc", r"`controller` must be one of .*got 'mpc'"),
+        ("fallback", "lqr", r"`fallback` must be 'none' or 'pid', got 'lqr'"),
+        ("rig_spin_ms", 5.0, r"`rig_spin_ms` must be in \[0, 5\) ms .*got 5.0"),
+        ("rig_spin_ms", float("nan"), r"`rig_spin_ms` must be in \[0, 5\) ms"),
+    ],
+)
 def test_run_config_names_the_bad_field(field, value, message):
     with pytest.raises(ValueError, match=message):
         RunConfig(**{field: value})

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import math
 
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from fesmpc.runtime.wire import (
     HEADER,
@@ -27,10 +26,12 @@ def _valid_datagrams() -> st.SearchStrategy[bytes]:
     f = st.floats(allow_nan=True, allow_infinity=True, width=64)
     u32 = st.integers(0, 2**32 - 1)
     return st.one_of(
-        st.builds(lambda seq, k, u, flags: encode_command(seq, k, u, flags, stamp_ns=1), u32, u32, f,
-                  st.integers(0, 255)),
-        st.builds(lambda seq, k, t, a, tq, c: encode_sensor(seq, k, t, a, tq, c, 0, stamp_ns=1), u32, u32, f, f,
-                  f, u32),
+        st.builds(
+            lambda seq, k, u, flags: encode_command(seq, k, u, flags, stamp_ns=1), u32, u32, f, st.integers(0, 255)
+        ),
+        st.builds(
+            lambda seq, k, t, a, tq, c: encode_sensor(seq, k, t, a, tq, c, 0, stamp_ns=1), u32, u32, f, f, f, u32
+        ),
     )
 
 
@@ -54,7 +55,7 @@ def test_arbitrary_bytes_raise_only_protocol_error(data):
     except ProtocolError:
         return
     # whatever decodes has the magic, the version and exactly its type's size, and re-encodes to its fields
-    assert data[:len(MAGIC)] == MAGIC and len(data) in SIZES.values()
+    assert data[: len(MAGIC)] == MAGIC and len(data) in SIZES.values()
     assert _same(decode(encode(msg)), msg)
 
 
@@ -63,7 +64,7 @@ def test_arbitrary_bytes_raise_only_protocol_error(data):
 def test_a_mutated_datagram_is_rejected_or_decodes_to_exactly_its_fields(datagram, data):
     i = data.draw(st.integers(0, len(datagram) - 1))
     b = data.draw(st.integers(0, 255))
-    mutated = datagram[:i] + bytes([b]) + datagram[i + 1:]
+    mutated = datagram[:i] + bytes([b]) + datagram[i + 1 :]
     try:
         msg = decode(mutated)
     except ProtocolError:
@@ -129,7 +130,7 @@ def test_sm4_frames_the_library_builds_are_valid(frame):
 def test_a_sm4_frame_with_any_byte_changed_is_never_taken(frame, data):
     i = data.draw(st.integers(0, len(frame) - 1))
     b = data.draw(st.integers(0, 255).filter(lambda v: v != frame[i]))
-    assert not sm4_frame_is_valid(frame[:i] + bytes([b]) + frame[i + 1:])
+    assert not sm4_frame_is_valid(frame[:i] + bytes([b]) + frame[i + 1 :])
 
 
 @FUZZ

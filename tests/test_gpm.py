@@ -12,7 +12,8 @@ from fesmpc.model import KneeModel, check_derivative, load_participant
 DEG = math.pi / 180
 
 
-def _ocp(part, theta_ref=40 * DEG, bounds=InputBox(), N=50, dt=0.01):
+def _ocp(part, theta_ref=40 * DEG, bounds=None, N=50, dt=0.01):
+    bounds = InputBox() if bounds is None else bounds
     model = KneeModel(part.params)
     P = model.terminal_weight(theta_ref, part.Q, part.R)
     return OCP(model, QuadraticCost(part.Q, part.R, P), bounds, N, dt)
@@ -21,7 +22,7 @@ def _ocp(part, theta_ref=40 * DEG, bounds=InputBox(), N=50, dt=0.01):
 def _refs(model, theta_ref, N, varying=False):
     angles = np.full(N + 1, theta_ref)
     if varying:  # per-stage references: a step in the middle of the horizon
-        angles[N // 2:] = theta_ref - 10 * DEG
+        angles[N // 2 :] = theta_ref - 10 * DEG
     a = np.array([model.equilibrium(t)[0] for t in angles])
     return np.column_stack([angles, np.zeros(N + 1), a]), a
 
@@ -48,17 +49,19 @@ def test_gradient_matches_finite_differences(participant, rng, varying):
         x0 = np.array([rng.uniform(0.3, 1.5), rng.uniform(-1, 1), rng.uniform(0, 0.6)])
         u = rng.uniform(0, 1, ocp.N)
         J, g = solver.cost_and_gradient(x0, xdes, udes, u)
-        assert J == pytest.approx(_numpy_cost(ocp.model, x0, u, xdes, udes, ocp.cost.Q, ocp.cost.R, ocp.cost.P, ocp.dt), rel=1e-12)
-        chk = check_derivative(lambda v: solver.cost_and_gradient(x0, xdes, udes, v)[0], g, u, step=1e-4)
+        assert J == pytest.approx(
+            _numpy_cost(ocp.model, x0, u, xdes, udes, ocp.cost.Q, ocp.cost.R, ocp.cost.P, ocp.dt), rel=1e-12
+        )
+        chk = check_derivative(lambda v, x0=x0: solver.cost_and_gradient(x0, xdes, udes, v)[0], g, u, step=1e-4)
         assert chk.max_rel_error < 1e-6, chk.max_rel_error
 
 
 CASES = [
     # (theta0 [deg], omega0, a0, reference [deg], upper bound)  -> bound active / inactive
-    (89.7, 0.0, 0.0, 40, 1.0),    # from rest: saturates at the lower bound later in the horizon
-    (89.7, 0.0, 0.0, 40, 0.3),    # upper bound active for many stages
-    (43.0, 0.2, 0.21, 40, 1.0),   # near the reference: interior
-    (30.0, -0.5, 0.5, 60, 1.0),   # letting the leg fall: lower bound active
+    (89.7, 0.0, 0.0, 40, 1.0),  # from rest: saturates at the lower bound later in the horizon
+    (89.7, 0.0, 0.0, 40, 0.3),  # upper bound active for many stages
+    (43.0, 0.2, 0.21, 40, 1.0),  # near the reference: interior
+    (30.0, -0.5, 0.5, 60, 1.0),  # letting the leg fall: lower bound active
 ]
 
 
@@ -77,8 +80,9 @@ def ipopt_case():
             ocp = _ocp(p1, ref * DEG, InputBox(0.0, umax))
             xdes, udes = _refs(ocp.model, ref * DEG, ocp.N)
             x0 = np.array([th0 * DEG, om0, a0])
-            ip = IpoptOCP(ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0,
-                          u_max=umax)
+            ip = IpoptOCP(
+                ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0, u_max=umax
+            )
             solved[case] = (ocp, xdes, udes, x0, ip, ip.solve(x0, xdes, udes))
         ocp, xdes, udes, x0, ip, ref_sol = solved[case]
         return ocp, xdes.copy(), udes.copy(), x0.copy(), ip, ref_sol
@@ -104,22 +108,27 @@ def test_converged_solution_equals_ipopt(ipopt_case, case, step):
         assert sol.status is SolveStatus.CONVERGED
     if step == "newton":  # second order: a few tens of iterations at most, and IPOPT's inputs (IPOPT to 1e-12)
         assert sol.iterations <= 40, sol.iterations
-        tight = IpoptOCP(ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0,
-                         u_max=umax, tol=1e-12).solve(x0, xdes, udes)
+        tight = IpoptOCP(
+            ocp.model, N=ocp.N, dt=ocp.dt, Q=ocp.cost.Q, R=ocp.cost.R, P=ocp.cost.P, u_min=0.0, u_max=umax, tol=1e-12
+        ).solve(x0, xdes, udes)
         assert np.abs(sol.u - tight.u).max() < 1e-6
         assert sol.J <= tight.J * (1 + 1e-12)
 
 
 def test_bounds_active_in_cases(p1):
     """The cases above really exercise active and inactive bounds."""
-    from fesmpc.control.reference_nlp import IpoptOCP
 
     active = []
     for th0, om0, a0, ref, umax in CASES:
         ocp = _ocp(p1, ref * DEG, InputBox(0.0, umax))
         xdes, udes = _refs(ocp.model, ref * DEG, ocp.N)
-        sol = solve_ocp(ocp, np.array([th0 * DEG, om0, a0]), xdes, udes,
-                        options=GradientProjection(max_iter=3000, tol=1e-9, step="bb"))
+        sol = solve_ocp(
+            ocp,
+            np.array([th0 * DEG, om0, a0]),
+            xdes,
+            udes,
+            options=GradientProjection(max_iter=3000, tol=1e-9, step="bb"),
+        )
         active.append(bool(np.any((sol.u <= 1e-9) | (sol.u >= umax - 1e-9))))
     assert active == [True, True, False, True]
 
@@ -218,10 +227,10 @@ def test_bad_solver_inputs(p1):
 
 CONVERGENCE_CASES = [
     # (theta0 [deg], reference [deg], upper bound): starts at rest
-    (40.0, 20.0, 1.0),   # the adaptive rule used to stall here at a projected gradient norm of 2e-6
-    (89.7, 40.0, 1.0),   # from the rest angle; the lower bound is active later in the horizon
-    (89.7, 40.0, 0.3),   # the upper (input) bound is active
-    (30.0, 60.0, 1.0),   # letting the leg fall: lower bound active
+    (40.0, 20.0, 1.0),  # the adaptive rule used to stall here at a projected gradient norm of 2e-6
+    (89.7, 40.0, 1.0),  # from the rest angle; the lower bound is active later in the horizon
+    (89.7, 40.0, 0.3),  # the upper (input) bound is active
+    (30.0, 60.0, 1.0),  # letting the leg fall: lower bound active
     (60.0, 40.0, 1.0),
 ]
 
@@ -315,8 +324,9 @@ def test_newton_real_time_stops_once_its_step_is_below_the_input_tolerance(p1):
     nxt = once_more.solve(x0, xdes, udes, sol.u)
     assert np.max(np.abs(nxt.u - sol.u)) <= tol
     assert np.max(np.abs(sol.u - best.u)) < 1e-4 and sol.J - best.J <= 1e-8 * best.J
-    at_opt = GPMSolver(ocp, GradientProjection(max_iter=10, step="newton", newton_du_tol=tol)).solve(x0, xdes, udes,
-                                                                                                   best.u)
+    at_opt = GPMSolver(ocp, GradientProjection(max_iter=10, step="newton", newton_du_tol=tol)).solve(
+        x0, xdes, udes, best.u
+    )
     assert at_opt.iterations == 1 and np.array_equal(at_opt.u, best.u)
     with pytest.raises(OCPDefinitionError, match=r"`newton_du_tol` must be a number in \[0, 1\)"):
         GradientProjection(step="newton", newton_du_tol=-1e-6)
@@ -341,8 +351,9 @@ def _gauss_newton_model(solver, x0, xdes, udes, u, h=1e-6):
     return g, H
 
 
-@pytest.mark.parametrize("name,box,fatigue_weight", [("P1", (0.0, 0.3), None), ("P3", (0.1, 0.25), None),
-                                                     ("P2", (0.0, 0.3), 5.0)])
+@pytest.mark.parametrize(
+    "name,box,fatigue_weight", [("P1", (0.0, 0.3), None), ("P3", (0.1, 0.25), None), ("P2", (0.0, 0.3), 5.0)]
+)
 def test_newton_step_is_the_box_constrained_gauss_newton_minimiser(name, box, fatigue_weight, rng):
     """One Newton iteration's step (taken in full) is the minimiser of the Gauss-Newton model within the box,
     as scipy's bounded least squares (BVLS) finds it on the condensed model, from warm starts with many inputs
@@ -350,8 +361,14 @@ def test_newton_step_is_the_box_constrained_gauss_newton_minimiser(name, box, fa
     from scipy.optimize import lsq_linear
 
     part = load_participant(name)
-    ocp = OCP(KneeModel(part.params), QuadraticCost(part.Q, part.R, np.diag([5.0, 0.1, 0.0])), InputBox(*box), 30,
-              0.01, fatigue_weight=fatigue_weight)
+    ocp = OCP(
+        KneeModel(part.params),
+        QuadraticCost(part.Q, part.R, np.diag([5.0, 0.1, 0.0])),
+        InputBox(*box),
+        30,
+        0.01,
+        fatigue_weight=fatigue_weight,
+    )
     xdes, udes = _refs(ocp.model, 40 * DEG, ocp.N, varying=True)
     solver = GPMSolver(ocp, GradientProjection(max_iter=1, step="newton", newton_du_tol=0.0, newton_trials=1))
     full_steps = 0
@@ -362,8 +379,7 @@ def test_newton_step_is_the_box_constrained_gauss_newton_minimiser(name, box, fa
         u = rng.choice([box[0], box[1], 0.5 * (box[0] + box[1])], ocp.N)
         g, H = _gauss_newton_model(solver, x0, xdes, udes, u)
         L = np.linalg.cholesky(H)
-        du_qp = lsq_linear(L.T, -np.linalg.solve(L, g), bounds=(box[0] - u, box[1] - u), method="bvls",
-                           tol=1e-15).x
+        du_qp = lsq_linear(L.T, -np.linalg.solve(L, g), bounds=(box[0] - u, box[1] - u), method="bvls", tol=1e-15).x
         sol = solver.solve(x0, xdes, udes, u)
         if sol.step == 1.0:  # the full step was accepted: u moved by exactly the step
             full_steps += 1
@@ -380,8 +396,14 @@ def test_newton_real_time_never_stops_short_of_the_optimum(r_scale, rng):
     for box, wf in [((0.1, 0.25), 5.0), ((0.0, 0.3), None)]:
         model = KneeModel(part.params)
         R = part.R * r_scale
-        ocp = OCP(model, QuadraticCost(part.Q, R, model.terminal_weight(40 * DEG, part.Q, R)), InputBox(*box), 20,
-                  0.01, fatigue_weight=wf)
+        ocp = OCP(
+            model,
+            QuadraticCost(part.Q, R, model.terminal_weight(40 * DEG, part.Q, R)),
+            InputBox(*box),
+            20,
+            0.01,
+            fatigue_weight=wf,
+        )
         xdes, udes = _refs(model, 40 * DEG, ocp.N, varying=True)
         rt = GPMSolver(ocp, GradientProjection(step="newton", max_iter=20))
         off = GPMSolver(ocp, GradientProjection(step="newton", max_iter=2000, tol=1e-9))

@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from framecheck import check_sm2_frame, check_sm4_frame
 
 from fesmpc.devices.emulators.device_sim import DeviceSim
 from fesmpc.devices.emulators.p24 import SM4_COMMANDS
 from fesmpc.model import KneeModel, load_participant
 from fesmpc.runtime.log import read_log
+from framecheck import check_sm2_frame, check_sm4_frame
 
 DATA = Path(__file__).parent / "data"
 CHECK = {"rehastim2": check_sm2_frame, "p24": check_sm4_frame}
@@ -41,8 +41,21 @@ def sim(device, tmp_path):
 
 
 def _session(tmp_path: Path, protocol: str, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "fesmpc.cli", "run", str(DATA / protocol), "--participant", "P1",
-           "--rig", str(tmp_path / "rig.toml"), "--log", str(tmp_path / "s.jsonl"), "--json", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "fesmpc.cli",
+        "run",
+        str(DATA / protocol),
+        "--participant",
+        "P1",
+        "--rig",
+        str(tmp_path / "rig.toml"),
+        "--log",
+        str(tmp_path / "s.jsonl"),
+        "--json",
+        *extra,
+    ]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -116,8 +129,12 @@ def _stop_times(sim: DeviceSim, device: str, after: float) -> list[float]:
     return times
 
 
-PUSHED = [("rehastim2", "electrode", "device_electrode"), ("rehastim2", "emergency_switch", "device_emergency_switch"),
-          ("rehastim2", "module", "device_module"), ("p24", "electrode", "device_electrode")]
+PUSHED = [
+    ("rehastim2", "electrode", "device_electrode"),
+    ("rehastim2", "emergency_switch", "device_emergency_switch"),
+    ("rehastim2", "module", "device_module"),
+    ("p24", "electrode", "device_electrode"),
+]
 
 
 @pytest.mark.parametrize("device, kind, event", PUSHED)  # overrides the `device` fixture's parameters
@@ -150,8 +167,9 @@ def test_a_refused_or_missing_acknowledgement_stops_the_session(sim, device, tmp
     assert device_events, [e["kind"] for e in events]
     expected = "device_error_ack" if kind == "error_ack" else "device_no_ack"
     assert device_events[0]["kind"] == expected, device_events
-    assert any(e["kind"] in ("stop_not_acknowledged", "rig_stop_not_acknowledged", "rig_stimulator_stopped")
-               for e in events)
+    assert any(
+        e["kind"] in ("stop_not_acknowledged", "rig_stop_not_acknowledged", "rig_stimulator_stopped") for e in events
+    )
     # stimulation ends: by the stop command, or (a device that no longer listens) by its own watchdog
     end = time.monotonic() + 2.5
     while sim.stim.stimulating and time.monotonic() < end:

@@ -49,7 +49,7 @@ def _level_schedule(n: int, steps: list[tuple[float, float]]) -> np.ndarray:
     ``current_mA = [[t_s, mA], ...]``."""
     out = np.zeros(n)
     for t0, c in steps:
-        out[int(round(t0 / DT)):] = c
+        out[int(round(t0 / DT)) :] = c
     return out
 
 
@@ -58,96 +58,129 @@ _HEAD = 'name = "t"\ntest = "{test}"\n'
 
 INVALID_FILES = {
     "locked without angle": (
-        "recruitment", '[[phase]]\nsetup = "locked"\nduration_s = 2.0\n',
-        ["phase.0.angle_deg", "required", "locked"]),
+        "recruitment",
+        '[[phase]]\nsetup = "locked"\nduration_s = 2.0\n',
+        ["phase.0.angle_deg", "required", "locked"],
+    ),
     "release without angle": (
-        "pendulum", '[[phase]]\nsetup = "release"\nduration_s = 2.0\n',
-        ["phase.0.angle_deg", "required", "release"]),
+        "pendulum",
+        '[[phase]]\nsetup = "release"\nduration_s = 2.0\n',
+        ["phase.0.angle_deg", "required", "release"],
+    ),
     "angle with a free leg": (
-        "dynamic", '[[phase]]\nsetup = "free"\nangle_deg = 30.0\nduration_s = 2.0\n',
-        ["phase.0.angle_deg", "free"]),
+        "dynamic",
+        '[[phase]]\nsetup = "free"\nangle_deg = 30.0\nduration_s = 2.0\n',
+        ["phase.0.angle_deg", "free"],
+    ),
     "two schedules": (
         "recruitment",
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\ncurrent_mA = [[0.5, 10.0]]\n'
-        'random = { low_u = 0.1, high_u = 0.4, min_hold_s = 0.2, max_hold_s = 0.5 }\n',
-        ["phase.0", "`random`", "one stimulation schedule", "current_mA and random"]),
+        "random = { low_u = 0.1, high_u = 0.4, min_hold_s = 0.2, max_hold_s = 0.5 }\n",
+        ["phase.0", "`random`", "one stimulation schedule", "current_mA and random"],
+    ),
     "duration with a staircase": (
         "recruitment",
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\n'
-        'staircase = { first_mA = 4.0, step_mA = 4.0, on_s = 1.0, rest_s = 1.0 }\n',
-        ["phase.0", "`duration_s`", "staircase"]),
+        "staircase = { first_mA = 4.0, step_mA = 4.0, on_s = 1.0, rest_s = 1.0 }\n",
+        ["phase.0", "`duration_s`", "staircase"],
+    ),
     "missing duration": (
-        "recruitment", '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\ncurrent_mA = [[0.5, 10.0]]\n',
-        ["phase.0.duration_s", "required"]),
+        "recruitment",
+        '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\ncurrent_mA = [[0.5, 10.0]]\n',
+        ["phase.0.duration_s", "required"],
+    ),
     "decreasing current_mA times": (
         "recruitment",
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 3.0\ncurrent_mA = [[1.0, 10.0], [0.5, 20.0]]\n',
-        ["phase.0.current_mA", "entry 1", "increase", "[0, 3.0)", "got 0.5"]),
+        ["phase.0.current_mA", "entry 1", "increase", "[0, 3.0)", "got 0.5"],
+    ),
     "current_mA time past the phase": (
         "recruitment",
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 3.0\ncurrent_mA = [[3.0, 10.0]]\n',
-        ["phase.0.current_mA", "entry 0", "[0, 3.0)", "got 3.0"]),
+        ["phase.0.current_mA", "entry 0", "[0, 3.0)", "got 3.0"],
+    ),
     "current above 150 mA": (
         "recruitment",
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 3.0\ncurrent_mA = [[0.5, 10.0], [1.0, 151.0]]\n',
-        ["phase.0.current_mA", "entry 1", "[0, 150] mA", "got 151.0"]),
+        ["phase.0.current_mA", "entry 1", "[0, 150] mA", "got 151.0"],
+    ),
     "current_mA entry not a pair": (
         "recruitment",
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 3.0\ncurrent_mA = [[0.5, 10.0, 3.0]]\n',
-        ["phase.0.current_mA", "entry 0", "pair"]),
+        ["phase.0.current_mA", "entry 0", "pair"],
+    ),
     "recruitment without a locked phase": (
-        "recruitment", '[[phase]]\nsetup = "free"\nduration_s = 3.0\n',
-        ["`phase`", "recruitment", "locked phase"]),
+        "recruitment",
+        '[[phase]]\nsetup = "free"\nduration_s = 3.0\n',
+        ["`phase`", "recruitment", "locked phase"],
+    ),
     "force_angle without a locked phase": (
-        "force_angle", '[[phase]]\nsetup = "release"\nangle_deg = 20.0\nduration_s = 3.0\n',
-        ["`phase`", "force_angle", "locked phase"]),
+        "force_angle",
+        '[[phase]]\nsetup = "release"\nangle_deg = 20.0\nduration_s = 3.0\n',
+        ["`phase`", "force_angle", "locked phase"],
+    ),
     "pendulum with a locked phase": (
         "pendulum",
         '[[phase]]\nsetup = "release"\nangle_deg = 10.0\nduration_s = 3.0\n'
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 3.0\n',
-        ["`phase`", "pendulum", "none of its phases may be locked"]),
+        ["`phase`", "pendulum", "none of its phases may be locked"],
+    ),
     "pendulum without a release": (
-        "pendulum", '[[phase]]\nsetup = "free"\nduration_s = 3.0\n',
-        ["`phase`", "pendulum", "release"]),
+        "pendulum",
+        '[[phase]]\nsetup = "free"\nduration_s = 3.0\n',
+        ["`phase`", "pendulum", "release"],
+    ),
     "random low_u equal to high_u": (
         "dynamic",
         '[[phase]]\nsetup = "free"\nduration_s = 3.0\n'
-        'random = { low_u = 0.4, high_u = 0.4, min_hold_s = 0.2, max_hold_s = 0.5 }\n',
-        ["phase.0.random.low_u", "below high_u", "low_u=0.4", "high_u=0.4"]),
+        "random = { low_u = 0.4, high_u = 0.4, min_hold_s = 0.2, max_hold_s = 0.5 }\n",
+        ["phase.0.random.low_u", "below high_u", "low_u=0.4", "high_u=0.4"],
+    ),
     "random low_u above high_u": (
         "dynamic",
         '[[phase]]\nsetup = "free"\nduration_s = 3.0\n'
-        'random = { low_u = 0.5, high_u = 0.3, min_hold_s = 0.2, max_hold_s = 0.5 }\n',
-        ["phase.0.random.low_u", "below high_u"]),
+        "random = { low_u = 0.5, high_u = 0.3, min_hold_s = 0.2, max_hold_s = 0.5 }\n",
+        ["phase.0.random.low_u", "below high_u"],
+    ),
     "random min_hold_s above max_hold_s": (
         "dynamic",
         '[[phase]]\nsetup = "free"\nduration_s = 3.0\n'
-        'random = { low_u = 0.1, high_u = 0.3, min_hold_s = 0.6, max_hold_s = 0.5 }\n',
-        ["phase.0.random.min_hold_s", "max_hold_s"]),
+        "random = { low_u = 0.1, high_u = 0.3, min_hold_s = 0.6, max_hold_s = 0.5 }\n",
+        ["phase.0.random.min_hold_s", "max_hold_s"],
+    ),
     "random starting after the phase": (
         "dynamic",
         '[[phase]]\nsetup = "free"\nduration_s = 3.0\n'
-        'random = { start_s = 3.0, low_u = 0.1, high_u = 0.3, min_hold_s = 0.2, max_hold_s = 0.5 }\n',
-        ["phase.0", "random.start_s", "not inside the phase"]),
+        "random = { start_s = 3.0, low_u = 0.1, high_u = 0.3, min_hold_s = 0.2, max_hold_s = 0.5 }\n",
+        ["phase.0", "random.start_s", "not inside the phase"],
+    ),
     "staircase top above 150 mA": (
         "recruitment",
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
-        'staircase = { first_mA = 4.0, step_mA = 4.0, top_mA = 200.0, on_s = 1.0, rest_s = 1.0 }\n',
-        ["phase.0.staircase.top_mA", "150", "200.0"]),
+        "staircase = { first_mA = 4.0, step_mA = 4.0, top_mA = 200.0, on_s = 1.0, rest_s = 1.0 }\n",
+        ["phase.0.staircase.top_mA", "150", "200.0"],
+    ),
     "staircase step of 0": (
         "recruitment",
         '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
-        'staircase = { first_mA = 4.0, step_mA = 0.0, on_s = 1.0, rest_s = 1.0 }\n',
-        ["phase.0.staircase.step_mA", "greater than 0"]),
+        "staircase = { first_mA = 4.0, step_mA = 0.0, on_s = 1.0, rest_s = 1.0 }\n",
+        ["phase.0.staircase.step_mA", "greater than 0"],
+    ),
     "angle above the safe 115 deg": (
-        "recruitment", '[[phase]]\nsetup = "locked"\nangle_deg = 130.0\nduration_s = 2.0\n',
-        ["phase.0.angle_deg", "115"]),
+        "recruitment",
+        '[[phase]]\nsetup = "locked"\nangle_deg = 130.0\nduration_s = 2.0\n',
+        ["phase.0.angle_deg", "115"],
+    ),
     "unknown setup": (
-        "recruitment", '[[phase]]\nsetup = "clamped"\nangle_deg = 40.0\nduration_s = 2.0\n',
-        ["phase.0.setup", "locked", "release", "free"]),
+        "recruitment",
+        '[[phase]]\nsetup = "clamped"\nangle_deg = 40.0\nduration_s = 2.0\n',
+        ["phase.0.setup", "locked", "release", "free"],
+    ),
     "unknown test": (
-        "stiffness", '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\n',
-        ["`test`", "pendulum", "fatigue"]),
+        "stiffness",
+        '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\n',
+        ["`test`", "pendulum", "fatigue"],
+    ),
 }
 
 
@@ -165,8 +198,12 @@ def test_invalid_identification_file_names_file_and_field(tmp_path, case):
 
 
 def test_negative_current_time_is_refused(tmp_path):
-    path = _write(tmp_path, "neg.toml", _HEAD.format(test="recruitment")
-                  + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\ncurrent_mA = [[-1.0, 10.0]]\n')
+    path = _write(
+        tmp_path,
+        "neg.toml",
+        _HEAD.format(test="recruitment")
+        + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\ncurrent_mA = [[-1.0, 10.0]]\n',
+    )
     with pytest.raises(ProtocolFileError, match=r"current_mA.*entry 0"):
         load_protocol(path)
 
@@ -195,11 +232,14 @@ def test_builtin_recruitment_staircase_goes_to_the_participant_limit(P1):
 
 
 def test_staircase_with_top_and_with_limit_on_the_grid(tmp_path, P1):
-    path = _write(tmp_path, "st.toml", _HEAD.format(test="recruitment")
-                  + '[[phase]]\nsetup = "locked"\nangle_deg = 30.0\n'
-                  'staircase = { start_s = 0.5, first_mA = 4.0, step_mA = 8.0, top_mA = 30.0, on_s = 0.5, rest_s = 0.25 }\n'
-                  '[[phase]]\nsetup = "locked"\nangle_deg = 60.0\n'
-                  'staircase = { first_mA = 10.0, step_mA = 15.0, on_s = 0.3, rest_s = 0.0 }\n')
+    path = _write(
+        tmp_path,
+        "st.toml",
+        _HEAD.format(test="recruitment") + '[[phase]]\nsetup = "locked"\nangle_deg = 30.0\n'
+        "staircase = { start_s = 0.5, first_mA = 4.0, step_mA = 8.0, top_mA = 30.0, on_s = 0.5, rest_s = 0.25 }\n"
+        '[[phase]]\nsetup = "locked"\nangle_deg = 60.0\n'
+        "staircase = { first_mA = 10.0, step_mA = 15.0, on_s = 0.3, rest_s = 0.0 }\n",
+    )
     proto = load_protocol(path)
     first, second = proto.currents_mA(P1, DT)
     # top given (not on the grid): 4, 12, 20, 28, then 30
@@ -211,9 +251,12 @@ def test_staircase_with_top_and_with_limit_on_the_grid(tmp_path, P1):
 
 
 def test_staircase_default_top_follows_each_participant(tmp_path):
-    path = _write(tmp_path, "st.toml", _HEAD.format(test="recruitment")
-                  + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
-                  'staircase = { first_mA = 20.0, step_mA = 20.0, on_s = 0.1, rest_s = 0.1 }\n')
+    path = _write(
+        tmp_path,
+        "st.toml",
+        _HEAD.format(test="recruitment") + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
+        "staircase = { first_mA = 20.0, step_mA = 20.0, on_s = 0.1, rest_s = 0.1 }\n",
+    )
     (phase,) = load_protocol(path).phases
     for name, limit in (("P1", 70.0), ("P2", 75.0), ("P3", 65.0)):
         part = load_participant(name)
@@ -223,26 +266,35 @@ def test_staircase_default_top_follows_each_participant(tmp_path):
 
 
 def test_staircase_starting_above_the_limit_is_refused(tmp_path, P1):
-    path = _write(tmp_path, "st80.toml", _HEAD.format(test="recruitment")
-                  + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
-                  'staircase = { first_mA = 80.0, step_mA = 5.0, on_s = 1.0, rest_s = 1.0 }\n')
+    path = _write(
+        tmp_path,
+        "st80.toml",
+        _HEAD.format(test="recruitment") + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
+        "staircase = { first_mA = 80.0, step_mA = 5.0, on_s = 1.0, rest_s = 1.0 }\n",
+    )
     proto = load_protocol(path)
     with pytest.raises(InputError, match=r"phase\[0\]"):
         proto.check_for(P1)
 
 
 def test_staircase_top_below_first_is_refused(tmp_path):
-    path = _write(tmp_path, "sttop.toml", _HEAD.format(test="recruitment")
-                  + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
-                  'staircase = { first_mA = 30.0, step_mA = 5.0, top_mA = 20.0, on_s = 1.0, rest_s = 1.0 }\n')
+    path = _write(
+        tmp_path,
+        "sttop.toml",
+        _HEAD.format(test="recruitment") + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
+        "staircase = { first_mA = 30.0, step_mA = 5.0, top_mA = 20.0, on_s = 1.0, rest_s = 1.0 }\n",
+    )
     with pytest.raises(ProtocolFileError, match=r"top_mA|first_mA"):
         load_protocol(path)
 
 
 def _random_file(tmp_path, seed, name="rnd.toml"):
-    return _write(tmp_path, name, _HEAD.format(test="dynamic")
-                  + '[[phase]]\nsetup = "free"\nduration_s = 6.0\n'
-                  f'random = {{ start_s = 1.0, low_u = 0.1, high_u = 0.4, min_hold_s = 0.2, max_hold_s = 0.5, seed = {seed} }}\n')
+    return _write(
+        tmp_path,
+        name,
+        _HEAD.format(test="dynamic") + '[[phase]]\nsetup = "free"\nduration_s = 6.0\n'
+        f"random = {{ start_s = 1.0, low_u = 0.1, high_u = 0.4, min_hold_s = 0.2, max_hold_s = 0.5, seed = {seed} }}\n",
+    )
 
 
 def _runs(x):
@@ -279,9 +331,13 @@ def test_random_schedule_is_seeded_and_within_the_participant_range(tmp_path, na
 
 
 def test_check_for_refuses_a_current_above_the_limit_naming_the_phase(tmp_path, P1):
-    path = _write(tmp_path, "over.toml", _HEAD.format(test="force_angle")
-                  + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\ncurrent_mA = [[0.5, 70.0]]\n'
-                  '[[phase]]\nsetup = "locked"\nangle_deg = 60.0\nduration_s = 2.0\ncurrent_mA = [[0.5, 74.0]]\n')
+    path = _write(
+        tmp_path,
+        "over.toml",
+        _HEAD.format(test="force_angle")
+        + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\nduration_s = 2.0\ncurrent_mA = [[0.5, 70.0]]\n'
+        '[[phase]]\nsetup = "locked"\nangle_deg = 60.0\nduration_s = 2.0\ncurrent_mA = [[0.5, 74.0]]\n',
+    )
     proto = load_protocol(path)
     with pytest.raises(InputError) as err:
         proto.check_for(P1)
@@ -296,18 +352,24 @@ def test_check_for_refuses_a_current_above_the_limit_naming_the_phase(tmp_path, 
 
 
 def test_check_for_refuses_a_staircase_top_above_the_limit(tmp_path, P1):
-    path = _write(tmp_path, "st90.toml", _HEAD.format(test="recruitment")
-                  + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
-                  'staircase = { first_mA = 10.0, step_mA = 20.0, top_mA = 90.0, on_s = 0.5, rest_s = 0.5 }\n')
+    path = _write(
+        tmp_path,
+        "st90.toml",
+        _HEAD.format(test="recruitment") + '[[phase]]\nsetup = "locked"\nangle_deg = 40.0\n'
+        "staircase = { first_mA = 10.0, step_mA = 20.0, top_mA = 90.0, on_s = 0.5, rest_s = 0.5 }\n",
+    )
     with pytest.raises(InputError, match=r"phase\[0\].*90 mA.*70 mA"):
         load_protocol(path).check_for(P1)
 
 
 def test_random_levels_near_saturation_stay_within_the_limit(tmp_path, P1):
     # u in [0.9, 1.0]: I(u) in [15 + 0.9 * 55, 70] mA for P1, whose saturation current is its limit
-    path = _write(tmp_path, "rnd.toml", _HEAD.format(test="dynamic")
-                  + '[[phase]]\nsetup = "free"\nduration_s = 5.0\n'
-                  'random = { low_u = 0.9, high_u = 1.0, min_hold_s = 0.2, max_hold_s = 0.3, seed = 1 }\n')
+    path = _write(
+        tmp_path,
+        "rnd.toml",
+        _HEAD.format(test="dynamic") + '[[phase]]\nsetup = "free"\nduration_s = 5.0\n'
+        "random = { low_u = 0.9, high_u = 1.0, min_hold_s = 0.2, max_hold_s = 0.3, seed = 1 }\n",
+    )
     proto = load_protocol(path)
     proto.check_for(P1)
     currents = proto.phases[0].currents_mA(P1, DT)
@@ -522,9 +584,10 @@ def _edit_csv(path: Path, edit) -> None:
 def _set_column(path: Path, column: str, value: str, rows_idx=None) -> None:
     def edit(header, data):
         j = header.index(column)
-        for i in (range(len(data)) if rows_idx is None else rows_idx):
+        for i in range(len(data)) if rows_idx is None else rows_idx:
             data[i][j] = value
         return [header] + data
+
     _edit_csv(path, edit)
 
 
@@ -539,8 +602,13 @@ def test_valid_battery_loads_with_its_tests_and_samples(battery):
         assert td.n_samples == lengths[test]
         assert td.dt == pytest.approx(DT, rel=1e-6)
     # the built-in protocols' lengths, computed from their files
-    assert lengths == {"pendulum": 4 * 800, "recruitment": 100 + 18 * 400, "force_angle": 4 * 600,
-                       "activation": 1300, "dynamic": 3200}
+    assert lengths == {
+        "pendulum": 4 * 800,
+        "recruitment": 100 + 18 * 400,
+        "force_angle": 4 * 600,
+        "activation": 1300,
+        "dynamic": 3200,
+    }
     assert [len(p) for p in b["force_angle"].phases] == [600] * 4
     assert [math.degrees(p.angle) for p in b["force_angle"].phases] == pytest.approx([20.0, 40.0, 60.0, 80.0])
     assert all(p.setup == "release" for p in b["pendulum"].phases)
@@ -611,8 +679,11 @@ def test_truncated_record_is_too_short(copy, test):
     msg = str(err.value)
     assert str(csv_path) in msg and "too short" in msg
     # recruitment: its only phase (7300 samples) has half; pendulum: phase 2 (16-24 s) has none
-    assert ("phase 0 should have 7300 samples" in msg) if test == "recruitment" else \
-        ("phase 2 should have 800 samples" in msg and "the record has 0" in msg)
+    assert (
+        ("phase 0 should have 7300 samples" in msg)
+        if test == "recruitment"
+        else ("phase 2 should have 800 samples" in msg and "the record has 0" in msg)
+    )
 
 
 def test_same_test_twice_is_refused(copy):
@@ -647,7 +718,8 @@ def test_csv_missing_a_column_is_a_battery_error(copy):
 
     def drop(header, data):
         j = header.index("torque_Nm")
-        return [r[:j] + r[j + 1:] for r in [header] + data]
+        return [r[:j] + r[j + 1 :] for r in [header] + data]
+
     _edit_csv(csv_path, drop)
     with pytest.raises(BatteryDataError, match="timeseries.csv"):
         load_battery(copy)
@@ -663,18 +735,21 @@ def test_winter_segment_numbers():
     assert seg.l == pytest.approx(0.25452, rel=1e-12) == pytest.approx(l)
     assert seg.J == pytest.approx(J, rel=1e-12)
     assert seg.J == pytest.approx(0.435978, rel=1e-5)
-    assert seg.J > seg.m * seg.l ** 2
+    assert seg.J > seg.m * seg.l**2
     assert "Winter" in seg.source and "75" in seg.source
 
 
-@pytest.mark.parametrize("args, name, rng", [
-    ((19.9, 0.42), "body_mass_kg", "[20, 250] kg"),
-    ((251.0, 0.42), "body_mass_kg", "[20, 250] kg"),
-    ((float("nan"), 0.42), "body_mass_kg", "[20, 250] kg"),
-    ((75.0, 0.19), "shank_length_m", "[0.2, 0.7] m"),
-    ((75.0, 0.71), "shank_length_m", "[0.2, 0.7] m"),
-    ((75.0, float("inf")), "shank_length_m", "[0.2, 0.7] m"),
-])
+@pytest.mark.parametrize(
+    "args, name, rng",
+    [
+        ((19.9, 0.42), "body_mass_kg", "[20, 250] kg"),
+        ((251.0, 0.42), "body_mass_kg", "[20, 250] kg"),
+        ((float("nan"), 0.42), "body_mass_kg", "[20, 250] kg"),
+        ((75.0, 0.19), "shank_length_m", "[0.2, 0.7] m"),
+        ((75.0, 0.71), "shank_length_m", "[0.2, 0.7] m"),
+        ((75.0, float("inf")), "shank_length_m", "[0.2, 0.7] m"),
+    ],
+)
 def test_winter_segment_out_of_range(args, name, rng):
     with pytest.raises(InputError) as err:
         winter_segment(*args)
@@ -696,20 +771,23 @@ def test_segment_inputs_refuse_inertia_below_m_l_squared():
         SegmentInputs(4.0, 0.3, 0.3)
     msg = str(err.value)
     assert "J = 0.3" in msg and "m l^2 = 0.36" in msg
-    seg = SegmentInputs(4.0, 0.3, 4.0 * 0.3 ** 2)  # a point mass: the least possible
+    seg = SegmentInputs(4.0, 0.3, 4.0 * 0.3**2)  # a point mass: the least possible
     assert seg.J == pytest.approx(0.36)
 
 
-@pytest.mark.parametrize("m, l, J, name, rng", [
-    (0.4, 0.25, 0.4, "m", "[0.5, 20.0] kg"),
-    (21.0, 0.25, 2.0, "m", "[0.5, 20.0] kg"),
-    (float("nan"), 0.25, 0.4, "m", "[0.5, 20.0] kg"),
-    (4.0, 0.04, 0.4, "l", "[0.05, 0.6] m"),
-    (4.0, 0.61, 2.0, "l", "[0.05, 0.6] m"),
-    (4.0, 0.25, 0.005, "J", "[0.01, 3.0] kg m^2"),
-    (4.0, 0.25, 3.1, "J", "[0.01, 3.0] kg m^2"),
-    (4.0, 0.25, "0.4", "J", "[0.01, 3.0] kg m^2"),
-])
+@pytest.mark.parametrize(
+    "m, l, J, name, rng",
+    [
+        (0.4, 0.25, 0.4, "m", "[0.5, 20.0] kg"),
+        (21.0, 0.25, 2.0, "m", "[0.5, 20.0] kg"),
+        (float("nan"), 0.25, 0.4, "m", "[0.5, 20.0] kg"),
+        (4.0, 0.04, 0.4, "l", "[0.05, 0.6] m"),
+        (4.0, 0.61, 2.0, "l", "[0.05, 0.6] m"),
+        (4.0, 0.25, 0.005, "J", "[0.01, 3.0] kg m^2"),
+        (4.0, 0.25, 3.1, "J", "[0.01, 3.0] kg m^2"),
+        (4.0, 0.25, "0.4", "J", "[0.01, 3.0] kg m^2"),
+    ],
+)
 def test_segment_inputs_out_of_range_name_the_field(m, l, J, name, rng):
     with pytest.raises(InputError) as err:
         SegmentInputs(m, l, J)
@@ -737,8 +815,23 @@ def test_identify_segment_options_go_together(capsys, tmp_path):
 
 def test_identify_refuses_segment_given_both_ways(capsys, tmp_path):
     out = tmp_path / "x.toml"
-    rc, err = _cli(capsys, ["identify", str(tmp_path), "--out", str(out), "--mass-kg", "4", "--com-m", "0.25",
-                            "--inertia-kgm2", "0.4", "--body-mass-kg", "75"])
+    rc, err = _cli(
+        capsys,
+        [
+            "identify",
+            str(tmp_path),
+            "--out",
+            str(out),
+            "--mass-kg",
+            "4",
+            "--com-m",
+            "0.25",
+            "--inertia-kgm2",
+            "0.4",
+            "--body-mass-kg",
+            "75",
+        ],
+    )
     assert rc == 2
     assert "either directly" in err and "--body-mass-kg" in err and "not both" in err
     assert not out.exists()
@@ -746,11 +839,14 @@ def test_identify_refuses_segment_given_both_ways(capsys, tmp_path):
 
 def test_identify_segment_values_out_of_range(capsys, tmp_path):
     out = tmp_path / "x.toml"
-    rc, err = _cli(capsys, ["identify", str(tmp_path), "--out", str(out), "--body-mass-kg", "300",
-                            "--shank-length-m", "0.4"])
+    rc, err = _cli(
+        capsys, ["identify", str(tmp_path), "--out", str(out), "--body-mass-kg", "300", "--shank-length-m", "0.4"]
+    )
     assert rc == 2 and "`body_mass_kg` must be in [20, 250] kg" in err
-    rc, err = _cli(capsys, ["identify", str(tmp_path), "--out", str(out), "--mass-kg", "4", "--com-m", "0.3",
-                            "--inertia-kgm2", "0.3"])
+    rc, err = _cli(
+        capsys,
+        ["identify", str(tmp_path), "--out", str(out), "--mass-kg", "4", "--com-m", "0.3", "--inertia-kgm2", "0.3"],
+    )
     assert rc == 2 and "below m l^2" in err
 
 
@@ -796,13 +892,16 @@ def _edit_meta(path: Path, edit) -> None:
     path.write_text(json.dumps(meta))
 
 
-@pytest.mark.parametrize("edit, expected", [
-    (lambda m: m["identification"]["phases"][0].pop("start_s"), "identification.phases[0] needs setup"),
-    (lambda m: m["identification"]["phases"][0].update(setup="hanging"), "identification.phases[0] needs setup"),
-    (lambda m: m["identification"].update(test="sprint"), "identification.test must be one of"),
-    (lambda m: m.update(identification="pendulum"), "identification.test must be one of"),
-    (lambda m: m.update(stop_reason="stopped: sensor fault"), "stopped early (stopped: sensor fault)"),
-])
+@pytest.mark.parametrize(
+    "edit, expected",
+    [
+        (lambda m: m["identification"]["phases"][0].pop("start_s"), "identification.phases[0] needs setup"),
+        (lambda m: m["identification"]["phases"][0].update(setup="hanging"), "identification.phases[0] needs setup"),
+        (lambda m: m["identification"].update(test="sprint"), "identification.test must be one of"),
+        (lambda m: m.update(identification="pendulum"), "identification.test must be one of"),
+        (lambda m: m.update(stop_reason="stopped: sensor fault"), "stopped early (stopped: sensor fault)"),
+    ],
+)
 def test_malformed_metadata_is_a_battery_error(copy, edit, expected):
     _edit_meta(copy / "pendulum" / "metadata.json", edit)
     with pytest.raises(BatteryDataError) as err:

@@ -59,8 +59,10 @@ def test_a_free_leg_test_runs_on_the_rig_with_currents_below_the_threshold(sim, 
     watcher = threading.Thread(target=watch)
     watcher.start()
     try:
-        result = run(RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "rig.toml")),
-                     operator=lambda i, phase: asked.append(i))
+        result = run(
+            RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "rig.toml")),
+            operator=lambda i, phase: asked.append(i),
+        )
     finally:
         done.set()
         watcher.join()
@@ -85,8 +87,10 @@ def test_a_locked_test_needs_the_rigs_torque_channel(sim, tmp_path):
     (tmp_path / "locked.toml").write_text(LOCKED)
     asked: list[int] = []
     with pytest.raises(InputError, match=r"torque"):
-        run(RunConfig(protocol=str(tmp_path / "locked.toml"), participant="P1", rig=str(tmp_path / "rig.toml")),
-            operator=lambda i, phase: asked.append(i))
+        run(
+            RunConfig(protocol=str(tmp_path / "locked.toml"), participant="P1", rig=str(tmp_path / "rig.toml")),
+            operator=lambda i, phase: asked.append(i),
+        )
     assert not sim.stim.stimulating and asked == []  # refused before the experimenter was asked anything
 
 
@@ -94,11 +98,14 @@ def test_a_rig_without_an_operator_or_above_its_limit_is_refused(sim, tmp_path):
     (tmp_path / "free.toml").write_text(FREE)
     with pytest.raises(InputError, match=r"experimenter"):
         run(RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "rig.toml")))
-    (tmp_path / "low.toml").write_text((tmp_path / "rig.toml").read_text().replace(
-        "[angle]", "current_limit_mA = 30\n\n[angle]"))
+    (tmp_path / "low.toml").write_text(
+        (tmp_path / "rig.toml").read_text().replace("[angle]", "current_limit_mA = 30\n\n[angle]")
+    )
     with pytest.raises(InputError, match=r"40 mA, above rig file .* limit 30 mA"):
-        run(RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "low.toml")),
-            operator=lambda i, phase: None)
+        run(
+            RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "low.toml")),
+            operator=lambda i, phase: None,
+        )
     assert not sim.stim.stimulating
 
 
@@ -107,8 +114,19 @@ def test_the_command_line_needs_an_experimenter_at_a_terminal(sim, tmp_path, cap
     without a terminal (stdin piped or closed, as under pytest) they refuse before anything is stimulated."""
     from fesmpc import cli
 
-    rc = cli.main(["collect-id", "--participant", "P1", "--rig", str(tmp_path / "rig.toml"), "--tests", "dynamic",
-                   "--out", str(tmp_path / "battery")])
+    rc = cli.main(
+        [
+            "collect-id",
+            "--participant",
+            "P1",
+            "--rig",
+            str(tmp_path / "rig.toml"),
+            "--tests",
+            "dynamic",
+            "--out",
+            str(tmp_path / "battery"),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "run them from a terminal" in err
     assert not (tmp_path / "battery").exists() and not sim.stim.stimulating

@@ -42,8 +42,9 @@ def exact_roundtrip(request, tmp_path_factory):
     collect(RunConfig(participant=name, plant="exact", **NOISE), root / "battery", tests=tests)
     truth = load_participant(name)
     p = truth.params
-    outcome = run_identify(IdentifyConfig(str(root / "battery"), str(root / "fitted.toml"),
-                                          segment=SegmentInputs(p.m, p.l, p.J)))
+    outcome = run_identify(
+        IdentifyConfig(str(root / "battery"), str(root / "fitted.toml"), segment=SegmentInputs(p.m, p.l, p.J))
+    )
     return name, truth, outcome
 
 
@@ -54,7 +55,9 @@ def test_measured_parameters_are_within_three_standard_errors(exact_roundtrip):
     for n, e in measured.items():
         assert e.se is not None and e.se > 0, n
         z = (e.value - _truth_value(truth, n)) / e.se
-        assert abs(z) <= 3.0, f"{name}: {n} = {e.value:.6g} +- {e.se:.3g}, truth {_truth_value(truth, n):.6g} (z = {z:.2f})"
+        assert abs(z) <= 3.0, (
+            f"{name}: {n} = {e.value:.6g} +- {e.se:.3g}, truth {_truth_value(truth, n):.6g} (z = {z:.2f})"
+        )
 
 
 def test_static_torque_balance_within_three_percent(exact_roundtrip):
@@ -82,8 +85,9 @@ def test_collinear_and_unidentifiable_parameters_are_reported(exact_roundtrip):
     elastic = [(a, b, c) for d, a, b, c in r.collinear if d == "pendulum" and {a, b} <= {"k1", "k2", "k3", "B1", "B2"}]
     assert any({a, b} & {"k1", "k2", "k3"} and abs(c) >= 0.95 for a, b, c in elastic), r.collinear
     data = tomllib.loads(outcome.participant_file.read_text())["identification"]
-    assert any(entry["data"] == "pendulum" and {entry["a"], entry["b"]} & {"k1", "k2", "k3"}
-               for entry in data["collinear"])
+    assert any(
+        entry["data"] == "pendulum" and {entry["a"], entry["b"]} & {"k1", "k2", "k3"} for entry in data["collinear"]
+    )
     report = outcome.report[0].read_text()
     assert "pendulum: k1 and k2" in report or "pendulum: k2 and k3" in report or "pendulum: k1 and k3" in report
     if name == "P1":  # the fatigue test: fitness floor and fatigue time nearly collinear -> fixed, not measured
@@ -119,8 +123,13 @@ def test_the_participant_file_is_complete_and_loads(exact_roundtrip):
             assert ident["parameters"][n]["se"] == pytest.approx(e.se)
     md, html = outcome.report
     text = md.read_text()
-    for heading in ("## Parameters", "## Identifiability", "## Residuals", "## Static torque balance",
-                    "## Closed-loop check"):
+    for heading in (
+        "## Parameters",
+        "## Identifiability",
+        "## Residuals",
+        "## Static torque balance",
+        "## Closed-loop check",
+    ):
         assert heading in text
     assert (md.parent / "figures" / "test_pendulum.png").is_file()
     assert (md.parent / "figures" / "closed_loop.png").is_file()

@@ -112,7 +112,9 @@ def test_jacobians_match_finite_differences(participant, rng):
         for _ in range(20):
             x, u = _random_state(rng, 3), rng.uniform(0, 1)
             A, B = model.jacobians(x, u)
-            assert check_derivative(lambda z: model.rhs(z[:3], z[3]), np.column_stack([A, B]), np.r_[x, u]).ok(1e-6)
+            assert check_derivative(
+                lambda z, model=model: model.rhs(z[:3], z[3]), np.column_stack([A, B]), np.r_[x, u]
+            ).ok(1e-6)
 
 
 def test_fatigue_jacobians_match_finite_differences(participant, rng):
@@ -135,7 +137,10 @@ def test_fatigue_dynamics(p1):
     # fitness scales the muscle torque in the 4-state model
     x3 = np.array([0.7, 0.1, 0.5])
     tau_m = KneeModel(p1.params).muscle_torque(0.7, 0.1, 0.5)
-    d = model.rhs_fatigue(np.r_[x3, 1.0], 0.3, fatigue=False)[1] - model.rhs_fatigue(np.r_[x3, 0.5], 0.3, fatigue=False)[1]
+    d = (
+        model.rhs_fatigue(np.r_[x3, 1.0], 0.3, fatigue=False)[1]
+        - model.rhs_fatigue(np.r_[x3, 0.5], 0.3, fatigue=False)[1]
+    )
     assert d == pytest.approx(-0.5 * tau_m / p1.params.J)
 
 

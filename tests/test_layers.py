@@ -16,8 +16,10 @@ def _contract() -> dict:
 
 
 def test_no_module_imports_upward():
-    code = ("import sys; from importlinter.cli import lint_imports; "
-            f"sys.exit(lint_imports(config_filename={str(ROOT / 'pyproject.toml')!r}, no_cache=True, no_logo=True))")
+    code = (
+        "import sys; from importlinter.cli import lint_imports; "
+        f"sys.exit(lint_imports(config_filename={str(ROOT / 'pyproject.toml')!r}, no_cache=True, no_logo=True))"
+    )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "1 kept, 0 broken" in out.stdout
@@ -35,7 +37,10 @@ def test_architecture_document_lists_the_enforced_layers():
 
 def test_analysis_loads_no_controller_or_loop():
     """``import fesmpc.analysis`` (figures and reports) does not import the NMPC, the plant or the loop."""
-    code = "import sys, fesmpc.analysis; print(','.join(sorted(m for m in sys.modules if m.startswith(('fesmpc.', 'numba')))))"
+    code = (
+        "import sys, fesmpc.analysis; "
+        "print(','.join(sorted(m for m in sys.modules if m.startswith(('fesmpc.', 'numba')))))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     loaded = set(out.split(","))
     for forbidden in ("fesmpc.control", "fesmpc.plant", "fesmpc.runtime", "fesmpc.experiments.run"):

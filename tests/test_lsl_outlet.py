@@ -56,9 +56,16 @@ def test_samples_and_events_reach_an_inlet_and_a_broken_tap_changes_nothing():
     assert ready.wait(10)
     model = KneeModel(p1.params)
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0, 40)]), 0.01, 300, 50)
-    rec = run_session(SimulatedRig(SimulatedLeg(p1.params)), StateEstimator(p1.params.Ta, 0.01, 0.02),
-                      ConstantStimulation(0.9), ref, 300, p1.stimulation, taps=[tap, _Broken()],
-                      options=SessionOptions(realtime=True))
+    rec = run_session(
+        SimulatedRig(SimulatedLeg(p1.params)),
+        StateEstimator(p1.params.Ta, 0.01, 0.02),
+        ConstantStimulation(0.9),
+        ref,
+        300,
+        p1.stimulation,
+        taps=[tap, _Broken()],
+        options=SessionOptions(realtime=True),
+    )
     th.join(12)
     assert rec.completed
     samples = np.array(got["samples"])
@@ -79,8 +86,12 @@ def test_devices_lists_a_visible_lsl_stream_and_the_serial_ports():
 
     name = f"fesmpc-devices-{uuid.uuid4().hex[:8]}"
     outlet = pylsl.StreamOutlet(pylsl.StreamInfo(name, "Angle", 1, 100, "float32", name))
-    r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "devices", "--json", "--lsl-timeout-s", "2"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "fesmpc.cli", "devices", "--json", "--lsl-timeout-s", "2"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert any(s.get("name") == name for s in d["lsl_streams"]), d["lsl_streams"]

@@ -36,8 +36,13 @@ def test_the_leg_is_the_other_participant(shared_run):
 
 
 def test_the_current_reaches_the_leg_through_its_own_threshold(tmp_path, shared_run):
-    text = (fesmpc.__path__[0] + "/model/data/P1.toml")
-    raised = open(text).read().replace("I_thr_mA = 15.0", "I_thr_mA = 25.0").replace('name = "P1"', 'name = "P1_high_threshold"')
+    text = fesmpc.__path__[0] + "/model/data/P1.toml"
+    raised = (
+        open(text)
+        .read()
+        .replace("I_thr_mA = 15.0", "I_thr_mA = 25.0")
+        .replace('name = "P1"', 'name = "P1_high_threshold"')
+    )
     path = tmp_path / "P1_high.toml"
     path.write_text(raised)
     s_ctrl, s_leg = load_participant("P1").stimulation, load_participant(str(path)).stimulation
@@ -55,7 +60,21 @@ def test_a_plant_participant_with_a_rig_is_refused():
 
 
 def test_cli_plant_participant(shared_run):
-    r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "run", "regulation", "--participant", "P1",
-                        "--plant-participant", "P2", "--json"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fesmpc.cli",
+            "run",
+            "regulation",
+            "--participant",
+            "P1",
+            "--plant-participant",
+            "P2",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["ssrms_deg"] == shared_run("regulation", "P1", plant_participant="P2").metrics.ssrms_deg

@@ -34,8 +34,15 @@ from fesmpc.runtime.rig import SimulatedRig
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else None)
 # as root in a container, without a GPU; without the background-networking flags, chromium's own calls home
 # are refused by a closed network, many at a time
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 P1 = load_participant("P1")
 STATUS = "window.fesmpcMonitor && window.fesmpcMonitor.status === {!r}"
 
@@ -99,9 +106,17 @@ class Session:
     def _run(self, n: int) -> None:
         log = SessionLog(self.log_path, {"participant": "P1", "protocol": "test"})
         try:
-            self.record = run_session(self.rig, StateEstimator(P1.params.Ta, 0.01, 0.02), PID.for_participant(P1),
-                                      self.ref, n, P1.stimulation, log=log, taps=[self.feed],
-                                      options=SessionOptions(realtime=True, stop_sources=(self.feed,)))
+            self.record = run_session(
+                self.rig,
+                StateEstimator(P1.params.Ta, 0.01, 0.02),
+                PID.for_participant(P1),
+                self.ref,
+                n,
+                P1.stimulation,
+                log=log,
+                taps=[self.feed],
+                options=SessionOptions(realtime=True, stop_sources=(self.feed,)),
+            )
         except BaseException as err:  # noqa: BLE001 - the test looks at it
             self.error = err
 
@@ -116,8 +131,10 @@ def _wait(pg, status: str, timeout_s: float = 5.0) -> float:
     t0 = time.monotonic()
     while not pg.evaluate(STATUS.format(status)):
         if time.monotonic() - t0 > timeout_s:
-            raise AssertionError(f"the page did not show {status} within {timeout_s} s: "
-                                 f"{pg.evaluate('window.fesmpcMonitor && window.fesmpcMonitor.status')}")
+            raise AssertionError(
+                f"the page did not show {status} within {timeout_s} s: "
+                f"{pg.evaluate('window.fesmpcMonitor && window.fesmpcMonitor.status')}"
+            )
         time.sleep(0.01)
     return time.monotonic() - t0
 
@@ -190,9 +207,16 @@ def test_a_stop_source_stops_the_session_before_the_next_command(tmp_path):
 
     rig = RecordingRig(SimulatedLeg(P1.params))
     with pytest.raises(EmergencyStop, match="stopped from the test"):
-        run_session(rig, StateEstimator(P1.params.Ta, 0.01), _counting(PID.for_participant(P1), seen, 10, press),
-                    ref, 100, P1.stimulation, log=SessionLog(tmp_path / "a.jsonl", {}),
-                    options=SessionOptions(realtime=True, clock=FakeClock(), stop_sources=(src,), handle_signals=False))
+        run_session(
+            rig,
+            StateEstimator(P1.params.Ta, 0.01),
+            _counting(PID.for_participant(P1), seen, 10, press),
+            ref,
+            100,
+            P1.stimulation,
+            log=SessionLog(tmp_path / "a.jsonl", {}),
+            options=SessionOptions(realtime=True, clock=FakeClock(), stop_sources=(src,), handle_signals=False),
+        )
     assert seen[-1] == 10  # no command after the request
     assert rig.stopped_at is not None and not rig.stimulating
     kinds = [(e["kind"], e["detail"]) for e in read_log(tmp_path / "a.jsonl").events]
@@ -202,9 +226,15 @@ def test_a_stop_source_stops_the_session_before_the_next_command(tmp_path):
     clock = _RequestWhileWaiting(src2)
     ctrl = _counting(PID.for_participant(P1), seen2, 20, lambda: setattr(clock, "at", clock.now() + 1e-4))
     with pytest.raises(EmergencyStop, match="stopped while waiting"):
-        run_session(RecordingRig(SimulatedLeg(P1.params)), StateEstimator(P1.params.Ta, 0.01), ctrl, ref, 100,
-                    P1.stimulation, options=SessionOptions(realtime=True, clock=clock, stop_sources=(src2,),
-                                                           handle_signals=False))
+        run_session(
+            RecordingRig(SimulatedLeg(P1.params)),
+            StateEstimator(P1.params.Ta, 0.01),
+            ctrl,
+            ref,
+            100,
+            P1.stimulation,
+            options=SessionOptions(realtime=True, clock=clock, stop_sources=(src2,), handle_signals=False),
+        )
     assert seen2[-1] == 20
 
 
@@ -241,8 +271,16 @@ def test_a_stop_pressed_before_the_session_begins_keeps_it_from_stimulating():
         assert feed.stop_requested() == STOP_REASON
         rig = RecordingRig(SimulatedLeg(P1.params))
         with pytest.raises(EmergencyStop, match=STOP_REASON):
-            run_session(rig, StateEstimator(P1.params.Ta, 0.01), PID.for_participant(P1), ref, 50, P1.stimulation,
-                        taps=[feed], options=SessionOptions(stop_sources=(feed,), handle_signals=False))
+            run_session(
+                rig,
+                StateEstimator(P1.params.Ta, 0.01),
+                PID.for_participant(P1),
+                ref,
+                50,
+                P1.stimulation,
+                taps=[feed],
+                options=SessionOptions(stop_sources=(feed,), handle_signals=False),
+            )
         assert rig.writes == [] and rig.stopped_at is not None
 
 
@@ -293,9 +331,14 @@ def test_live_page_stop_button_and_bad_messages(page, tmp_path):
 
             # a misbehaving client: each of these is dropped and logged, and the session goes on
             with _ws(mon) as ws:
-                for bad in ("not json", b"\x00\x01binary", json.dumps({"type": "reference", "angle_deg": 10}),
-                            json.dumps({"type": "current", "mA": 80}), json.dumps({"type": "stop", "x": 1}),
-                            "x" * 10_000):
+                for bad in (
+                    "not json",
+                    b"\x00\x01binary",
+                    json.dumps({"type": "reference", "angle_deg": 10}),
+                    json.dumps({"type": "current", "mA": 80}),
+                    json.dumps({"type": "stop", "x": 1}),
+                    "x" * 10_000,
+                ):
                     ws.send(bad)
                 for _ in range(30):  # faster than 5 messages/s
                     ws.send("{}")
@@ -304,8 +347,10 @@ def test_live_page_stop_button_and_bad_messages(page, tmp_path):
                 with pytest.raises(Exception) as closed:
                     while True:
                         ws.recv(timeout=2)
-                assert getattr(getattr(closed.value, "rcvd", None), "code", None) == 1009 or \
-                    getattr(getattr(closed.value, "sent", None), "code", None) == 1009
+                assert (
+                    getattr(getattr(closed.value, "rcvd", None), "code", None) == 1009
+                    or getattr(getattr(closed.value, "sent", None), "code", None) == 1009
+                )
             time.sleep(0.2)
             assert s.thread.is_alive() and s.error is None
             u0 = page.evaluate("window.fesmpcMonitor.updates")
@@ -333,9 +378,15 @@ def test_live_page_stop_button_and_bad_messages(page, tmp_path):
             assert len(events) - stops[0] <= 3  # logged with the stop (perhaps beside a missed deadline)
             dropped = " | ".join(d for k, d in events if k == "monitor_message_dropped")
             # one line per cause and second; the others of the same cause are counted, with the last one
-            for what in ("not JSON", "binary message", "'{\"type\": \"reference\"", "message of 10000 bytes",
-                         "more than 5 messages/s", "larger than 65536 bytes",
-                         "more in the last second, the last: message '{}'"):
+            for what in (
+                "not JSON",
+                "binary message",
+                '\'{"type": "reference"',
+                "message of 10000 bytes",
+                "more than 5 messages/s",
+                "larger than 65536 bytes",
+                "more in the last second, the last: message '{}'",
+            ):
                 assert what in dropped, (what, dropped)
 
             # after the session: why it ended, and its folder to download
@@ -417,9 +468,15 @@ def test_off_the_loopback_every_connection_needs_the_token(page):
 def _fast_log(path: Path, n: int = 300) -> None:
     model = KneeModel(P1.params)
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0.0, 40.0)]), 0.01, n, 50)
-    run_session(SimulatedRig(SimulatedLeg(P1.params)), StateEstimator(P1.params.Ta, 0.01, 0.02),
-                PID.for_participant(P1), ref, n, P1.stimulation, log=SessionLog(path, {"participant": "P1",
-                                                                                          "protocol": "replayed"}))
+    run_session(
+        SimulatedRig(SimulatedLeg(P1.params)),
+        StateEstimator(P1.params.Ta, 0.01, 0.02),
+        PID.for_participant(P1),
+        ref,
+        n,
+        P1.stimulation,
+        log=SessionLog(path, {"participant": "P1", "protocol": "replayed"}),
+    )
 
 
 def test_replay_plays_a_log_on_the_same_page(page, tmp_path):
@@ -446,12 +503,32 @@ def test_replay_plays_a_log_on_the_same_page(page, tmp_path):
 
 def test_fesmpc_run_with_monitor_offers_the_result_folder_and_lingers(page, tmp_path):
     proto = tmp_path / "short.toml"
-    proto.write_text('name = "short"\nduration_s = 2.0\nreference = [[0.0, 40.0]]\n'
-                     "[windows]\ntransient = [[0.0, 1.0]]\nsteady = [[1.0, 2.0]]\n")
+    proto.write_text(
+        'name = "short"\nduration_s = 2.0\nreference = [[0.0, 40.0]]\n'
+        "[windows]\ntransient = [[0.0, 1.0]]\nsteady = [[1.0, 2.0]]\n"
+    )
     env = dict(os.environ, PYTHONPATH=str(Path(cli.__file__).resolve().parents[1]))
-    proc = subprocess.Popen([sys.executable, "-m", "fesmpc.cli", "run", str(proto), "--controller", "pid",
-                             "--realtime", "--monitor", "127.0.0.1:0", "--monitor-linger", "60", "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "fesmpc.cli",
+            "run",
+            str(proto),
+            "--controller",
+            "pid",
+            "--realtime",
+            "--monitor",
+            "127.0.0.1:0",
+            "--monitor-linger",
+            "60",
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         line = proc.stderr.readline()
         assert "live monitor at http://127.0.0.1:" in line, line
@@ -463,8 +540,11 @@ def test_fesmpc_run_with_monitor_offers_the_result_folder_and_lingers(page, tmp_
             page.click("#download")
         names = {n.split("/", 1)[1] for n in zipfile.ZipFile(dl.value.path()).namelist()}
         assert {"timeseries.csv", "metadata.json", "summary.json", "figure.png", "session.jsonl"} <= names
-        meta = json.loads(zipfile.ZipFile(dl.value.path()).read(next(n for n in zipfile.ZipFile(dl.value.path())
-                                                                      .namelist() if n.endswith("metadata.json"))))
+        meta = json.loads(
+            zipfile.ZipFile(dl.value.path()).read(
+                next(n for n in zipfile.ZipFile(dl.value.path()).namelist() if n.endswith("metadata.json"))
+            )
+        )
         assert meta["monitor"]["token_required"] is False and meta["monitor"]["port"] > 0
         assert "offered on the monitor's page for 60 s" in proc.stderr.readline()
         proc.send_signal(signal.SIGINT)  # Ctrl-C closes the monitor; the exit code is the session's

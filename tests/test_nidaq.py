@@ -9,7 +9,11 @@ import sys
 import threading
 import time
 
+import nidaqmx  # a test dependency (the package installs without NI's driver): missing, it is a failure
 import pytest
+from nidaqmx.constants import AcquisitionType, AngleUnits, EncoderType, TerminalConfiguration, VoltageUnits
+from nidaqmx.task import Timing
+from nidaqmx.task.collections import AIChannelCollection, CIChannelCollection
 
 from fesmpc.devices import nidaq
 from fesmpc.devices.base import DeviceError, Sensor
@@ -22,35 +26,38 @@ from fesmpc.devices.nidaq import (
 )
 from fesmpc.errors import InputError
 
-import nidaqmx  # a test dependency (the package installs without NI's driver): missing, it is a failure
-from nidaqmx.constants import AcquisitionType, AngleUnits, EncoderType, TerminalConfiguration, VoltageUnits
-from nidaqmx.task import Timing
-from nidaqmx.task.collections import AIChannelCollection, CIChannelCollection
-
 
 def test_fesmpc_imports_without_nidaqmx():
-    code = ("import sys; sys.modules['nidaqmx'] = None\n"
-            "import fesmpc.devices.nidaq as n\n"
-            "try:\n    n.NidaqEncoder('Dev1/ctr0', pulses_per_rev=1000).start()\n"
-            "except n.DeviceError as e:\n    print(e)\n")
+    code = (
+        "import sys; sys.modules['nidaqmx'] = None\n"
+        "import fesmpc.devices.nidaq as n\n"
+        "try:\n    n.NidaqEncoder('Dev1/ctr0', pulses_per_rev=1000).start()\n"
+        "except n.DeviceError as e:\n    print(e)\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert "pip install" in out.stdout and "nidaqmx" in out.stdout and "installdriver" in out.stdout
-    lazy = subprocess.run([sys.executable, "-c", "import sys, fesmpc.devices.nidaq; print('nidaqmx' in sys.modules)"],
-                          capture_output=True, text=True, timeout=60, check=True)
+    lazy = subprocess.run(
+        [sys.executable, "-c", "import sys, fesmpc.devices.nidaq; print('nidaqmx' in sys.modules)"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     assert lazy.stdout.strip() == "False"  # imported only when a sensor starts
 
 
 def _driver_installed() -> bool:
     try:
-        nidaqmx.system.System.local().driver_version
+        _ = nidaqmx.system.System.local().driver_version
     except Exception:  # noqa: BLE001 - DaqNotFoundError without the driver
         return False
     return True
 
 
 @pytest.mark.skipif(_driver_installed(), reason="NI-DAQmx driver is installed here")
-@pytest.mark.parametrize("sensor", [NidaqEncoder("Dev1/ctr0", pulses_per_rev=1000),
-                                    NidaqAnalog("Dev1/ai0", volts_per_deg=0.05)])
+@pytest.mark.parametrize(
+    "sensor", [NidaqEncoder("Dev1/ctr0", pulses_per_rev=1000), NidaqAnalog("Dev1/ai0", volts_per_deg=0.05)]
+)
 def test_without_the_driver_start_says_what_to_install(sensor):
     threads = set(threading.enumerate())
     with pytest.raises(DeviceError, match="driver is not installed") as err:
@@ -68,15 +75,18 @@ def test_conversions():
     assert volts_to_torque_Nm(1.2, Nm_per_volt=50.0, offset_v=0.2) == pytest.approx(50.0)
 
 
-@pytest.mark.parametrize("make, match", [
-    (lambda: NidaqEncoder("Dev1/ctr0", pulses_per_rev=0), "pulses_per_rev"),
-    (lambda: NidaqEncoder("Dev1/ctr0", pulses_per_rev=1000, sample_rate_hz=0), "sample_rate_hz"),
-    (lambda: NidaqAnalog("Dev1/ai0"), "exactly one"),
-    (lambda: NidaqAnalog("Dev1/ai0", volts_per_deg=0.01, Nm_per_volt=1.0), "exactly one"),
-    (lambda: NidaqAnalog("Dev1/ai0", Nm_per_volt=0.0), "non-zero"),
-    (lambda: NidaqAnalog("Dev1/ai0", Nm_per_volt=1.0, min_v=5, max_v=1), "min_v"),
-    (lambda: NidaqAnalog("Dev1/ai0", Nm_per_volt=1.0, terminal="single"), "terminal"),
-])
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: NidaqEncoder("Dev1/ctr0", pulses_per_rev=0), "pulses_per_rev"),
+        (lambda: NidaqEncoder("Dev1/ctr0", pulses_per_rev=1000, sample_rate_hz=0), "sample_rate_hz"),
+        (lambda: NidaqAnalog("Dev1/ai0"), "exactly one"),
+        (lambda: NidaqAnalog("Dev1/ai0", volts_per_deg=0.01, Nm_per_volt=1.0), "exactly one"),
+        (lambda: NidaqAnalog("Dev1/ai0", Nm_per_volt=0.0), "non-zero"),
+        (lambda: NidaqAnalog("Dev1/ai0", Nm_per_volt=1.0, min_v=5, max_v=1), "min_v"),
+        (lambda: NidaqAnalog("Dev1/ai0", Nm_per_volt=1.0, terminal="single"), "terminal"),
+    ],
+)
 def test_bad_settings(make, match):
     with pytest.raises(InputError, match=match):
         make()
@@ -93,6 +103,7 @@ class _Recorder:
         def call(*args, **kwargs):
             inspect.signature(real).bind(self, *args, **kwargs)  # the real method takes these arguments
             self._calls.append((name, args, kwargs))
+
         return call
 
 
@@ -113,8 +124,9 @@ class FakeTask:
         self.calls.append(("start", (), {}))
 
     def read(self, number_of_samples_per_channel, timeout):
-        inspect.signature(nidaqmx.Task.read).bind(self, number_of_samples_per_channel=number_of_samples_per_channel,
-                                                  timeout=timeout)
+        inspect.signature(nidaqmx.Task.read).bind(
+            self, number_of_samples_per_channel=number_of_samples_per_channel, timeout=timeout
+        )
         with self.lock:
             item = self.queue.pop(0) if self.queue else None
         if item is None:
@@ -148,8 +160,13 @@ def wait_for(predicate, timeout_s=1.0):
 
 
 def test_encoder_configuration_and_reading(fake):
-    enc = NidaqEncoder("Dev1/ctr0", pulses_per_rev=1000, offset_deg=5.0, sample_rate_hz=1000.0,
-                       sample_clock_source="/Dev1/ai/SampleClock")
+    enc = NidaqEncoder(
+        "Dev1/ctr0",
+        pulses_per_rev=1000,
+        offset_deg=5.0,
+        sample_rate_hz=1000.0,
+        sample_clock_source="/Dev1/ai/SampleClock",
+    )
     assert isinstance(enc, Sensor) and enc.quantity == "angle" and enc.samples_per_read == 2
     with enc:
         name, args, kwargs = fake.calls[0]
@@ -179,8 +196,9 @@ def test_encoder_configuration_and_reading(fake):
 
 
 def test_analog_torque_configuration_and_a_read_error(fake):
-    cell = NidaqAnalog("Dev1/ai1", Nm_per_volt=20.0, offset_v=0.1, min_v=-5.0, max_v=5.0, terminal="diff",
-                       sample_rate_hz=500.0)
+    cell = NidaqAnalog(
+        "Dev1/ai1", Nm_per_volt=20.0, offset_v=0.1, min_v=-5.0, max_v=5.0, terminal="diff", sample_rate_hz=500.0
+    )
     assert cell.quantity == "torque"
     with cell:
         name, args, kwargs = fake.calls[0]
@@ -199,6 +217,7 @@ def test_analog_torque_configuration_and_a_read_error(fake):
 def test_a_refused_configuration_closes_the_task(fake, monkeypatch):
     def refuse(*args, **kwargs):
         raise nidaqmx.errors.DaqError("Device identifier is invalid", -200220)
+
     monkeypatch.setattr(fake, "timing", type("T", (), {"cfg_samp_clk_timing": staticmethod(refuse)})())
     with pytest.raises(DeviceError, match="Dev1/ai0"):
         NidaqAnalog("Dev1/ai0", volts_per_deg=0.05).start()

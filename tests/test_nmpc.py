@@ -11,7 +11,7 @@ from fesmpc.control.lqr import LQR
 from fesmpc.control.nmpc import NMPC
 from fesmpc.control.ocp import OCPDefinitionError
 from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
-from fesmpc.model import KneeModel, UnreachableAngleError
+from fesmpc.model import UnreachableAngleError
 from fesmpc.plant import SimulatedLeg
 
 DEG = math.pi / 180

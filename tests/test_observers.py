@@ -42,8 +42,16 @@ def test_fitness_problem_gradient_equals_finite_differences(p1, model_p1, wf):
     u = np.random.default_rng(1).uniform(0.3, 0.9, 50)
     J, g = solver.cost_and_gradient(x0, xdes, udes, u)
     h = 1e-6
-    fd = np.array([(solver.cost_and_gradient(x0, xdes, udes, u + h * e)[0]
-                    - solver.cost_and_gradient(x0, xdes, udes, u - h * e)[0]) / (2 * h) for e in np.eye(50)])
+    fd = np.array(
+        [
+            (
+                solver.cost_and_gradient(x0, xdes, udes, u + h * e)[0]
+                - solver.cost_and_gradient(x0, xdes, udes, u - h * e)[0]
+            )
+            / (2 * h)
+            for e in np.eye(50)
+        ]
+    )
     assert np.max(np.abs(g - fd)) <= 1e-6 * max(1.0, np.max(np.abs(g)))
     # the cost is the tracking cost plus wf times the predicted loss of fitness: check it on the prediction
     X = solver.predict(x0, u)
@@ -99,7 +107,9 @@ def _heun(model, kind, z, u, disturbance="torque"):
 @pytest.mark.parametrize("kind,disturbance", [("offset", "torque"), ("offset", "gain"), ("fatigue", "torque")])
 def test_observer_prediction_and_its_jacobian_are_the_heun_step(model_p1, kind, disturbance):
     ekf = DisturbanceEKF(model_p1, 0.01, kind, disturbance=disturbance, measured_torque=False)
-    z = np.array([35 * DEG, 0.3, 0.25] + ([0.85] if kind == "fatigue" else []) + [0.7 if disturbance == "torque" else -0.05])
+    z = np.array(
+        [35 * DEG, 0.3, 0.25] + ([0.85] if kind == "fatigue" else []) + [0.7 if disturbance == "torque" else -0.05]
+    )
     u = 0.3
     nz = len(z)
     zero = np.zeros((nz, nz))
@@ -114,8 +124,13 @@ def test_observer_prediction_and_its_jacobian_are_the_heun_step(model_p1, kind, 
         phi[:, j] = ekf.P[:, j] / math.sqrt(ekf.P[j, j])
     assert np.allclose(ekf.z, _heun(model_p1, kind, z, u, disturbance), rtol=0, atol=1e-12)
     h = 1e-6
-    fd = np.column_stack([(_heun(model_p1, kind, z + h * e, u, disturbance)
-                           - _heun(model_p1, kind, z - h * e, u, disturbance)) / (2 * h) for e in np.eye(nz)])
+    fd = np.column_stack(
+        [
+            (_heun(model_p1, kind, z + h * e, u, disturbance) - _heun(model_p1, kind, z - h * e, u, disturbance))
+            / (2 * h)
+            for e in np.eye(nz)
+        ]
+    )
     assert np.allclose(phi, fd, rtol=1e-6, atol=1e-8)
 
 
@@ -124,7 +139,7 @@ def test_offset_free_conditions(p1, model_p1):
     check_offset_free(model_p1, angles)  # a torque offset: observable at every angle
     check_offset_free(model_p1, angles, disturbances=("gain",))  # a gain: where the muscle is stimulated
     check_offset_free(model_p1, angles, kind="fatigue")
-    with pytest.raises(UnobservableDisturbanceError, match="not stimulated at that angle.*use disturbance \"torque\""):
+    with pytest.raises(UnobservableDisturbanceError, match='not stimulated at that angle.*use disturbance "torque"'):
         check_offset_free(model_p1, [model_p1.rest_angle], disturbances=("gain",))
     with pytest.raises(UnobservableDisturbanceError, match="2 disturbances .* one measured output"):
         check_offset_free(model_p1, angles, disturbances=("torque", "gain"))
@@ -176,8 +191,9 @@ def test_offset_free_changes_nothing_on_the_exact_plant(shared_run):
 
 
 def test_fitness_estimate_follows_the_leg_and_the_weight_trades_tracking_for_fatigue():
-    res = {w: run_protocol("fatigue", "P1", plant="virtual", observer="fatigue", fatigue_weight=w)
-           for w in (0.0, 300.0)}
+    res = {
+        w: run_protocol("fatigue", "P1", plant="virtual", observer="fatigue", fatigue_weight=w) for w in (0.0, 300.0)
+    }
     s = res[0.0].series
     after = s.t >= 15.0  # regulation starts at 5 s: after its first 10 s
     assert np.sqrt(np.mean((s.mu_est[after] - s.mu_true[after]) ** 2)) < 0.05
@@ -193,13 +209,31 @@ def test_fitness_estimate_follows_the_leg_and_the_weight_trades_tracking_for_fat
 def test_cli_run_records_the_observer_state(tmp_path, capsys):
     out = tmp_path / "run"
     log = tmp_path / "session.jsonl"
-    assert cli.main(["run", "regulation", "--participant", "P3", "--plant", "virtual", "--observer", "offset",
-                     "--out", str(out), "--log", str(log)]) == 0
+    assert (
+        cli.main(
+            [
+                "run",
+                "regulation",
+                "--participant",
+                "P3",
+                "--plant",
+                "virtual",
+                "--observer",
+                "offset",
+                "--out",
+                str(out),
+                "--log",
+                str(log),
+            ]
+        )
+        == 0
+    )
     series = TimeSeries.read_csv(out / "timeseries.csv")
     logged = read_log(log).series
     late = series.t > 15.0
-    assert np.all(np.isfinite(series.d_est[late])) and np.allclose(series.d_est, logged.d_est, equal_nan=True,
-                                                                    rtol=1e-9, atol=1e-9)
+    assert np.all(np.isfinite(series.d_est[late])) and np.allclose(
+        series.d_est, logged.d_est, equal_nan=True, rtol=1e-9, atol=1e-9
+    )
     assert max(np.abs(np.degrees(series.theta[late] - series.theta_ref[late]))) < 0.5
     assert cli.main(["run", "regulation", "--controller", "pid", "--observer", "offset"]) == 2
     assert "feeds the NMPC" in capsys.readouterr().err
@@ -209,11 +243,16 @@ def test_offset_free_nmpc_over_the_udp_rig(tmp_path):
     from test_udp import rig_sim
 
     proto = tmp_path / "short.toml"
-    proto.write_text('name = "short"\nduration_s = 4.0\nreference = [[0.5, 40.0]]\n'
-                     '[windows]\ntransient = [[0.5, 2.5]]\nsteady = [[2.5, 4.0]]\n')
+    proto.write_text(
+        'name = "short"\nduration_s = 4.0\nreference = [[0.5, 40.0]]\n'
+        "[windows]\ntransient = [[0.5, 2.5]]\nsteady = [[2.5, 4.0]]\n"
+    )
     with rig_sim("--participant", "P1", "--plant", "virtual") as sim:
-        res = run(RunConfig(protocol=str(proto), participant="P1", rig=sim.url, observer="offset",
-                            log=str(tmp_path / "rig.jsonl")))
+        res = run(
+            RunConfig(
+                protocol=str(proto), participant="P1", rig=sim.url, observer="offset", log=str(tmp_path / "rig.jsonl")
+            )
+        )
         sim.terminate()
     assert res.metadata["stop_reason"] == "completed"
     s = res.series
@@ -224,21 +263,31 @@ def test_offset_free_nmpc_over_the_udp_rig(tmp_path):
 
 # ------------------------------------------------------------------------------------ the report's comparison
 def _point(part, label, w, ss, ntt):
-    return {"participant_name": part, "label": label, "fatigue_weight": w, "ssrms_deg": [ss], "ntt_s": ntt,
-            "rms_current_mA": 50.0}
+    return {
+        "participant_name": part,
+        "label": label,
+        "fatigue_weight": w,
+        "ssrms_deg": [ss],
+        "ntt_s": ntt,
+        "rms_current_mA": 50.0,
+    }
 
 
 def test_trade_off_positions_are_computed_from_the_curve():
     from fesmpc.analysis.comparison import comparison_summary
 
-    curve = [_point("P1", "fatigue-aware NMPC", w, ss, ntt)
-             for w, ss, ntt in ((0.0, 0.05, 21.0), (100.0, 2.0, 22.0), (1000.0, 8.0, 24.0))]
-    pts = [_point("P1", "chapter NMPC", None, 6.0, 22.5),  # the curve has 2 * 4^0.25 = 2.83 deg at 22.5 s: above
-           _point("P1", "PID", None, 0.04, 21.01),  # at the curve's low end (within 0.2 %), with less error
-           _point("P1", "other", None, 1.0, 30.0)]  # beyond the curve
+    curve = [
+        _point("P1", "fatigue-aware NMPC", w, ss, ntt)
+        for w, ss, ntt in ((0.0, 0.05, 21.0), (100.0, 2.0, 22.0), (1000.0, 8.0, 24.0))
+    ]
+    pts = [
+        _point("P1", "chapter NMPC", None, 6.0, 22.5),  # the curve has 2 * 4^0.25 = 2.83 deg at 22.5 s: above
+        _point("P1", "PID", None, 0.04, 21.01),  # at the curve's low end (within 0.2 %), with less error
+        _point("P1", "other", None, 1.0, 30.0),
+    ]  # beyond the curve
     pos = comparison_summary([], curve + pts)["positions"]
     assert pos["P1 chapter NMPC"]["where"] == "above"
-    assert pos["P1 chapter NMPC"]["curve_ssrms_deg"] == pytest.approx(2.0 * 4.0 ** 0.25, rel=1e-9)
+    assert pos["P1 chapter NMPC"]["curve_ssrms_deg"] == pytest.approx(2.0 * 4.0**0.25, rel=1e-9)
     assert pos["P1 PID"]["where"] == "below" and pos["P1 PID"]["curve_ssrms_deg"] == 0.05
     assert pos["P1 other"]["where"] == "outside"
 
@@ -247,10 +296,14 @@ def test_reproduce_with_observers_adds_the_comparison_section(tmp_path):
     from fesmpc.workflows.compare import ComparisonConfig
     from fesmpc.workflows.reproduce import ReproduceConfig, reproduce
 
-    cmp = ComparisonConfig(participants=("P2",), protocols=("regulation",), seeds=(0,), jobs=1,
-                           example_participant="P2")
-    paths = reproduce(tmp_path / "out", ReproduceConfig(participants=("P2",), protocols=("regulation",),
-                                                        plants=("exact",), observers=cmp), progress=False)
+    cmp = ComparisonConfig(
+        participants=("P2",), protocols=("regulation",), seeds=(0,), jobs=1, example_participant="P2"
+    )
+    paths = reproduce(
+        tmp_path / "out",
+        ReproduceConfig(participants=("P2",), protocols=("regulation",), plants=("exact",), observers=cmp),
+        progress=False,
+    )
     md = paths["report_md"].read_text()
     chapter, beyond = md.split("## Beyond the chapter: offset-free and fatigue-aware NMPC")
     assert "Table 4.1" in chapter

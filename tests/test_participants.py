@@ -64,9 +64,15 @@ BAD_CASES = [
     (lambda t: t.replace("J = 0.35", 'J = "heavy"'), ["field `model.J`", "valid number", "'heavy'"]),
     (lambda t: t.replace("m = 4.5", "m = -4.5"), ["field `model.m`", "greater than 0", "-4.5"]),
     (lambda t: t.replace("Ta = 0.16", "Ta = 0.0"), ["field `model.Ta`", "greater than 0"]),
-    (lambda t: t.replace("Q = [10.0, 5.0, 1.0]", "Q = [10.0, -5.0, 1.0]"), ["field `weights.Q`", "positive semidefinite"]),
+    (
+        lambda t: t.replace("Q = [10.0, 5.0, 1.0]", "Q = [10.0, -5.0, 1.0]"),
+        ["field `weights.Q`", "positive semidefinite"],
+    ),
     (lambda t: t.replace("R = 1.0", "R = 0.0"), ["field `weights.R`", "R must be > 0"]),
-    (lambda t: t.replace("I_sat_mA = 70.0", "I_sat_mA = 10.0"), ["field `stimulation`", "I_sat_mA must be greater than I_thr_mA"]),
+    (
+        lambda t: t.replace("I_sat_mA = 70.0", "I_sat_mA = 10.0"),
+        ["field `stimulation`", "I_sat_mA must be greater than I_thr_mA"],
+    ),
     (lambda t: t.replace("w = 1.05", "w = 1.05\nwidth = 3"), ["field `model.width`", "unknown key"]),
     (lambda t: t + "\n[extras]\nx = 1\n", ["field `extras`", "unknown key"]),
 ]

@@ -37,7 +37,9 @@ def test_pid_law_and_anti_windup(model_p1):
 
 def test_pid_is_off_before_regulation(model_p1):
     pid = PID(PIDGains(2, 4, 0.1))
-    pid.set_reference(ReferenceTrajectory(model_p1, ReferenceSchedule.from_degrees([(0, None), (1, 40)]), 0.01, 200, 50))
+    pid.set_reference(
+        ReferenceTrajectory(model_p1, ReferenceSchedule.from_degrees([(0, None), (1, 40)]), 0.01, 200, 50)
+    )
     assert pid.step(np.array([1.5, 0.0, 0.0]), 10) == 0.0
     assert pid.integral == 0.0
     assert pid.step(np.array([1.5, 0.0, 0.0]), 150) > 0.0

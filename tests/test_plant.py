@@ -20,14 +20,14 @@ def test_rk4_plant_matches_adaptive_integrator(p1):
         leg.write(u)
     x = np.array([1.4, 0.0, 0.0, 1.0])
     for k in range(100):  # integrate sample by sample (input held)
-        x = solve_ivp(lambda t, y: model.rhs_fatigue(y, u_seq[k]), (0, 0.01), x, rtol=1e-11, atol=1e-12).y[:, -1]
+        x = solve_ivp(lambda t, y, k=k: model.rhs_fatigue(y, u_seq[k]), (0, 0.01), x, rtol=1e-11, atol=1e-12).y[:, -1]
     assert np.allclose(leg.x, x, rtol=1e-7, atol=1e-9)
 
 
 def test_electromechanical_delay(p1):
     leg = SimulatedLeg(p1.params, config=PlantConfig(delay_s=0.03))
     a = []
-    for k in range(10):
+    for _ in range(10):
         leg.write(1.0)
         a.append(leg.x[2])
     # 30 ms delay: no activation during the first three periods, then it rises

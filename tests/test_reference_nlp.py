@@ -5,7 +5,6 @@ from __future__ import annotations
 import importlib.util
 import sys
 
-import casadi as ca  # a test dependency: missing, it is a failure, not a skip
 import numpy as np
 import pytest
 

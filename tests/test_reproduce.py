@@ -13,16 +13,20 @@ from pathlib import Path
 import pytest
 
 from fesmpc.analysis import MISSING
-from fesmpc.results.chapter import CHAPTER
 from fesmpc.results import TrialResult
+from fesmpc.results.chapter import CHAPTER
 from fesmpc.workflows.reproduce import ReproduceConfig, reproduce
 
 DATA = Path(__file__).with_name("data")
 SHORT = tuple(str(DATA / f"short_{name}.toml") for name in ("regulation", "steps", "disturbance", "fatigue"))
 WINDOW_TABLES = {"Table 4.1": "regulation", "Table 4.2": "steps", "Table 4.3": "disturbance"}
 WINDOW_ROWS = (("transient RMS ", "transient_rms_deg"), ("SSRMS ", "ssrms_deg"))
-FATIGUE_ROWS = (("peak torque", "peak_torque_Nm"), ("SSRMS", "ssrms_deg"), ("RMS current", "rms_current_mA"),
-                ("NT-T integral", "ntt_s"))
+FATIGUE_ROWS = (
+    ("peak torque", "peak_torque_Nm"),
+    ("SSRMS", "ssrms_deg"),
+    ("RMS current", "rms_current_mA"),
+    ("NT-T integral", "ntt_s"),
+)
 PLANT_COLUMNS = {"ours (virtual participant)": "virtual", "ours (exact model)": "exact"}
 PLANT_NAMES = {"virtual participant": "virtual", "exact model": "exact"}
 
@@ -63,7 +67,7 @@ def assert_printed(text: str, value: float, where: str) -> None:
     """``text`` is ``value`` to 3 significant figures: within half a unit of its last digit, with 3 digits."""
     assert text not in (MISSING, "NaN", ""), f"{where}: no number printed for {value!r}"
     decimals = len(text.split(".")[1]) if "." in text else 0
-    assert abs(float(text) - value) <= 0.5 * 10.0 ** -decimals * (1 + 1e-9), f"{where}: {text} is not {value!r}"
+    assert abs(float(text) - value) <= 0.5 * 10.0**-decimals * (1 + 1e-9), f"{where}: {text} is not {value!r}"
     assert 100 <= abs(float(text)) * 10**decimals <= 1000, f"{where}: {text} does not show 3 significant figures"
 
 
@@ -89,8 +93,11 @@ def window_cells(found: dict[str, tuple[list[str], list[list[str]]]]):
 def assert_same_in_html(html_text: str, caption: str, rows: list[list[str]]) -> None:
     table = html_text.split(f"<caption>{html.escape(caption)}</caption>", 1)[1].split("</table>", 1)[0]
     for row in rows:
-        tr = f'<tr><th scope="row">{html.escape(row[0])}</th>' + "".join(f"<td>{html.escape(c)}</td>"
-                                                                           for c in row[1:]) + "</tr>"
+        tr = (
+            f'<tr><th scope="row">{html.escape(row[0])}</th>'
+            + "".join(f"<td>{html.escape(c)}</td>" for c in row[1:])
+            + "</tr>"
+        )
         assert tr in table, (caption, row)
 
 
@@ -105,8 +112,11 @@ def short_run(tmp_path_factory):
 
 def test_short_reproduce_runs_each_protocol_file_by_its_name(short_run):
     paths, trials = short_run
-    expected = {f"{p}_P1_{plant}_nmpc" for p in ("regulation", "steps", "disturbance", "fatigue")
-                for plant in ("exact", "virtual")} | {"fatigue_P1_exact_pid", "fatigue_P1_virtual_pid"}
+    expected = {
+        f"{p}_P1_{plant}_nmpc"
+        for p in ("regulation", "steps", "disturbance", "fatigue")
+        for plant in ("exact", "virtual")
+    } | {"fatigue_P1_exact_pid", "fatigue_P1_virtual_pid"}
     assert set(trials) == expected  # the fatigue file also ran the PID
     for name, r in trials.items():
         assert name.startswith(r.metadata["protocol"] + "_P1_") and r.metadata["protocol_source"].endswith(".toml")
@@ -130,9 +140,14 @@ def test_short_report_window_cells_are_the_trials_metrics(short_run):
     # the row labels name the windows the trials ran (the short files'), not the chapter's
     labels = [row[0] for caption, (_, rows) in found.items() if caption.startswith("Table 4.1") for row in rows]
     w = trials["regulation_P1_exact_nmpc"].metadata["windows"]
-    assert labels == [f"transient RMS {w['transient'][0][0]:g}–{w['transient'][0][1]:g} s [deg]",
-                      f"SSRMS {w['steady'][0][0]:g}–{w['steady'][0][1]:g} s [deg]"] == [
-                      "transient RMS 0.5–2 s [deg]", "SSRMS 2–4 s [deg]"]
+    assert (
+        labels
+        == [
+            f"transient RMS {w['transient'][0][0]:g}–{w['transient'][0][1]:g} s [deg]",
+            f"SSRMS {w['steady'][0][0]:g}–{w['steady'][0][1]:g} s [deg]",
+        ]
+        == ["transient RMS 0.5–2 s [deg]", "SSRMS 2–4 s [deg]"]
+    )
     html_text = paths["report_html"].read_text(encoding="utf-8")
     for caption, (_, rows) in found.items():
         assert_same_in_html(html_text, caption, rows)
@@ -142,7 +157,6 @@ def test_short_report_fatigue_cells_and_findings_are_the_trials(short_run):
     paths, trials = short_run
     md = paths["report_md"].read_text(encoding="utf-8")
     found = md_tables(md)
-    html_text = paths["report_html"].read_text(encoding="utf-8")
     for label, plant in PLANT_NAMES.items():
         caption = f"Fatigue, P1, {label}"
         columns, rows = found[caption]
@@ -186,8 +200,11 @@ def test_full_report_numbers_are_the_recorded_ones(tmp_path, monkeypatch, shared
     got = reg.flatten(reg.report_numbers(reg.run_full(tmp_path / "out")))
     assert len(want) == 108 and sorted(got) == sorted(want)  # 60 window cells, 48 fatigue cells
     assert all(v is not None and math.isfinite(v) for v in want.values())
-    moved = {k: (got[k], want[k]) for k in want
-             if got[k] is None or not math.isclose(got[k], want[k], rel_tol=reg.REL_TOL, abs_tol=reg.ABS_TOL)}
+    moved = {
+        k: (got[k], want[k])
+        for k in want
+        if got[k] is None or not math.isclose(got[k], want[k], rel_tol=reg.REL_TOL, abs_tol=reg.ABS_TOL)
+    }
     assert not moved, f"{len(moved)} number(s) of the report moved (got, recorded): {moved}"
     # and the report prints them: every cell of our columns of Tables 4.1-4.3
     found = md_tables((tmp_path / "out" / "report.md").read_text(encoding="utf-8"))

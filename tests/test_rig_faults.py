@@ -7,7 +7,6 @@ actually applied at every tick.
 
 import json
 import math
-import os
 import signal
 import socket
 import struct
@@ -40,9 +39,22 @@ class RigSim:
     def __init__(self, tmp_path, *extra):
         self.trace = tmp_path / "trace.csv"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "fesmpc.runtime.rigsim", "--listen", "127.0.0.1:0", "--participant", "P1",
-             "--trace", str(self.trace), "--quiet", *extra],
-            stdout=subprocess.PIPE, text=True)
+            [
+                sys.executable,
+                "-m",
+                "fesmpc.runtime.rigsim",
+                "--listen",
+                "127.0.0.1:0",
+                "--participant",
+                "P1",
+                "--trace",
+                str(self.trace),
+                "--quiet",
+                *extra,
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         line = self.proc.stdout.readline()
         assert line.startswith("rig-sim listening on "), line
         self.port = int(line.rsplit(":", 1)[1])
@@ -95,7 +107,7 @@ class FaultProxy:
         while not self.done:
             try:
                 data, addr = self.sock.recvfrom(2048)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -118,7 +130,7 @@ class FaultProxy:
                 if kind in ("nan", "spike"):
                     angle = struct.unpack_from("<d", data, HEADER.size + 12)[0]
                     new = math.nan if kind == "nan" else angle + 0.8
-                    data = data[:HEADER.size + 12] + struct.pack("<d", new) + data[HEADER.size + 20:]
+                    data = data[: HEADER.size + 12] + struct.pack("<d", new) + data[HEADER.size + 20 :]
                 if kind == "freeze" and self.last_sensor is not None:
                     data = self.last_sensor
                 if kind == "garble":
@@ -147,8 +159,17 @@ def _session(url, controller, n=300, fallback=None, log=None):
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0, 40)]), DT, n, 50)
     rig = UdpRig(url, read_timeout_s=1.5 * DT)
     try:
-        return rig, run_session(rig, StateEstimator(p1.params.Ta, DT, 0.02), controller, ref, n, p1.stimulation,
-                                fallback=fallback, log=log, options=SessionOptions(sync_to_rig=True))
+        return rig, run_session(
+            rig,
+            StateEstimator(p1.params.Ta, DT, 0.02),
+            controller,
+            ref,
+            n,
+            p1.stimulation,
+            fallback=fallback,
+            log=log,
+            options=SessionOptions(sync_to_rig=True),
+        )
     finally:
         rig.close()
 
@@ -246,9 +267,12 @@ def test_malformed_datagrams_are_events_not_crashes(rigsim):
 
 def _controller_process(tmp_path, url):
     log = tmp_path / "session.log"
-    proc = subprocess.Popen([sys.executable, "-m", "fesmpc.cli", "run", SHORT.replace("short", "short"),
-                             "--rig", url, "--log", str(log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fesmpc.cli", "run", SHORT.replace("short", "short"), "--rig", url, "--log", str(log)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         if log.exists() and log.read_text().count('"sample"') >= 150:
@@ -307,8 +331,12 @@ def test_rig_that_does_not_answer(tmp_path):
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))  # a port that swallows datagrams and never answers
     try:
-        r = subprocess.run([sys.executable, "-m", "fesmpc.cli", "run", SHORT, "--rig",
-                            f"udp://127.0.0.1:{s.getsockname()[1]}"], capture_output=True, text=True, timeout=60)
+        r = subprocess.run(
+            [sys.executable, "-m", "fesmpc.cli", "run", SHORT, "--rig", f"udp://127.0.0.1:{s.getsockname()[1]}"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     finally:
         s.close()
     assert r.returncode == 2 and "Traceback" not in r.stderr

@@ -22,9 +22,11 @@ def _err(data: dict) -> str:
 
 def test_the_issues_example_loads(tmp_path):
     p = tmp_path / "rig.toml"
-    p.write_text('[stimulator]\ndevice = "rehastim2"\nport = "/dev/ttyUSB0"\nchannel = 1\npulse_width_us = 300\n'
-                 'frequency_hz = 33\n[angle]\ndevice = "serial-encoder"\nport = "/dev/ttyACM0"\n'
-                 'counts_per_rev = 4000\n')
+    p.write_text(
+        '[stimulator]\ndevice = "rehastim2"\nport = "/dev/ttyUSB0"\nchannel = 1\npulse_width_us = 300\n'
+        'frequency_hz = 33\n[angle]\ndevice = "serial-encoder"\nport = "/dev/ttyACM0"\n'
+        "counts_per_rev = 4000\n"
+    )
     rig = load_rig_file(p)
     assert rig.stimulator.channel_list == (1,) and rig.angle.counts_per_rev == 4000
     assert rig.current_limit_mA(load_participant("P1").stimulation.I_max_mA) == 70.0  # the participant's
@@ -32,14 +34,21 @@ def test_the_issues_example_loads(tmp_path):
     assert two.stimulator.channel_list == (1, 2) and two.current_limit_mA(70.0) == 40.0  # the rig's, stricter
 
 
-@pytest.mark.parametrize("field, value, message", [
-    ("device", "rehastim3", r"field `stimulator.device`: Input should be 'rehastim2' or 'p24'"),
-    ("pulse_width_us", 600, r"field `stimulator.pulse_width_us`: must be in \[20, 500\] us for the RehaStim 2, got 600"),
-    ("pulse_width_us", 10, r"must be in \[20, 500\] us for the RehaStim 2, got 10"),
-    ("frequency_hz", 200, r"field `stimulator.frequency_hz`: must be in \[0.9756, 125\] Hz for the RehaStim 2"),
-    ("current_limit_mA", 140, r"field `stimulator.current_limit_mA`: must be at most the RehaStim 2's 126 mA"),
-    ("channel", 9, r"field `stimulator.channel`: Input should be less than or equal to 8"),
-])
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("device", "rehastim3", r"field `stimulator.device`: Input should be 'rehastim2' or 'p24'"),
+        (
+            "pulse_width_us",
+            600,
+            r"field `stimulator.pulse_width_us`: must be in \[20, 500\] us for the RehaStim 2, got 600",
+        ),
+        ("pulse_width_us", 10, r"must be in \[20, 500\] us for the RehaStim 2, got 10"),
+        ("frequency_hz", 200, r"field `stimulator.frequency_hz`: must be in \[0.9756, 125\] Hz for the RehaStim 2"),
+        ("current_limit_mA", 140, r"field `stimulator.current_limit_mA`: must be at most the RehaStim 2's 126 mA"),
+        ("channel", 9, r"field `stimulator.channel`: Input should be less than or equal to 8"),
+    ],
+)
 def test_bad_stimulator_fields_name_the_field_and_the_range(field, value, message):
     import re
 
@@ -55,14 +64,18 @@ def test_device_ranges_differ():
 
 
 def test_missing_port_unknown_keys_and_missing_tables():
-    assert "field `stimulator.port`: missing required field" in _err({"stimulator": {k: v for k, v in STIM.items()
-                                                                                     if k != "port"}})
+    assert "field `stimulator.port`: missing required field" in _err(
+        {"stimulator": {k: v for k, v in STIM.items() if k != "port"}}
+    )
     assert "field `stimulator.colour`: unknown key (not part of the rig format)" in _err(
-        {"stimulator": {**STIM, "colour": "red"}})
+        {"stimulator": {**STIM, "colour": "red"}}
+    )
     assert "field `angle.port`: is required for a serial encoder" in _err(
-        {"stimulator": STIM, "angle": {k: v for k, v in ANGLE.items() if k != "port"}})
+        {"stimulator": STIM, "angle": {k: v for k, v in ANGLE.items() if k != "port"}}
+    )
     assert "field `angle.stream`: is required for device 'lsl'" in _err(
-        {"stimulator": STIM, "angle": {"device": "lsl"}})
+        {"stimulator": STIM, "angle": {"device": "lsl"}}
+    )
     assert "exactly one of `channel`" in _err({"stimulator": {**STIM, "channels": [1, 2]}})
     only_stim = rig_file_from_dict({"stimulator": STIM}, "stim-only.toml")
     with pytest.raises(RigFileError, match="field `angle`: missing required table"):
@@ -80,8 +93,10 @@ def test_unreadable_files(tmp_path):
 
 def test_cli_reports_a_bad_rig_file_before_opening_anything(tmp_path):
     p = tmp_path / "rig.toml"
-    p.write_text('[stimulator]\ndevice = "rehastim2"\nport = "/dev/ttyUSB0"\nchannel = 1\npulse_width_us = 900\n'
-                 'frequency_hz = 33\n[angle]\ndevice = "serial-encoder"\nport = "/dev/ttyACM0"\ncounts_per_rev = 4000\n')
+    p.write_text(
+        '[stimulator]\ndevice = "rehastim2"\nport = "/dev/ttyUSB0"\nchannel = 1\npulse_width_us = 900\n'
+        'frequency_hz = 33\n[angle]\ndevice = "serial-encoder"\nport = "/dev/ttyACM0"\ncounts_per_rev = 4000\n'
+    )
     for args in (["run", "regulation", "--rig", str(p)], ["stim-check", "--rig", str(p), "--current-mA", "20"]):
         r = subprocess.run([sys.executable, "-m", "fesmpc.cli", *args], capture_output=True, text=True)
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr

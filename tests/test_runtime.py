@@ -1,7 +1,6 @@
 """The session loop's pacing, safety supervisor and crash-safe log (in process, with a fake clock)."""
 
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -18,7 +17,7 @@ from fesmpc.control.pid import PID
 from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
 from fesmpc.estimation import StateEstimator
 from fesmpc.model import KneeModel
-from fesmpc.plant import Reading, SimulatedLeg
+from fesmpc.plant import SimulatedLeg
 from fesmpc.runtime.clock import FakeClock, LoopTimer, OverrunPolicy
 from fesmpc.runtime.log import SessionLog, log_to_result, read_log
 from fesmpc.runtime.loop import EmergencyStop, SessionOptions, run_session
@@ -96,8 +95,9 @@ class Slow(Raising):
 
 def _setup(p1, n=300, start=0.0):
     model = KneeModel(p1.params)
-    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0, None), (start, 40)] if start else [(0, 40)]),
-                              0.01, n, 50)
+    ref = ReferenceTrajectory(
+        model, ReferenceSchedule.from_degrees([(0, None), (start, 40)] if start else [(0, 40)]), 0.01, n, 50
+    )
     return model, ref, StateEstimator(p1.params.Ta, 0.01, 0.02)
 
 
@@ -124,8 +124,15 @@ def test_persistent_sensor_loss_stops_the_session(p1):
     assert rec.events[-1].kind == "abort"
 
 
-@pytest.mark.parametrize("value, reason", [(None, "raised RuntimeError: solver blew up"), (math.nan, "returned nan"),
-                                           (1.5, "returned 1.5, outside [0, 1]"), (-0.2, "outside [0, 1]")])
+@pytest.mark.parametrize(
+    "value, reason",
+    [
+        (None, "raised RuntimeError: solver blew up"),
+        (math.nan, "returned nan"),
+        (1.5, "returned 1.5, outside [0, 1]"),
+        (-0.2, "outside [0, 1]"),
+    ],
+)
 def test_controller_failure_stops_or_falls_back(p1, value, reason):
     model, ref, est = _setup(p1)
     rig = FaultyRig(SimulatedLeg(p1.params))
@@ -211,8 +218,15 @@ def test_absolute_deadlines_do_not_drift_and_overrun_policy(p1):
     model, ref, est = _setup(p1)
     clock = FakeClock()
     rig = FaultyRig(SimulatedLeg(p1.params))
-    rec = run_session(rig, est, Slow(clock, at=20, extra_s=0.025), ref, 200, p1.stimulation,
-                      options=SessionOptions(realtime=True, clock=clock, overrun=OverrunPolicy("skip", 3)))
+    rec = run_session(
+        rig,
+        est,
+        Slow(clock, at=20, extra_s=0.025),
+        ref,
+        200,
+        p1.stimulation,
+        options=SessionOptions(realtime=True, clock=clock, overrun=OverrunPolicy("skip", 3)),
+    )
     assert not rec.completed and "deadlines missed in a row" in rec.stop_reason
     assert rec.timing["overruns"] == 3 and rec.timing["skipped_samples"] >= 6
     assert rig.stimulating is False  # stop_stimulation() on the way out
@@ -227,8 +241,15 @@ def test_overrun_policy_hold_runs_every_sample_late(p1):
     rig = FaultyRig(SimulatedLeg(p1.params))
     ctrl = Slow(clock, at=20, extra_s=0.015)
     ctrl.until = 22  # three slow samples (20, 21, 22), 15 ms each: two overruns in a row, then recovery
-    rec = run_session(rig, est, ctrl, ref, 100, p1.stimulation,
-                      options=SessionOptions(realtime=True, clock=clock, overrun=OverrunPolicy("hold", 5)))
+    rec = run_session(
+        rig,
+        est,
+        ctrl,
+        ref,
+        100,
+        p1.stimulation,
+        options=SessionOptions(realtime=True, clock=clock, overrun=OverrunPolicy("hold", 5)),
+    )
     assert rec.completed
     ks = np.round(rec.series.t / 0.01).astype(int)
     assert ks.tolist() == list(range(100))  # every sample ran, none skipped
@@ -262,8 +283,9 @@ def test_nmpc_with_preview_acts_before_a_reference_change(p1):
     for preview in (False, True):
         rig = FaultyRig(SimulatedLeg(p1.params))
         ctrl = NMPC.for_participant(p1, model=model, iterations=5, preview=preview)
-        runs[preview] = run_session(rig, StateEstimator(p1.params.Ta, 0.01, 0.02), ctrl, ref, 900,
-                                    p1.stimulation).series
+        runs[preview] = run_session(
+            rig, StateEstimator(p1.params.Ta, 0.01, 0.02), ctrl, ref, 900, p1.stimulation
+        ).series
     held, seen = runs[False], runs[True]
     before = (seen.t >= 7.6) & (seen.t < 8.0)
     assert np.array_equal(held.u[:700], seen.u[:700])  # more than a horizon before the change: the same
@@ -287,16 +309,25 @@ def test_stop_file(p1, tmp_path):
             stop.write_text("")
 
     with pytest.raises(EmergencyStop, match="stop file"):
-        run_session(rig, est, ConstantStimulation(0.3), ref, 200, p1.stimulation,
-                    options=SessionOptions(stop_file=stop), on_sample=on_sample)
+        run_session(
+            rig,
+            est,
+            ConstantStimulation(0.3),
+            ref,
+            200,
+            p1.stimulation,
+            options=SessionOptions(stop_file=stop),
+            on_sample=on_sample,
+        )
     assert len(rig.sent) == 31 and rig.stimulating is False
 
 
 def test_log_streams_every_sample_and_converts(p1, tmp_path):
     model, ref, est = _setup(p1, n=400, start=1.0)
     path = tmp_path / "s.log"
-    log = SessionLog(path, {"participant": "P1", "protocol": "regulation",
-                            "windows": {"transient": [[1, 2]], "steady": [[2, 4]]}})
+    log = SessionLog(
+        path, {"participant": "P1", "protocol": "regulation", "windows": {"transient": [[1, 2]], "steady": [[2, 4]]}}
+    )
     rig = FaultyRig(SimulatedLeg(p1.params), {200: "nan"})
     ctrl = NMPC.for_participant(p1, model=model, iterations=2)
     rec = run_session(rig, est, ctrl, ref, 400, p1.stimulation, log=log)
@@ -309,7 +340,12 @@ def test_log_streams_every_sample_and_converts(p1, tmp_path):
     res = log_to_result(path, tmp_path / "result")
     assert (tmp_path / "result" / "timeseries.csv").exists()
     assert res.metrics.ssrms_deg[0] == pytest.approx(
-        np.sqrt(np.nanmean(np.rad2deg(rec.series.theta - rec.series.theta_ref)[(rec.series.t >= 2) & (rec.series.t < 4)] ** 2)))
+        np.sqrt(
+            np.nanmean(
+                np.rad2deg(rec.series.theta - rec.series.theta_ref)[(rec.series.t >= 2) & (rec.series.t < 4)] ** 2
+            )
+        )
+    )
     assert np.isfinite(res.metrics.ssrms_deg[0])  # the faulty sample is left out
     with pytest.raises(FileExistsError):
         SessionLog(path, {})
@@ -411,8 +447,15 @@ def test_rig_paced_lateness_is_measured_from_the_quickest_arrival(p1):
     slow.step = lambda x, k: (clock.advance(0.012) if k == 90 else None) or 0.3
     # stamps that cannot be right (0.5 s in the future, NaN) must not move the baseline
     rig = StreamingRig(SimulatedLeg(p1.params), clock, transit, glitch={75: 0.75 + 0.5, 80: math.nan})
-    rec = run_session(rig, est, slow, ref, 120, p1.stimulation,
-                      options=SessionOptions(sync_to_rig=True, clock=clock, handle_signals=False))
+    rec = run_session(
+        rig,
+        est,
+        slow,
+        ref,
+        120,
+        p1.stimulation,
+        options=SessionOptions(sync_to_rig=True, clock=clock, handle_signals=False),
+    )
     late = rec.series.lateness
     normal = np.r_[1:60, 61:75, 76:80, 81:91]
     assert late[0] == 0.0 and np.all(np.abs(late[normal]) < 1e-9)
@@ -438,8 +481,15 @@ def test_paced_loop_pauses_the_garbage_collector_and_restores_it(p1):
 
     model, ref, est = _setup(p1, n=60)
     assert gc.isenabled()
-    rec = run_session(FaultyRig(SimulatedLeg(p1.params)), est, Probe(0), ref, 60, p1.stimulation,
-                      options=SessionOptions(realtime=True, clock=FakeClock(), handle_signals=False))
+    rec = run_session(
+        FaultyRig(SimulatedLeg(p1.params)),
+        est,
+        Probe(0),
+        ref,
+        60,
+        p1.stimulation,
+        options=SessionOptions(realtime=True, clock=FakeClock(), handle_signals=False),
+    )
     assert not rec.completed and seen and not any(seen)
     assert gc.isenabled()
     seen.clear()
@@ -467,8 +517,15 @@ def test_a_sample_arriving_after_its_read_timed_out_is_recorded_again_not_a_cras
     model, ref, est = _setup(p1, n=120)
     clock = FakeClock(40.0)
     rig = LateSampleRig(SimulatedLeg(p1.params), clock, lambda k: 2e-4, late_k=50)
-    rec = run_session(rig, est, ConstantStimulation(0.3), ref, 120, p1.stimulation,
-                      options=SessionOptions(sync_to_rig=True, clock=clock, handle_signals=False))
+    rec = run_session(
+        rig,
+        est,
+        ConstantStimulation(0.3),
+        ref,
+        120,
+        p1.stimulation,
+        options=SessionOptions(sync_to_rig=True, clock=clock, handle_signals=False),
+    )
     assert rec.completed, rec.stop_reason
     s = rec.series
     k = np.round(s.t / 0.01).astype(int)

@@ -10,8 +10,7 @@ import time
 import tty
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from fesmpc.devices.base import DeviceFaultError, StimulationSettings, StimulatorProtocol
 from fesmpc.devices.sciencemode2 import (
@@ -133,8 +132,12 @@ def test_payload_encodings():
 
 
 # -- the stream decoder -------------------------------------------------------------------------------------
-FRAMES = [ref_frame(0x0F, 33, b"\x00"), ref_frame(7, 38, b"\xfe"), ref_frame(0x81, 1, b"\x01"),
-          ref_frame(0xF0, 11, b"\x00\x02")]
+FRAMES = [
+    ref_frame(0x0F, 33, b"\x00"),
+    ref_frame(7, 38, b"\xfe"),
+    ref_frame(0x81, 1, b"\x01"),
+    ref_frame(0xF0, 11, b"\x00\x02"),
+]
 PACKETS = [Packet(0x0F, 33, b"\x00"), Packet(7, 38, b"\xfe"), Packet(0x81, 1, b"\x01"), Packet(0xF0, 11, b"\x00\x02")]
 
 
@@ -147,8 +150,17 @@ def test_decoder_byte_by_byte_and_in_one_chunk():
 
 def test_decoder_drops_garbage_and_broken_frames():
     dec = FrameDecoder()
-    stream = (b"\x00\x0f\x81" + FRAMES[0] + b"\xf0\xf0\x81" + FRAMES[1] + FRAMES[2][:6] + FRAMES[3]
-              + FRAMES[1][:-1] + b"\x00" + FRAMES[2])
+    stream = (
+        b"\x00\x0f\x81"
+        + FRAMES[0]
+        + b"\xf0\xf0\x81"
+        + FRAMES[1]
+        + FRAMES[2][:6]
+        + FRAMES[3]
+        + FRAMES[1][:-1]
+        + b"\x00"
+        + FRAMES[2]
+    )
     assert dec.feed(stream) == [PACKETS[0], PACKETS[1], PACKETS[3], PACKETS[2]]
     assert dec.errors >= 4
     bad_crc = bytearray(FRAMES[0])
@@ -175,8 +187,9 @@ def _appears_in_order(packets: list[Packet], stream: bytes) -> bool:
 
 
 # pieces that make the fuzzer meet the hard cases often: frames, their halves, escapes, start/stop bytes
-FRAGMENTS = [f for fr in FRAMES for f in (fr, fr[:4], fr[4:], fr[:-1])] + [bytes([b]) for b in
-                                                                           (0xF0, 0x0F, 0x81, 0xA5, 0x5A, 0xD4)]
+FRAGMENTS = [f for fr in FRAMES for f in (fr, fr[:4], fr[4:], fr[:-1])] + [
+    bytes([b]) for b in (0xF0, 0x0F, 0x81, 0xA5, 0x5A, 0xD4)
+]
 FUZZ = settings(max_examples=3000, deadline=None, database=None)
 
 
@@ -186,7 +199,7 @@ def _expand(program: bytes) -> bytes:
 
 
 def _split(stream: bytes, size: int) -> list[bytes]:
-    return [stream[k:k + size] for k in range(0, len(stream), size)] or [b""]
+    return [stream[k : k + size] for k in range(0, len(stream), size)] or [b""]
 
 
 @FUZZ
@@ -198,11 +211,11 @@ def test_fuzz_arbitrary_bytes(program, size):
     assert _appears_in_order(out, raw)  # and every packet re-encodes to bytes it came from
     for start in (0, raw.find(0xF0)):
         try:
-            packet = decode_frame(raw[max(start, 0):])
+            packet = decode_frame(raw[max(start, 0) :])
         except ScienceMode2Error:
             pass
         else:
-            assert encode_frame(packet.number, packet.command, packet.data) == raw[max(start, 0):]
+            assert encode_frame(packet.number, packet.command, packet.data) == raw[max(start, 0) :]
     try:
         assert stuff(unstuff(raw)) == raw
     except ScienceMode2Error:
@@ -210,8 +223,14 @@ def test_fuzz_arbitrary_bytes(program, size):
 
 
 @FUZZ
-@given(st.integers(0, 255), st.integers(0, 255), st.binary(max_size=60), st.integers(0, 1 << 16),
-       st.integers(1, 255), st.integers(1, 40))
+@given(
+    st.integers(0, 255),
+    st.integers(0, 255),
+    st.binary(max_size=60),
+    st.integers(0, 1 << 16),
+    st.integers(1, 255),
+    st.integers(1, 40),
+)
 def test_fuzz_valid_frames_split_and_one_byte_changed(number, command, data, where, flip, size):
     frame = ref_frame(number, command, data)
     originals = [Packet(number, command, data), PACKETS[1], Packet(number, command, data)]
@@ -281,8 +300,8 @@ class FakeRehaStim2:
                 return
             while (i := buf.find(0xF0)) >= 0 and len(buf) >= i + 6 and len(buf) >= i + 6 + (buf[i + 4] ^ 0x55):
                 n = buf[i + 4] ^ 0x55
-                crc, payload, end = buf[i + 2] ^ 0x55, bytes(buf[i + 5:i + 5 + n]), buf[i + 5 + n]
-                del buf[:i + 6 + n]
+                crc, payload, end = buf[i + 2] ^ 0x55, bytes(buf[i + 5 : i + 5 + n]), buf[i + 5 + n]
+                del buf[: i + 6 + n]
                 raw = ref_unstuff(payload)
                 if end != 0x0F or ref_crc8(payload) != crc or ref_stuff(raw) != payload:
                     self.bad_frames += 1
@@ -302,8 +321,9 @@ class FakeRehaStim2:
             return
         if p.command == 30 and len(p.data) != 7:
             result = -2
-        if p.command == 32 and (len(p.data) != 4 * bin(self.channels).count("1")
-                                or any(p.data[k] > 130 for k in range(3, len(p.data), 4))):
+        if p.command == 32 and (
+            len(p.data) != 4 * bin(self.channels).count("1") or any(p.data[k] > 130 for k in range(3, len(p.data), 4))
+        ):
             result = -2
         result = self.results.get(p.command, result)
         data = bytes([result & 0xFF]) + (bytes([self.mode]) if p.command == 10 and result == 0 else b"")
@@ -397,8 +417,13 @@ def test_packet_numbers_wrap_and_are_stuffed(fake, stim):
 def test_update_refuses_what_the_device_must_not_get(fake, stim):
     stim.initialise(SETTINGS)
     sent = len(fake.received)
-    for bad, field in (((3.0, 0.0), "channel 1"), ((0.0, 62.0), r"channel 2.*\[0, 60\]"),
-                       ((128.0, 0.0), "channel 1"), ((float("nan"), 0.0), "channel 1"), ((-2.0, 0.0), "channel 1")):
+    for bad, field in (
+        ((3.0, 0.0), "channel 1"),
+        ((0.0, 62.0), r"channel 2.*\[0, 60\]"),
+        ((128.0, 0.0), "channel 1"),
+        ((float("nan"), 0.0), "channel 1"),
+        ((-2.0, 0.0), "channel 1"),
+    ):
         with pytest.raises(InputError, match=rf"currents_mA \({field}"):
             stim.update(bad)
     with pytest.raises(InputError, match="2 entries"):
@@ -475,9 +500,14 @@ def test_stale_acknowledgement_is_ignored_and_counted(fake, stim):
     assert stim.stale_acks == 1
 
 
-@pytest.mark.parametrize("code, kind, text", [(-1, "emergency_switch", "emergency switch pressed or not connected"),
-                                              (-2, "electrode", "electrode error"),
-                                              (-3, "module", "stimulation module error")])
+@pytest.mark.parametrize(
+    "code, kind, text",
+    [
+        (-1, "emergency_switch", "emergency switch pressed or not connected"),
+        (-2, "electrode", "electrode error"),
+        (-3, "module", "stimulation module error"),
+    ],
+)
 def test_stimulation_error(fake, code, kind, text):
     stim = RehaStim2(fake.path)
     try:
@@ -507,9 +537,10 @@ def test_device_reset_is_a_fault(fake, stim):
     err = _until(stim.keep_alive)
     # the keep-alive's GetStimulationMode goes unanswered by a reset device (it ignores commands until its Init
     # is answered): a no_ack fault, or the reset itself if its next Init arrived first
-    assert (err.fault.kind, str(err)) in {("module", "RehaStim 2 reset itself (watchdog or power)"),
-                                          ("no_ack", "RehaStim 2 on " + stim.port_name + " did not acknowledge "
-                                                     "GetStimulationMode within 100 ms")}
+    assert (err.fault.kind, str(err)) in {
+        ("module", "RehaStim 2 reset itself (watchdog or power)"),
+        ("no_ack", "RehaStim 2 on " + stim.port_name + " did not acknowledge GetStimulationMode within 100 ms"),
+    }
     assert stim.initialise(SETTINGS) == pytest.approx(0.0305)  # a new handshake answers the next Init
 
 

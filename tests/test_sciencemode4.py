@@ -72,9 +72,10 @@ class FakeP24:
             except OSError:
                 return
             # stuffing keeps F0 and 0F out of a frame's inside: split on them
-            while (start := buf.find(bytes([Protocol.START_BYTE]))) != -1 and \
-                    (stop := buf.find(bytes([Protocol.STOP_BYTE]), start)) != -1:
-                frame, buf = buf[start:stop + 1], buf[stop + 1:]
+            while (start := buf.find(bytes([Protocol.START_BYTE]))) != -1 and (
+                stop := buf.find(bytes([Protocol.STOP_BYTE]), start)
+            ) != -1:
+                frame, buf = buf[start : stop + 1], buf[stop + 1 :]
                 assert Protocol.is_valid_packet_data(frame), f"invalid frame {frame.hex(' ')}"
                 command, number, payload = Protocol.extract_packet_data(frame)
                 self.commands.append(command)
@@ -136,16 +137,20 @@ def decode_update(payload: bytes) -> dict[int, dict]:
     for channel in range(8):
         if not mask >> channel & 1:
             continue
-        b0, b1, b2 = payload[pos:pos + 3]
+        b0, b1, b2 = payload[pos : pos + 3]
         header = b1 << 8 | b2  # bytes 1 and 2 are swapped on the wire
         n_points = (b0 >> 4) + 1
         factor = 4 if header & 1 else 2
         points = []
         for k in range(n_points):
-            word = int.from_bytes(payload[pos + 3 + 4 * k:pos + 7 + 4 * k], "big")
+            word = int.from_bytes(payload[pos + 3 + 4 * k : pos + 7 + 4 * k], "big")
             points.append((word >> 20 & 0xFFF, word >> 10 & 0x3FF))  # (duration [us], current code)
-        out[channel] = {"ramp": b0 & 0xF, "period_ms": (header >> 1) / factor, "points": points,
-                        "raw": payload[pos:pos + 3 + 4 * n_points]}
+        out[channel] = {
+            "ramp": b0 & 0xF,
+            "period_ms": (header >> 1) / factor,
+            "points": points,
+            "raw": payload[pos : pos + 3 + 4 * n_points],
+        }
         pos += 3 + 4 * n_points
     assert pos == len(payload)
     return out
@@ -189,8 +194,13 @@ def test_p24_is_a_stimulator_protocol():
 def test_initialise_sends_zero_biphasic_pulses(fake, p24):
     period = p24.initialise(SETTINGS)
     assert period == pytest.approx(0.030)  # 33 Hz: 30.3 ms, the nearest whole ms
-    assert fake.commands == [Commands.GET_STIM_STATUS, Commands.GET_DEVICE_ID, Commands.GET_EXTENDED_VERSION,
-                             Commands.MID_LEVEL_INIT, Commands.MID_LEVEL_UPDATE]
+    assert fake.commands == [
+        Commands.GET_STIM_STATUS,
+        Commands.GET_DEVICE_ID,
+        Commands.GET_EXTENDED_VERSION,
+        Commands.MID_LEVEL_INIT,
+        Commands.MID_LEVEL_UPDATE,
+    ]
     assert fake.init_payloads == [bytes([0])]  # do_stop_on_all_errors False by default
     assert p24.device_id == "FAKE-P24-1" and p24.firmware_version == "1.2.3"
     sent = decode_update(fake.updates[-1])
@@ -223,15 +233,24 @@ def test_period_is_whole_ms_and_at_least_one(fake, p24):
     assert decode_update(fake.updates[-1])[1]["period_ms"] == 1
 
 
-@pytest.mark.parametrize("changes, field", [
-    ({"channels": (0,)}, "channels"), ({"channels": (9,)}, "channels"), ({"channels": (1, 1)}, "channels"),
-    ({"channels": ()}, "channels"), ({"pulse_width_us": 0}, "pulse_width_us"),
-    ({"pulse_width_us": 4096}, "pulse_width_us"), ({"pulse_width_us": 250.5}, "pulse_width_us"),
-    ({"frequency_hz": 0.4}, "frequency_hz"), ({"frequency_hz": 2001.0}, "frequency_hz"),
-    ({"frequency_hz": float("nan")}, "frequency_hz"), ({"current_limit_mA": 0.0}, "current_limit_mA"),
-    ({"current_limit_mA": 130.5}, "current_limit_mA"),
-    ({"pulse_width_us": 600, "frequency_hz": 1000.0}, "pulse_width_us"),
-])
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        ({"channels": (0,)}, "channels"),
+        ({"channels": (9,)}, "channels"),
+        ({"channels": (1, 1)}, "channels"),
+        ({"channels": ()}, "channels"),
+        ({"pulse_width_us": 0}, "pulse_width_us"),
+        ({"pulse_width_us": 4096}, "pulse_width_us"),
+        ({"pulse_width_us": 250.5}, "pulse_width_us"),
+        ({"frequency_hz": 0.4}, "frequency_hz"),
+        ({"frequency_hz": 2001.0}, "frequency_hz"),
+        ({"frequency_hz": float("nan")}, "frequency_hz"),
+        ({"current_limit_mA": 0.0}, "current_limit_mA"),
+        ({"current_limit_mA": 130.5}, "current_limit_mA"),
+        ({"pulse_width_us": 600, "frequency_hz": 1000.0}, "pulse_width_us"),
+    ],
+)
 def test_bad_settings_name_the_field_and_send_nothing(changes, field):
     settings = StimulationSettings(**{**SETTINGS.__dict__, **changes})
     drv = P24("/dev/does-not-exist")
@@ -239,12 +258,16 @@ def test_bad_settings_name_the_field_and_send_nothing(changes, field):
         drv.initialise(settings)
 
 
-@pytest.mark.parametrize("currents, match", [
-    ((40.5, 0.0), r"`currents_mA\[0\]` \(channel 1\) must be in \[0, 40\] mA"),
-    ((10.0, 12.25), r"`currents_mA\[1\]` \(channel 3\) .* 0.5 mA steps"),
-    ((-1.0, 0.0), r"currents_mA\[0\]"), ((float("nan"), 0.0), r"currents_mA\[0\]"),
-    ((1.0,), r"one current per channel"),
-])
+@pytest.mark.parametrize(
+    "currents, match",
+    [
+        ((40.5, 0.0), r"`currents_mA\[0\]` \(channel 1\) must be in \[0, 40\] mA"),
+        ((10.0, 12.25), r"`currents_mA\[1\]` \(channel 3\) .* 0.5 mA steps"),
+        ((-1.0, 0.0), r"currents_mA\[0\]"),
+        ((float("nan"), 0.0), r"currents_mA\[0\]"),
+        ((1.0,), r"one current per channel"),
+    ],
+)
 def test_update_refuses_what_the_caller_should_not_send(fake, p24, currents, match):
     p24.initialise(SETTINGS)
     sent = len(fake.updates)
@@ -267,11 +290,14 @@ def test_keep_alive_ok(fake, p24):
     assert fake.commands[-1] == Commands.MID_LEVEL_GET_CURRENT_DATA
 
 
-@pytest.mark.parametrize("state, kind, words", [
-    (ELECTRODE, "electrode", "electrode error on channel 3"),
-    (TIMEOUT, "pulse_timeout", "pulse timeout on channel 3"),
-    (LOW_CURRENT, "low_current", "low current on channel 3 (commanded 20 mA)"),
-])
+@pytest.mark.parametrize(
+    "state, kind, words",
+    [
+        (ELECTRODE, "electrode", "electrode error on channel 3"),
+        (TIMEOUT, "pulse_timeout", "pulse timeout on channel 3"),
+        (LOW_CURRENT, "low_current", "low current on channel 3 (commanded 20 mA)"),
+    ],
+)
 @pytest.mark.parametrize("overall", [0, 1])  # the device may also flag the whole answer
 def test_keep_alive_maps_channel_states(fake, p24, state, kind, words, overall):
     p24.initialise(SETTINGS)
@@ -462,6 +488,7 @@ def test_every_layer_reads_through_the_strict_frame_check():
 
     p24 = P24("/dev/null-not-opened")
     d = p24._device
-    buffers = {id(d._packet_buffer)} | {id(layer._packet_buffer) for layer in
-                                        (d._layer_general, d._layer_mid_level, d._layer_low_level)}
+    buffers = {id(d._packet_buffer)} | {
+        id(layer._packet_buffer) for layer in (d._layer_general, d._layer_mid_level, d._layer_low_level)
+    }
     assert len(buffers) == 1 and isinstance(d._packet_buffer, _StrictPacketBuffer)

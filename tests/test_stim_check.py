@@ -19,15 +19,33 @@ EMULATORS = {"rehastim2": RehaStim2Emulator, "p24": P24Emulator}
 
 def _rig(tmp_path: Path, device: str, port: str) -> Path:
     p = tmp_path / "rig.toml"
-    p.write_text(f'[stimulator]\ndevice = "{device}"\nport = "{port}"\nchannel = 1\npulse_width_us = 300\n'
-                 "frequency_hz = 40\n")  # only [stimulator]: enough for a check
+    p.write_text(
+        f'[stimulator]\ndevice = "{device}"\nport = "{port}"\nchannel = 1\npulse_width_us = 300\nfrequency_hz = 40\n'
+    )  # only [stimulator]: enough for a check
     return p
 
 
 def _check(rig: Path, current: float, duration: float = 1.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fesmpc.cli", "stim-check", "--rig", str(rig), "--participant", "P1",
-                           "--current-mA", str(current), "--duration-s", str(duration), "--json"],
-                          capture_output=True, text=True, timeout=30)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fesmpc.cli",
+            "stim-check",
+            "--rig",
+            str(rig),
+            "--participant",
+            "P1",
+            "--current-mA",
+            str(current),
+            "--duration-s",
+            str(duration),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
 
 
 @pytest.mark.parametrize("device", ["rehastim2", "p24"])
@@ -104,8 +122,23 @@ def test_sigterm_during_a_check_sends_the_stop_and_gets_it_acknowledged(tmp_path
 
     with RehaStim2Emulator() as emu:
         rig = _rig(tmp_path, "rehastim2", emu.port)
-        proc = subprocess.Popen([sys.executable, "-m", "fesmpc.cli", "stim-check", "--rig", str(rig), "--current-mA",
-                                 "20", "--duration-s", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "fesmpc.cli",
+                "stim-check",
+                "--rig",
+                str(rig),
+                "--current-mA",
+                "20",
+                "--duration-s",
+                "30",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         end = time.monotonic() + 20
         while not emu.stimulating and time.monotonic() < end:
             time.sleep(0.01)

@@ -7,23 +7,24 @@ import math
 import time
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from fesmpc.devices.base import StimulationSettings, quantise_current
 from fesmpc.devices.emulators.rehastim2 import RehaStim2Emulator
 from fesmpc.devices.sciencemode2 import RehaStim2
 from fesmpc.devices.stimulator_io import StimulatorIO
 from fesmpc.errors import InputError
-
 from framecheck import check_sm2_frame
 
 SETTINGS = StimulationSettings((1,), 300.0, 40.0, 50.0)  # 25 ms period, 50 mA hard limit
 
 
 @settings(max_examples=2000, deadline=None, database=None)
-@given(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.5, 1.0, 2.0]),
-       st.floats(0.0, 200.0, allow_nan=False))
+@given(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.5, 1.0, 2.0]),
+    st.floats(0.0, 200.0, allow_nan=False),
+)
 def test_quantised_current_is_rounded_down_and_never_above_the_limit(current, step, limit):
     q = quantise_current(current, step, limit)
     assert q >= 0.0 and q <= limit + 1e-9

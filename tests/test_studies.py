@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from fesmpc.errors import InputError
 from fesmpc.model import KneeModel, UnreachableAngleError
 from fesmpc.studies import ResultStore, load_study, population_from_dict, run_study, study_from_dict
-from fesmpc.errors import InputError
 from fesmpc.studies.population import PopulationFileError
 from fesmpc.studies.study import EXAMPLE, StudyFileError
 from fesmpc.workflows.reproduce import ReproduceConfig, jobs
@@ -35,31 +35,45 @@ steady = [[4.0, 8.0]]
 
 
 def _population(size=4, seed=3, **extra):
-    pop = {"name": "pop", "base": "P1", "size": size, "seed": seed,
-           "parameters": {"Fmax": {"dist": "normal", "mean": 1161.4, "sd": 100.0, "low": 950.0, "high": 1400.0},
-                          "Ta": {"dist": "lognormal", "median": 0.16, "sigma": 0.2},
-                          "delay_s": {"dist": "uniform", "low": 0.0, "high": 0.04}}}
+    pop = {
+        "name": "pop",
+        "base": "P1",
+        "size": size,
+        "seed": seed,
+        "parameters": {
+            "Fmax": {"dist": "normal", "mean": 1161.4, "sd": 100.0, "low": 950.0, "high": 1400.0},
+            "Ta": {"dist": "lognormal", "median": 0.16, "sigma": 0.2},
+            "delay_s": {"dist": "uniform", "low": 0.0, "high": 0.04},
+        },
+    }
     pop.update(extra)
     return pop
 
 
 def _study(tmp_path, population=None, controllers=None, **extra):
     (tmp_path / "short.toml").write_text(SHORT)
-    data = {"name": "t", "population": population or _population(), "protocols": ["short.toml"],
-            "plant": "virtual", "seeds": [0],
-            "controller": controllers or [{"kind": "nmpc", "iterations": 2}, {"kind": "pid"}]}
+    data = {
+        "name": "t",
+        "population": population or _population(),
+        "protocols": ["short.toml"],
+        "plant": "virtual",
+        "seeds": [0],
+        "controller": controllers or [{"kind": "nmpc", "iterations": 2}, {"kind": "pid"}],
+    }
     data.update(extra)
     return study_from_dict(data, "test", tmp_path)
 
 
 def _comparable(rows):
     """Rows by key, NaN made comparable (identical results, wherever they ran)."""
+
     def norm(v):
         if isinstance(v, float) and math.isnan(v):
             return "nan"
         if isinstance(v, list):
             return [norm(x) for x in v]
         return v
+
     return {r["key"]: {k: norm(v) for k, v in r.items()} for r in rows}
 
 
@@ -91,14 +105,17 @@ def test_a_member_is_the_base_with_its_values():
     assert p.params.k1 == 2.626 and p.name == "pop-0001"  # what is not sampled is the base's
 
 
-@pytest.mark.parametrize("change, expected", [
-    ({"parameters": {"Fmx": {"dist": "normal", "mean": 1.0, "sd": 1.0}}}, "parameters.Fmx`: unknown parameter"),
-    ({"parameters": {"Fmax": {"dist": "normal", "mean": 1.0}}}, "`sd` is required for dist = 'normal'"),
-    ({"parameters": {"Fmax": {"dist": "uniform", "low": 2.0, "high": 1.0}}}, "`low` must be below high"),
-    ({"correlations": {"Fmax,Ta": 1.5}}, "must be in (-1, 1)"),
-    ({"correlations": {"Fmax,k1": 0.2}}, "'k1' is not a sampled"),
-    ({"participants": ["P1"]}, "degenerate population: leave out base"),
-])
+@pytest.mark.parametrize(
+    "change, expected",
+    [
+        ({"parameters": {"Fmx": {"dist": "normal", "mean": 1.0, "sd": 1.0}}}, "parameters.Fmx`: unknown parameter"),
+        ({"parameters": {"Fmax": {"dist": "normal", "mean": 1.0}}}, "`sd` is required for dist = 'normal'"),
+        ({"parameters": {"Fmax": {"dist": "uniform", "low": 2.0, "high": 1.0}}}, "`low` must be below high"),
+        ({"correlations": {"Fmax,Ta": 1.5}}, "must be in (-1, 1)"),
+        ({"correlations": {"Fmax,k1": 0.2}}, "'k1' is not a sampled"),
+        ({"participants": ["P1"]}, "degenerate population: leave out base"),
+    ],
+)
 def test_bad_populations_name_the_field(change, expected):
     with pytest.raises(PopulationFileError) as err:
         population_from_dict(_population(**change), "pop.toml")
@@ -122,13 +139,16 @@ def test_the_example_study_is_valid(tmp_path):
     assert len(st.trials()) == 12 * 1 * 3 and st.tolerances == {"ssrms_max_deg": 2.0}
 
 
-@pytest.mark.parametrize("change, expected", [
-    ({"metrics": ["ssrms"]}, "unknown metric 'ssrms'"),
-    ({"controller": [{"kind": "pid"}, {"kind": "pid"}]}, "same label"),
-    ({"protocols": ["id-pendulum"]}, "identification test"),
-    ({"output": {"series_participants": [9]}}, "9 is not a member"),
-    ({"population": "missing.toml"}, "does not exist"),
-])
+@pytest.mark.parametrize(
+    "change, expected",
+    [
+        ({"metrics": ["ssrms"]}, "unknown metric 'ssrms'"),
+        ({"controller": [{"kind": "pid"}, {"kind": "pid"}]}, "same label"),
+        ({"protocols": ["id-pendulum"]}, "identification test"),
+        ({"output": {"series_participants": [9]}}, "9 is not a member"),
+        ({"population": "missing.toml"}, "does not exist"),
+    ],
+)
 def test_bad_studies_name_the_field(tmp_path, change, expected):
     with pytest.raises(StudyFileError) as err:
         _study(tmp_path, **change)
@@ -144,17 +164,41 @@ def dask_cluster(tmp_path_factory):
     sched_file = d / "scheduler.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
-    procs = [subprocess.Popen(dask + ["--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                                      "--scheduler-file", str(sched_file)], env=env, cwd=d,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    procs = [
+        subprocess.Popen(
+            dask + ["--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", str(sched_file)],
+            env=env,
+            cwd=d,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
     try:
         end = time.monotonic() + 60
         while not sched_file.exists() and time.monotonic() < end:
             time.sleep(0.1)
         address = json.loads(sched_file.read_text())["address"]
-        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads",
-                                       "1", "--nworkers", "2", "--no-dashboard", "--host", "127.0.0.1"], env=env,
-                                      cwd=d, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "distributed.cli.dask_worker",
+                    address,
+                    "--nthreads",
+                    "1",
+                    "--nworkers",
+                    "2",
+                    "--no-dashboard",
+                    "--host",
+                    "127.0.0.1",
+                ],
+                env=env,
+                cwd=d,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
         with distributed.Client(address, timeout=30) as client:
             client.wait_for_workers(2, timeout=90)
         yield address
@@ -189,14 +233,30 @@ def test_one_process_two_workers_and_dask_give_identical_rows(tmp_path, dask_clu
 
 def test_a_killed_study_resumes_without_running_a_trial_twice(tmp_path):
     (tmp_path / "short.toml").write_text(SHORT)
-    study = {"name": "kill", "population": _population(size=10), "protocols": ["short.toml"], "plant": "virtual",
-             "controller": [{"kind": "nmpc", "iterations": 2}, {"kind": "pid"}]}
+    study = {
+        "name": "kill",
+        "population": _population(size=10),
+        "protocols": ["short.toml"],
+        "plant": "virtual",
+        "controller": [{"kind": "nmpc", "iterations": 2}, {"kind": "pid"}],
+    }
     import tomli_w
 
     (tmp_path / "study.toml").write_text(tomli_w.dumps(study))
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "fesmpc.cli", "study", str(tmp_path / "study.toml"), "--out", str(out),
-           "--workers", "1", "--no-progress", "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "fesmpc.cli",
+        "study",
+        str(tmp_path / "study.toml"),
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+        "--no-progress",
+        "--json",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     parts = out / "parts"
     end = time.monotonic() + 120
@@ -222,8 +282,9 @@ def test_a_study_whose_trials_all_fail_keeps_the_schema(tmp_path):
     import pyarrow.parquet as pq
 
     pop = _population(size=2, parameters={"Fmax": {"dist": "uniform", "low": 50.0, "high": 60.0}})
-    run = run_study(_study(tmp_path, population=pop, controllers=[{"kind": "pid"}], model="own"), tmp_path / "o",
-                    workers=1)
+    run = run_study(
+        _study(tmp_path, population=pop, controllers=[{"kind": "pid"}], model="own"), tmp_path / "o", workers=1
+    )
     assert run.failed == 2
     schema = pq.read_schema(tmp_path / "o" / "trials.parquet")
     assert str(schema.field("ssrms_deg").type) == "list<element: double>"
@@ -260,16 +321,32 @@ def test_the_chapters_participants_reproduce_reproduce(tmp_path, shared_run, pro
     runs (its job list: the NMPC, and on the fatigue protocol the PID too, with its isometric tests)."""
     cfg = ReproduceConfig(protocols=protocols, plants=(plant,))
     controllers = sorted({j["controller"] for j in jobs(cfg)})
-    st = study_from_dict({"name": "chapter", "population": {"name": "chapter", "participants": ["P1", "P2", "P3"]},
-                          "protocols": list(cfg.protocols), "plant": plant, "model": "own", "seeds": [cfg.seed],
-                          "controller": [{"kind": c, **({"iterations": cfg.iterations} if c == "nmpc" else {})}
-                                         for c in controllers]}, "chapter")
+    st = study_from_dict(
+        {
+            "name": "chapter",
+            "population": {"name": "chapter", "participants": ["P1", "P2", "P3"]},
+            "protocols": list(cfg.protocols),
+            "plant": plant,
+            "model": "own",
+            "seeds": [cfg.seed],
+            "controller": [{"kind": c, **({"iterations": cfg.iterations} if c == "nmpc" else {})} for c in controllers],
+        },
+        "chapter",
+    )
     run_study(st, tmp_path / "out", workers=2)
-    rows = {(r["member"], r["protocol"], r["controller"].split("-")[0]): r for r in ResultStore(tmp_path / "out").rows()}
+    rows = {
+        (r["member"], r["protocol"], r["controller"].split("-")[0]): r for r in ResultStore(tmp_path / "out").rows()
+    }
     assert len(rows) == len(jobs(cfg))
     for job in jobs(cfg):
-        ref = shared_run(job["protocol"], job["participant"], plant=job["plant"], controller=job["controller"],
-                         iterations=cfg.iterations, seed=cfg.seed).metrics
+        ref = shared_run(
+            job["protocol"],
+            job["participant"],
+            plant=job["plant"],
+            controller=job["controller"],
+            iterations=cfg.iterations,
+            seed=cfg.seed,
+        ).metrics
         r = rows[(job["participant"], job["protocol"], job["controller"])]
         assert r["ssrms_deg"] == list(ref.ssrms_deg) and r["transient_rms_deg"] == list(ref.transient_rms_deg)
         assert r["rms_current_mA"] == ref.rms_current_mA
@@ -283,9 +360,19 @@ def test_the_report_shows_the_fraction_within_tolerance(tmp_path):
     (tmp_path / "short.toml").write_text(SHORT)
     import tomli_w
 
-    (tmp_path / "s.toml").write_text(tomli_w.dumps(
-        {"name": "rep", "population": _population(size=5), "protocols": ["short.toml"], "plant": "virtual",
-         "controller": [{"kind": "pid"}], "tolerances": {"ssrms_max_deg": 0.5}, "output": {"series_participants": [1]}}))
+    (tmp_path / "s.toml").write_text(
+        tomli_w.dumps(
+            {
+                "name": "rep",
+                "population": _population(size=5),
+                "protocols": ["short.toml"],
+                "plant": "virtual",
+                "controller": [{"kind": "pid"}],
+                "tolerances": {"ssrms_max_deg": 0.5},
+                "output": {"series_participants": [1]},
+            }
+        )
+    )
     o = run_and_report(str(tmp_path / "s.toml"), tmp_path / "out", workers=1, progress=False)
     rows = ResultStore(tmp_path / "out").rows()
     within = 100 * np.mean([r["ssrms_max_deg"] <= 0.5 for r in rows])
@@ -304,8 +391,11 @@ def test_keys_do_not_depend_on_the_folder_the_study_is_read_from(tmp_path, monke
     sub = tmp_path / "sub"
     sub.mkdir()
     (sub / "short.toml").write_text(SHORT)
-    (sub / "s.toml").write_text(tomli_w.dumps({"name": "k", "population": _population(), "protocols": ["short.toml"],
-                                               "controller": [{"kind": "pid"}]}))
+    (sub / "s.toml").write_text(
+        tomli_w.dumps(
+            {"name": "k", "population": _population(), "protocols": ["short.toml"], "controller": [{"kind": "pid"}]}
+        )
+    )
     a = [t.key for t in load_study(sub / "s.toml").trials()]
     monkeypatch.chdir(sub)
     b = [t.key for t in load_study("s.toml").trials()]
@@ -320,24 +410,33 @@ def test_a_folder_of_another_study_is_refused(tmp_path):
         run_study(_study(tmp_path, controllers=[{"kind": "lqr"}]), tmp_path / "out", workers=1)
 
 
-@pytest.mark.parametrize("change, expected", [
-    ({"seeds": [0, 0]}, "field `seeds`: lists an entry twice"),
-    ({"controller": [{"kind": "pid", "name": "a"}, {"kind": "pid", "name": "b"}]}, "same settings"),
-    ({"controller": [{"kind": "pid", "name": "x"}, {"kind": "lqr", "name": "x"}]}, "same label"),
-    ({"controller": [{"kind": "pid", "iterations": 3}]}, r"controller.0.iterations`: is an NMPC setting"),
-    ({"tolerances": {"ssrms_max_deg": 1.0}, "metrics": ["rms_current_mA"]}, "the metric is not kept"),
-])
+@pytest.mark.parametrize(
+    "change, expected",
+    [
+        ({"seeds": [0, 0]}, "field `seeds`: lists an entry twice"),
+        ({"controller": [{"kind": "pid", "name": "a"}, {"kind": "pid", "name": "b"}]}, "same settings"),
+        ({"controller": [{"kind": "pid", "name": "x"}, {"kind": "lqr", "name": "x"}]}, "same label"),
+        ({"controller": [{"kind": "pid", "iterations": 3}]}, r"controller.0.iterations`: is an NMPC setting"),
+        ({"tolerances": {"ssrms_max_deg": 1.0}, "metrics": ["rms_current_mA"]}, "the metric is not kept"),
+    ],
+)
 def test_duplicate_trials_and_meaningless_settings_are_refused(tmp_path, change, expected):
     with pytest.raises(StudyFileError, match=expected):
         _study(tmp_path, **change)
 
 
 def test_truncation_far_in_a_tail_stays_inside_its_window():
-    pop = population_from_dict(_population(size=200, parameters={
-        "Fmax": {"dist": "normal", "mean": 1000.0, "sd": 10.0, "low": 1080.0, "high": 1090.0}}))
+    pop = population_from_dict(
+        _population(
+            size=200, parameters={"Fmax": {"dist": "normal", "mean": 1000.0, "sd": 10.0, "low": 1080.0, "high": 1090.0}}
+        )
+    )
     values = np.array([m.values["Fmax"] for m in pop.sample()])
     assert values.min() >= 1080.0 and values.max() <= 1090.0 and np.all(np.isfinite(values))
     assert np.median(values) < 1082.0  # a truncated normal's mass sits at the near end of the window
     with pytest.raises(PopulationFileError, match=r"holds almost none"):
-        population_from_dict(_population(parameters={
-            "Fmax": {"dist": "normal", "mean": 1000.0, "sd": 1.0, "low": 1100.0, "high": 1200.0}}))
+        population_from_dict(
+            _population(
+                parameters={"Fmax": {"dist": "normal", "mean": 1000.0, "sd": 1.0, "low": 1100.0, "high": 1200.0}}
+            )
+        )

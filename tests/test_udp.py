@@ -25,9 +25,29 @@ from fesmpc.runtime.rig import Rig
 from fesmpc.runtime.rigsim import RigSimServer, rig_sim_main
 from fesmpc.runtime.udp import RigConnectionError, UdpRig
 from fesmpc.runtime.wire import (
-    HEADER, MAGIC, SIZES, Command, CommandFlag, Error, ErrorCode, Heartbeat, Hello, HelloAck, MsgType,
-    ProtocolError, Sensor, SensorFlag, _newer, decode, encode, encode_command, encode_error, encode_hello,
-    encode_hello_ack, encode_sensor, parse_rig_url,
+    HEADER,
+    MAGIC,
+    SIZES,
+    Command,
+    CommandFlag,
+    Error,
+    ErrorCode,
+    Heartbeat,
+    Hello,
+    HelloAck,
+    MsgType,
+    ProtocolError,
+    Sensor,
+    SensorFlag,
+    _newer,
+    decode,
+    encode,
+    encode_command,
+    encode_error,
+    encode_hello,
+    encode_hello_ack,
+    encode_sensor,
+    parse_rig_url,
 )
 
 LOOPBACK = "127.0.0.1"
@@ -73,8 +93,12 @@ def _read_line(fd: int, timeout: float) -> str:
 @contextlib.contextmanager
 def rig_sim(*args: str, start_timeout: float = 15.0):
     err = tempfile.TemporaryFile()
-    proc = subprocess.Popen([sys.executable, "-m", "fesmpc.runtime.rigsim", "--listen", f"{LOOPBACK}:0", *args],
-                            stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fesmpc.runtime.rigsim", "--listen", f"{LOOPBACK}:0", *args],
+        stdout=subprocess.PIPE,
+        stderr=err,
+        stdin=subprocess.DEVNULL,
+    )
     try:
         line = _read_line(proc.stdout.fileno(), start_timeout)
         m = re.fullmatch(r"rig-sim listening on 127\.0\.0\.1:(\d+)\n", line)
@@ -106,7 +130,7 @@ def recv_message(sock: socket.socket, kind: type, timeout: float = 1.0):
         sock.settimeout(max(1e-3, end - time.monotonic()))
         try:
             data, addr = sock.recvfrom(2048)
-        except socket.timeout:
+        except TimeoutError:
             break
         msg = decode(data)
         if isinstance(msg, kind):
@@ -122,8 +146,9 @@ def raw_header(magic=MAGIC, version=1, t=MsgType.SENSOR, seq=1) -> bytes:
 MESSAGES = [
     Hello(0.01, 0.1, seq=1, stamp_ns=123),
     HelloAck(0.01, 0.85, 0.1, "P1", seq=2, stamp_ns=2**63),
-    Sensor(42, 0.42, 1.5, -3.25, 41, int(SensorFlag.STIMULATING | SensorFlag.LOCKED), seq=2**32 - 1,
-           stamp_ns=2**64 - 1),
+    Sensor(
+        42, 0.42, 1.5, -3.25, 41, int(SensorFlag.STIMULATING | SensorFlag.LOCKED), seq=2**32 - 1, stamp_ns=2**64 - 1
+    ),
     Command(41, 0.3, 0, seq=7, stamp_ns=99),
     Command(41, 0.0, int(CommandFlag.STOP | CommandFlag.RELEASE), seq=8, stamp_ns=100),
     Heartbeat(seq=9, stamp_ns=5),
@@ -141,7 +166,13 @@ def test_encode_decode_round_trip(msg):
 
 def test_sizes_and_helpers():
     assert {t.name: n for t, n in SIZES.items()} == {
-        "HELLO": 36, "HELLO_ACK": 76, "SENSOR": 56, "COMMAND": 36, "HEARTBEAT": 20, "ERROR": 86}
+        "HELLO": 36,
+        "HELLO_ACK": 76,
+        "SENSOR": 56,
+        "COMMAND": 36,
+        "HEARTBEAT": 20,
+        "ERROR": 86,
+    }
     assert decode(encode_hello(5, 0.01, 0.1, stamp_ns=1)) == Hello(0.01, 0.1, 5, 1)
     assert decode(encode_hello_ack(5, 0.01, 1.0, 0.1, "P2", stamp_ns=1)) == HelloAck(0.01, 1.0, 0.1, "P2", 5, 1)
     assert decode(encode_sensor(5, 1, 0.01, 1.0, 2.0, 4, 3, stamp_ns=1)) == Sensor(1, 0.01, 1.0, 2.0, 4, 3, 5, 1)
@@ -149,8 +180,15 @@ def test_sizes_and_helpers():
     assert decode(encode_error(5, 2, "busy", stamp_ns=1)) == Error(2, "busy", 5, 1)
     # the documented example
     assert encode_sensor(7, 42, 0.42, 1.5, 0.0, 41, 1, stamp_ns=10**9).hex() == (
-        "4645534d0103000007000000" "00ca9a3b00000000" "2a000000" "e17a14ae47e1da3f" "000000000000f83f"
-        "0000000000000000" "29000000" "01000000")
+        "4645534d0103000007000000"
+        "00ca9a3b00000000"
+        "2a000000"
+        "e17a14ae47e1da3f"
+        "000000000000f83f"
+        "0000000000000000"
+        "29000000"
+        "01000000"
+    )
     s = decode(encode_sensor(1, 1, 0, 0, 0, 0, int(SensorFlag.WATCHDOG | SensorFlag.REJECTED)))
     assert s.watchdog_tripped and s.rejected and not s.stimulating and not s.arm_locked
 
@@ -174,28 +212,45 @@ def test_encode_rejects_fields_that_do_not_fit():
 
 def _wrong_sizes():
     for t, n in SIZES.items():
-        good = encode(next(m for m in MESSAGES if isinstance(m, {
-            MsgType.HELLO: Hello, MsgType.HELLO_ACK: HelloAck, MsgType.SENSOR: Sensor, MsgType.COMMAND: Command,
-            MsgType.HEARTBEAT: Heartbeat, MsgType.ERROR: Error}[t])))
-        yield pytest.param(good + b"\0", f"{t.name} datagram must be {n} bytes, got {n + 1}", "size",
-                           id=f"{t.name}+1")
+        good = encode(
+            next(
+                m
+                for m in MESSAGES
+                if isinstance(
+                    m,
+                    {
+                        MsgType.HELLO: Hello,
+                        MsgType.HELLO_ACK: HelloAck,
+                        MsgType.SENSOR: Sensor,
+                        MsgType.COMMAND: Command,
+                        MsgType.HEARTBEAT: Heartbeat,
+                        MsgType.ERROR: Error,
+                    }[t],
+                )
+            )
+        )
+        yield pytest.param(good + b"\0", f"{t.name} datagram must be {n} bytes, got {n + 1}", "size", id=f"{t.name}+1")
         if n > HEADER.size:
-            yield pytest.param(good[:-1], f"{t.name} datagram must be {n} bytes, got {n - 1}", "size",
-                               id=f"{t.name}-1")
+            yield pytest.param(good[:-1], f"{t.name} datagram must be {n} bytes, got {n - 1}", "size", id=f"{t.name}-1")
 
 
-@pytest.mark.parametrize("data, message, reason", [
-    pytest.param(b"", "too short for the header: 0 bytes (need 20)", "short", id="empty"),
-    pytest.param(b"FESM\x01\x03", "too short for the header: 6 bytes", "short", id="short"),
-    pytest.param(raw_header(magic=b"FESX") + bytes(36), "bad magic b'FESX'", "magic", id="magic"),
-    pytest.param(raw_header(version=2) + bytes(36), "unsupported version 2 (this side speaks 1)", "version",
-                 id="version"),
-    pytest.param(raw_header(version=0, t=MsgType.HELLO) + bytes(16), "unsupported version 0", "version",
-                 id="version0"),
-    pytest.param(raw_header(t=9), "unknown message type 9", "type", id="type9"),
-    pytest.param(raw_header(t=0), "unknown message type 0", "type", id="type0"),
-    *_wrong_sizes(),
-])
+@pytest.mark.parametrize(
+    "data, message, reason",
+    [
+        pytest.param(b"", "too short for the header: 0 bytes (need 20)", "short", id="empty"),
+        pytest.param(b"FESM\x01\x03", "too short for the header: 6 bytes", "short", id="short"),
+        pytest.param(raw_header(magic=b"FESX") + bytes(36), "bad magic b'FESX'", "magic", id="magic"),
+        pytest.param(
+            raw_header(version=2) + bytes(36), "unsupported version 2 (this side speaks 1)", "version", id="version"
+        ),
+        pytest.param(
+            raw_header(version=0, t=MsgType.HELLO) + bytes(16), "unsupported version 0", "version", id="version0"
+        ),
+        pytest.param(raw_header(t=9), "unknown message type 9", "type", id="type9"),
+        pytest.param(raw_header(t=0), "unknown message type 0", "type", id="type0"),
+        *_wrong_sizes(),
+    ],
+)
 def test_decode_names_what_is_wrong(data, message, reason):
     with pytest.raises(ProtocolError, match=re.escape(message)) as info:
         decode(data)
@@ -215,17 +270,33 @@ def test_serial_number_order_wraps():
     assert not _newer(0, 0) and not _newer(0, 1) and not _newer(2**32 - 1, 0)
 
 
-@pytest.mark.parametrize("url, expected", [
-    ("udp://127.0.0.1:5005", ("127.0.0.1", 5005)),
-    ("udp://rig.lab.example:1", ("rig.lab.example", 1)),
-    ("udp://[::1]:65535", ("::1", 65535)),
-])
+@pytest.mark.parametrize(
+    "url, expected",
+    [
+        ("udp://127.0.0.1:5005", ("127.0.0.1", 5005)),
+        ("udp://rig.lab.example:1", ("rig.lab.example", 1)),
+        ("udp://[::1]:65535", ("::1", 65535)),
+    ],
+)
 def test_parse_rig_url(url, expected):
     assert parse_rig_url(url) == expected
 
 
-@pytest.mark.parametrize("url", ["127.0.0.1:5005", "tcp://h:1", "udp://h", "udp://:5005", "udp://h:0",
-                                 "udp://h:70000", "udp://h:50x", "udp://::1:5005", "udp://[::1]5005", "udp://h:-1"])
+@pytest.mark.parametrize(
+    "url",
+    [
+        "127.0.0.1:5005",
+        "tcp://h:1",
+        "udp://h",
+        "udp://:5005",
+        "udp://h:0",
+        "udp://h:70000",
+        "udp://h:50x",
+        "udp://::1:5005",
+        "udp://[::1]5005",
+        "udp://h:-1",
+    ],
+)
 def test_parse_rig_url_rejects(url):
     with pytest.raises(ValueError, match=r"udp://HOST:PORT|port must be in"):
         parse_rig_url(url)
@@ -243,8 +314,11 @@ def test_rig_sim_main_rejects_bad_arguments(capsys):
 def test_no_answer_to_hello_gives_a_clear_error():
     with raw_socket() as silent:
         t0 = time.monotonic()
-        with pytest.raises(RigConnectionError, match=r"no answer from the rig at udp://127\.0\.0\.1:\d+ to 3 "
-                                                     r"HELLO \(waited 0\.05 s each\)"):
+        with pytest.raises(
+            RigConnectionError,
+            match=r"no answer from the rig at udp://127\.0\.0\.1:\d+ to 3 "
+            r"HELLO \(waited 0\.05 s each\)",
+        ):
             UdpRig(silent.getsockname(), timeout_s=0.05)
         assert time.monotonic() - t0 < 1.0
         hellos = [decode(silent.recvfrom(100)[0]) for _ in range(3)]
@@ -301,9 +375,15 @@ def test_client_survives_malformed_datagrams_gaps_and_rig_errors():
         assert (rig.participant_name, rig.dt, rig.u_max, rig.watchdog_s) == ("P3", 0.01, 0.8, 0.1)
         r = rig.read()
         assert (r.t, r.angle_rad, r.seq, r.fresh) == (1.0, 1.5, 100, True)
-        for junk in (b"", b"garbage", raw_header(magic=b"XXXX") + bytes(36), raw_header(version=7),
-                     raw_header(t=42), encode_sensor(3, 101, 1.01, 1.4, 0, 0, 0)[:-2],
-                     encode_hello(4, 0.01, 0.1)):  # a HELLO is valid but unexpected from a rig
+        for junk in (
+            b"",
+            b"garbage",
+            raw_header(magic=b"XXXX") + bytes(36),
+            raw_header(version=7),
+            raw_header(t=42),
+            encode_sensor(3, 101, 1.01, 1.4, 0, 0, 0)[:-2],
+            encode_hello(4, 0.01, 0.1),
+        ):  # a HELLO is valid but unexpected from a rig
             fake.send(junk)
         fake.send(encode_sensor(5, 103, 1.03, 1.3, 0.5, 0, int(SensorFlag.WATCHDOG)))  # 101, 102 lost
         fake.send(encode_sensor(6, 102, 1.02, 9.9, 0.0, 0, 0))  # late, older: dropped
@@ -342,11 +422,16 @@ def test_client_survives_malformed_datagrams_gaps_and_rig_errors():
         fake.close()
 
 
-@pytest.mark.parametrize("ack, message", [
-    (encode_error(1, ErrorCode.BUSY, "busy: session with 10.0.0.2:4000"),
-     "refused the session: BUSY: busy: session with 10.0.0.2:4000"),
-    (encode_hello_ack(1, 0.02, 1.0, 0.1, "P1"), "runs at dt=0.02 s, the controller at 0.01 s"),
-])
+@pytest.mark.parametrize(
+    "ack, message",
+    [
+        (
+            encode_error(1, ErrorCode.BUSY, "busy: session with 10.0.0.2:4000"),
+            "refused the session: BUSY: busy: session with 10.0.0.2:4000",
+        ),
+        (encode_hello_ack(1, 0.02, 1.0, 0.1, "P1"), "runs at dt=0.02 s, the controller at 0.01 s"),
+    ],
+)
 def test_connect_refused_or_mismatched(ack, message):
     fake = FakeRig(ack=ack)
     try:
@@ -443,9 +528,11 @@ def test_closed_loop_over_udp_matches_the_in_process_leg():
             assert abs(nominal.read().angle_rad - r.angle_rad) <= 1e-9
     assert sim_stats["sessions"] == 1 and sim_stats["malformed"] == 0 and sim_stats["watchdog_trips"] == 0
     lat, late = sim_stats["command_latency_us"], sim_stats["tick_lateness_us"]
-    print(f"\nround trip read->write->rig receives [us]: median {lat['median']:.0f}, p99 {lat['p99']:.0f}, "
-          f"max {lat['max']:.0f} (n={lat['n']}); rig tick lateness [us]: median {late['median']:.0f}, "
-          f"p99 {late['p99']:.0f}, max {late['max']:.0f}; on time {st['commands_on_time']}/{n - 1}")
+    print(
+        f"\nround trip read->write->rig receives [us]: median {lat['median']:.0f}, p99 {lat['p99']:.0f}, "
+        f"max {lat['max']:.0f} (n={lat['n']}); rig tick lateness [us]: median {late['median']:.0f}, "
+        f"p99 {late['p99']:.0f}, max {late['max']:.0f}; on time {st['commands_on_time']}/{n - 1}"
+    )
     assert lat["n"] >= n - 1 and lat["median"] < 5000 and late["median"] < 2000
 
 
@@ -496,10 +583,16 @@ def test_rig_sim_ignores_malformed_datagrams_and_refuses_other_versions():
     with rig_sim() as sim, raw_socket() as raw:
         rig = UdpRig(sim.url, read_timeout_s=0.015)
         try:
-            junk = [b"", b"x" * 7, raw_header(magic=b"MSEF") + bytes(16), raw_header(t=17) + bytes(16),
-                    encode_command(1, 0, 0.5) + b"\0", encode_hello(1, 0.01, 0.1)[:-1],
-                    raw_header(version=2, t=MsgType.COMMAND) + bytes(16),
-                    encode_sensor(1, 0, 0, 0, 0, 0, 0)]  # valid, but not for a rig (counted apart)
+            junk = [
+                b"",
+                b"x" * 7,
+                raw_header(magic=b"MSEF") + bytes(16),
+                raw_header(t=17) + bytes(16),
+                encode_command(1, 0, 0.5) + b"\0",
+                encode_hello(1, 0.01, 0.1)[:-1],
+                raw_header(version=2, t=MsgType.COMMAND) + bytes(16),
+                encode_sensor(1, 0, 0, 0, 0, 0, 0),
+            ]  # valid, but not for a rig (counted apart)
             for k in range(30):
                 rig.read()
                 rig.write(0.2)

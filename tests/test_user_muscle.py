@@ -23,7 +23,7 @@ from fesmpc.runtime.rig import SimulatedRig
 
 
 def _tanh_torque(theta, omega, a, p):  # the README's example, word for word
-    return p["Fmax"] * p["r0"] * sp.tanh(p["s_k"] * a) * sp.exp(-((theta - p["theta_opt"]) / p["w"]) ** 2)
+    return p["Fmax"] * p["r0"] * sp.tanh(p["s_k"] * a) * sp.exp(-(((theta - p["theta_opt"]) / p["w"]) ** 2))
 
 
 TANH = MuscleModel("tanh_recruit", _tanh_torque, extra_params=("s_k",))
@@ -69,7 +69,7 @@ def test_simulated_leg_integrates_the_user_model(setup):
     x = np.array(x0[:3])
     for u in u_seq:
         leg.write(u)
-        x = solve_ivp(lambda t, y: model.rhs(y, u), (0, 0.01), x, rtol=1e-11, atol=1e-12).y[:, -1]
+        x = solve_ivp(lambda t, y, u=u: model.rhs(y, u), (0, 0.01), x, rtol=1e-11, atol=1e-12).y[:, -1]
     assert np.allclose(leg.x[:3], x, rtol=1e-7, atol=1e-9)
 
 

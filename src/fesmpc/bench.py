@@ -22,9 +22,10 @@ from __future__ import annotations
 import gc
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import partial
-from typing import Any, Callable
+from typing import Any
 
 import numba
 import numpy as np
@@ -35,13 +36,25 @@ from .control.reference import ReferenceSchedule, ReferenceTrajectory
 from .model import KneeModel, load_participant
 from .plant import SimulatedLeg
 
-__all__ = ["BenchConfig", "run_benchmark", "closed_loop", "format_table", "step_time_stats", "fixed_work_iterations", "RULES",
-           "ACCURACY_LEVELS"]
+__all__ = [
+    "BenchConfig",
+    "run_benchmark",
+    "closed_loop",
+    "format_table",
+    "step_time_stats",
+    "fixed_work_iterations",
+    "RULES",
+    "ACCURACY_LEVELS",
+]
 
 ITERATIONS = (1, 2, 5, 10)
 #: The gradient-projection settings benchmarked, by name: the step rule and its options.
-RULES: dict[str, dict[str, str]] = {"adaptive": {"step": "adaptive"}, "bb": {"step": "bb"},
-                                    "newton": {"step": "newton"}, "bb_pair": {"step": "bb", "bb_first": "pair"}}
+RULES: dict[str, dict[str, str]] = {
+    "adaptive": {"step": "adaptive"},
+    "bb": {"step": "bb"},
+    "newton": {"step": "newton"},
+    "bb_pair": {"step": "bb", "bb_first": "pair"},
+}
 #: Accuracy levels of the time-to-accuracy table: closed-loop cost relative to the converged one.
 ACCURACY_LEVELS: tuple[float, ...] = (5e-3, 1e-3, 1e-4, 1e-5)
 
@@ -84,7 +97,10 @@ def _problem(cfg: BenchConfig) -> tuple[Any, KneeModel, ReferenceTrajectory]:
 
 
 def closed_loop(
-    step: Callable[[np.ndarray, int], float], part: Any, ref: ReferenceTrajectory, steps: int,
+    step: Callable[[np.ndarray, int], float],
+    part: Any,
+    ref: ReferenceTrajectory,
+    steps: int,
     peer_n: int = 0,
 ) -> dict[str, Any]:
     """Run ``step(x, k) -> u`` against the RK4 plant from rest; return timings [ns], inputs and the cost.
@@ -157,9 +173,12 @@ def step_time_stats(t_ns: np.ndarray, steps: int) -> dict[str, float]:
     if steps < 1 or t.size == 0 or t.size % steps:
         raise ValueError(f"`t_ns` must hold whole closed loops of {steps} steps, got {t.size} times")
     fastest = t.reshape(-1, steps).min(axis=0)
-    return {"median_us": float(np.median(t) / 1e3), "p99_us": float(np.percentile(t, 99) / 1e3),
-            "solver_median_us": float(np.median(fastest) / 1e3),
-            "solver_p99_us": float(np.percentile(fastest, 99) / 1e3)}
+    return {
+        "median_us": float(np.median(t) / 1e3),
+        "p99_us": float(np.percentile(t, 99) / 1e3),
+        "solver_median_us": float(np.median(fastest) / 1e3),
+        "solver_p99_us": float(np.percentile(fastest, 99) / 1e3),
+    }
 
 
 @numba.njit(cache=True)
@@ -194,8 +213,11 @@ def _peer_stats(peer_ns: np.ndarray, steps: int) -> dict[str, float]:
     """The fixed-work peer's median [us] and p99 / median [-], as measured and, like the solver's own, of each
     step's fastest over the repeats (its floor under that estimator)."""
     st = step_time_stats(peer_ns, steps)
-    return {"fixed_work_median_us": st["median_us"], "fixed_work_p99_over_median": st["p99_us"] / st["median_us"],
-            "fixed_work_fastest_p99_over_median": st["solver_p99_us"] / st["solver_median_us"]}
+    return {
+        "fixed_work_median_us": st["median_us"],
+        "fixed_work_p99_over_median": st["p99_us"] / st["median_us"],
+        "fixed_work_fastest_p99_over_median": st["solver_p99_us"] / st["solver_median_us"],
+    }
 
 
 def _timed(fn: Callable[[], Any]) -> float:
@@ -240,8 +262,15 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
     """
     part, model, ref = _problem(cfg)
     say = progress or (lambda s: None)
-    result: dict[str, Any] = {"problem": {"participant": cfg.participant, "N": cfg.horizon, "dt_s": 0.01,
-                                          "steps": cfg.steps, "references_deg": [40, 20, 60, 40]}}
+    result: dict[str, Any] = {
+        "problem": {
+            "participant": cfg.participant,
+            "N": cfg.horizon,
+            "dt_s": 0.01,
+            "steps": cfg.steps,
+            "references_deg": [40, 20, 60, 40],
+        }
+    }
     loops: dict[str, dict[int, dict[str, Any]]] = {}
     for rule, options in RULES.items():
         loops[rule] = {}
@@ -250,8 +279,9 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
             times, peers = [], []
             peer_n = 0  # the first loop (which may compile) calibrates the fixed-work peer of the others
             for rep in range(cfg.repeats + 1):
-                ctrl = NMPC.for_participant(part, model=model, iterations=it, step=options["step"],
-                                            horizon=cfg.horizon, preview=True)
+                ctrl = NMPC.for_participant(
+                    part, model=model, iterations=it, step=options["step"], horizon=cfg.horizon, preview=True
+                )
                 ctrl.set_method(replace(ctrl.solver.method, **options))
                 ctrl.set_reference(ref)
                 run = closed_loop(ctrl.step, part, ref, cfg.steps, peer_n)
@@ -307,8 +337,12 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
             first = acados_loop(replace(cfg, repeats=1), part, model, ref, mode, closed_loop)
             peer_n = fixed_work_iterations(float(np.median(first["t_ns"]) / 1e3))
             ac = acados_loop(cfg, part, model, ref, mode, partial(closed_loop, peer_n=peer_n))
-            result["acados"][mode] = {**step_time_stats(ac["t_ns"], cfg.steps), **_peer_stats(ac["peer_ns"], cfg.steps),
-                                      "cost": ac["cost"], "cost_rel": ac["cost"] / converged_cost - 1.0}
+            result["acados"][mode] = {
+                **step_time_stats(ac["t_ns"], cfg.steps),
+                **_peer_stats(ac["peer_ns"], cfg.steps),
+                "cost": ac["cost"],
+                "cost_rel": ac["cost"] / converged_cost - 1.0,
+            }
     result["time_to_accuracy"] = time_to_accuracy(result)
     if "median_us" in result.get("ipopt", {}):
         result["speedup_vs_ipopt"] = {
@@ -385,7 +419,9 @@ def format_table(res: dict[str, Any]) -> str:
             )
     floor = [r["fixed_work_fastest_p99_over_median"] for rule in RULES for r in res.get(rule, {}).values()]
     if floor:
-        lines.append(f"fixed-work kernel, each step's fastest over the repeats: p99/med {min(floor):.2f}-{max(floor):.2f}")
+        lines.append(
+            f"fixed-work kernel, each step's fastest over the repeats: p99/med {min(floor):.2f}-{max(floor):.2f}"
+        )
     ip = res.get("ipopt", {})
     if "median_us" in ip:
         lines.append(f"{'IPOPT':<10} {'':>4} {ip['median_us']:>12.1f} {ip['p99_us']:>10.1f}")
@@ -397,9 +433,11 @@ def format_table(res: dict[str, Any]) -> str:
         lines.append(f"IPOPT: {ip['skipped']}")
     for mode, r in res.get("acados", {}).items():
         if "median_us" in r:
-            lines.append(f"{'acados ' + mode:<10} {'':>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
-                         f"{r['p99_us'] / r['median_us']:>8.2f} {r['fixed_work_p99_over_median']:>6.2f} "
-                         f"{r['solver_p99_us'] / r['solver_median_us']:>7.2f} {r['cost_rel']:>+10.5%}")
+            lines.append(
+                f"{'acados ' + mode:<10} {'':>4} {r['median_us']:>12.1f} {r['p99_us']:>10.1f} "
+                f"{r['p99_us'] / r['median_us']:>8.2f} {r['fixed_work_p99_over_median']:>6.2f} "
+                f"{r['solver_p99_us'] / r['solver_median_us']:>7.2f} {r['cost_rel']:>+10.5%}"
+            )
         else:
             lines.append(f"acados {mode}: {r['skipped']}")
     tta = res.get("time_to_accuracy", {})

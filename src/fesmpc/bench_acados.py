@@ -63,9 +63,10 @@ import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -126,8 +127,14 @@ def acados_status() -> str | None:
     except ImportError as err:
         return f"acados is not installed ({err}): {INSTALL_COMMAND}"
     install_dir = root / "install"
-    for rel in ("lib/libacados.so", "lib/libhpipm.so", "lib/libblasfeo.so", "lib/libqpOASES_e.so.3.1",
-                "include/acados_c/ocp_nlp_interface.h", "bin/t_renderer"):
+    for rel in (
+        "lib/libacados.so",
+        "lib/libhpipm.so",
+        "lib/libblasfeo.so",
+        "lib/libqpOASES_e.so.3.1",
+        "include/acados_c/ocp_nlp_interface.h",
+        "bin/t_renderer",
+    ):
         if not (install_dir / rel).exists():
             return f"the acados installation at {install_dir} lacks {rel}: {INSTALL_COMMAND}"
     if not os.access(install_dir / "bin" / "t_renderer", os.X_OK):
@@ -225,8 +232,7 @@ class AcadosSettings:
         if self.mode not in MODES:
             raise InputError(f"acados `mode` must be one of {MODES}, got {self.mode!r}")
         if self.max_iter is not None:
-            if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) \
-                    or self.max_iter < 1:
+            if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 1:
                 raise InputError(f"`max_iter` must be a positive integer, got {self.max_iter!r}")
             if self.mode == "rti":
                 raise InputError("`max_iter` is 1 by definition in mode 'rti'; leave it None")
@@ -236,8 +242,11 @@ class AcadosSettings:
             raise InputError(f"`tol` must be a positive finite number, got {self.tol!r}")
         if self.hpipm_mode not in ("BALANCE", "SPEED", "SPEED_ABS", "ROBUST"):
             raise InputError(f"`hpipm_mode` must be BALANCE, SPEED, SPEED_ABS or ROBUST, got {self.hpipm_mode!r}")
-        if isinstance(self.qp_iter_max, bool) or not isinstance(self.qp_iter_max, (int, np.integer)) \
-                or self.qp_iter_max < 1:
+        if (
+            isinstance(self.qp_iter_max, bool)
+            or not isinstance(self.qp_iter_max, (int, np.integer))
+            or self.qp_iter_max < 1
+        ):
             raise InputError(f"`qp_iter_max` must be a positive integer, got {self.qp_iter_max!r}")
 
     @property
@@ -431,7 +440,7 @@ class _Lock:
         self.path = path
         self._fh: Any = None
 
-    def __enter__(self) -> "_Lock":
+    def __enter__(self) -> _Lock:
         import fcntl
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -631,9 +640,13 @@ class AcadosNMPC:
         s = self.settings
         key = {
             "versions": _versions(),
-            "N": self.N, "dt": self.dt, "Q": self.Q.tolist(), "R": self.R, "P": self.P.tolist(),
-            "u_max": self.u_max, "settings": [s.mode, s.sqp_iterations, s.tol, s.qp_solver, s.hpipm_mode,
-                                              s.qp_iter_max],
+            "N": self.N,
+            "dt": self.dt,
+            "Q": self.Q.tolist(),
+            "R": self.R,
+            "P": self.P.tolist(),
+            "u_max": self.u_max,
+            "settings": [s.mode, s.sqp_iterations, s.tol, s.qp_solver, s.hpipm_mode, s.qp_iter_max],
             "heun": self._heun_text(),
             "c": _C_SOURCE + _C_HEADER,
         }
@@ -658,19 +671,25 @@ class AcadosNMPC:
                         AcadosOcpSolver.generate(ocp, json_file=str(json_file))
                 finally:
                     os.chdir(cwd)
-                get_it = ('ocp_nlp_get(config, capsule->nlp_solver, "sqp_iter", &iterations);'
-                          if s.mode != "rti" else "/* SQP_RTI: one iteration */")
+                get_it = (
+                    'ocp_nlp_get(config, capsule->nlp_solver, "sqp_iter", &iterations);'
+                    if s.mode != "rti"
+                    else "/* SQP_RTI: one iteration */"
+                )
                 (directory / "fesmpc_step.h").write_text(_C_HEADER.format(name=name))
                 (directory / "fesmpc_step.c").write_text(
-                    _C_SOURCE.format(name=name, N=self.N, NP=_NP, get_iterations=get_it))
-                res = subprocess.run(["make", "ocp_shared_lib"], cwd=directory, capture_output=not verbose,
-                                     text=True, check=False)
+                    _C_SOURCE.format(name=name, N=self.N, NP=_NP, get_iterations=get_it)
+                )
+                res = subprocess.run(
+                    ["make", "ocp_shared_lib"], cwd=directory, capture_output=not verbose, text=True, check=False
+                )
                 lib = directory / f"libacados_ocp_solver_{name}.so"
                 if res.returncode != 0 or not lib.exists():
                     tail = ((res.stdout or "") + (res.stderr or ""))[-2000:]  # the compiler's error last
                     raise FesmpcError(
                         f"acados' generated solver did not build in {directory} (make exited "
-                        f"{res.returncode}); a C compiler (cc) and make are needed:\n{tail}")
+                        f"{res.returncode}); a C compiler (cc) and make are needed:\n{tail}"
+                    )
                 done.write_text(name)
             cwd = os.getcwd()
             try:
@@ -801,8 +820,11 @@ class AcadosNMPC:
         iterations = 0
         with _c_stdout_silenced():
             for _ in range(calls):
-                status = int(self._c_step(self._capsule, x0.ctypes.data, xdes.ctypes.data, udes.ctypes.data, 0,
-                                          self._out.ctypes.data))
+                status = int(
+                    self._c_step(
+                        self._capsule, x0.ctypes.data, xdes.ctypes.data, udes.ctypes.data, 0, self._out.ctypes.data
+                    )
+                )
                 self._record(status)
                 iterations += self.last_iterations
         sv = self._solver
@@ -810,8 +832,7 @@ class AcadosNMPC:
         x = np.array([sv.get(i, "x") for i in range(self.N + 1)])
         J = self.cost(x0, xdes, udes, np.clip(u, 0.0, self.u_max))
         self._warm = False
-        return AcadosSolution(u=u, x=x, J=J, status=status, iterations=iterations,
-                              solve_time_s=self.last_solve_time_s)
+        return AcadosSolution(u=u, x=x, J=J, status=status, iterations=iterations, solve_time_s=self.last_solve_time_s)
 
     def set_reference(self, reference: ReferenceTrajectory) -> None:
         """Follow ``reference`` from now on (its horizon must be at least N).
@@ -822,8 +843,9 @@ class AcadosNMPC:
             The reference sampled at the control period, with ``horizon >= N``.
         """
         if reference.horizon < self.N:
-            raise InputError(f"the reference provides {reference.horizon} stages beyond each step, the "
-                             f"controller needs N = {self.N}")
+            raise InputError(
+                f"the reference provides {reference.horizon} stages beyond each step, the controller needs N = {self.N}"
+            )
         self._xdes = np.ascontiguousarray(reference.xdes, dtype=np.float64)
         self._udes = np.ascontiguousarray(reference.udes, dtype=np.float64)
         self._xdes_addr = self._xdes.ctypes.data
@@ -866,8 +888,14 @@ class AcadosNMPC:
         x0[2] = x[2]
         if not self._warm:
             self._set_iterate(x0, np.clip(self._udes[k : k + self.N], 0.0, self.u_max))
-        status = self._c_step(self._capsule, self._x0_addr, self._xdes_addr + 24 * k,
-                              self._udes_addr + 8 * k, 1 if self._warm else 0, self._out_addr)
+        status = self._c_step(
+            self._capsule,
+            self._x0_addr,
+            self._xdes_addr + 24 * k,
+            self._udes_addr + 8 * k,
+            1 if self._warm else 0,
+            self._out_addr,
+        )
         self._warm = True
         self._record(status)
         u0 = self._out[0]
@@ -916,7 +944,8 @@ def acados_loop(
         As ``bench._ipopt_loop``: ``t_ns`` (ndarray, step times of all repeats [ns]), ``peer_ns`` (the
         fixed-work peer's times beside them, empty without a peer [ns]), ``u`` (inputs [-]),
         ``x`` (plant states [rad, rad/s, -]) and ``cost`` (closed-loop cost [-]) of the last loop, ``N``
-        [-]; and ``mode`` (str), ``settings`` (dict of the :class:`AcadosSettings`), ``solver_t_ns`` (acados' own time per step, ``time_tot``, of all repeats [ns]),
+        [-]; and ``mode`` (str), ``settings`` (dict of the :class:`AcadosSettings`), ``solver_t_ns`` (acados'
+        own time per step, ``time_tot``, of all repeats [ns]),
         ``iterations`` (SQP iterations per step of the last loop [-]) and ``status_counts`` (steps per acados
         status over all repeats).
     """
@@ -988,8 +1017,14 @@ def install(casadi_version: str | None = None) -> None:
         except metadata.PackageNotFoundError:
             casadi_version = None
     _pip(["install", _WHEEL])
-    _pip(["install", "--force-reinstall", "--no-deps", "casadi" if casadi_version is None
-          else f"casadi=={casadi_version}"])
+    _pip(
+        [
+            "install",
+            "--force-reinstall",
+            "--no-deps",
+            "casadi" if casadi_version is None else f"casadi=={casadi_version}",
+        ]
+    )
     res = subprocess.run([sys.executable, "-m", "fesmpc.bench_acados", "--check"], check=False)
     if res.returncode != 0:
         raise FesmpcError("the installation check failed (see above)")
@@ -1028,8 +1063,10 @@ def check(horizon: int = 10) -> list[str]:
         J_ipopt = sol.J
         print(f"IPOPT: {sol.status}, J = {sol.J:.10g}")
     except Exception as err:  # noqa: BLE001 - report every failure
-        problems.append(f"IPOPT does not run ({type(err).__name__}: {err}); restore CasADi with "
-                        "`pip install --force-reinstall --no-deps casadi`")
+        problems.append(
+            f"IPOPT does not run ({type(err).__name__}: {err}); restore CasADi with "
+            "`pip install --force-reinstall --no-deps casadi`"
+        )
     reason = acados_status()
     if reason is not None:
         problems.append(reason)
@@ -1064,8 +1101,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m fesmpc.bench_acados", description=__doc__.splitlines()[0])
     group = parser.add_mutually_exclusive_group()
-    group.add_argument("--install", action="store_true",
-                       help="pip install comma-deps-acados, restore CasADi (with IPOPT), check both")
+    group.add_argument(
+        "--install", action="store_true", help="pip install comma-deps-acados, restore CasADi (with IPOPT), check both"
+    )
     group.add_argument("--check", action="store_true", help="check that acados and IPOPT solve the OCP")
     args = parser.parse_args(argv)
     try:

@@ -10,8 +10,9 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from ._version import __version__
 from .control.defaults import DT_S, HORIZON
@@ -82,7 +83,7 @@ def _cmd_participants(args: argparse.Namespace) -> int:
 def _cmd_linearize(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .model import KneeModel, LB_TO_KG, load_participant
+    from .model import LB_TO_KG, KneeModel, load_participant
 
     part = load_participant(args.participant)
     params = part.params.with_load(args.load_lb * LB_TO_KG) if args.load_lb else part.params
@@ -116,16 +117,18 @@ def _cmd_solve(args: argparse.Namespace) -> int:
 
     from .control.gpm import GPMSolver, GradientProjection
     from .control.ocp import OCP, InputBox, QuadraticCost
-    from .model import KneeModel, LB_TO_KG, load_participant
+    from .model import LB_TO_KG, KneeModel, load_participant
 
     part = load_participant(args.participant)
     model = KneeModel(part.params.with_load(args.load_lb * LB_TO_KG) if args.load_lb else part.params)
     theta_ref = math.radians(args.ref)
     a_eq, u_eq = model.equilibrium(theta_ref)
-    P = model.terminal_weight(math.radians(args.terminal_angle) if args.terminal_angle is not None else theta_ref,
-                              part.Q, part.R)
-    ocp = OCP(model, QuadraticCost(part.Q, part.R, P), InputBox(0.0, min(1.0, part.stimulation.u_max)),
-              args.horizon, args.dt)
+    P = model.terminal_weight(
+        math.radians(args.terminal_angle) if args.terminal_angle is not None else theta_ref, part.Q, part.R
+    )
+    ocp = OCP(
+        model, QuadraticCost(part.Q, part.R, P), InputBox(0.0, min(1.0, part.stimulation.u_max)), args.horizon, args.dt
+    )
     if args.tol is not None:
         method = GradientProjection(max_iter=args.iterations or 100_000, tol=args.tol, step=args.step)
     else:
@@ -136,17 +139,29 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     x0 = np.array([math.radians(args.theta0), 0.0, 0.0])
     sol = GPMSolver(ocp, method).solve(x0, xdes, udes)
     out = {
-        "participant": part.name, "theta0_deg": args.theta0, "ref_deg": args.ref, "N": N, "dt_s": args.dt,
-        "step": args.step, "J": sol.J, "J_initial": sol.J_initial, "iterations": sol.iterations,
-        "grad_norm": sol.grad_norm, "status": sol.status.name.lower(), "solve_time_us": sol.solve_time_s * 1e6,
-        "u": sol.u.tolist(), "theta_deg": np.rad2deg(sol.x[:, 0]).tolist(),
+        "participant": part.name,
+        "theta0_deg": args.theta0,
+        "ref_deg": args.ref,
+        "N": N,
+        "dt_s": args.dt,
+        "step": args.step,
+        "J": sol.J,
+        "J_initial": sol.J_initial,
+        "iterations": sol.iterations,
+        "grad_norm": sol.grad_norm,
+        "status": sol.status.name.lower(),
+        "solve_time_us": sol.solve_time_s * 1e6,
+        "u": sol.u.tolist(),
+        "theta_deg": np.rad2deg(sol.x[:, 0]).tolist(),
     }
     if args.json:
         print(_dump(out))
     else:
         print(f"{part.name}: from {args.theta0:g} deg (at rest) to {args.ref:g} deg, N = {N}, dt = {args.dt} s")
-        print(f"J = {sol.J:.10g} (from {sol.J_initial:.6g}), {sol.iterations} iterations, "
-              f"grad norm {sol.grad_norm:.3g}, {sol.status.value}")
+        print(
+            f"J = {sol.J:.10g} (from {sol.J_initial:.6g}), {sol.iterations} iterations, "
+            f"grad norm {sol.grad_norm:.3g}, {sol.status.value}"
+        )
         print("u =", np.array2string(sol.u, precision=4, max_line_width=100))
     _report_compilation()
     return 0
@@ -167,12 +182,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .results import prepare_output_dir
 
     cfg = RunConfig(
-        protocol=args.protocol, participant=args.participant, plant=args.plant, controller=args.controller,
-        iterations=args.iterations, step=args.step, terminal=args.terminal, seed=args.seed,
-        preview=args.preview, observer=args.observer, fatigue_weight=args.fatigue_weight, rig=args.rig,
-        rig_spin_ms=args.rig_spin_ms, realtime=args.realtime, log=args.log,
-        stop_file=args.stop_file, fallback=args.fallback, lsl=args.lsl, realtime_priority=args.realtime_priority,
-        plant_participant=args.plant_participant, encoder_counts=args.encoder_counts,
+        protocol=args.protocol,
+        participant=args.participant,
+        plant=args.plant,
+        controller=args.controller,
+        iterations=args.iterations,
+        step=args.step,
+        terminal=args.terminal,
+        seed=args.seed,
+        preview=args.preview,
+        observer=args.observer,
+        fatigue_weight=args.fatigue_weight,
+        rig=args.rig,
+        rig_spin_ms=args.rig_spin_ms,
+        realtime=args.realtime,
+        log=args.log,
+        stop_file=args.stop_file,
+        fallback=args.fallback,
+        lsl=args.lsl,
+        realtime_priority=args.realtime_priority,
+        plant_participant=args.plant_participant,
+        encoder_counts=args.encoder_counts,
         torque_noise_Nm=args.torque_noise_nm,
     )
     if args.rig is not None and args.rig.startswith("udp://"):
@@ -201,8 +231,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
             cfg = replace(cfg, log=str(Path(tmp) / "session.jsonl"))
         try:
             monitor.start()
-            print(f"fesmpc run: live monitor at {monitor.url}" + (" (connections without this token are "
-                  "refused)" if monitor.token else " (this machine only)"), file=sys.stderr)
+            print(
+                f"fesmpc run: live monitor at {monitor.url}"
+                + (" (connections without this token are refused)" if monitor.token else " (this machine only)"),
+                file=sys.stderr,
+            )
             return _run_and_print(args, cfg, out, monitor, Path(tmp))
         finally:
             monitor.shutdown()
@@ -219,8 +252,10 @@ def _monitor_for(args: argparse.Namespace) -> Any:
         raise InputError(f"--monitor-linger must be a number of seconds >= 0, got {args.monitor_linger!r}")
     config = MonitorConfig.from_address(args.monitor)
     if not isinstance(load_protocol(args.protocol), Protocol):
-        raise InputError("the live monitor does not show identification tests yet (each test's folder holds its "
-                         "data); leave out --monitor")
+        raise InputError(
+            "the live monitor does not show identification tests yet (each test's folder holds its "
+            "data); leave out --monitor"
+        )
     return MonitorServer(config, report=lambda line: print(f"fesmpc run: {line}", file=sys.stderr))
 
 
@@ -236,13 +271,17 @@ def _offer(monitor: Any, args: argparse.Namespace, reason: str, folder: Path | N
     """The session is over: the monitor's page offers the result folder (and the log) until the linger ends."""
     monitor.end(reason, folder, [log] if log else [])
     if args.monitor_linger > 0:
-        print(f"fesmpc run: the session ended ({reason}); its result folder is offered on the monitor's page for "
-              f"{args.monitor_linger:g} s (Ctrl-C closes it)", file=sys.stderr)
+        print(
+            f"fesmpc run: the session ended ({reason}); its result folder is offered on the monitor's page for "
+            f"{args.monitor_linger:g} s (Ctrl-C closes it)",
+            file=sys.stderr,
+        )
         monitor.linger(args.monitor_linger)
 
 
-def _run_and_print(args: argparse.Namespace, cfg: Any, out: Path | None, monitor: Any = None,
-                   tmp: Path | None = None) -> int:
+def _run_and_print(
+    args: argparse.Namespace, cfg: Any, out: Path | None, monitor: Any = None, tmp: Path | None = None
+) -> int:
     """Run ``cfg`` (with the monitor, when given), save and print the result; the exit code."""
     from .experiments.run import run
     from .runtime.loop import EmergencyStop
@@ -276,14 +315,18 @@ def _run_and_print(args: argparse.Namespace, cfg: Any, out: Path | None, monitor
         if m.ntt_s is not None:
             print(f"peak isometric torque [N m]: {m.peak_torque_Nm:.2f}   NT-T integral [s]: {m.ntt_s:.2f}")
         st = m.step_time_us
-        print(f"controller time per step [us]: mean {st['mean']:.1f}, median {st['median']:.1f}, "
-              f"p99 {st['p99']:.1f}, max {st['max']:.1f}" + (" (chapter: 2000 us average)" if ctrl == "nmpc" else ""))
+        print(
+            f"controller time per step [us]: mean {st['mean']:.1f}, median {st['median']:.1f}, "
+            f"p99 {st['p99']:.1f}, max {st['max']:.1f}" + (" (chapter: 2000 us average)" if ctrl == "nmpc" else "")
+        )
         if out is not None:
             print(f"results written to {out}")
         timing = result.metadata.get("timing", {})
         if result.metadata.get("realtime"):
-            print(f"real time: {int(timing.get('overruns', 0))} missed deadlines, lateness p99 "
-                  f"{timing.get('lateness_p99_ms', float('nan')):.3f} ms")
+            print(
+                f"real time: {int(timing.get('overruns', 0))} missed deadlines, lateness p99 "
+                f"{timing.get('lateness_p99_ms', float('nan')):.3f} ms"
+            )
         if result.metadata.get("stop_reason", "completed") != "completed":
             print(f"session stopped early: {result.metadata['stop_reason']}")
     _report_compilation()
@@ -322,8 +365,11 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
             folder = Path(tmp) / "result"
             log_to_result(args.replay, folder)
             mon.end(f"replay of {Path(args.replay).name} ended (the session: {stop})", folder, [args.replay])
-        print(f"fesmpc monitor: replay ended ({len(log.series)} samples)" + (
-            f"; the page stays up for {args.linger:g} s (Ctrl-C closes it)" if args.linger > 0 else ""), file=sys.stderr)
+        print(
+            f"fesmpc monitor: replay ended ({len(log.series)} samples)"
+            + (f"; the page stays up for {args.linger:g} s (Ctrl-C closes it)" if args.linger > 0 else ""),
+            file=sys.stderr,
+        )
         mon.linger(args.linger)
     return 0
 
@@ -395,20 +441,28 @@ def _cmd_devices(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from .workflows.reproduce import ReproduceConfig, reproduce
-
     from .workflows.compare import ComparisonConfig
+    from .workflows.reproduce import ReproduceConfig, reproduce
 
     participants = tuple(args.participants.split(","))
     observers = None
     if args.observers:
         if args.seeds < 1 or args.jobs < 1:
             raise InputError(f"--seeds and --jobs must be >= 1, got {args.seeds} and {args.jobs}")
-        observers = ComparisonConfig(participants=participants, seeds=tuple(range(args.seeds)),
-                                     iterations=args.iterations, jobs=args.jobs,
-                                     example_participant=participants[min(1, len(participants) - 1)])
-    cfg = ReproduceConfig(participants=participants, iterations=args.iterations, seed=args.seed,
-                          overwrite=args.overwrite, observers=observers)
+        observers = ComparisonConfig(
+            participants=participants,
+            seeds=tuple(range(args.seeds)),
+            iterations=args.iterations,
+            jobs=args.jobs,
+            example_participant=participants[min(1, len(participants) - 1)],
+        )
+    cfg = ReproduceConfig(
+        participants=participants,
+        iterations=args.iterations,
+        seed=args.seed,
+        overwrite=args.overwrite,
+        observers=observers,
+    )
     paths = reproduce(args.out, cfg, progress=not args.no_progress)
     print(f"report: {paths['report_md']}\n        {paths['report_html']}")
     _report_compilation()
@@ -427,9 +481,11 @@ def _ask(prompt: str) -> str:
 def _operator_prompt(index: int, phase: Any) -> None:
     """Ask the experimenter to set the arm up for a phase on a rig (Enter goes on, Ctrl-C stops)."""
     angle = None if phase.angle is None else math.degrees(phase.angle)
-    what = {"locked": f"lock the arm at {angle:g} deg (load cell connected)",
-            "release": f"lift the leg to {angle:g} deg and hold it; after Enter, let go",
-            "free": "unlock the arm and leave the leg free, at rest"}[phase.setup]
+    what = {
+        "locked": f"lock the arm at {angle:g} deg (load cell connected)",
+        "release": f"lift the leg to {angle:g} deg and hold it; after Enter, let go",
+        "free": "unlock the arm and leave the leg free, at rest",
+    }[phase.setup]
     _ask(f"phase {index}: {what}, then press Enter (Ctrl-C stops; nothing stimulates meanwhile) ")
 
 
@@ -440,8 +496,10 @@ def _confirm_on_rig(participant: str, protocols: Sequence[Any]) -> None:
     from .model import load_participant
 
     if not sys.stdin.isatty():
-        raise InputError("identification tests on a rig ask the experimenter before each phase: run them from a "
-                           "terminal (standard input is not one)")
+        raise InputError(
+            "identification tests on a rig ask the experimenter before each phase: run them from a "
+            "terminal (standard input is not one)"
+        )
     part = load_participant(participant)
     tops = {}
     for name in protocols:
@@ -450,8 +508,10 @@ def _confirm_on_rig(participant: str, protocols: Sequence[Any]) -> None:
     for name, top in tops.items():
         print(f"  {name}: up to {top:g} mA")
     top = max(tops.values())
-    typed = _ask(f"participant {part.name}: the tests send up to {top:g} mA (its limit I_max_mA = "
-                 f"{part.stimulation.I_max_mA:g} mA). Type {top:g} to confirm: ").strip()
+    typed = _ask(
+        f"participant {part.name}: the tests send up to {top:g} mA (its limit I_max_mA = "
+        f"{part.stimulation.I_max_mA:g} mA). Type {top:g} to confirm: "
+    ).strip()
     try:
         ok = abs(float(typed) - top) < 1e-9
     except ValueError:
@@ -467,9 +527,16 @@ def _cmd_collect_id(args: argparse.Namespace) -> int:
 
     asked = dict.fromkeys(args.tests.split(",") if args.tests else TESTS)  # in order, each once
     tests = [t for t in asked if not (args.skip_fatigue and t == "fatigue")]
-    cfg = RunConfig(participant=args.participant, plant=args.plant, seed=args.seed, rig=args.rig,
-                    plant_participant=args.plant_participant, encoder_counts=args.encoder_counts,
-                    torque_noise_Nm=args.torque_noise_nm, realtime=args.realtime)
+    cfg = RunConfig(
+        participant=args.participant,
+        plant=args.plant,
+        seed=args.seed,
+        rig=args.rig,
+        plant_participant=args.plant_participant,
+        encoder_counts=args.encoder_counts,
+        torque_noise_Nm=args.torque_noise_nm,
+        realtime=args.realtime,
+    )
     if args.rig is not None:
         from .identification.battery import BATTERY
 
@@ -478,12 +545,24 @@ def _cmd_collect_id(args: argparse.Namespace) -> int:
 
     def report(test: str, result: Any) -> None:
         stop = result.metadata.get("stop_reason", "completed")
-        print(f"{test}: {len(result.series)} samples, {result.series.current_mA.max(initial=0):.1f} mA at most"
-              + ("" if stop == "completed" else f" -- stopped: {stop}"), flush=True)
+        print(
+            f"{test}: {len(result.series)} samples, {result.series.current_mA.max(initial=0):.1f} mA at most"
+            + ("" if stop == "completed" else f" -- stopped: {stop}"),
+            flush=True,
+        )
 
-    results = collect(cfg, args.out, tests=tests, rest_s=args.rest_s, overwrite=args.overwrite,
-                      operator=_operator_prompt if args.rig else None, progress=report)
-    print(f"battery written to {args.out} ({len(results)} tests); fit it with: fesmpc identify {args.out} --out FILE.toml")
+    results = collect(
+        cfg,
+        args.out,
+        tests=tests,
+        rest_s=args.rest_s,
+        overwrite=args.overwrite,
+        operator=_operator_prompt if args.rig else None,
+        progress=report,
+    )
+    print(
+        f"battery written to {args.out} ({len(results)} tests); fit it with: fesmpc identify {args.out} --out FILE.toml"
+    )
     _report_compilation()
     done = all(r.metadata.get("stop_reason", "completed") == "completed" for r in results.values())
     return 0 if done and len(results) == len(tests) else 3
@@ -496,8 +575,10 @@ def _segment(args: argparse.Namespace) -> Any:
     direct = [args.mass_kg, args.com_m, args.inertia_kgm2]
     table = [args.body_mass_kg, args.shank_length_m]
     if any(v is not None for v in direct) and any(v is not None for v in table):
-        raise InputError("give the segment either directly (--mass-kg, --com-m, --inertia-kgm2) or from the "
-                         "anthropometric table (--body-mass-kg, --shank-length-m), not both")
+        raise InputError(
+            "give the segment either directly (--mass-kg, --com-m, --inertia-kgm2) or from the "
+            "anthropometric table (--body-mass-kg, --shank-length-m), not both"
+        )
     if any(v is not None for v in direct):
         if any(v is None for v in direct):
             raise InputError("--mass-kg, --com-m and --inertia-kgm2 go together (all three are needed)")
@@ -512,17 +593,33 @@ def _segment(args: argparse.Namespace) -> Any:
 def _cmd_identify(args: argparse.Namespace) -> int:
     from .workflows.identify import IdentifyConfig, run_identify
 
-    cfg = IdentifyConfig(data=args.data, out=args.out, report=args.report, segment=_segment(args),
-                         template=args.template, name=args.name, closed_loop=not args.no_closed_loop,
-                         overwrite=args.overwrite)
+    cfg = IdentifyConfig(
+        data=args.data,
+        out=args.out,
+        report=args.report,
+        segment=_segment(args),
+        template=args.template,
+        name=args.name,
+        closed_loop=not args.no_closed_loop,
+        overwrite=args.overwrite,
+    )
     o = run_identify(cfg, progress=not args.json)
     r = o.result
     if args.json:
-        print(_dump({"participant_file": str(o.participant_file), "report": [str(p) for p in o.report],
-                     "delay_s": r.delay_s, "simulations": r.simulations, "elapsed_s": r.elapsed_s,
-                     "parameters": {n: e.to_dict() for n, e in r.estimates.items()},
-                     "rms_residual": r.residual_rms,
-                     "closed_loop": {lab: t.metrics.to_dict() for lab, t in o.closed_loop}}))
+        print(
+            _dump(
+                {
+                    "participant_file": str(o.participant_file),
+                    "report": [str(p) for p in o.report],
+                    "delay_s": r.delay_s,
+                    "simulations": r.simulations,
+                    "elapsed_s": r.elapsed_s,
+                    "parameters": {n: e.to_dict() for n, e in r.estimates.items()},
+                    "rms_residual": r.residual_rms,
+                    "closed_loop": {lab: t.metrics.to_dict() for lab, t in o.closed_loop},
+                }
+            )
+        )
     else:
         for n, e in r.estimates.items():
             se = "" if e.se is None else f" +- {e.se:.3g}"
@@ -535,10 +632,18 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
 
 def _add_sensor_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--encoder-counts", type=int, default=None,
-                   help="simulated leg: quantise the angle with this encoder [counts/rev] (default: the plant's own)")
-    p.add_argument("--torque-noise-nm", type=float, default=0.0,
-                   help="simulated leg: white load-cell noise [N m] in isometric tests (default 0)")
+    p.add_argument(
+        "--encoder-counts",
+        type=int,
+        default=None,
+        help="simulated leg: quantise the angle with this encoder [counts/rev] (default: the plant's own)",
+    )
+    p.add_argument(
+        "--torque-noise-nm",
+        type=float,
+        default=0.0,
+        help="simulated leg: white load-cell noise [N m] in isometric tests (default 0)",
+    )
 
 
 def _cmd_study(args: argparse.Namespace) -> int:
@@ -554,13 +659,28 @@ def _cmd_study(args: argparse.Namespace) -> int:
     o = study(args.study, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
     run = o["run"]
     if args.json:
-        print(_dump({"total": run.total, "ran": run.ran, "skipped": run.skipped, "failed": run.failed, "lost": run.lost,
-                     "elapsed_s": run.elapsed_s, "mode": run.mode, "trials": str(run.trials_path),
-                     "report": [str(o["report_md"]), str(o["report_html"])]}))
+        print(
+            _dump(
+                {
+                    "total": run.total,
+                    "ran": run.ran,
+                    "skipped": run.skipped,
+                    "failed": run.failed,
+                    "lost": run.lost,
+                    "elapsed_s": run.elapsed_s,
+                    "mode": run.mode,
+                    "trials": str(run.trials_path),
+                    "report": [str(o["report_md"]), str(o["report_html"])],
+                }
+            )
+        )
     else:
-        print(f"{run.total} trials: {run.ran} run ({run.mode}, {run.elapsed_s:.1f} s), {run.skipped} already done, "
-              f"{run.failed} failed now" + (f", {run.lost} lost with their worker (rerun to complete)" if run.lost else "")
-              + f"\nrows: {run.trials_path}\nreport: {o['report_md']}\n        {o['report_html']}")
+        print(
+            f"{run.total} trials: {run.ran} run ({run.mode}, {run.elapsed_s:.1f} s), {run.skipped} already done, "
+            f"{run.failed} failed now"
+            + (f", {run.lost} lost with their worker (rerun to complete)" if run.lost else "")
+            + f"\nrows: {run.trials_path}\nreport: {o['report_md']}\n        {o['report_html']}"
+        )
     _report_compilation()
     return 0
 
@@ -579,8 +699,11 @@ def _add_study_command(sub: Any) -> None:
 
 def _add_identification_commands(sub: Any) -> None:
     """``collect-id``, ``identify``."""
-    p = sub.add_parser("collect-id", help="run the identification battery (pendulum, recruitment, force-angle, "
-                       "activation, dynamic, fatigue) and save every test")
+    p = sub.add_parser(
+        "collect-id",
+        help="run the identification battery (pendulum, recruitment, force-angle, "
+        "activation, dynamic, fatigue) and save every test",
+    )
     p.add_argument("--participant", default="P1", help="whose current limit and range (name or .toml file)")
     p.add_argument("--plant", choices=("exact", "virtual"), default="exact", help="simulated leg")
     p.add_argument("--plant-participant", default=None, help="the simulated leg follows this participant")
@@ -650,10 +773,17 @@ def _add_model_commands(sub: Any) -> None:
     p.add_argument("--ref", type=float, default=40.0, help="reference angle held over the horizon [deg]")
     p.add_argument("--iterations", type=int, default=None, help="gradient iterations (default 10; with --tol: the cap)")
     p.add_argument("--tol", type=float, default=None, help="iterate until the projected gradient norm <= TOL")
-    p.add_argument("--step", choices=("adaptive", "bb", "newton"), default="adaptive", help="step rule (newton: projected Gauss-Newton)")
+    p.add_argument(
+        "--step",
+        choices=("adaptive", "bb", "newton"),
+        default="adaptive",
+        help="step rule (newton: projected Gauss-Newton)",
+    )
     p.add_argument("--horizon", type=int, default=HORIZON, help="stages N (default %(default)s)")
     p.add_argument("--dt", type=float, default=DT_S, help="stage length [s] (default %(default)s)")
-    p.add_argument("--terminal-angle", type=float, default=None, help="angle of the CARE terminal weight [deg] (default: --ref)")
+    p.add_argument(
+        "--terminal-angle", type=float, default=None, help="angle of the CARE terminal weight [deg] (default: --ref)"
+    )
     p.add_argument("--load-lb", type=float, default=0.0, help="weight added to the machine arm [lb]")
     p.add_argument("--json", action="store_true", help="print JSON (keys J, iterations, grad_norm, u, ...)")
     p.set_defaults(func=_cmd_solve)
@@ -671,55 +801,112 @@ def _add_session_commands(sub: Any) -> None:
     p.add_argument("protocol", help="built-in protocol (regulation, steps, disturbance, fatigue) or a .toml file")
     p.add_argument("--participant", default="P1", help="built-in name or path to a .toml file")
     p.add_argument("--plant", choices=("exact", "virtual"), default="exact", help="simulated leg")
-    p.add_argument("--plant-participant", default=None,
-                   help="the simulated leg follows this participant (name or file) while the controller uses "
-                        "--participant: a model-mismatch study")
-    p.add_argument("--controller", choices=("nmpc", "pid", "lqr"), default="nmpc",
-                   help="feedback law (identification protocols, id-*, are open loop and ignore it)")
+    p.add_argument(
+        "--plant-participant",
+        default=None,
+        help="the simulated leg follows this participant (name or file) while the controller uses "
+        "--participant: a model-mismatch study",
+    )
+    p.add_argument(
+        "--controller",
+        choices=("nmpc", "pid", "lqr"),
+        default="nmpc",
+        help="feedback law (identification protocols, id-*, are open loop and ignore it)",
+    )
     _add_sensor_options(p)
     p.add_argument("--iterations", type=int, default=5, help="NMPC gradient iterations per step (default 5)")
-    p.add_argument("--step", choices=("adaptive", "bb", "newton"), default="adaptive",
-                   help="NMPC step rule (adaptive: the chapter's; newton: projected Gauss-Newton)")
-    p.add_argument("--terminal", choices=("fixed", "per_reference"), default="fixed",
-                   help="NMPC terminal weight: the protocol's angle (40 deg) or re-linearised per reference")
+    p.add_argument(
+        "--step",
+        choices=("adaptive", "bb", "newton"),
+        default="adaptive",
+        help="NMPC step rule (adaptive: the chapter's; newton: projected Gauss-Newton)",
+    )
+    p.add_argument(
+        "--terminal",
+        choices=("fixed", "per_reference"),
+        default="fixed",
+        help="NMPC terminal weight: the protocol's angle (40 deg) or re-linearised per reference",
+    )
     p.add_argument("--preview", action="store_true", help="NMPC sees reference changes over its horizon")
-    p.add_argument("--observer", choices=("none", "offset", "fatigue"), default="none",
-                   help="NMPC's observer: none (the chapter's estimator), offset (EKF of a torque offset: offset-free "
-                        "NMPC) or fatigue (EKF of the fitness and a torque offset: fatigue-aware NMPC)")
-    p.add_argument("--fatigue-weight", type=float, default=None, metavar="W",
-                   help="with --observer fatigue: weight on the predicted loss of fitness (default 0: track only)")
+    p.add_argument(
+        "--observer",
+        choices=("none", "offset", "fatigue"),
+        default="none",
+        help="NMPC's observer: none (the chapter's estimator), offset (EKF of a torque offset: offset-free "
+        "NMPC) or fatigue (EKF of the fitness and a torque offset: fatigue-aware NMPC)",
+    )
+    p.add_argument(
+        "--fatigue-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="with --observer fatigue: weight on the predicted loss of fitness (default 0: track only)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the virtual participant")
     p.add_argument("--out", default=None, help="write time series, metadata, summary and figure here")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    p.add_argument("--rig", default=None, help="drive a network rig, udp://HOST:PORT (e.g. fesmpc rig-sim), or "
-                   "the stimulator and sensors of a rig file (RIG.toml; e.g. from fesmpc device-sim)")
+    p.add_argument(
+        "--rig",
+        default=None,
+        help="drive a network rig, udp://HOST:PORT (e.g. fesmpc rig-sim), or "
+        "the stimulator and sensors of a rig file (RIG.toml; e.g. from fesmpc device-sim)",
+    )
     p.add_argument("--lsl", action="store_true", help="publish every sample and event as LSL streams")
-    p.add_argument("--realtime-priority", action="store_true",
-                   help="SCHED_FIFO, pinned core and locked memory where allowed (what was not granted is said)")
-    p.add_argument("--rig-spin-ms", type=float, default=0.8,
-                   help="with --rig: poll the socket instead of sleeping for up to this long after each "
-                        "sample is due [ms] (default 0.8; 0: always sleep)")
+    p.add_argument(
+        "--realtime-priority",
+        action="store_true",
+        help="SCHED_FIFO, pinned core and locked memory where allowed (what was not granted is said)",
+    )
+    p.add_argument(
+        "--rig-spin-ms",
+        type=float,
+        default=0.8,
+        help="with --rig: poll the socket instead of sleeping for up to this long after each "
+        "sample is due [ms] (default 0.8; 0: always sleep)",
+    )
     p.add_argument("--realtime", action="store_true", help="pace the loop at 100 Hz in real time")
     p.add_argument("--log", default=None, help="crash-safe session log (JSON lines) at this path")
     p.add_argument("--stop-file", default=None, help="stop (stimulation off) as soon as this file exists")
-    p.add_argument("--fallback", choices=("none", "pid"), default="none",
-                   help="controller taking over if the main one fails (default: stop the session)")
-    p.add_argument("--monitor", default=None, metavar="[HOST:]PORT",
-                   help="serve a live page of the session with a STOP button (host default 127.0.0.1: this "
-                        "machine only; any other address prints a token that every connection needs)")
-    p.add_argument("--monitor-linger", type=float, default=300.0, metavar="S",
-                   help="with --monitor: after the session, keep its page and the result folder's download up "
-                        "for S seconds (default 300; 0: close at once; Ctrl-C closes it sooner)")
+    p.add_argument(
+        "--fallback",
+        choices=("none", "pid"),
+        default="none",
+        help="controller taking over if the main one fails (default: stop the session)",
+    )
+    p.add_argument(
+        "--monitor",
+        default=None,
+        metavar="[HOST:]PORT",
+        help="serve a live page of the session with a STOP button (host default 127.0.0.1: this "
+        "machine only; any other address prints a token that every connection needs)",
+    )
+    p.add_argument(
+        "--monitor-linger",
+        type=float,
+        default=300.0,
+        metavar="S",
+        help="with --monitor: after the session, keep its page and the result folder's download up "
+        "for S seconds (default 300; 0: close at once; Ctrl-C closes it sooner)",
+    )
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("monitor", help="replay a session log on the live monitor's page")
     p.add_argument("--replay", required=True, metavar="LOG", help="session log (JSON lines, from fesmpc run --log)")
     p.add_argument("--speed", type=float, default=1.0, help="x real time (default 1; up to 1000)")
-    p.add_argument("--listen", default="127.0.0.1:8765", metavar="[HOST:]PORT",
-                   help="where the page is served (default 127.0.0.1:8765; any other host needs the printed token)")
-    p.add_argument("--linger", type=float, default=300.0, metavar="S",
-                   help="keep the page up S seconds after the replay (default 300; Ctrl-C closes it sooner)")
+    p.add_argument(
+        "--listen",
+        default="127.0.0.1:8765",
+        metavar="[HOST:]PORT",
+        help="where the page is served (default 127.0.0.1:8765; any other host needs the printed token)",
+    )
+    p.add_argument(
+        "--linger",
+        type=float,
+        default=300.0,
+        metavar="S",
+        help="keep the page up S seconds after the replay (default 300; Ctrl-C closes it sooner)",
+    )
     p.add_argument("--no-wait", action="store_true", help="start at once (default: when the first page connects)")
     p.set_defaults(func=_cmd_monitor)
 
@@ -737,11 +924,15 @@ def _add_session_commands(sub: Any) -> None:
 
     # listed for --help only: main() hands `fesmpc rig-sim ...` and `fesmpc device-sim ...` to their own parsers
     # before this parser runs (argparse cannot pass options through a subcommand untouched)
-    p = sub.add_parser("rig-sim", help="the simulated leg in its own process, behind the UDP rig protocol",
-                       add_help=False)
+    p = sub.add_parser(
+        "rig-sim", help="the simulated leg in its own process, behind the UDP rig protocol", add_help=False
+    )
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the rig simulator (--listen HOST:PORT ...)")
-    p = sub.add_parser("device-sim", help="emulated stimulator and serial encoder on ptys, coupled through the "
-                       "simulated leg; prints a rig file", add_help=False)
+    p = sub.add_parser(
+        "device-sim",
+        help="emulated stimulator and serial encoder on ptys, coupled through the simulated leg; prints a rig file",
+        add_help=False,
+    )
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options (--participant, --stimulator rehastim2|p24, ...)")
     _add_device_commands(sub)
 
@@ -770,10 +961,13 @@ def _add_reproduce_command(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the virtual participants")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--observers", action="store_true",
-                   help="also compare the chapter's NMPC, the offset-free and fatigue-aware NMPC and the PID on the "
-                        "virtual participant over --seeds seeds, with the fatigue trade-off (a section after the "
-                        "chapter's; several minutes)")
+    p.add_argument(
+        "--observers",
+        action="store_true",
+        help="also compare the chapter's NMPC, the offset-free and fatigue-aware NMPC and the PID on the "
+        "virtual participant over --seeds seeds, with the fatigue trade-off (a section after the "
+        "chapter's; several minutes)",
+    )
     p.add_argument("--seeds", type=int, default=10, help="with --observers: seeds 0..N-1 (default 10)")
     p.add_argument("--jobs", type=int, default=2, help="with --observers: worker processes (default 2)")
     p.set_defaults(func=_cmd_reproduce)

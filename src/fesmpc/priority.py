@@ -58,8 +58,13 @@ class RealtimeGrant:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (for the log's metadata)."""
-        return {"thread": self.thread, "sched_fifo_priority": self.fifo_priority, "cpu": self.cpu,
-                "memory_locked": self.memory_locked, "problems": list(self.problems)}
+        return {
+            "thread": self.thread,
+            "sched_fifo_priority": self.fifo_priority,
+            "cpu": self.cpu,
+            "memory_locked": self.memory_locked,
+            "problems": list(self.problems),
+        }
 
     def release(self) -> None:
         """Return the calling thread to the policy, priority and cores it had (memory stays locked for the
@@ -86,8 +91,10 @@ def _mlockall() -> str | None:
     libc = ctypes.CDLL(libc_name, use_errno=True)
     if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
         err = ctypes.get_errno()
-        return (f"memory not locked ({os.strerror(err)}): allow it with `ulimit -l unlimited` (memlock in "
-                "/etc/security/limits.conf) or the CAP_IPC_LOCK capability")
+        return (
+            f"memory not locked ({os.strerror(err)}): allow it with `ulimit -l unlimited` (memlock in "
+            "/etc/security/limits.conf) or the CAP_IPC_LOCK capability"
+        )
     return None
 
 
@@ -126,7 +133,8 @@ def request_realtime(*, fifo_priority: int = 50, cpu: int | None = None, lock_me
         grant.problems.append(
             f"SCHED_FIFO priority {fifo_priority} not allowed: raise the limit with `ulimit -r {fifo_priority}` "
             "(rtprio in /etc/security/limits.conf) or grant the CAP_SYS_NICE capability "
-            "(e.g. `sudo setcap cap_sys_nice+ep $(readlink -f $(which python3))`)")
+            "(e.g. `sudo setcap cap_sys_nice+ep $(readlink -f $(which python3))`)"
+        )
     except OSError as err:
         grant.problems.append(f"SCHED_FIFO not set: {err}")
     if cpu is not None:

@@ -36,9 +36,13 @@ __all__ = ["CONFIG", "REL_TOL", "ABS_TOL", "PATH", "report_numbers", "flatten", 
 PATH = Path(__file__).with_name("report_regression.json")
 #: The reproduce that is recorded: ``fesmpc reproduce``'s defaults (3 participants, 4 protocols, both plants,
 #: 5 NMPC iterations, seed 0).
-CONFIG: dict[str, Any] = {"participants": ["P1", "P2", "P3"],
-                          "protocols": ["regulation", "steps", "disturbance", "fatigue"],
-                          "plants": ["exact", "virtual"], "iterations": 5, "seed": 0}
+CONFIG: dict[str, Any] = {
+    "participants": ["P1", "P2", "P3"],
+    "protocols": ["regulation", "steps", "disturbance", "fatigue"],
+    "plants": ["exact", "virtual"],
+    "iterations": 5,
+    "seed": 0,
+}
 #: Relative tolerance of the comparison. The simulations are deterministic (seeded virtual participants, fixed
 #: step, fixed iteration count, no wall-clock in the loop: two runs on one machine give the same bits), so
 #: anything beyond floating-point noise of another CPU or library build is a change of an experiment; 1e-6 is
@@ -60,11 +64,25 @@ def report_numbers(results: list[TrialResult]) -> dict[str, Any]:
     t = tables(results)
     out: dict[str, Any] = {}
     for protocol in ("regulation", "steps", "disturbance"):
-        out[protocol] = {p: {plant: ({m: list(cell[plant][m]) for m in _WINDOW_METRICS} if cell[plant] else None)
-                             for plant in _PLANTS} for p, cell in t[protocol].items()}
+        out[protocol] = {
+            p: {
+                plant: ({m: list(cell[plant][m]) for m in _WINDOW_METRICS} if cell[plant] else None)
+                for plant in _PLANTS
+            }
+            for p, cell in t[protocol].items()
+        }
     out["fatigue"] = {
-        p: {plant: ({c: ({m: entry[plant][c][m] for m in _FATIGUE_METRICS} if entry[plant][c] else None)
-                     for c in ("nmpc", "pid")} if entry[plant] else None) for plant in _PLANTS}
+        p: {
+            plant: (
+                {
+                    c: ({m: entry[plant][c][m] for m in _FATIGUE_METRICS} if entry[plant][c] else None)
+                    for c in ("nmpc", "pid")
+                }
+                if entry[plant]
+                else None
+            )
+            for plant in _PLANTS
+        }
         for p, entry in t["fatigue"].items()
     }
     return out
@@ -95,8 +113,11 @@ def main() -> int:
     """Run the full reproduce and write :data:`PATH`."""
     with tempfile.TemporaryDirectory() as tmp:
         numbers = report_numbers(run_full(Path(tmp) / "out"))
-    doc = {"generated_by": "tests/data/make_report_regression.py (see its docstring for when to regenerate)",
-           "config": CONFIG, "numbers": numbers}
+    doc = {
+        "generated_by": "tests/data/make_report_regression.py (see its docstring for when to regenerate)",
+        "config": CONFIG,
+        "numbers": numbers,
+    }
     PATH.write_text(json.dumps(doc, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
     print(f"wrote {PATH}: {len(flatten(numbers))} numbers")
     return 0

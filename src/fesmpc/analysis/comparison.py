@@ -5,8 +5,9 @@ from them, the fatigue trade-off). Fed plain rows (:mod:`fesmpc.workflows.compar
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -45,10 +46,17 @@ def tradeoff_points(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         groups.setdefault((r["participant_name"], r["label"], r["fatigue_weight"]), []).append(r)
     out = []
     for (part, label, w), rs in groups.items():
-        out.append({"participant_name": part, "label": label, "fatigue_weight": w, "n": len(rs),
-                    "ssrms_deg": float(np.median([max(r["ssrms_deg"]) for r in rs])),
-                    "ntt_s": float(np.median([r["ntt_s"] for r in rs])),
-                    "rms_current_mA": float(np.median([r["rms_current_mA"] for r in rs]))})
+        out.append(
+            {
+                "participant_name": part,
+                "label": label,
+                "fatigue_weight": w,
+                "n": len(rs),
+                "ssrms_deg": float(np.median([max(r["ssrms_deg"]) for r in rs])),
+                "ntt_s": float(np.median([r["ntt_s"] for r in rs])),
+                "rms_current_mA": float(np.median([r["rms_current_mA"] for r in rs])),
+            }
+        )
     return out
 
 
@@ -86,6 +94,7 @@ def comparison_summary(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Map
         offset-free / chapter transient RMS), ``positions`` (per participant and point label: where it lies
         against the trade-off curve, the curve's SSRMS at its NT-T, its own SSRMS and NT-T).
     """
+
     def worst(label: str) -> float | None:
         v = [max(r["ssrms_deg"]) for r in rows if r["label"] == label and r["protocol_name"] in _TRACKING]
         return max(v) if v else None
@@ -105,18 +114,30 @@ def comparison_summary(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Map
         for p in points:
             if p["participant_name"] == part and p["fatigue_weight"] is None:
                 where, y = _relative_to_curve(p, curve)
-                positions[f"{part} {p['label']}"] = {"where": where, "curve_ssrms_deg": y,
-                                                     "ssrms_deg": p["ssrms_deg"], "ntt_s": p["ntt_s"]}
-    return {"offset_worst_ssrms_deg": worst("offset-free NMPC"), "chapter_worst_ssrms_deg": worst("chapter NMPC"),
-            "transient_ratio": {k: float(np.median(v)) for k, v in ratios.items()},
-            "transient_ratio_worst": {k: float(np.max(v)) for k, v in ratios.items()},
-            "positions": positions}
+                positions[f"{part} {p['label']}"] = {
+                    "where": where,
+                    "curve_ssrms_deg": y,
+                    "ssrms_deg": p["ssrms_deg"],
+                    "ntt_s": p["ntt_s"],
+                }
+    return {
+        "offset_worst_ssrms_deg": worst("offset-free NMPC"),
+        "chapter_worst_ssrms_deg": worst("chapter NMPC"),
+        "transient_ratio": {k: float(np.median(v)) for k, v in ratios.items()},
+        "transient_ratio_worst": {k: float(np.max(v)) for k, v in ratios.items()},
+        "positions": positions,
+    }
 
 
-def comparison_blocks(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Mapping[str, Any]],
-                      labels: Sequence[str], seeds: Sequence[int], *,
-                      figures: Mapping[str, Sequence[str | Path]] | None = None,
-                      out_dir: Path | None = None) -> list[Block]:
+def comparison_blocks(
+    rows: Sequence[Mapping[str, Any]],
+    tradeoff: Sequence[Mapping[str, Any]],
+    labels: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    figures: Mapping[str, Sequence[str | Path]] | None = None,
+    out_dir: Path | None = None,
+) -> list[Block]:
     """The section's blocks: what was run, the tables, the findings, the figures.
 
     Parameters
@@ -145,7 +166,8 @@ def comparison_blocks(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Mapp
             f"seeds {seed_text}: the chapter's NMPC, the offset-free NMPC (an EKF of a torque offset, the "
             "target recomputed every sample), the fatigue-aware NMPC (an EKF of the fitness and a torque offset, "
             "the fitness a state of the controller's model; fatigue weight 0 here) and the PID. Cells: median "
-            "(worst) over participants' seeds; a trial's steady-state value is its worst window."),
+            "(worst) over participants' seeds; a trial's steady-state value is its worst window."
+        ),
     ]
 
     def cell_rows(metric: str, reduce) -> tuple[tuple[str, ...], ...]:
@@ -154,23 +176,46 @@ def comparison_blocks(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Mapp
             for part in parts:
                 cells = []
                 for label in labels:
-                    vals = [reduce(r[metric]) for r in rows if r["protocol_name"] == proto
-                            and r["participant_name"] == part and r["label"] == label
-                            and r[metric] not in (None, [])]
+                    vals = [
+                        reduce(r[metric])
+                        for r in rows
+                        if r["protocol_name"] == proto
+                        and r["participant_name"] == part
+                        and r["label"] == label
+                        and r[metric] not in (None, [])
+                    ]
                     cells.append(_median_worst(vals))
                 out.append((f"{proto} {part}", *cells))
         return tuple(out)
 
-    blocks.append(DocTable("Steady-state RMS error [deg], worst window of each trial: median (worst)",
-                           ("protocol, participant", *labels), cell_rows("ssrms_deg", max)))
+    blocks.append(
+        DocTable(
+            "Steady-state RMS error [deg], worst window of each trial: median (worst)",
+            ("protocol, participant", *labels),
+            cell_rows("ssrms_deg", max),
+        )
+    )
     with_transients = [p for p in protos if any(r["transient_rms_deg"] for r in rows if r["protocol_name"] == p)]
     if with_transients:
-        t_rows = tuple(row for row in cell_rows("transient_rms_deg", lambda v: float(np.mean(v)))
-                       if row[0].split(" ")[0] in with_transients)
-        blocks.append(DocTable("Transient RMS error [deg], mean over the protocol's transient windows: median (worst)",
-                               ("protocol, participant", *labels), t_rows))
-    blocks.append(DocTable("RMS stimulation current [mA]: median (worst)", ("protocol, participant", *labels),
-                           cell_rows("rms_current_mA", float)))
+        t_rows = tuple(
+            row
+            for row in cell_rows("transient_rms_deg", lambda v: float(np.mean(v)))
+            if row[0].split(" ")[0] in with_transients
+        )
+        blocks.append(
+            DocTable(
+                "Transient RMS error [deg], mean over the protocol's transient windows: median (worst)",
+                ("protocol, participant", *labels),
+                t_rows,
+            )
+        )
+    blocks.append(
+        DocTable(
+            "RMS stimulation current [mA]: median (worst)",
+            ("protocol, participant", *labels),
+            cell_rows("rms_current_mA", float),
+        )
+    )
     s = comparison_summary(rows, tradeoff)
     findings = []
     if s["offset_worst_ssrms_deg"] is not None:
@@ -178,35 +223,62 @@ def comparison_blocks(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Mapp
         findings.append(
             f"Offset-free NMPC, regulation and steps: worst steady window {fmt(s['offset_worst_ssrms_deg'], 3)} deg "
             f"over all trials ({'below' if ok else 'NOT below'} the {_TARGET_DEG} deg target); the chapter's NMPC "
-            f"on the same legs: {fmt(s['chapter_worst_ssrms_deg'], 3)} deg.")
+            f"on the same legs: {fmt(s['chapter_worst_ssrms_deg'], 3)} deg."
+        )
     for k, v in s["transient_ratio"].items():
-        note = ("" if k.endswith(" window 1") else " (a window after a reference change: the chapter's NMPC "
-                "starts it from its offset, which may lie nearer the next reference)")
-        findings.append(f"Transient RMS, offset-free / chapter, {k}: median {v:.3f}, worst "
-                        f"{s['transient_ratio_worst'][k]:.3f}{note}.")
+        note = (
+            ""
+            if k.endswith(" window 1")
+            else " (a window after a reference change: the chapter's NMPC "
+            "starts it from its offset, which may lie nearer the next reference)"
+        )
+        findings.append(
+            f"Transient RMS, offset-free / chapter, {k}: median {v:.3f}, worst "
+            f"{s['transient_ratio_worst'][k]:.3f}{note}."
+        )
     for name, pos in s["positions"].items():
         if pos["where"] == "outside":
-            findings.append(f"Fatigue trade-off, {name}: SSRMS {fmt(pos['ssrms_deg'], 3)} deg at NT-T "
-                            f"{fmt(pos['ntt_s'], 4)} s, outside the NT-T range of the fatigue-aware curve.")
+            findings.append(
+                f"Fatigue trade-off, {name}: SSRMS {fmt(pos['ssrms_deg'], 3)} deg at NT-T "
+                f"{fmt(pos['ntt_s'], 4)} s, outside the NT-T range of the fatigue-aware curve."
+            )
         else:
-            verdict = ("above the curve: the fatigue-aware NMPC reaches the same NT-T with a smaller error"
-                       if pos["where"] == "above" else
-                       "below the curve: it tracks better at that NT-T than the fatigue-aware NMPC")
-            findings.append(f"Fatigue trade-off, {name}: SSRMS {fmt(pos['ssrms_deg'], 3)} deg at NT-T "
-                            f"{fmt(pos['ntt_s'], 4)} s against the curve's {fmt(pos['curve_ssrms_deg'], 3)} deg there: "
-                            f"{verdict}.")
+            verdict = (
+                "above the curve: the fatigue-aware NMPC reaches the same NT-T with a smaller error"
+                if pos["where"] == "above"
+                else "below the curve: it tracks better at that NT-T than the fatigue-aware NMPC"
+            )
+            findings.append(
+                f"Fatigue trade-off, {name}: SSRMS {fmt(pos['ssrms_deg'], 3)} deg at NT-T "
+                f"{fmt(pos['ntt_s'], 4)} s against the curve's {fmt(pos['curve_ssrms_deg'], 3)} deg there: "
+                f"{verdict}."
+            )
     blocks.append(Heading(3, "Findings"))
     blocks.append(Bullets(tuple(findings)))
     points = tradeoff_points(tradeoff)
     if points:
         t_rows = []
-        for p in sorted(points, key=lambda p: (p["participant_name"], p["fatigue_weight"] is None,
-                                               p["fatigue_weight"] or 0.0, p["label"])):
+        for p in sorted(
+            points,
+            key=lambda p: (p["participant_name"], p["fatigue_weight"] is None, p["fatigue_weight"] or 0.0, p["label"]),
+        ):
             name = p["label"] if p["fatigue_weight"] is None else f"{p['label']}, weight {p['fatigue_weight']:g}"
-            t_rows.append((f"{p['participant_name']} {name}", fmt(p["ssrms_deg"], 3), fmt(p["ntt_s"], 4),
-                           fmt(p["rms_current_mA"], 3), str(p["n"])))
-        blocks.append(DocTable("Fatigue protocol trade-off (medians over seeds)",
-                               ("controller", "SSRMS [deg]", "NT-T [s]", "RMS current [mA]", "seeds"), tuple(t_rows)))
+            t_rows.append(
+                (
+                    f"{p['participant_name']} {name}",
+                    fmt(p["ssrms_deg"], 3),
+                    fmt(p["ntt_s"], 4),
+                    fmt(p["rms_current_mA"], 3),
+                    str(p["n"]),
+                )
+            )
+        blocks.append(
+            DocTable(
+                "Fatigue protocol trade-off (medians over seeds)",
+                ("controller", "SSRMS [deg]", "NT-T [s]", "RMS current [mA]", "seeds"),
+                tuple(t_rows),
+            )
+        )
     if figures:
         blocks.append(Heading(3, "Figures"))
         blocks.extend(figure_blocks(figures, out_dir or Path("."))[1:])  # its images, under this section

@@ -9,15 +9,30 @@ import html
 import math
 import os
 import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 from urllib.parse import quote
 
 from ..errors import PathNotFoundError
 
-__all__ = ["Heading", "Paragraph", "Bullets", "DocTable", "Images", "Block", "fmt", "fmt_g", "figure_url", "figure_blocks",
-           "render_markdown", "render_html", "write_document", "MISSING"]
+__all__ = [
+    "Heading",
+    "Paragraph",
+    "Bullets",
+    "DocTable",
+    "Images",
+    "Block",
+    "fmt",
+    "fmt_g",
+    "figure_url",
+    "figure_blocks",
+    "render_markdown",
+    "render_html",
+    "write_document",
+    "MISSING",
+]
 
 #: Text of a cell without a number.
 MISSING = "—"
@@ -289,14 +304,16 @@ def _h(text: Any) -> str:
 def _render_html_table(b: DocTable) -> str:
     parts = ["<table>", f"<caption>{_h(b.caption)}</caption>", "<thead>"]
     if b.groups:
-        parts.append("<tr>" + "".join(f'<th colspan="{span}">{_h(g)}</th>' if span > 1 else f"<th>{_h(g)}</th>"
-                                      for g, span in b.groups) + "</tr>")
+        parts.append(
+            "<tr>"
+            + "".join(f'<th colspan="{span}">{_h(g)}</th>' if span > 1 else f"<th>{_h(g)}</th>" for g, span in b.groups)
+            + "</tr>"
+        )
     parts.append("<tr>" + "".join(f'<th scope="col">{_h(c)}</th>' for c in b.columns) + "</tr>")
     parts.append("</thead>")
     parts.append("<tbody>")
     for row in b.rows:
-        parts.append(f'<tr><th scope="row">{_h(row[0])}</th>' + "".join(f"<td>{_h(c)}</td>" for c in row[1:])
-                     + "</tr>")
+        parts.append(f'<tr><th scope="row">{_h(row[0])}</th>' + "".join(f"<td>{_h(c)}</td>" for c in row[1:]) + "</tr>")
     parts.append("</tbody>")
     parts.append("</table>")
     return "\n".join(parts)
@@ -330,11 +347,12 @@ def render_html(blocks: Sequence[Block], title: str) -> str:
             body.append(f"<figure>\n{imgs}\n<figcaption>{_h(b.caption)}{links}</figcaption>\n</figure>")
         else:  # pragma: no cover - every block type is handled above
             raise TypeError(f"unknown report block {type(b).__name__}")
-    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
-            f"<title>{_h(title)}</title>\n<style>\n{_CSS}\n</style>\n</head>\n<body>\n"
-            + "\n".join(body) + "\n</body>\n</html>\n")
-
-
+    return (
+        '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+        f"<title>{_h(title)}</title>\n<style>\n{_CSS}\n</style>\n</head>\n<body>\n"
+        + "\n".join(body)
+        + "\n</body>\n</html>\n"
+    )
 
 
 def write_document(out_dir: str | Path, blocks: Sequence[Block], stem: str = "report") -> tuple[Path, Path]:

@@ -11,8 +11,9 @@ time in seconds.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import matplotlib
 import numpy as np
@@ -22,8 +23,15 @@ from matplotlib.figure import Figure, FigureBase
 from ..errors import InputError
 from ..results import TimeSeries, TrialResult, ntt_integral_s
 
-__all__ = ["PLANT_LABELS", "plot_trial", "plot_comparison", "plot_fatigue", "plot_contenders",
-           "plot_fatigue_tradeoff", "save_figure"]
+__all__ = [
+    "PLANT_LABELS",
+    "plot_trial",
+    "plot_comparison",
+    "plot_fatigue",
+    "plot_contenders",
+    "plot_fatigue_tradeoff",
+    "save_figure",
+]
 
 #: Display names of the plants (``metadata["plant"]``): the chapter's "simulation" and "experiment" curves.
 PLANT_LABELS: dict[str, str] = {"exact": "exact model", "virtual": "virtual participant"}
@@ -58,8 +66,9 @@ def _three_axes(ax: Sequence[Axes] | None, *, figsize: tuple[float, float]) -> t
     return _root_figure(axes[0].figure), (axes[0], axes[1], axes[2])
 
 
-def _set_label_once(ax: Axes, *, title: str | None = None, xlabel: str | None = None,
-                    ylabel: str | None = None) -> None:
+def _set_label_once(
+    ax: Axes, *, title: str | None = None, xlabel: str | None = None, ylabel: str | None = None
+) -> None:
     """Label an Axes without overwriting labels it already has (so overlays keep the caller's labels)."""
     if title is not None and not ax.get_title():
         ax.set_title(title, loc="left", fontsize="medium")
@@ -95,8 +104,12 @@ def _with(label: str | None, what: str) -> str:
 def _same_reference(results: Sequence[TrialResult]) -> bool:
     """Whether all results have the same reference at the same times (then it is drawn and named once)."""
     first = results[0].series
-    return all(r.series.t.shape == first.t.shape and np.array_equal(r.series.t, first.t)
-               and np.array_equal(r.series.theta_ref, first.theta_ref, equal_nan=True) for r in results)
+    return all(
+        r.series.t.shape == first.t.shape
+        and np.array_equal(r.series.t, first.t)
+        and np.array_equal(r.series.theta_ref, first.theta_ref, equal_nan=True)
+        for r in results
+    )
 
 
 def _draw_reference(ax: Axes, t: np.ndarray, theta_ref_rad: np.ndarray, label: str) -> None:
@@ -106,8 +119,9 @@ def _draw_reference(ax: Axes, t: np.ndarray, theta_ref_rad: np.ndarray, label: s
         ax.plot(t, ref_deg, label=label, **_REFERENCE_STYLE)
 
 
-def _draw_trial(axes: tuple[Axes, Axes, Axes], result: TrialResult, *, label: str | None, color: str | None,
-                reference_label: str) -> None:
+def _draw_trial(
+    axes: tuple[Axes, Axes, Axes], result: TrialResult, *, label: str | None, color: str | None, reference_label: str
+) -> None:
     """Draw one result into the three panels; every line of the result shares the angle line's colour."""
     s = result.series
     a_angle, a_current, a_act = axes
@@ -129,8 +143,12 @@ def _describe(result: TrialResult) -> str:
     """Short title from the metadata, e.g. ``"P1, regulation, virtual participant, NMPC"``."""
     md = result.metadata
     plant = str(md.get("plant", ""))
-    parts = [str(md.get("participant", "")), str(md.get("protocol", "")), PLANT_LABELS.get(plant, plant),
-             str(md.get("controller", "")).upper()]
+    parts = [
+        str(md.get("participant", "")),
+        str(md.get("protocol", "")),
+        PLANT_LABELS.get(plant, plant),
+        str(md.get("controller", "")).upper(),
+    ]
     return ", ".join(p for p in parts if p)
 
 
@@ -201,8 +219,9 @@ def plot_trial(result: TrialResult, ax: Sequence[Axes] | None = None, *, label: 
     """
     new = ax is None
     fig, axes = _three_axes(ax, figsize=(7.0, 7.0))
-    _draw_trial(axes, result, label=label, color=None,
-                reference_label="reference" if label is None else f"reference ({label})")
+    _draw_trial(
+        axes, result, label=label, color=None, reference_label="reference" if label is None else f"reference ({label})"
+    )
     _style_trial_axes(axes)
     _legends((axes[0], axes[2]) if label is None else axes)
     if new:
@@ -210,8 +229,9 @@ def plot_trial(result: TrialResult, ax: Sequence[Axes] | None = None, *, label: 
     return fig
 
 
-def plot_comparison(results: Sequence[TrialResult], labels: Sequence[str] | None = None,
-                    title: str | None = None) -> Figure:
+def plot_comparison(
+    results: Sequence[TrialResult], labels: Sequence[str] | None = None, title: str | None = None
+) -> Figure:
     """Overlay several trials on the same three panels, e.g. the exact model and the virtual participant.
 
     The chapter's figures show its "simulation" (here: the exact plant) and its "experiment" (here: the virtual
@@ -249,8 +269,13 @@ def plot_comparison(results: Sequence[TrialResult], labels: Sequence[str] | None
     same_reference = _same_reference(results)
     fig, axes = _three_axes(None, figsize=(7.5, 8.0))
     for i, (result, label) in enumerate(zip(results, labels)):
-        _draw_trial(axes, result, label=label, color=f"C{i % 10}",
-                    reference_label="reference" if same_reference else f"reference ({label})")
+        _draw_trial(
+            axes,
+            result,
+            label=label,
+            color=f"C{i % 10}",
+            reference_label="reference" if same_reference else f"reference ({label})",
+        )
     _style_trial_axes(axes)
     _legends(axes)
     if title is None:
@@ -308,11 +333,11 @@ def plot_fatigue(nmpc: TrialResult, pid: TrialResult) -> Figure:
     for (result, _, _), label in zip(runs, labels):  # after the angles, so the legend lists them first
         s = result.series
         _draw_reference(a_reg, s.t, s.theta_ref, "reference" if same_reference else f"reference ({label})")
-    _set_label_once(a_pre, title="(a) isometric test before regulation", xlabel="time [s]",
-                    ylabel="torque / peak [-]")
+    _set_label_once(a_pre, title="(a) isometric test before regulation", xlabel="time [s]", ylabel="torque / peak [-]")
     _set_label_once(a_reg, title="(b) regulation with fatigue", xlabel="time [s]", ylabel="knee angle [deg]")
-    _set_label_once(a_post, title="(c) isometric test after regulation", xlabel="time [s]",
-                    ylabel="torque / pre-test peak [-]")
+    _set_label_once(
+        a_post, title="(c) isometric test after regulation", xlabel="time [s]", ylabel="torque / pre-test peak [-]"
+    )
     for a in (a_pre, a_reg, a_post):
         a.grid(True, linewidth=0.5, alpha=0.5)
     _legends((a_pre, a_reg, a_post))
@@ -345,8 +370,11 @@ def plot_contenders(rows: Sequence[Mapping[str, Any]], labels: Sequence[str]) ->
     rng = np.random.default_rng(0)  # horizontal jitter of the dots only
     for ax, proto in zip(axes, protocols):
         for i, label in enumerate(labels):
-            worst = [max(r["ssrms_deg"]) for r in rows if r["protocol_name"] == proto and r["label"] == label
-                     and r["ssrms_deg"]]
+            worst = [
+                max(r["ssrms_deg"])
+                for r in rows
+                if r["protocol_name"] == proto and r["label"] == label and r["ssrms_deg"]
+            ]
             if not worst:
                 continue
             ax.scatter(i + rng.uniform(-0.15, 0.15, len(worst)), worst, s=10, color=f"C{i}", alpha=0.7)
@@ -380,13 +408,22 @@ def plot_fatigue_tradeoff(points: Sequence[Mapping[str, Any]]) -> Figure:
     fig = Figure(figsize=(3.6 * len(parts) + 0.6, 3.8), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(parts)))
     for ax, part in zip(axes, parts):
-        curve = sorted((p for p in points if p["participant_name"] == part and p["fatigue_weight"] is not None),
-                       key=lambda p: p["fatigue_weight"])
-        ax.plot([p["ntt_s"] for p in curve], [p["ssrms_deg"] for p in curve], "o-", color="C2",
-                label="fatigue-aware NMPC")
+        curve = sorted(
+            (p for p in points if p["participant_name"] == part and p["fatigue_weight"] is not None),
+            key=lambda p: p["fatigue_weight"],
+        )
+        ax.plot(
+            [p["ntt_s"] for p in curve], [p["ssrms_deg"] for p in curve], "o-", color="C2", label="fatigue-aware NMPC"
+        )
         for p in curve:
-            ax.annotate(f"{p['fatigue_weight']:g}", (p["ntt_s"], p["ssrms_deg"]), textcoords="offset points",
-                        xytext=(4, -10), fontsize=7, color="C2")
+            ax.annotate(
+                f"{p['fatigue_weight']:g}",
+                (p["ntt_s"], p["ssrms_deg"]),
+                textcoords="offset points",
+                xytext=(4, -10),
+                fontsize=7,
+                color="C2",
+            )
         for label, marker, color in (("chapter NMPC", "s", "C0"), ("PID", "^", "C3")):
             for p in points:
                 if p["participant_name"] == part and p["label"] == label:

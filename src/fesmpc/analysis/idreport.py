@@ -6,16 +6,26 @@ on the leg the data came from). Fed plain data (:class:`IdReportData`), as ``rep
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from ..results import TrialResult
-from .document import MISSING, Block, Bullets, DocTable, Heading, Paragraph, figure_blocks, fmt, write_document
-from .document import fmt_g as _g
+from .document import (
+    MISSING,
+    Block,
+    Bullets,
+    DocTable,
+    Heading,
+    Paragraph,
+    figure_blocks,
+    fmt,
+    fmt_g as _g,
+    write_document,
+)
 from .figures import plot_comparison, save_figure
 
 __all__ = ["ParameterRow", "TestTrace", "BalanceRow", "IdReportData", "write_identification_report", "plot_test"]
@@ -183,8 +193,11 @@ def _parameter_table(d: IdReportData) -> DocTable:
             row += [_g(p.reference, 4), _g(z, 2)]
         row.append(p.note or "")
         rows.append(tuple(row))
-    return DocTable("Identified parameters (standard errors from the cluster-robust covariance of the fit)",
-                    tuple(cols), tuple(rows))
+    return DocTable(
+        "Identified parameters (standard errors from the cluster-robust covariance of the fit)",
+        tuple(cols),
+        tuple(rows),
+    )
 
 
 def _balance_table(d: IdReportData) -> DocTable:
@@ -192,22 +205,41 @@ def _balance_table(d: IdReportData) -> DocTable:
     for b in d.balance:
         dt = None if b.reference_torque_Nm in (None, 0) else 100 * (b.torque_Nm / b.reference_torque_Nm - 1)
         dc = None if b.reference_current_mA in (None, 0) else 100 * (b.current_mA / b.reference_current_mA - 1)
-        rows.append((f"{b.angle_deg:g} deg", fmt(b.torque_Nm), fmt(b.reference_torque_Nm),
-                     MISSING if dt is None else f"{dt:+.2f} %", fmt(b.current_mA), fmt(b.reference_current_mA),
-                     MISSING if dc is None else f"{dc:+.2f} %"))
-    return DocTable("Static torque balance: torque the muscle must give to hold the angle, and the current that does",
-                    ("angle", "torque [N m]", "reference", "difference", "current [mA]", "reference", "difference"),
-                    tuple(rows))
+        rows.append(
+            (
+                f"{b.angle_deg:g} deg",
+                fmt(b.torque_Nm),
+                fmt(b.reference_torque_Nm),
+                MISSING if dt is None else f"{dt:+.2f} %",
+                fmt(b.current_mA),
+                fmt(b.reference_current_mA),
+                MISSING if dc is None else f"{dc:+.2f} %",
+            )
+        )
+    return DocTable(
+        "Static torque balance: torque the muscle must give to hold the angle, and the current that does",
+        ("angle", "torque [N m]", "reference", "difference", "current [mA]", "reference", "difference"),
+        tuple(rows),
+    )
 
 
 def _closed_loop_table(d: IdReportData) -> DocTable:
     rows = []
     for label, r in d.closed_loop:
         m = r.metrics
-        rows.append((label, ", ".join(fmt(v) for v in m.transient_rms_deg) or MISSING,
-                     ", ".join(fmt(v) for v in m.ssrms_deg) or MISSING, fmt(m.rms_current_mA)))
-    return DocTable("Closed-loop check: regulation protocol on the leg the data came from",
-                    ("controller", "transient RMS [deg]", "SSRMS [deg]", "RMS current [mA]"), tuple(rows))
+        rows.append(
+            (
+                label,
+                ", ".join(fmt(v) for v in m.transient_rms_deg) or MISSING,
+                ", ".join(fmt(v) for v in m.ssrms_deg) or MISSING,
+                fmt(m.rms_current_mA),
+            )
+        )
+    return DocTable(
+        "Closed-loop check: regulation protocol on the leg the data came from",
+        ("controller", "transient RMS [deg]", "SSRMS [deg]", "RMS current [mA]"),
+        tuple(rows),
+    )
 
 
 def write_identification_report(out_dir: str | Path, data: IdReportData) -> tuple[Path, Path]:
@@ -229,16 +261,28 @@ def write_identification_report(out_dir: str | Path, data: IdReportData) -> tupl
     fig_dir = out / "figures"
     figures: dict[str, Sequence[Path]] = {}
     for tr in data.traces:
-        figures[f"{tr.test}: data, fitted model and residuals"] = save_figure(plot_test(tr), fig_dir / f"test_{tr.test}")
+        figures[f"{tr.test}: data, fitted model and residuals"] = save_figure(
+            plot_test(tr), fig_dir / f"test_{tr.test}"
+        )
     if len(data.correlation_names) >= 2:
         figures["Correlation matrix of the final fit"] = save_figure(
-            _plot_correlation(data.correlation_names, data.correlation), fig_dir / "correlation")
+            _plot_correlation(data.correlation_names, data.correlation), fig_dir / "correlation"
+        )
     if data.closed_loop:
         figures["Closed-loop check (regulation)"] = save_figure(
-            plot_comparison([r for _, r in data.closed_loop], [lab for lab, _ in data.closed_loop],
-                            title="closed-loop check: regulation"), fig_dir / "closed_loop")
-    blocks: list[Block] = [Heading(1, data.title), Bullets(tuple(data.summary)), Heading(2, "Parameters"),
-                           _parameter_table(data)]
+            plot_comparison(
+                [r for _, r in data.closed_loop],
+                [lab for lab, _ in data.closed_loop],
+                title="closed-loop check: regulation",
+            ),
+            fig_dir / "closed_loop",
+        )
+    blocks: list[Block] = [
+        Heading(1, data.title),
+        Bullets(tuple(data.summary)),
+        Heading(2, "Parameters"),
+        _parameter_table(data),
+    ]
     not_id = [p for p in data.parameters if p.status in ("fixed", "conditional", "undetermined", "bound")]
     blocks.append(Heading(2, "Identifiability"))
     if not_id:
@@ -247,13 +291,18 @@ def write_identification_report(out_dir: str | Path, data: IdReportData) -> tupl
     else:
         blocks.append(Paragraph("Every fitted parameter was determined by the data."))
     if data.collinear:
-        blocks.append(Paragraph("Nearly collinear pairs in each stage's fit with all its parameters free, and in the "
-                                "joint fit:"))
+        blocks.append(
+            Paragraph("Nearly collinear pairs in each stage's fit with all its parameters free, and in the joint fit:")
+        )
         blocks.append(Bullets(tuple(f"{d}: {a} and {b}, correlation {r:+.3f}" for d, a, b, r in data.collinear)))
-    blocks += [Heading(2, "Residuals"),
-               DocTable("RMS residual of the fitted model per test", ("test", "channel", "RMS residual"),
-                        tuple((t.test, t.channel, f"{t.rms:.3g} {'deg' if t.channel == 'angle' else 'N m'}")
-                              for t in data.traces))]
+    blocks += [
+        Heading(2, "Residuals"),
+        DocTable(
+            "RMS residual of the fitted model per test",
+            ("test", "channel", "RMS residual"),
+            tuple((t.test, t.channel, f"{t.rms:.3g} {'deg' if t.channel == 'angle' else 'N m'}") for t in data.traces),
+        ),
+    ]
     if data.balance:
         blocks += [Heading(2, "Static torque balance"), _balance_table(data)]
     if data.closed_loop:

@@ -9,21 +9,34 @@ HTML, so both files always show the same data.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from ..results import TrialResult
-from .document import MISSING, Block as _Block, Bullets as _Bullets, DocTable as _Table, Heading as _Heading
-from .document import Paragraph as _Paragraph, _decimals, figure_blocks as _figure_blocks, fmt as _fmt
-from .document import render_html as _render_html, render_markdown as _render_markdown
+from .document import (
+    MISSING,
+    Block as _Block,
+    Bullets as _Bullets,
+    DocTable as _Table,
+    Heading as _Heading,
+    Paragraph as _Paragraph,
+    _decimals,
+    figure_blocks as _figure_blocks,
+    fmt as _fmt,
+    render_html as _render_html,
+    render_markdown as _render_markdown,
+)
 from .sections import Cell, FatigueSection, Overview, ReportData, Table, TimingSection, WindowSection, report_data
 
 __all__ = ["write_report", "MISSING", "CALIBRATION_NOTE"]
 
 
 #: What the virtual participant's column is: calibrated to the chapter's offsets, not a prediction of them.
-CALIBRATION_NOTE = ("The virtual participant's 3 % static parameter spread was chosen so that its steady-state "
-                    "offsets are of the chapter's order: that column is calibrated to the chapter, not predicted.")
+CALIBRATION_NOTE = (
+    "The virtual participant's 3 % static parameter spread was chosen so that its steady-state "
+    "offsets are of the chapter's order: that column is calibrated to the chapter, not predicted."
+)
 
 
 # ----------------------------------------------------------------------------------------- number formats
@@ -40,9 +53,6 @@ def _fmt_chapter(value: float | None, digits: int = 3) -> str:
 def _cell(cell: Cell) -> str:
     """A table cell as printed: the chapter's number as the chapter gave it, ours to its precision."""
     return (_fmt_chapter if cell.chapter else _fmt)(cell.value, cell.digits)
-
-
-
 
 
 def _table_block(t: Table) -> _Table:
@@ -67,10 +77,12 @@ def _header_blocks(o: Overview) -> list[_Block]:
     return [
         _Heading(1, "fesmpc report: the chapter's NMPC experiments reproduced"),
         _Bullets(tuple(items)),
-        _Paragraph("The chapter's numbers are its experiments (three participants in Tables 4.1–4.3, one in the "
-                   "fatigue comparison). Ours are simulations: on the virtual participant (the stand-in for the "
-                   "chapter's experiments) and on the exact model (the controller's own model, the chapter's "
-                   f"simulations). {MISSING} marks a missing number."),
+        _Paragraph(
+            "The chapter's numbers are its experiments (three participants in Tables 4.1–4.3, one in the "
+            "fatigue comparison). Ours are simulations: on the virtual participant (the stand-in for the "
+            "chapter's experiments) and on the exact model (the controller's own model, the chapter's "
+            f"simulations). {MISSING} marks a missing number."
+        ),
         _Paragraph(CALIBRATION_NOTE),
     ]
 
@@ -93,10 +105,16 @@ def _verdict(holds: bool | None) -> str:
 
 def _findings_blocks(sec: FatigueSection) -> list[_Block]:
     if sec.checks is None:
-        return [_Paragraph(f"The chapter's qualitative findings cannot be checked for {sec.where}: "
-                           f"no {' and '.join(sec.lacking)} result.")]
-    items = tuple(f"{c.text}: {_verdict(c.holds)} ({c.lhs} {_fmt(c.lhs_value)} {c.unit}, "
-                  f"{c.rhs} {_fmt(c.rhs_value)} {c.unit})" for c in sec.checks)
+        return [
+            _Paragraph(
+                f"The chapter's qualitative findings cannot be checked for {sec.where}: "
+                f"no {' and '.join(sec.lacking)} result."
+            )
+        ]
+    items = tuple(
+        f"{c.text}: {_verdict(c.holds)} ({c.lhs} {_fmt(c.lhs_value)} {c.unit}, {c.rhs} {_fmt(c.rhs_value)} {c.unit})"
+        for c in sec.checks
+    )
     verdicts = [c.holds for c in sec.checks]
     held = f"{verdicts.count(True)} of {len(verdicts)} hold"
     if sec.all_hold is True:
@@ -104,8 +122,10 @@ def _findings_blocks(sec: FatigueSection) -> list[_Block]:
     elif sec.all_hold is False:
         line = f"The chapter's qualitative findings do not hold for {sec.where}: {held}."
     else:
-        line = (f"The chapter's qualitative findings cannot all be checked for {sec.where}: {held}, "
-                f"{verdicts.count(None)} cannot be checked.")
+        line = (
+            f"The chapter's qualitative findings cannot all be checked for {sec.where}: {held}, "
+            f"{verdicts.count(None)} cannot be checked."
+        )
     return [_Bullets(items), _Paragraph(line)]
 
 
@@ -113,9 +133,13 @@ def _fatigue_blocks(sections: Sequence[FatigueSection]) -> list[_Block]:
     blocks: list[_Block] = [_Heading(2, "Fatigue: NMPC against PID (Fig. 4.5)")]
     if not sections:
         return blocks + [_Paragraph("No fatigue results.", note=True)]
-    blocks.append(_Paragraph("The chapter's numbers are of its single participant, shown beside each of ours. "
-                             "Its qualitative findings: the PID keeps the angle better by raising the current as "
-                             "fatigue sets in, and leaves the muscle more fatigued."))
+    blocks.append(
+        _Paragraph(
+            "The chapter's numbers are of its single participant, shown beside each of ours. "
+            "Its qualitative findings: the PID keeps the angle better by raising the current as "
+            "fatigue sets in, and leaves the muscle more fatigued."
+        )
+    )
     for sec in sections:
         blocks += [_Heading(3, sec.where), _table_block(sec.table), *_findings_blocks(sec)]
     return blocks
@@ -124,20 +148,34 @@ def _fatigue_blocks(sections: Sequence[FatigueSection]) -> list[_Block]:
 def _timing_blocks(sec: TimingSection) -> list[_Block]:
     blocks: list[_Block] = [_Heading(2, "Computation time"), _table_block(sec.table)]
     if sec.pooled:
-        blocks.append(_Paragraph("Pooled over the trials: the mean of their means, the median of their medians, "
-                                 "the largest 99th percentile and the largest maximum.", note=True))
+        blocks.append(
+            _Paragraph(
+                "Pooled over the trials: the mean of their means, the median of their medians, "
+                "the largest 99th percentile and the largest maximum.",
+                note=True,
+            )
+        )
     if sec.mean_ms is not None:
-        blocks.append(_Paragraph(f"Our mean time per step is {_fmt(sec.mean_ms)} ms against the "
-                                 f"chapter's {_fmt_chapter(sec.chapter_mean_ms, digits=2)} ms average "
-                                 f"(ours / chapter = {_fmt(sec.ratio)})."))
+        blocks.append(
+            _Paragraph(
+                f"Our mean time per step is {_fmt(sec.mean_ms)} ms against the "
+                f"chapter's {_fmt_chapter(sec.chapter_mean_ms, digits=2)} ms average "
+                f"(ours / chapter = {_fmt(sec.ratio)})."
+            )
+        )
     else:
         blocks.append(_Paragraph("No NMPC time per step was recorded.", note=True))
     return blocks
 
 
-def write_report(out_dir: str | Path, results: Sequence[TrialResult], *, timing: Mapping[str, Any] | None = None,
-                 figures: Mapping[str, Sequence[str | Path]] | None = None,
-                 extra: Sequence[_Block] = ()) -> tuple[Path, Path]:
+def write_report(
+    out_dir: str | Path,
+    results: Sequence[TrialResult],
+    *,
+    timing: Mapping[str, Any] | None = None,
+    figures: Mapping[str, Sequence[str | Path]] | None = None,
+    extra: Sequence[_Block] = (),
+) -> tuple[Path, Path]:
     """Write ``report.md`` and ``report.html`` comparing the results with the chapter.
 
     Parameters

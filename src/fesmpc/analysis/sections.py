@@ -5,8 +5,9 @@ fatigue findings and the timing summary, laid out from the numbers of :func:`fes
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from ..errors import InputError
 from ..results import TrialResult
@@ -27,8 +28,19 @@ from .tables import (
     tables,
 )
 
-__all__ = ["report_data", "Cell", "Row", "Table", "Overview", "Pooled", "WindowSection", "FindingCheck",
-           "FatigueSection", "TimingSection", "ReportData"]
+__all__ = [
+    "report_data",
+    "Cell",
+    "Row",
+    "Table",
+    "Overview",
+    "Pooled",
+    "WindowSection",
+    "FindingCheck",
+    "FatigueSection",
+    "TimingSection",
+    "ReportData",
+]
 
 
 # ----------------------------------------------------------------------------------------- the tables' layout
@@ -277,12 +289,16 @@ def _overview(results: list[TrialResult]) -> Overview:
         return tuple(_ordered((_meta(r, key) for r in results), order))
 
     return Overview(
-        trials=len(results), participants=distinct("participant"), protocols=distinct("protocol", _PROTOCOL_ORDER),
+        trials=len(results),
+        participants=distinct("participant"),
+        protocols=distinct("protocol", _PROTOCOL_ORDER),
         plants=tuple(map(_plant_label, distinct("plant", PLANTS))),
-        controllers=tuple(c.upper() for c in distinct("controller", _CONTROLLER_ORDER)), seeds=distinct("seed"),
+        controllers=tuple(c.upper() for c in distinct("controller", _CONTROLLER_ORDER)),
+        seeds=distinct("seed"),
         fesmpc_versions=tuple(sorted(fesmpc_versions, key=_natural_key)),
-        other_versions=tuple((name, tuple(sorted(vers, key=_natural_key)))
-                             for name, vers in sorted(other_versions.items())),
+        other_versions=tuple(
+            (name, tuple(sorted(vers, key=_natural_key))) for name, vers in sorted(other_versions.items())
+        ),
     )
 
 
@@ -309,8 +325,14 @@ def _trial_windows(results: Sequence[TrialResult], protocol: str) -> dict[str, A
     return {}
 
 
-def _window_section(protocol: str, number: str, title: str, metrics: Any, cells: dict[str, Any],
-                    windows_run: dict[str, Any] | None = None) -> WindowSection:
+def _window_section(
+    protocol: str,
+    number: str,
+    title: str,
+    metrics: Any,
+    cells: dict[str, Any],
+    windows_run: dict[str, Any] | None = None,
+) -> WindowSection:
     people = list(cells)
     rows = []
     key = {"transient_rms_deg": "transient", "ssrms_deg": "steady"}
@@ -327,11 +349,18 @@ def _window_section(protocol: str, number: str, title: str, metrics: Any, cells:
             rows.append(Row(f"{name} {window} [deg]", tuple(row)))
     columns = ("metric, window", *[_COLUMNS[k] for _ in people for k in ("chapter", *PLANTS)])
     groups = (("", 1), *[(p, 1 + len(PLANTS)) for p in people])
-    pooled = tuple(Pooled(f"{p}, {_plant_label(plant)}", c[plant]["runs"], tuple(c[plant]["seeds"]))
-                   for p, c in cells.items() for plant in PLANTS
-                   if isinstance(c.get(plant), dict) and c[plant]["runs"] > 1)
-    return WindowSection(protocol, Table(f"{number}: {title}, NMPC", columns, tuple(rows), groups),
-                         any(cells[p][plant] for p in people for plant in PLANTS), pooled)
+    pooled = tuple(
+        Pooled(f"{p}, {_plant_label(plant)}", c[plant]["runs"], tuple(c[plant]["seeds"]))
+        for p, c in cells.items()
+        for plant in PLANTS
+        if isinstance(c.get(plant), dict) and c[plant]["runs"] > 1
+    )
+    return WindowSection(
+        protocol,
+        Table(f"{number}: {title}, NMPC", columns, tuple(rows), groups),
+        any(cells[p][plant] for p in people for plant in PLANTS),
+        pooled,
+    )
 
 
 def _fatigue_section(participant: str, plant: str, chapter: dict[str, Any], ours: dict[str, Any]) -> FatigueSection:
@@ -341,14 +370,25 @@ def _fatigue_section(participant: str, plant: str, chapter: dict[str, Any], ours
         row = [Cell(_scalar(ours[c][metric]) if ours[c] else None) for c in ("nmpc", "pid")]
         row += [Cell(_scalar(chapter[c][metric]), chapter=True) for c in ("nmpc", "pid")]
         rows.append(Row(name, tuple(row)))
-    table = Table(f"Fatigue, {where}", ("metric", "NMPC (ours)", "PID (ours)", "NMPC (chapter)", "PID (chapter)"),
-                  tuple(rows))
+    table = Table(
+        f"Fatigue, {where}", ("metric", "NMPC (ours)", "PID (ours)", "NMPC (chapter)", "PID (chapter)"), tuple(rows)
+    )
     findings = ours["findings"]
     lacking = tuple(c.upper() for c in ("nmpc", "pid") if ours[c] is None)
     if findings is None:
         return FatigueSection(participant, plant, where, table, None, lacking, None)
-    checks = tuple(FindingCheck(f.text, findings[f.key], f.lhs.upper(), _scalar(ours[f.lhs][f.metric]),
-                                f.rhs.upper(), _scalar(ours[f.rhs][f.metric]), f.unit) for f in _FINDINGS)
+    checks = tuple(
+        FindingCheck(
+            f.text,
+            findings[f.key],
+            f.lhs.upper(),
+            _scalar(ours[f.lhs][f.metric]),
+            f.rhs.upper(),
+            _scalar(ours[f.rhs][f.metric]),
+            f.unit,
+        )
+        for f in _FINDINGS
+    )
     return FatigueSection(participant, plant, where, table, checks, lacking, findings["all_hold"])
 
 
@@ -356,15 +396,22 @@ def _timing_section(ct: dict[str, Any]) -> TimingSection:
     def ms(us: float | None) -> float | None:
         return None if us is None else us / 1000.0
 
-    rows = [Row(f"{t['participant']}, {t['protocol']}, {_plant_label(t['plant'])}, seed {t['seed']}",
-                tuple(Cell(ms(t[k])) for k in STEP_STATS)) for t in ct["trials"]]
+    rows = [
+        Row(
+            f"{t['participant']}, {t['protocol']}, {_plant_label(t['plant'])}, seed {t['seed']}",
+            tuple(Cell(ms(t[k])) for k in STEP_STATS),
+        )
+        for t in ct["trials"]
+    ]
     summary = ct["summary_us"]
     rows.append(Row(f"ours: {ct['source']}", tuple(Cell(ms(summary[k]) if summary else None) for k in STEP_STATS)))
     chapter_ms = ct["chapter_mean_ms"]
-    rows.append(Row("chapter (average)", (Cell(chapter_ms, chapter=True, digits=2),
-                                          *[Cell(None)] * (len(STEP_STATS) - 1))))
-    table = Table("NMPC time per controller step", ("trial", "mean [ms]", "median [ms]", "p99 [ms]", "max [ms]"),
-                  tuple(rows))
+    rows.append(
+        Row("chapter (average)", (Cell(chapter_ms, chapter=True, digits=2), *[Cell(None)] * (len(STEP_STATS) - 1)))
+    )
+    table = Table(
+        "NMPC time per controller step", ("trial", "mean [ms]", "median [ms]", "p99 [ms]", "max [ms]"), tuple(rows)
+    )
     mean_ms = ms(summary["mean"]) if summary is not None else None
     ratio = summary["mean"] / 1000.0 / chapter_ms if summary is not None else None
     return TimingSection(table, summary is not None and not ct["from_timing"], mean_ms, chapter_ms, ratio)
@@ -393,9 +440,14 @@ def report_data(results: Sequence[TrialResult], *, timing: Mapping[str, Any] | N
     """
     results = list(results)
     numbers = tables(results, timing=timing)
-    windows = tuple(_window_section(protocol, number, title, metrics, numbers[protocol],
-                                    _trial_windows(results, protocol))
-                    for protocol, number, title, metrics in _WINDOW_TABLES)
-    fatigue = tuple(_fatigue_section(p, plant, entry["chapter"], entry[plant])
-                    for p, entry in numbers["fatigue"].items() for plant in PLANTS if entry[plant] is not None)
+    windows = tuple(
+        _window_section(protocol, number, title, metrics, numbers[protocol], _trial_windows(results, protocol))
+        for protocol, number, title, metrics in _WINDOW_TABLES
+    )
+    fatigue = tuple(
+        _fatigue_section(p, plant, entry["chapter"], entry[plant])
+        for p, entry in numbers["fatigue"].items()
+        for plant in PLANTS
+        if entry[plant] is not None
+    )
     return ReportData(_overview(results), windows, fatigue, _timing_section(numbers["computation_time"]))

@@ -7,22 +7,27 @@ parameters, and the sensitivity of each metric to each sampled parameter (Spearm
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
-from .document import MISSING, Block, Bullets, DocTable, Heading, Paragraph, figure_blocks, write_document
-from .document import fmt_g as _g
+from .document import MISSING, Block, Bullets, DocTable, Heading, Paragraph, figure_blocks, fmt_g as _g, write_document
 from .figures import save_figure
 
 __all__ = ["write_study_report", "SCALAR_METRICS"]
 
 #: Metrics the report summarises (those a row has).
-SCALAR_METRICS: tuple[str, ...] = ("ssrms_max_deg", "ssrms_mean_deg", "transient_rms_max_deg", "rms_current_mA",
-                                   "ntt_s")
+SCALAR_METRICS: tuple[str, ...] = (
+    "ssrms_max_deg",
+    "ssrms_mean_deg",
+    "transient_rms_max_deg",
+    "rms_current_mA",
+    "ntt_s",
+)
 _WORST = 5
 
 
@@ -60,8 +65,13 @@ def _tolerance_table(protocol: str, by_ctrl: dict[str, list], tolerances: Mappin
             v = _values(ok, m)  # a failed trial (or a NaN metric) is outside the tolerance
             cells.append(f"{100 * np.sum(v <= t) / len(rs):.0f} %" if rs else MISSING)
         rows.append(tuple(cells))
-    return DocTable(f"{protocol}: fraction of participants within the tolerances (failed trials count as outside)"
-                    if tolerances else f"{protocol}: trials", cols, tuple(rows))
+    return DocTable(
+        f"{protocol}: fraction of participants within the tolerances (failed trials count as outside)"
+        if tolerances
+        else f"{protocol}: trials",
+        cols,
+        tuple(rows),
+    )
 
 
 def _summary_table(protocol: str, by_ctrl: dict[str, list], metrics: list[str]) -> DocTable:
@@ -83,8 +93,11 @@ def _worst_table(protocol: str, by_ctrl: dict[str, list], metric: str, params: l
         ok = [r for r in rs if r["status"] == "ok" and r.get(metric) is not None and math.isfinite(r[metric])]
         for r in sorted(ok, key=lambda r: -r[metric])[:_WORST]:
             rows.append((c, r["member"], _g(r[metric])) + tuple(_g(r.get(p), 4) for p in params))
-    return DocTable(f"{protocol}: the {_WORST} worst participants per controller by {metric}",
-                    ("controller", "participant", metric) + tuple(p[2:] for p in params), tuple(rows))
+    return DocTable(
+        f"{protocol}: the {_WORST} worst participants per controller by {metric}",
+        ("controller", "participant", metric) + tuple(p[2:] for p in params),
+        tuple(rows),
+    )
 
 
 def _sensitivity_table(protocol: str, by_ctrl: dict[str, list], metrics: list[str], params: list[str]) -> DocTable:
@@ -102,12 +115,21 @@ def _sensitivity_table(protocol: str, by_ctrl: dict[str, list], metrics: list[st
                 else:
                     cells.append(MISSING)
             rows.append(tuple(cells))
-    return DocTable(f"{protocol}: Spearman rank correlation of each metric with each sampled parameter",
-                    ("controller", "metric") + tuple(p[2:] for p in params), tuple(rows))
+    return DocTable(
+        f"{protocol}: Spearman rank correlation of each metric with each sampled parameter",
+        ("controller", "metric") + tuple(p[2:] for p in params),
+        tuple(rows),
+    )
 
 
-def write_study_report(out_dir: str | Path, rows: Sequence[Mapping[str, Any]], *, title: str,
-                       summary: Sequence[str] = (), tolerances: Mapping[str, float] | None = None) -> tuple[Path, Path]:
+def write_study_report(
+    out_dir: str | Path,
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    title: str,
+    summary: Sequence[str] = (),
+    tolerances: Mapping[str, float] | None = None,
+) -> tuple[Path, Path]:
     """Write the study's summary report.
 
     Parameters
@@ -135,22 +157,31 @@ def write_study_report(out_dir: str | Path, rows: Sequence[Mapping[str, Any]], *
         by_ctrl: dict[str, list] = {}
         for r in prs:
             by_ctrl.setdefault(r["controller"], []).append(r)
-        metrics = [m for m in SCALAR_METRICS
-                   if any(r.get(m) is not None and math.isfinite(float(r[m])) for r in prs if r["status"] == "ok")]
+        metrics = [
+            m
+            for m in SCALAR_METRICS
+            if any(r.get(m) is not None and math.isfinite(float(r[m])) for r in prs if r["status"] == "ok")
+        ]
         name = Path(protocol).stem
         blocks += [Heading(2, f"Protocol {name}"), _tolerance_table(name, by_ctrl, tolerances)]
         if metrics:
             blocks.append(_summary_table(name, by_ctrl, metrics))
             figures[f"{name}: distributions per controller"] = save_figure(
-                _plots(name, by_ctrl, metrics), out / "figures" / f"distributions_{name}")
+                _plots(name, by_ctrl, metrics), out / "figures" / f"distributions_{name}"
+            )
             worst_by = "ssrms_max_deg" if "ssrms_max_deg" in metrics else metrics[0]
             blocks.append(_worst_table(name, by_ctrl, worst_by, params))
             if params:
                 blocks.append(_sensitivity_table(name, by_ctrl, metrics, params))
     if failed:
-        blocks += [Heading(2, "Failed trials"),
-                   Paragraph(f"{len(failed)} trial(s) raised; each is one row with its error:"),
-                   Bullets(tuple(f"{r['member']} / {Path(r['protocol']).stem} / {r['controller']}: {r['error']}"
-                                 for r in failed[:20]))]
+        blocks += [
+            Heading(2, "Failed trials"),
+            Paragraph(f"{len(failed)} trial(s) raised; each is one row with its error:"),
+            Bullets(
+                tuple(
+                    f"{r['member']} / {Path(r['protocol']).stem} / {r['controller']}: {r['error']}" for r in failed[:20]
+                )
+            ),
+        ]
     blocks += figure_blocks(figures, out)
     return write_document(out, blocks)

@@ -17,8 +17,9 @@ from __future__ import annotations
 import copy
 import math
 import re
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -36,14 +37,30 @@ STEP_STATS = ("mean", "median", "p99", "max")
 
 #: The chapter's tables: protocol, table number, title, and per metric its name and window labels.
 _WINDOW_TABLES: tuple[tuple[str, str, str, tuple[tuple[str, str, tuple[str, ...]], ...]], ...] = (
-    ("regulation", "Table 4.1", "regulation at 40 deg",
-     (("transient_rms_deg", "transient RMS", ("5–10 s",)), ("ssrms_deg", "SSRMS", ("10–30 s",)))),
-    ("steps", "Table 4.2", "changing reference (40, 20, 60 deg)",
-     (("transient_rms_deg", "transient RMS", ("5–10 s", "15–20 s", "25–30 s")),
-      ("ssrms_deg", "SSRMS", ("10–15 s", "20–25 s", "30–35 s")))),
-    ("disturbance", "Table 4.3", "disturbance rejection",
-     (("transient_rms_deg", "transient RMS", ("5–10 s",)),
-      ("ssrms_deg", "SSRMS", ("10–30 s, disturbances included",)))),
+    (
+        "regulation",
+        "Table 4.1",
+        "regulation at 40 deg",
+        (("transient_rms_deg", "transient RMS", ("5–10 s",)), ("ssrms_deg", "SSRMS", ("10–30 s",))),
+    ),
+    (
+        "steps",
+        "Table 4.2",
+        "changing reference (40, 20, 60 deg)",
+        (
+            ("transient_rms_deg", "transient RMS", ("5–10 s", "15–20 s", "25–30 s")),
+            ("ssrms_deg", "SSRMS", ("10–15 s", "20–25 s", "30–35 s")),
+        ),
+    ),
+    (
+        "disturbance",
+        "Table 4.3",
+        "disturbance rejection",
+        (
+            ("transient_rms_deg", "transient RMS", ("5–10 s",)),
+            ("ssrms_deg", "SSRMS", ("10–30 s, disturbances included",)),
+        ),
+    ),
 )
 _COLUMNS = {"chapter": "chapter (experiment)", "virtual": "ours (virtual participant)", "exact": "ours (exact model)"}
 _PROTOCOL_ORDER = ("regulation", "steps", "disturbance", "fatigue")
@@ -70,12 +87,33 @@ class _Finding:
 
 
 _FINDINGS = (
-    _Finding("pid_ssrms_lower", "PID SSRMS < NMPC SSRMS (the PID keeps the angle better)", "ssrms_deg", "deg",
-             "pid", "<", "nmpc"),
-    _Finding("pid_current_higher", "PID RMS current > NMPC RMS current (by raising the current)", "rms_current_mA",
-             "mA", "pid", ">", "nmpc"),
-    _Finding("nmpc_ntt_higher", "NMPC NT-T > PID NT-T (the PID leaves the muscle more fatigued)", "ntt_s", "s",
-             "nmpc", ">", "pid"),
+    _Finding(
+        "pid_ssrms_lower",
+        "PID SSRMS < NMPC SSRMS (the PID keeps the angle better)",
+        "ssrms_deg",
+        "deg",
+        "pid",
+        "<",
+        "nmpc",
+    ),
+    _Finding(
+        "pid_current_higher",
+        "PID RMS current > NMPC RMS current (by raising the current)",
+        "rms_current_mA",
+        "mA",
+        "pid",
+        ">",
+        "nmpc",
+    ),
+    _Finding(
+        "nmpc_ntt_higher",
+        "NMPC NT-T > PID NT-T (the PID leaves the muscle more fatigued)",
+        "ntt_s",
+        "s",
+        "nmpc",
+        ">",
+        "pid",
+    ),
 )
 
 
@@ -191,22 +229,32 @@ def _computation_time(results: list[TrialResult], timing: Mapping[str, Any] | No
         if str(_meta(r, "controller")) != "nmpc":
             continue
         st = r.metrics.step_time_us or {}
-        trials.append({
-            "participant": str(_meta(r, "participant")), "protocol": str(_meta(r, "protocol")),
-            "plant": str(_meta(r, "plant")), "seed": _meta(r, "seed"),
-            **{k: (float(st[k]) if st.get(k) is not None else None) for k in STEP_STATS},
-        })
+        trials.append(
+            {
+                "participant": str(_meta(r, "participant")),
+                "protocol": str(_meta(r, "protocol")),
+                "plant": str(_meta(r, "plant")),
+                "seed": _meta(r, "seed"),
+                **{k: (float(st[k]) if st.get(k) is not None else None) for k in STEP_STATS},
+            }
+        )
     if timing is not None:
         missing = [k for k in STEP_STATS if k not in timing]
         if missing:
-            raise InputError(f"`timing` must have the keys mean, median, p99, max [us]; missing {missing}, "
-                             f"got {sorted(timing)}")
+            raise InputError(
+                f"`timing` must have the keys mean, median, p99, max [us]; missing {missing}, got {sorted(timing)}"
+            )
         summary: dict[str, float] | None = {k: float(timing[k]) for k in STEP_STATS}
         source = str(timing.get("source", "the timing given to the report"))
     else:
         summary, source = _pooled_summary(trials)
-    return {"chapter_mean_ms": float(CHAPTER["computation_time_ms"]), "trials": trials, "summary_us": summary,
-            "source": source, "from_timing": timing is not None}
+    return {
+        "chapter_mean_ms": float(CHAPTER["computation_time_ms"]),
+        "trials": trials,
+        "summary_us": summary,
+        "source": source,
+        "from_timing": timing is not None,
+    }
 
 
 def tables(results: Sequence[TrialResult], *, timing: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -247,13 +295,19 @@ def tables(results: Sequence[TrialResult], *, timing: Mapping[str, Any] | None =
         If a result lacks a metadata key the tables need, or runs of one cell have different window counts.
     """
     results = list(results)
-    people = _ordered((_meta(r, "participant") for r in results)) or _ordered(CHAPTER["regulation"]["ssrms_deg"])
+    people = _ordered(_meta(r, "participant") for r in results) or _ordered(CHAPTER["regulation"]["ssrms_deg"])
     out: dict[str, Any] = {}
     for protocol, *_ in _WINDOW_TABLES:
         out[protocol] = {
-            p: {"chapter": _chapter_windows(protocol, p),
-                **{plant: _ours_windows(_matching(results, participant=p, protocol=protocol, plant=plant,
-                                                  controller="nmpc")) for plant in PLANTS}}
+            p: {
+                "chapter": _chapter_windows(protocol, p),
+                **{
+                    plant: _ours_windows(
+                        _matching(results, participant=p, protocol=protocol, plant=plant, controller="nmpc")
+                    )
+                    for plant in PLANTS
+                },
+            }
             for p in people
         }
     fatigue: dict[str, Any] = {}
@@ -261,10 +315,13 @@ def tables(results: Sequence[TrialResult], *, timing: Mapping[str, Any] | None =
     for p in _ordered(_meta(r, "participant") for r in fatigue_results):
         entry: dict[str, Any] = {"chapter": copy.deepcopy(CHAPTER["fatigue"])}
         for plant in PLANTS:
-            nmpc, pid = (_ours_fatigue(_matching(fatigue_results, participant=p, plant=plant, controller=c))
-                         for c in ("nmpc", "pid"))
-            entry[plant] = None if nmpc is None and pid is None else {"nmpc": nmpc, "pid": pid,
-                                                                      "findings": _findings(nmpc, pid)}
+            nmpc, pid = (
+                _ours_fatigue(_matching(fatigue_results, participant=p, plant=plant, controller=c))
+                for c in ("nmpc", "pid")
+            )
+            entry[plant] = (
+                None if nmpc is None and pid is None else {"nmpc": nmpc, "pid": pid, "findings": _findings(nmpc, pid)}
+            )
         fatigue[p] = entry
     out["fatigue"] = fatigue
     out["computation_time"] = _computation_time(results, timing)

@@ -64,21 +64,21 @@ def workspace_views(ws, N):
     (N_SCRATCH,)`` of the flat workspace (``GM``: the Heun map's Jacobians per stage, ``KG`` the gains and
     ``SC`` the scratch of the Newton rule)."""
     o = 0
-    X = ws[o:o + (N + 1) * NX].reshape((N + 1, NX))
+    X = ws[o : o + (N + 1) * NX].reshape((N + 1, NX))
     o += (N + 1) * NX
-    Xt = ws[o:o + (N + 1) * NX].reshape((N + 1, NX))
+    Xt = ws[o : o + (N + 1) * NX].reshape((N + 1, NX))
     o += (N + 1) * NX
-    J1 = ws[o:o + N * NJ].reshape((N, NJ))
+    J1 = ws[o : o + N * NJ].reshape((N, NJ))
     o += N * NJ
-    J2 = ws[o:o + N * NJ].reshape((N, NJ))
+    J2 = ws[o : o + N * NJ].reshape((N, NJ))
     o += N * NJ
-    V = ws[o:o + 7 * N].reshape((7, N))
+    V = ws[o : o + 7 * N].reshape((7, N))
     o += 7 * N
-    GM = ws[o:o + N * NJ].reshape((N, NJ))
+    GM = ws[o : o + N * NJ].reshape((N, NJ))
     o += N * NJ
-    KG = ws[o:o + N * NK].reshape((N, NK))
+    KG = ws[o : o + N * NK].reshape((N, NK))
     o += N * NK
-    SC = ws[o:o + N_SCRATCH]
+    SC = ws[o : o + N_SCRATCH]
     return X, Xt, J1, J2, V, GM, KG, SC
 
 
@@ -222,8 +222,8 @@ def _cauchy_step(u, d, Q, P, R, dt, umin, umax, J1, J2, SC):
     h2 = 0.5 * dt
     nn = NX * NX
     dx = SC[0:NX]
-    v1 = SC[NX:2 * NX]
-    nx_ = SC[2 * NX:3 * NX]
+    v1 = SC[NX : 2 * NX]
+    nx_ = SC[2 * NX : 3 * NX]
     for i in range(NX):
         dx[i] = 0.0
     gd = 0.0
@@ -380,10 +380,10 @@ def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
     nn = NX * NX
     h2 = 0.5 * dt
     S = SC[0:nn]
-    AS = SC[nn:2 * nn]
-    s = SC[2 * nn:2 * nn + NX]
-    SB = SC[2 * nn + NX:2 * nn + 2 * NX]
-    ASB = SC[2 * nn + 2 * NX:2 * nn + 3 * NX]
+    AS = SC[nn : 2 * nn]
+    s = SC[2 * nn : 2 * nn + NX]
+    SB = SC[2 * nn + NX : 2 * nn + 2 * NX]
+    ASB = SC[2 * nn + 2 * NX : 2 * nn + 3 * NX]
     # V_N(dx) = dx' S dx + 2 s' dx: the terminal weight h2 Q + P on the tracked states, -wf/2 on the fitness
     for i in range(nn):
         S[i] = 0.0
@@ -461,8 +461,8 @@ def _riccati_forward(u, g, umin, umax, GM, KG, SC, d):
     ``dx_{k+1} = A dx + B du``. Writes ``d`` (minus the law's step at a clamped stage, minus the step
     elsewhere); returns ``(g' du, largest |du_k|, stages whose status changed)``."""
     nn = NX * NX
-    SB = SC[2 * nn + NX:2 * nn + 2 * NX]
-    ASB = SC[2 * nn + 2 * NX:2 * nn + 3 * NX]
+    SB = SC[2 * nn + NX : 2 * nn + 2 * NX]
+    ASB = SC[2 * nn + 2 * NX : 2 * nn + 3 * NX]
     for i in range(NX):
         SB[i] = 0.0
     gd = 0.0
@@ -499,8 +499,9 @@ def _riccati_forward(u, g, umin, umax, GM, KG, SC, d):
 
 
 @numba.njit(cache=True)
-def _armijo_search(x0, u, g, d, ut, J, last, trials, rounding, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt,
-                   J1, J2, opt):
+def _armijo_search(
+    x0, u, g, d, ut, J, last, trials, rounding, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, opt
+):
     """Backtracking (steps 1, 1/2, 1/4, ..., at most ``trials``) along the projection arc ``clip(u - alpha d)``
     with Armijo's condition on the projected change; with ``rounding`` (the predicted decrease is below the
     rounding of J, where comparing costs tells nothing) the full step is also taken unless J rose beyond
@@ -530,8 +531,7 @@ def _armijo_search(x0, u, g, d, ut, J, last, trials, rounding, xdes, udes, p, Q,
 
 
 @numba.njit(cache=True)
-def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, GM, KG,
-                 SC, opt):
+def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, GM, KG, SC, opt):
     """One projected Gauss-Newton iteration on ``u`` in place (``X``, ``J1``, ``J2``: the model at ``u``;
     ``g``: the gradient there): the box-constrained Gauss-Newton step (:func:`_riccati_direction`), then a
     backtracking line search on the true cost along its projection arc (:func:`_armijo_search`): the cost never
@@ -551,8 +551,32 @@ def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin,
     if descent:
         # near the optimum the predicted decrease falls below the rounding of J: the full step of the
         # (accurate) quadratic model is then taken unless J rose beyond rounding
-        Jn, alpha, nfwd = _armijo_search(x0, u, g, d, ut, J, last, trials, gd > -1e-10 * abs(J), xdes, udes, p, Q, P,
-                                         R, wf, dt, umin, umax, X, Xt, J1, J2, opt)
+        Jn, alpha, nfwd = _armijo_search(
+            x0,
+            u,
+            g,
+            d,
+            ut,
+            J,
+            last,
+            trials,
+            gd > -1e-10 * abs(J),
+            xdes,
+            udes,
+            p,
+            Q,
+            P,
+            R,
+            wf,
+            dt,
+            umin,
+            umax,
+            X,
+            Xt,
+            J1,
+            J2,
+            opt,
+        )
         if alpha > 0.0:
             return Jn, alpha, nfwd, 0
     # the Gauss-Newton Cauchy step along the gradient (per unit time, GRAMPC's scaling)
@@ -563,8 +587,9 @@ def _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin,
     if c > 0.0:
         for k in range(u.shape[0]):
             d[k] *= c
-        Jn, alpha, n = _armijo_search(x0, u, g, d, ut, J, last, trials, False, xdes, udes, p, Q, P, R, wf, dt, umin,
-                                      umax, X, Xt, J1, J2, opt)
+        Jn, alpha, n = _armijo_search(
+            x0, u, g, d, ut, J, last, trials, False, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, opt
+        )
         nfwd += n
         if alpha > 0.0:
             return Jn, alpha * c, nfwd, 0
@@ -637,15 +662,17 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
             break
         last = it == max_iter - 1 and tol <= 0.0
         if method == 0:
-            J, alpha, n, collapsed = _adaptive_step(x0, u, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax,
-                                                    X, Xt, J1, J2, opt, lss)
+            J, alpha, n, collapsed = _adaptive_step(
+                x0, u, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, opt, lss
+            )
             nfwd += n
             if collapsed and tol > 0.0:
                 _hand_over(u, d, up, dp, lss, opt)
                 method = 1
         elif method == 2:
-            J, alpha, n, stop = _newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax,
-                                             X, Xt, J1, J2, GM, KG, SC, opt)
+            J, alpha, n, stop = _newton_step(
+                x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, GM, KG, SC, opt
+            )
             nfwd += n
             if stop != 0:  # converged, or no decrease found
                 if tol <= 0.0:  # real-time mode: the remaining iterations would find nothing new
@@ -657,8 +684,31 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
                 _hand_over(u, d, up, dp, lss, opt)
                 method = 1
         else:
-            J, alpha = _bb_step(x0, u, d, up, dp, it == 0 and fresh and opt[O_BB_CAUCHY] > 0.0, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2,
-                                SC, opt, lss)
+            J, alpha = _bb_step(
+                x0,
+                u,
+                d,
+                up,
+                dp,
+                it == 0 and fresh and opt[O_BB_CAUCHY] > 0.0,
+                last,
+                xdes,
+                udes,
+                p,
+                Q,
+                P,
+                R,
+                wf,
+                dt,
+                umin,
+                umax,
+                X,
+                J1,
+                J2,
+                SC,
+                opt,
+                lss,
+            )
             nfwd += 1
         it += 1
     diag[D_J] = J
@@ -676,5 +726,3 @@ def gradient(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2, g_out):
     J = forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2)
     backward_gradient(u, xdes, udes, Q, P, R, wf, dt, X, J1, J2, g_out)
     return J
-
-

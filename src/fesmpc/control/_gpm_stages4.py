@@ -29,8 +29,7 @@ def _heun(th, om, a, mu, u, p, dt, h2):
     """One Heun step of the model (input held): the next state."""
     r1 = f(th, om, a, mu, u, p)
     r2 = f(th + dt * r1[0], om + dt * r1[1], a + dt * r1[2], mu + dt * r1[3], u, p)
-    return (th + h2 * (r1[0] + r2[0]), om + h2 * (r1[1] + r2[1]), a + h2 * (r1[2] + r2[2]),
-            mu + h2 * (r1[3] + r2[3]))
+    return (th + h2 * (r1[0] + r2[0]), om + h2 * (r1[1] + r2[1]), a + h2 * (r1[2] + r2[2]), mu + h2 * (r1[3] + r2[3]))
 
 
 @numba.njit(cache=True)
@@ -74,9 +73,11 @@ def _trial_cost(x0, u, d, alpha, umin, umax, xdes, udes, p, Q, P, R, wf, dt):
 @numba.njit(cache=True)
 def forward_cost3(x0, u, d, a0, a1, a2, umin, umax, xdes, udes, p, Q, P, R, wf, dt):
     """J at the three trial inputs ``clip(u - a_i d)``."""
-    return (_trial_cost(x0, u, d, a0, umin, umax, xdes, udes, p, Q, P, R, wf, dt),
-            _trial_cost(x0, u, d, a1, umin, umax, xdes, udes, p, Q, P, R, wf, dt),
-            _trial_cost(x0, u, d, a2, umin, umax, xdes, udes, p, Q, P, R, wf, dt))
+    return (
+        _trial_cost(x0, u, d, a0, umin, umax, xdes, udes, p, Q, P, R, wf, dt),
+        _trial_cost(x0, u, d, a1, umin, umax, xdes, udes, p, Q, P, R, wf, dt),
+        _trial_cost(x0, u, d, a2, umin, umax, xdes, udes, p, Q, P, R, wf, dt),
+    )
 
 
 @numba.njit(cache=True)
@@ -120,8 +121,11 @@ def _at(Jk, k, m0, m1, m2, m3):
 @numba.njit(cache=True, inline="always")
 def _qe(W, e0, e1, e2):
     """``W e`` for the 3x3 weight ``W``."""
-    return (W[0, 0] * e0 + W[0, 1] * e1 + W[0, 2] * e2, W[1, 0] * e0 + W[1, 1] * e1 + W[1, 2] * e2,
-            W[2, 0] * e0 + W[2, 1] * e1 + W[2, 2] * e2)
+    return (
+        W[0, 0] * e0 + W[0, 1] * e1 + W[0, 2] * e2,
+        W[1, 0] * e0 + W[1, 1] * e1 + W[1, 2] * e2,
+        W[2, 0] * e0 + W[2, 1] * e1 + W[2, 2] * e2,
+    )
 
 
 @numba.njit(cache=True)
@@ -140,8 +144,14 @@ def backward_gradient(u, xdes, udes, Q, P, R, wf, dt, X, J1, J2, g):
         w0, w1, w2, w3 = m0 + dt * v0, m1 + dt * v1, m2 + dt * v2, m3 + dt * v3
         uk = u[k]
         g[k] = dt * R * ((uk - udes[k]) + (uk - udes[k + 1])) + h2 * (
-            J1[k, 16] * w0 + J1[k, 17] * w1 + J1[k, 18] * w2 + J1[k, 19] * w3
-            + J2[k, 16] * m0 + J2[k, 17] * m1 + J2[k, 18] * m2 + J2[k, 19] * m3
+            J1[k, 16] * w0
+            + J1[k, 17] * w1
+            + J1[k, 18] * w2
+            + J1[k, 19] * w3
+            + J2[k, 16] * m0
+            + J2[k, 17] * m1
+            + J2[k, 18] * m2
+            + J2[k, 19] * m3
         )
         if k > 0:
             # mu <- Phi_x' mu + 2 dt Q e_k = mu + dt/2 (v + A1' w) + 2 dt Q e_k

@@ -99,5 +99,5 @@ class DisturbanceSource(Protocol):
     def model_disturbance(self) -> tuple[float, float, float]:
         """``(tau_d [N m], mu parameter [-], fitness [-])`` for the controller's model now."""
 
-    def check_references(self, angles: "list[float]") -> None:
+    def check_references(self, angles: list[float]) -> None:
         """Raise if offset-free tracking is impossible at these reference angles [rad]."""

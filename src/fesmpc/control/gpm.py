@@ -18,8 +18,16 @@ from ..model.kernels import bind
 from ..model.symbolic import HILL, MuscleModel
 from .ocp import OCP, OCPDefinitionError
 
-__all__ = ["GradientProjection", "SolveStatus", "OCPSolution", "GPMSolver", "solve_ocp", "METHODS", "solver_kernels",
-           "STEP_RULES"]
+__all__ = [
+    "GradientProjection",
+    "SolveStatus",
+    "OCPSolution",
+    "GPMSolver",
+    "solve_ocp",
+    "METHODS",
+    "solver_kernels",
+    "STEP_RULES",
+]
 
 #: The step rules, in the order of the kernel's method numbers.
 STEP_RULES: tuple[str, ...] = ("adaptive", "bb", "newton")
@@ -136,20 +144,30 @@ class GradientProjection:
             raise OCPDefinitionError(f"`bb_first` must be 'cauchy' or 'pair', got {self.bb_first!r}")
         if not 0 < self.newton_sigma < 0.5:
             raise OCPDefinitionError(f"`newton_sigma` must be in (0, 0.5), got {self.newton_sigma!r}")
-        if isinstance(self.newton_trials, bool) or not isinstance(self.newton_trials, (int, np.integer)) \
-                or not 1 <= self.newton_trials <= 60:
+        if (
+            isinstance(self.newton_trials, bool)
+            or not isinstance(self.newton_trials, (int, np.integer))
+            or not 1 <= self.newton_trials <= 60
+        ):
             raise OCPDefinitionError(f"`newton_trials` must be an integer in [1, 60], got {self.newton_trials!r}")
         if not 0 < self.ls_interval < 1:
             raise OCPDefinitionError(f"`ls_interval` must be in (0, 1), got {self.ls_interval!r}")
         if not self.ls_adapt > 1:
             raise OCPDefinitionError(f"`ls_adapt` must be > 1, got {self.ls_adapt!r}")
-        if not (isinstance(self.newton_du_tol, (int, float, np.floating)) and not isinstance(self.newton_du_tol, bool)
-                and 0.0 <= self.newton_du_tol < 1.0):
-            raise OCPDefinitionError(f"`newton_du_tol` must be a number in [0, 1) [normalised stimulation], "
-                                     f"got {self.newton_du_tol!r}")
+        if not (
+            isinstance(self.newton_du_tol, (int, float, np.floating))
+            and not isinstance(self.newton_du_tol, bool)
+            and 0.0 <= self.newton_du_tol < 1.0
+        ):
+            raise OCPDefinitionError(
+                f"`newton_du_tol` must be a number in [0, 1) [normalised stimulation], got {self.newton_du_tol!r}"
+            )
         if not 0 < self.ls_tol < 0.5:
             raise OCPDefinitionError(f"`ls_tol` must be in (0, 0.5), got {self.ls_tol!r}")
-        for lo, mid, hi, name in ((self.ls_min, self.ls_init, self.ls_max, "ls"), (self.bb_min, self.bb_init, self.bb_max, "bb")):
+        for lo, mid, hi, name in (
+            (self.ls_min, self.ls_init, self.ls_max, "ls"),
+            (self.bb_min, self.bb_init, self.bb_max, "bb"),
+        ):
             if not 0 < lo <= mid <= hi:
                 raise OCPDefinitionError(f"need 0 < {name}_min <= {name}_init <= {name}_max, got {lo}, {mid}, {hi}")
 
@@ -159,10 +177,14 @@ class SolveStatus(Enum):
 
     CONVERGED = "converged: projected gradient norm below tol"
     FIXED_ITERATIONS = "real-time mode: ran the fixed number of iterations"
-    STOPPED_EARLY = ("real-time mode, Newton rule: converged before max_iter (its box-constrained step would move "
-                     "no input by more than newton_du_tol, or predicts no decrease)")
-    NO_DECREASE = ("real-time mode, Newton rule: stopped, no decrease of J found along its step or the gradient "
-                   "(the inputs are kept; the next control step tries again from there)")
+    STOPPED_EARLY = (
+        "real-time mode, Newton rule: converged before max_iter (its box-constrained step would move "
+        "no input by more than newton_du_tol, or predicts no decrease)"
+    )
+    NO_DECREASE = (
+        "real-time mode, Newton rule: stopped, no decrease of J found along its step or the gradient "
+        "(the inputs are kept; the next control step tries again from there)"
+    )
     MAX_ITER = "hit max_iter before tol; increase max_iter or warm-start"
 
 
@@ -295,8 +317,9 @@ class GPMSolver:
         :meth:`solve_inplace` (saves a copy per step)."""
         return self._x0
 
-    def solve_inplace(self, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray, shift: bool = False,
-                      fresh: bool = True) -> np.ndarray:
+    def solve_inplace(
+        self, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray, shift: bool = False, fresh: bool = True
+    ) -> np.ndarray:
         """Fast path for the controller: iterate on ``u`` (contiguous float64, shape (N,)) in place, from the
         state in :attr:`x0_buffer`.
 
@@ -358,15 +381,25 @@ class GPMSolver:
             status = SolveStatus.CONVERGED
         elif self.method.tol is None:
             status = {k.NT_SMALL: SolveStatus.STOPPED_EARLY, k.NT_NO_DECREASE: SolveStatus.NO_DECREASE}.get(
-                int(d[k.D_STOP]), SolveStatus.FIXED_ITERATIONS)
+                int(d[k.D_STOP]), SolveStatus.FIXED_ITERATIONS
+            )
         else:
             status = SolveStatus.MAX_ITER
         return OCPSolution(
-            u=u, x=self._X.copy(), J=float(d[k.D_J]), J_initial=float(d[k.D_J0]), iterations=iters,
-            grad_norm=float(d[k.D_GNORM]), step=float(d[k.D_STEP]), status=status, solve_time_s=elapsed,
+            u=u,
+            x=self._X.copy(),
+            J=float(d[k.D_J]),
+            J_initial=float(d[k.D_J0]),
+            iterations=iters,
+            grad_norm=float(d[k.D_GNORM]),
+            step=float(d[k.D_STEP]),
+            status=status,
+            solve_time_s=elapsed,
         )
 
-    def cost_and_gradient(self, x0: np.ndarray, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray) -> tuple[float, np.ndarray]:
+    def cost_and_gradient(
+        self, x0: np.ndarray, xdes: np.ndarray, udes: np.ndarray, u: np.ndarray
+    ) -> tuple[float, np.ndarray]:
         """The discrete J at ``u`` and its exact gradient ``dJ/du`` (adjoint of the Heun map).
 
         Parameters
@@ -388,8 +421,22 @@ class GPMSolver:
             raise OCPDefinitionError(f"`u` must have shape ({self.ocp.N},), got {u.shape}")
         g = np.empty(self.ocp.N)
         X, J1, J2 = self._ws[0], self._ws[2], self._ws[3]
-        J = self._k.gradient(x0, u, xdes, udes, self.p, self._Q, self._P, self.ocp.cost.R,
-                             self.ocp.fatigue_weight or 0.0, self.ocp.dt, X, J1, J2, g)
+        J = self._k.gradient(
+            x0,
+            u,
+            xdes,
+            udes,
+            self.p,
+            self._Q,
+            self._P,
+            self.ocp.cost.R,
+            self.ocp.fatigue_weight or 0.0,
+            self.ocp.dt,
+            X,
+            J1,
+            J2,
+            g,
+        )
         return float(J), g
 
     def predict(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:

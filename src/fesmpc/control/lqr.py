@@ -57,7 +57,7 @@ class LQR:
         self._t = 0.0
 
     @classmethod
-    def for_participant(cls, participant: Participant, *, model: KneeModel | None = None, dt: float = DT_S) -> "LQR":
+    def for_participant(cls, participant: Participant, *, model: KneeModel | None = None, dt: float = DT_S) -> LQR:
         """LQR with the participant's Q, R and current limit."""
         model = model or KneeModel(participant.params)
         return cls(model, participant.Q, participant.R, InputBox(0.0, min(1.0, participant.stimulation.u_max)), dt)

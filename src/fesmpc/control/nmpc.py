@@ -79,8 +79,10 @@ class NMPC:
         if observer is not None and kind not in ("offset", "fatigue"):
             raise OCPDefinitionError(f"`observer` must be an offset or fatigue observer, got {observer!r}")
         if fatigue_weight is not None and kind != "fatigue":
-            raise OCPDefinitionError("`fatigue_weight` needs the fatigue observer (the controller must know the "
-                                     "fitness to weigh its loss): use observer 'fatigue', or drop the weight")
+            raise OCPDefinitionError(
+                "`fatigue_weight` needs the fatigue observer (the controller must know the "
+                "fitness to weigh its loss): use observer 'fatigue', or drop the weight"
+            )
         if kind == "fatigue" and fatigue_weight is None:
             fatigue_weight = 0.0
         self.observer = observer
@@ -124,7 +126,7 @@ class NMPC:
         preview: bool = False,
         observer: DisturbanceSource | None = None,
         fatigue_weight: float | None = None,
-    ) -> "NMPC":
+    ) -> NMPC:
         """The chapter's NMPC for ``participant``: its Q, R, P of ``terminal_angle``, bounds from its current
         limit, ``iterations`` gradient iterations per step.
 
@@ -305,7 +307,7 @@ class NMPC:
         """Copy of the current input trajectory over the horizon."""
         return self._u.copy()
 
-    def with_iterations(self, iterations: int) -> "NMPC":
+    def with_iterations(self, iterations: int) -> NMPC:
         """A new NMPC like this one but with ``iterations`` gradient iterations per step; this one is unchanged.
 
         The new controller has the same model, cost, bounds, horizon, options, observer and reference (if one
@@ -319,8 +321,18 @@ class NMPC:
             Gradient iterations per control step [-] (``max_iter`` of the solver options).
         """
         method = replace(self.solver.method, max_iter=iterations)
-        new = NMPC(self.model, self.ocp.cost, self.ocp.bounds, self.ocp.N, self.dt, method, self.terminal,
-                   self.preview, self.observer, self.fatigue_weight)
+        new = NMPC(
+            self.model,
+            self.ocp.cost,
+            self.ocp.bounds,
+            self.ocp.N,
+            self.dt,
+            method,
+            self.terminal,
+            self.preview,
+            self.observer,
+            self.fatigue_weight,
+        )
         if self._reference is not None:
             new.set_reference(self._reference)
         return new

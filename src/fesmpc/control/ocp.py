@@ -96,12 +96,18 @@ class OCP:
     def __post_init__(self) -> None:
         if not isinstance(self.model, KneeModel):
             raise OCPDefinitionError(f"`model` must be a KneeModel, got {type(self.model).__name__}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or not 2 <= self.horizon <= 10_000:
+        if (
+            isinstance(self.horizon, bool)
+            or not isinstance(self.horizon, (int, np.integer))
+            or not 2 <= self.horizon <= 10_000
+        ):
             raise OCPDefinitionError(f"`horizon` must be an integer in [2, 10000] stages, got {self.horizon!r}")
         if not (np.isfinite(self.dt) and 1e-5 <= self.dt <= 1.0):
             raise OCPDefinitionError(f"`dt` must be in [1e-5, 1] s, got {self.dt!r}")
         if self.fatigue_weight is not None and not (np.isfinite(self.fatigue_weight) and self.fatigue_weight >= 0):
-            raise OCPDefinitionError(f"`fatigue_weight` must be None or a finite number >= 0, got {self.fatigue_weight!r}")
+            raise OCPDefinitionError(
+                f"`fatigue_weight` must be None or a finite number >= 0, got {self.fatigue_weight!r}"
+            )
         # Heun is only stable for dt well below the fastest time constant of the model
         if self.dt > 0.5 * self.model.params.Ta:
             raise OCPDefinitionError(

@@ -44,7 +44,7 @@ class PID:
         self._t = 0.0
 
     @classmethod
-    def for_participant(cls, participant: Participant, *, dt: float = DT_S) -> "PID":
+    def for_participant(cls, participant: Participant, *, dt: float = DT_S) -> PID:
         """PID with the participant's gains and current limit."""
         return cls(participant.pid, InputBox(0.0, min(1.0, participant.stimulation.u_max)), dt)
 

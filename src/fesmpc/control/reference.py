@@ -7,8 +7,8 @@ once for the whole run (root finding per distinct angle), so a control step only
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -47,7 +47,7 @@ class ReferenceSchedule:
         object.__setattr__(self, "segments", segs)
 
     @classmethod
-    def from_degrees(cls, segments: Sequence[tuple[float, float | None]]) -> "ReferenceSchedule":
+    def from_degrees(cls, segments: Sequence[tuple[float, float | None]]) -> ReferenceSchedule:
         """Build from ``(t_start [s], angle [deg] or None)`` pairs."""
         return cls(tuple((t, None if a is None else math.radians(a)) for t, a in segments))
 
@@ -97,7 +97,7 @@ class ReferenceTrajectory:
         theta = np.array([fn(t) for t in self.t[: self.n_steps + 1]], dtype=float)
         theta = np.concatenate([theta, np.full(K - len(theta), np.nan)])
         self.active = ~np.isnan(theta)
-        self.active[self.n_steps + 1:] = False
+        self.active[self.n_steps + 1 :] = False
         # hold the last active value forward (beyond the run, and the horizon of the last steps)
         last = math.nan
         for k in range(K):

@@ -26,8 +26,9 @@ CasADi is an optional dependency (``pip install 'fesmpc[bench]'``); this module 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import sympy as sp
@@ -91,7 +92,7 @@ class NLPSolution:
     warm_started: bool = False
 
 
-def casadi_rhs(model: "KneeModel") -> Callable[[Any, Any], Any]:
+def casadi_rhs(model: KneeModel) -> Callable[[Any, Any], Any]:
     """The 3-state right-hand side of ``model`` as a CasADi function, derived from the SymPy definition.
 
     Parameters
@@ -119,9 +120,19 @@ def casadi_rhs(model: "KneeModel") -> Callable[[Any, Any], Any]:
             f"model.p has {p_values.size} entries but the symbolic model of muscle {model.muscle.name!r} "
             f"has {len(sm.params)} parameters"
         )
-    cas_funcs = {"exp": ca.exp, "tanh": ca.tanh, "cos": ca.cos, "sin": ca.sin, "sqrt": ca.sqrt,
-                 "log": ca.log, "Abs": ca.fabs, "tan": ca.tan, "atan": ca.atan, "cosh": ca.cosh,
-                 "sinh": ca.sinh}
+    cas_funcs = {
+        "exp": ca.exp,
+        "tanh": ca.tanh,
+        "cos": ca.cos,
+        "sin": ca.sin,
+        "sqrt": ca.sqrt,
+        "log": ca.log,
+        "Abs": ca.fabs,
+        "tan": ca.tan,
+        "atan": ca.atan,
+        "cosh": ca.cosh,
+        "sinh": ca.sinh,
+    }
     fn = sp.lambdify((*sm.states, sm.u, *sm.params), list(sm.f), modules=[cas_funcs, "math"])
     x = ca.SX.sym("x", 3)
     u = ca.SX.sym("u")
@@ -198,7 +209,7 @@ class IpoptOCP:
 
     def __init__(
         self,
-        model: "KneeModel",
+        model: KneeModel,
         *,
         N: int = 50,
         dt: float = 0.01,

@@ -120,8 +120,10 @@ def quantise_current(current_mA: float, step_mA: float, limit_mA: float) -> floa
         The current to send [mA], a whole number of steps in ``[0, floor(limit / step) * step]``.
     """
     if not (math.isfinite(limit_mA) and limit_mA >= 0.0 and math.isfinite(step_mA) and step_mA > 0.0):
-        raise InputError(f"the current limit must be finite and >= 0 mA and the step > 0 mA, got limit "
-                         f"{limit_mA!r}, step {step_mA!r}")
+        raise InputError(
+            f"the current limit must be finite and >= 0 mA and the step > 0 mA, got limit "
+            f"{limit_mA!r}, step {step_mA!r}"
+        )
     if not (math.isfinite(current_mA) and current_mA > 0.0):
         return 0.0
     cap = math.floor(limit_mA / step_mA + 1e-9) * step_mA

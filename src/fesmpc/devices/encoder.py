@@ -91,10 +91,20 @@ class SerialEncoder(_ReaderSensor):
 
     quantity = "angle"
 
-    def __init__(self, port: str, *, counts_per_rev: int, offset_deg: float = 0.0, invert: bool = False,
-                 torque_Nm_per_count: float | None = None, torque_offset_counts: float = 0.0,
-                 stale_after_s: float = 0.05, baud: int = BAUD, read_timeout_s: float = 0.01,
-                 max_events: int = 1000) -> None:
+    def __init__(
+        self,
+        port: str,
+        *,
+        counts_per_rev: int,
+        offset_deg: float = 0.0,
+        invert: bool = False,
+        torque_Nm_per_count: float | None = None,
+        torque_offset_counts: float = 0.0,
+        stale_after_s: float = 0.05,
+        baud: int = BAUD,
+        read_timeout_s: float = 0.01,
+        max_events: int = 1000,
+    ) -> None:
         if not (isinstance(counts_per_rev, int) and counts_per_rev > 0):
             raise InputError(f"`counts_per_rev` must be a positive integer, got {counts_per_rev!r}")
         if not math.isfinite(offset_deg):
@@ -117,8 +127,7 @@ class SerialEncoder(_ReaderSensor):
         self.baud = int(baud)
         self.read_timeout_s = float(read_timeout_s)
         self.max_events = int(max_events)
-        super().__init__(self.read_timeout_s + 1.0,
-                         f"the encoder reader thread on {port!r} did not stop within 1 s")
+        super().__init__(self.read_timeout_s + 1.0, f"the encoder reader thread on {port!r} did not stop within 1 s")
         #: Valid lines received [-].
         self.lines = 0
         #: Lines rejected by :func:`~fesmpc.devices.encoder_lines.parse_line`, and stretches of bytes without a
@@ -160,8 +169,9 @@ class SerialEncoder(_ReaderSensor):
         except ImportError as e:  # pragma: no cover - pyserial is a dependency
             raise DeviceError("the serial encoder needs pyserial: pip install pyserial") from e
         try:
-            port = serial.serial_for_url(self.port, baudrate=self.baud, timeout=self.read_timeout_s,
-                                         write_timeout=0.1, exclusive=True)
+            port = serial.serial_for_url(
+                self.port, baudrate=self.baud, timeout=self.read_timeout_s, write_timeout=0.1, exclusive=True
+            )
         except (serial.SerialException, OSError, ValueError) as e:
             raise DeviceError(f"cannot open the encoder port {self.port!r}: {e}") from e
         try:
@@ -291,10 +301,11 @@ class SerialEncoder(_ReaderSensor):
         while not self._stop.is_set():
             try:
                 chunk = ser.read(max(1, ser.in_waiting))
-            except Exception as e:  # SerialException or OSError: the port is gone
+            except Exception as e:  # noqa: BLE001 - SerialException, OSError, termios.error: any failure of the port ends the samples, reported as an event (the supervisor stops stimulation on the stale angle)
                 with self._lock:
-                    self._event("sensor_port", f"encoder port {self.port!r} failed: {e}; no more samples",
-                                time.monotonic())
+                    self._event(
+                        "sensor_port", f"encoder port {self.port!r} failed: {e}; no more samples", time.monotonic()
+                    )
                 return
             if not chunk:
                 continue
@@ -337,9 +348,13 @@ class SerialEncoder(_ReaderSensor):
                 reset = d_seq >= _U32 // 2 or (prev.flags & FLAG_ZEROED and not line.flags & FLAG_ZEROED)
                 if reset:
                     self._invalid_reason = "device reset"
-                    self._event("sensor_reset", f"encoder restarted (sample {prev.seq} then {line.seq}, flags "
-                                                f"{prev.flags:#04x} then {line.flags:#04x}): count reference lost, "
-                                                "angle invalid until zeroed", t_host)
+                    self._event(
+                        "sensor_reset",
+                        f"encoder restarted (sample {prev.seq} then {line.seq}, flags "
+                        f"{prev.flags:#04x} then {line.flags:#04x}): count reference lost, "
+                        "angle invalid until zeroed",
+                        t_host,
+                    )
                     d_seq = 1
                 elif d_seq == 0:
                     if not self._repeating:
@@ -393,4 +408,3 @@ class EncoderTorque:
     def close(self) -> None:
         """Close the encoder (both views)."""
         self.encoder.close()
-

@@ -24,8 +24,9 @@ def settings_for(rig: RigFile, participant: Participant) -> StimulationSettings:
         Whose limit applies.
     """
     s = rig.stimulator
-    return StimulationSettings(s.channel_list, s.pulse_width_us, s.frequency_hz,
-                               rig.current_limit_mA(participant.stimulation.I_max_mA))
+    return StimulationSettings(
+        s.channel_list, s.pulse_width_us, s.frequency_hz, rig.current_limit_mA(participant.stimulation.I_max_mA)
+    )
 
 
 def open_stimulator(rig: RigFile) -> StimulatorProtocol:
@@ -46,8 +47,13 @@ def open_stimulator(rig: RigFile) -> StimulatorProtocol:
     return P24(s.port)
 
 
-def open_sensor(section: SensorSection, quantity: str, *, angle_sensor: Sensor | None = None,
-                encoder_torque: SensorSection | None = None) -> Sensor:
+def open_sensor(
+    section: SensorSection,
+    quantity: str,
+    *,
+    angle_sensor: Sensor | None = None,
+    encoder_torque: SensorSection | None = None,
+) -> Sensor:
     """The sensor of an ``[angle]`` or ``[torque]`` table (not started).
 
     Parameters
@@ -68,27 +74,53 @@ def open_sensor(section: SensorSection, quantity: str, *, angle_sensor: Sensor |
             assert isinstance(angle_sensor, SerialEncoder)  # the rig file's checks guarantee it
             return EncoderTorque(angle_sensor)
         assert section.port is not None and section.counts_per_rev is not None
-        return SerialEncoder(section.port, counts_per_rev=section.counts_per_rev, offset_deg=section.offset_deg,
-                             invert=section.invert, baud=section.baud, stale_after_s=section.stale_after_s,
-                             torque_Nm_per_count=encoder_torque.Nm_per_count if encoder_torque else None,
-                             torque_offset_counts=encoder_torque.offset_counts if encoder_torque else 0.0)
+        return SerialEncoder(
+            section.port,
+            counts_per_rev=section.counts_per_rev,
+            offset_deg=section.offset_deg,
+            invert=section.invert,
+            baud=section.baud,
+            stale_after_s=section.stale_after_s,
+            torque_Nm_per_count=encoder_torque.Nm_per_count if encoder_torque else None,
+            torque_offset_counts=encoder_torque.offset_counts if encoder_torque else 0.0,
+        )
     if section.device == "lsl":
         from .lsl import LslSensor
 
         assert section.stream is not None
         unit = section.unit or ("Nm" if quantity == "torque" else "deg")
-        return LslSensor(section.stream, channel=section.channel, unit=unit, timeout_s=section.timeout_s,
-                         stale_after_s=section.stale_after_s)
+        return LslSensor(
+            section.stream,
+            channel=section.channel,
+            unit=unit,
+            timeout_s=section.timeout_s,
+            stale_after_s=section.stale_after_s,
+        )
     from .nidaq import NidaqAnalog, NidaqEncoder
 
     assert section.physical_channel is not None
     if section.kind == "encoder":
         assert section.pulses_per_rev is not None
-        return NidaqEncoder(section.physical_channel, pulses_per_rev=section.pulses_per_rev,
-                            offset_deg=section.offset_deg, invert=section.invert,
-                            sample_rate_hz=section.sample_rate_hz, stale_after_s=section.stale_after_s)
+        return NidaqEncoder(
+            section.physical_channel,
+            pulses_per_rev=section.pulses_per_rev,
+            offset_deg=section.offset_deg,
+            invert=section.invert,
+            sample_rate_hz=section.sample_rate_hz,
+            stale_after_s=section.stale_after_s,
+        )
     if quantity == "torque":
-        return NidaqAnalog(section.physical_channel, Nm_per_volt=section.Nm_per_volt, offset_v=section.offset_v,
-                           sample_rate_hz=section.sample_rate_hz, stale_after_s=section.stale_after_s)
-    return NidaqAnalog(section.physical_channel, volts_per_deg=section.volts_per_deg, offset_v=section.offset_v,
-                       sample_rate_hz=section.sample_rate_hz, stale_after_s=section.stale_after_s)
+        return NidaqAnalog(
+            section.physical_channel,
+            Nm_per_volt=section.Nm_per_volt,
+            offset_v=section.offset_v,
+            sample_rate_hz=section.sample_rate_hz,
+            stale_after_s=section.stale_after_s,
+        )
+    return NidaqAnalog(
+        section.physical_channel,
+        volts_per_deg=section.volts_per_deg,
+        offset_v=section.offset_v,
+        sample_rate_hz=section.sample_rate_hz,
+        stale_after_s=section.stale_after_s,
+    )

@@ -106,8 +106,17 @@ class LslSensor(_ReaderSensor):
         Timeout of each pull in the reader thread (and so the longest it takes to notice :meth:`close`) [s].
     """
 
-    def __init__(self, stream: str, *, channel: int = 0, unit: str = "deg", timeout_s: float = 2.0,
-                 stream_type: str | None = None, stale_after_s: float = 0.05, pull_timeout_s: float = 0.01) -> None:
+    def __init__(
+        self,
+        stream: str,
+        *,
+        channel: int = 0,
+        unit: str = "deg",
+        timeout_s: float = 2.0,
+        stream_type: str | None = None,
+        stale_after_s: float = 0.05,
+        pull_timeout_s: float = 0.01,
+    ) -> None:
         if unit not in UNITS:
             raise InputError(f"`unit` must be one of {', '.join(UNITS)}, got {unit!r}")
         if not (isinstance(channel, int) and channel >= 0):
@@ -153,8 +162,10 @@ class LslSensor(_ReaderSensor):
         pylsl = _pylsl()
         info = self._resolve(pylsl)
         if self.channel >= info.channel_count():
-            raise DeviceError(f"LSL stream {self.stream!r} has {info.channel_count()} channel(s); "
-                              f"channel {self.channel} (counting from 0) does not exist")
+            raise DeviceError(
+                f"LSL stream {self.stream!r} has {info.channel_count()} channel(s); "
+                f"channel {self.channel} (counting from 0) does not exist"
+            )
         if _format_name(info) not in _NUMERIC:
             raise DeviceError(f"LSL stream {self.stream!r} carries {_format_name(info)} samples, not numbers")
         inlet = pylsl.StreamInlet(info, max_buflen=1, recover=False)
@@ -176,19 +187,26 @@ class LslSensor(_ReaderSensor):
             deadline = time.monotonic() + self.timeout_s
             while True:
                 seen = resolver.results()
-                found = [i for i in seen if i.name() == self.stream
-                         and (self.stream_type is None or i.type() == self.stream_type)]
+                found = [
+                    i
+                    for i in seen
+                    if i.name() == self.stream and (self.stream_type is None or i.type() == self.stream_type)
+                ]
                 if len(found) > 1:
                     where = ", ".join(f"{i.hostname()}/{i.source_id() or i.uid()}" for i in found)
-                    raise DeviceError(f"{len(found)} LSL streams named {self.stream!r} are visible ({where}); "
-                                      "give `stream_type` or stop the other one")
+                    raise DeviceError(
+                        f"{len(found)} LSL streams named {self.stream!r} are visible ({where}); "
+                        "give `stream_type` or stop the other one"
+                    )
                 if found:
                     return found[0]
                 if time.monotonic() >= deadline:
                     visible = ", ".join(sorted(f"{i.name()!r} (type {i.type()!r})" for i in seen)) or "none"
                     kind = f" of type {self.stream_type!r}" if self.stream_type is not None else ""
-                    raise DeviceError(f"no LSL stream named {self.stream!r}{kind} visible within "
-                                      f"{self.timeout_s} s; visible: {visible}")
+                    raise DeviceError(
+                        f"no LSL stream named {self.stream!r}{kind} visible within "
+                        f"{self.timeout_s} s; visible: {visible}"
+                    )
                 time.sleep(0.05)
         finally:
             del resolver
@@ -240,10 +258,15 @@ class LslSensor(_ReaderSensor):
                     next_correction = time.monotonic() + 1.0
             except TimeoutError:
                 continue
-            except Exception as e:  # pylsl.LostError: the outlet is gone (no recovery, see the module doc)
+            except Exception as e:  # noqa: BLE001 - pylsl.LostError or any liblsl failure: the stream is gone (no recovery, see the module doc), reported as an event; the supervisor stops stimulation on the stale sample
                 with self._lock:
-                    self._events.append({"kind": "sensor_lost", "detail": f"LSL stream {self.stream!r} lost: "
-                                         f"{e!r}; no more samples", "t_host_s": time.monotonic()})
+                    self._events.append(
+                        {
+                            "kind": "sensor_lost",
+                            "detail": f"LSL stream {self.stream!r} lost: {e!r}; no more samples",
+                            "t_host_s": time.monotonic(),
+                        }
+                    )
                 return
             if not stamps:
                 continue
@@ -251,9 +274,15 @@ class LslSensor(_ReaderSensor):
             for stamp in stamps:
                 if stamp - last_stamp > max_step:
                     with self._lock:
-                        self._events.append({"kind": "sensor_gap", "detail": f"LSL stream {self.stream!r}: "
-                                             f"{stamp - last_stamp:.3f} s between samples (nominal "
-                                             f"{1.0 / self._srate:.4f} s)", "t_host_s": t_host})
+                        self._events.append(
+                            {
+                                "kind": "sensor_gap",
+                                "detail": f"LSL stream {self.stream!r}: "
+                                f"{stamp - last_stamp:.3f} s between samples (nominal "
+                                f"{1.0 / self._srate:.4f} s)",
+                                "t_host_s": t_host,
+                            }
+                        )
                 last_stamp = stamp
             with self._lock:
                 self._value = float(chunk[-1][ch]) * scale

@@ -22,12 +22,21 @@ from ..errors import InputError
 from ._reader import _ReaderSensor
 from .base import DeviceError, SensorSample
 
-__all__ = ["DRIVER_HINT", "INSTALL_HINT", "NidaqEncoder", "NidaqAnalog", "volts_to_angle_rad", "volts_to_torque_Nm",
-           "encoder_deg_to_angle_rad"]
+__all__ = [
+    "DRIVER_HINT",
+    "INSTALL_HINT",
+    "NidaqEncoder",
+    "NidaqAnalog",
+    "volts_to_angle_rad",
+    "volts_to_torque_Nm",
+    "encoder_deg_to_angle_rad",
+]
 
 #: How to install NI's driver (the package nidaqmx alone cannot reach a device).
-DRIVER_HINT = ("NI's NI-DAQmx driver (python -m nidaqmx installdriver, or NI's installer; on Linux only the "
-               "distributions and kernels NI supports)")
+DRIVER_HINT = (
+    "NI's NI-DAQmx driver (python -m nidaqmx installdriver, or NI's installer; on Linux only the "
+    "distributions and kernels NI supports)"
+)
 #: What to install for NI-DAQmx support.
 INSTALL_HINT = f'the Python package nidaqmx (pip install "fesmpc[nidaq]", or pip install nidaqmx) and {DRIVER_HINT}'
 
@@ -169,9 +178,11 @@ class _NidaqSensor(_ReaderSensor):
         try:
             self._configure(task, nidaqmx)
             task.timing.cfg_samp_clk_timing(
-                self.sample_rate_hz, source=self._timing_source(),
+                self.sample_rate_hz,
+                source=self._timing_source(),
                 sample_mode=nidaqmx.constants.AcquisitionType.CONTINUOUS,
-                samps_per_chan=max(1000, round(self.sample_rate_hz)))  # buffer: 1 s at least
+                samps_per_chan=max(1000, round(self.sample_rate_hz)),
+            )  # buffer: 1 s at least
             task.start()
         except nidaqmx.errors.Error as e:
             task.close()
@@ -218,8 +229,7 @@ class _NidaqSensor(_ReaderSensor):
         task = self._task
         while not self._stop.is_set():
             try:
-                self._store(task.read(number_of_samples_per_channel=self.samples_per_read,
-                                      timeout=self.read_timeout_s))
+                self._store(task.read(number_of_samples_per_channel=self.samples_per_read, timeout=self.read_timeout_s))
                 backlog = task.in_stream.avail_samp_per_chan
                 if backlog > 0:  # the thread fell behind: take the rest, so the newest sample is kept
                     self._store(task.read(number_of_samples_per_channel=backlog, timeout=0.0))
@@ -229,8 +239,13 @@ class _NidaqSensor(_ReaderSensor):
                 if self._stop.is_set():
                     return  # the task was closed under the read
                 with self._lock:
-                    self._events.append({"kind": "sensor_port", "detail": f"NI-DAQmx {self._what} stopped: {e}",
-                                         "t_host_s": time.monotonic()})
+                    self._events.append(
+                        {
+                            "kind": "sensor_port",
+                            "detail": f"NI-DAQmx {self._what} stopped: {e}",
+                            "t_host_s": time.monotonic(),
+                        }
+                    )
                 return
 
 
@@ -263,9 +278,18 @@ class NidaqEncoder(_NidaqSensor):
 
     quantity = "angle"
 
-    def __init__(self, counter: str, *, pulses_per_rev: int, offset_deg: float = 0.0, invert: bool = False,
-                 sample_rate_hz: float = 1000.0, sample_clock_source: str = "", stale_after_s: float = 0.05,
-                 samples_per_read: int | None = None) -> None:
+    def __init__(
+        self,
+        counter: str,
+        *,
+        pulses_per_rev: int,
+        offset_deg: float = 0.0,
+        invert: bool = False,
+        sample_rate_hz: float = 1000.0,
+        sample_clock_source: str = "",
+        stale_after_s: float = 0.05,
+        samples_per_read: int | None = None,
+    ) -> None:
         if not (isinstance(pulses_per_rev, int) and pulses_per_rev > 0):
             raise InputError(f"`pulses_per_rev` must be a positive integer, got {pulses_per_rev!r}")
         if not math.isfinite(offset_deg):
@@ -280,8 +304,13 @@ class NidaqEncoder(_NidaqSensor):
     def _configure(self, task: Any, nidaqmx: Any) -> None:
         c = nidaqmx.constants
         task.ci_channels.add_ci_ang_encoder_chan(
-            self.counter, decoding_type=c.EncoderType.X_4, zidx_enable=False, units=c.AngleUnits.DEGREES,
-            pulses_per_rev=self.pulses_per_rev, initial_angle=0.0)
+            self.counter,
+            decoding_type=c.EncoderType.X_4,
+            zidx_enable=False,
+            units=c.AngleUnits.DEGREES,
+            pulses_per_rev=self.pulses_per_rev,
+            initial_angle=0.0,
+        )
 
     def _timing_source(self) -> str:
         return self.sample_clock_source
@@ -317,13 +346,25 @@ class NidaqAnalog(_NidaqSensor):
         Samples per read of the device buffer (None: 2 ms worth) [-].
     """
 
-    def __init__(self, channel: str, *, volts_per_deg: float | None = None, Nm_per_volt: float | None = None,
-                 offset_v: float = 0.0, min_v: float = -10.0, max_v: float = 10.0, terminal: str = "default",
-                 sample_rate_hz: float = 1000.0, stale_after_s: float = 0.05,
-                 samples_per_read: int | None = None) -> None:
+    def __init__(
+        self,
+        channel: str,
+        *,
+        volts_per_deg: float | None = None,
+        Nm_per_volt: float | None = None,
+        offset_v: float = 0.0,
+        min_v: float = -10.0,
+        max_v: float = 10.0,
+        terminal: str = "default",
+        sample_rate_hz: float = 1000.0,
+        stale_after_s: float = 0.05,
+        samples_per_read: int | None = None,
+    ) -> None:
         if (volts_per_deg is None) == (Nm_per_volt is None):
-            raise InputError("give exactly one of `volts_per_deg` (a potentiometer) and `Nm_per_volt` "
-                             f"(a torque cell), got {volts_per_deg!r} and {Nm_per_volt!r}")
+            raise InputError(
+                "give exactly one of `volts_per_deg` (a potentiometer) and `Nm_per_volt` "
+                f"(a torque cell), got {volts_per_deg!r} and {Nm_per_volt!r}"
+            )
         gain = volts_per_deg if volts_per_deg is not None else Nm_per_volt
         if not (math.isfinite(gain) and gain != 0):
             raise InputError(f"the gain must be finite and non-zero, got {gain!r}")
@@ -331,8 +372,12 @@ class NidaqAnalog(_NidaqSensor):
             raise InputError(f"need finite `offset_v` and `min_v` < `max_v`, got {offset_v!r}, {min_v!r}, {max_v!r}")
         if terminal not in _TERMINALS:
             raise InputError(f"`terminal` must be one of {', '.join(_TERMINALS)}, got {terminal!r}")
-        super().__init__(f"{'potentiometer' if volts_per_deg is not None else 'torque cell'} on {channel}",
-                         sample_rate_hz, stale_after_s, samples_per_read)
+        super().__init__(
+            f"{'potentiometer' if volts_per_deg is not None else 'torque cell'} on {channel}",
+            sample_rate_hz,
+            stale_after_s,
+            samples_per_read,
+        )
         self.channel = channel
         self.volts_per_deg = volts_per_deg
         self.Nm_per_volt = Nm_per_volt
@@ -344,8 +389,12 @@ class NidaqAnalog(_NidaqSensor):
     def _configure(self, task: Any, nidaqmx: Any) -> None:
         c = nidaqmx.constants
         task.ai_channels.add_ai_voltage_chan(
-            self.channel, terminal_config=c.TerminalConfiguration[self.terminal.upper()], min_val=self.min_v,
-            max_val=self.max_v, units=c.VoltageUnits.VOLTS)
+            self.channel,
+            terminal_config=c.TerminalConfiguration[self.terminal.upper()],
+            min_val=self.min_v,
+            max_val=self.max_v,
+            units=c.VoltageUnits.VOLTS,
+        )
 
     def _convert(self, raw: float) -> float:
         if self.volts_per_deg is not None:

@@ -98,20 +98,23 @@ class StimulatorSection(StrictModel):
     current_limit_mA: float | None = Field(default=None, gt=0, allow_inf_nan=False)
 
     @model_validator(mode="after")
-    def _within_the_device(self) -> "StimulatorSection":
+    def _within_the_device(self) -> StimulatorSection:
         lim = DEVICE_LIMITS[self.device]
         if (self.channel is None) == (self.channels is None):
             raise ValueError("give exactly one of `channel` (one number) or `channels` (a list)")
         chans = self.channel_list
         lo, hi = lim.channels
         if any(not lo <= c <= hi for c in chans) or len(set(chans)) != len(chans):
-            raise ValueError(f"`channels` must be distinct channel numbers in [{lo}, {hi}] for the {lim.name}, "
-                             f"got {chans}")
+            raise ValueError(
+                f"`channels` must be distinct channel numbers in [{lo}, {hi}] for the {lim.name}, got {chans}"
+            )
         _check_range("pulse_width_us", self.pulse_width_us, lim.pulse_width_us, lim.name, "us")
         _check_range("frequency_hz", self.frequency_hz, lim.frequency_hz, lim.name, "Hz")
         if self.current_limit_mA is not None and self.current_limit_mA > lim.current_max_mA:
-            raise ValueError(f"`current_limit_mA` must be at most the {lim.name}'s {lim.current_max_mA:g} mA, "
-                             f"got {self.current_limit_mA:g}")
+            raise ValueError(
+                f"`current_limit_mA` must be at most the {lim.name}'s {lim.current_max_mA:g} mA, "
+                f"got {self.current_limit_mA:g}"
+            )
         return self
 
     @property
@@ -160,7 +163,7 @@ class SensorSection(StrictModel):
     stale_after_s: float = Field(default=0.05, gt=0.0, le=1.0, allow_inf_nan=False)
 
     @model_validator(mode="after")
-    def _fields_of_the_device(self) -> "SensorSection":
+    def _fields_of_the_device(self) -> SensorSection:
         # (a serial encoder's port is checked by the file: a torque field on the angle's encoder has none)
         need = {"serial-encoder": (), "lsl": ("stream",), "nidaq": ("physical_channel", "kind")}[self.device]
         for name in need:
@@ -184,7 +187,7 @@ class _RigFileModel(StrictModel):
     realtime: RealtimeSection = Field(default_factory=RealtimeSection)
 
     @model_validator(mode="after")
-    def _sensor_fields(self) -> "_RigFileModel":
+    def _sensor_fields(self) -> _RigFileModel:
         if self.angle is not None:
             a = self.angle
             if a.device == "serial-encoder" and a.port is None:
@@ -202,10 +205,12 @@ class _RigFileModel(StrictModel):
             if t.device == "lsl" and t.unit not in (None, "Nm"):
                 raise ValueError("`torque.unit` must be 'Nm' for an LSL torque stream")
             if t.device == "nidaq" and (t.kind != "analog" or not t.Nm_per_volt):
-                raise ValueError("a torque cell on NI-DAQmx needs `kind = \"analog\"` and a non-zero `Nm_per_volt`")
+                raise ValueError('a torque cell on NI-DAQmx needs `kind = "analog"` and a non-zero `Nm_per_volt`')
             if t.device == "serial-encoder" and (self.angle is None or self.angle.device != "serial-encoder"):
-                raise ValueError("`torque.device = \"serial-encoder\"` reads the torque field of the angle's "
-                                 "serial encoder: `angle.device` must be \"serial-encoder\" too")
+                raise ValueError(
+                    '`torque.device = "serial-encoder"` reads the torque field of the angle\'s '
+                    'serial encoder: `angle.device` must be "serial-encoder" too'
+                )
             if t.device == "serial-encoder" and not t.Nm_per_count:
                 raise ValueError("`torque.Nm_per_count` (non-zero) is required for the serial encoder's torque field")
         return self
@@ -238,8 +243,10 @@ class RigFile:
     def require_angle(self) -> SensorSection:
         """The ``[angle]`` table, or a :class:`RigFileError` saying that a session needs one."""
         if self.angle is None:
-            raise RigFileError(f"invalid rig file {self.source}:\n  field `angle`: missing required table "
-                               "(a session needs an angle sensor; only stim-check runs without one)")
+            raise RigFileError(
+                f"invalid rig file {self.source}:\n  field `angle`: missing required table "
+                "(a session needs an angle sensor; only stim-check runs without one)"
+            )
         return self.angle
 
     def current_limit_mA(self, participant_limit_mA: float) -> float:

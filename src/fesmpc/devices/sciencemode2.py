@@ -56,9 +56,27 @@ __all__ = [
     "encode_single_pulse",
     "RehaStim2",
     # re-exported from sciencemode2_frames
-    "Command", "StimulationMode", "ACK_RESULTS", "STIMULATION_ERRORS", "ack_result", "describe_result",
-    "decode_stimulation_mode", "decode_stimulation_error", "START", "STOP", "ESCAPE", "KEY", "MAX_DATA_BYTES",
-    "ScienceMode2Error", "Packet", "crc8", "stuff", "unstuff", "encode_frame", "decode_frame", "FrameDecoder",
+    "Command",
+    "StimulationMode",
+    "ACK_RESULTS",
+    "STIMULATION_ERRORS",
+    "ack_result",
+    "describe_result",
+    "decode_stimulation_mode",
+    "decode_stimulation_error",
+    "START",
+    "STOP",
+    "ESCAPE",
+    "KEY",
+    "MAX_DATA_BYTES",
+    "ScienceMode2Error",
+    "Packet",
+    "crc8",
+    "stuff",
+    "unstuff",
+    "encode_frame",
+    "decode_frame",
+    "FrameDecoder",
 ]
 
 
@@ -80,6 +98,7 @@ def _port_errors() -> tuple[type[BaseException], ...]:
     errors: list[type[BaseException]] = [OSError, ValueError, TypeError]
     try:
         import termios
+
         errors.append(termios.error)
     except ImportError:  # not on Windows
         pass
@@ -105,8 +124,10 @@ def main_interval_code(period_ms: float) -> int:
     """
     code = round((period_ms - 1.0) / 0.5) if math.isfinite(period_ms) else -1
     if not _MAIN_CODE[0] <= code <= _MAIN_CODE[1]:
-        raise InputError(f"RehaStim 2: main stimulation interval must be in [8, 1025] ms (frequency "
-                         f"[0.976, 125] Hz), got {period_ms!r} ms")
+        raise InputError(
+            f"RehaStim 2: main stimulation interval must be in [8, 1025] ms (frequency "
+            f"[0.976, 125] Hz), got {period_ms!r} ms"
+        )
     return code
 
 
@@ -144,8 +165,10 @@ def _pulse_width(pulse_width_us: float) -> int:
     pw = float(pulse_width_us)
     lo, hi = _PULSE_WIDTH_US
     if not (math.isfinite(pw) and lo <= pw <= hi and pw == round(pw)):
-        raise InputError(f"RehaStim 2: pulse_width_us must be a whole number of microseconds in [{lo}, {hi}] "
-                         f"us, got {pulse_width_us!r}")
+        raise InputError(
+            f"RehaStim 2: pulse_width_us must be a whole number of microseconds in [{lo}, {hi}] "
+            f"us, got {pulse_width_us!r}"
+        )
     return int(pw)
 
 
@@ -176,8 +199,9 @@ def encode_init_ack(result: int = 0) -> bytes:
     return bytes((result & 0xFF,))
 
 
-def encode_init_channel_list_mode(channels: Sequence[int], period_ms: float, *,
-                                  inter_pulse_interval_ms: float = 8.0) -> bytes:
+def encode_init_channel_list_mode(
+    channels: Sequence[int], period_ms: float, *, inter_pulse_interval_ms: float = 8.0
+) -> bytes:
     """Data of an InitChannelListMode (section 4.3), continuous mode, single pulses, no low-frequency
     channels, fixed 1.5 ms channel slots.
 
@@ -205,8 +229,10 @@ def encode_init_channel_list_mode(channels: Sequence[int], period_ms: float, *,
     code = main_interval_code(period_ms)
     ipi = round((inter_pulse_interval_ms - 1.5) / 0.5) if math.isfinite(inter_pulse_interval_ms) else -1
     if not (_INTER_PULSE_CODE[0] <= ipi <= _INTER_PULSE_CODE[1] and ipi * 0.5 + 1.5 <= main_interval_ms(code)):
-        raise InputError(f"RehaStim 2: inter_pulse_interval_ms must be in [8, 129] ms and not above the main "
-                         f"interval {main_interval_ms(code):g} ms, got {inter_pulse_interval_ms!r}")
+        raise InputError(
+            f"RehaStim 2: inter_pulse_interval_ms must be in [8, 129] ms and not above the main "
+            f"interval {main_interval_ms(code):g} ms, got {inter_pulse_interval_ms!r}"
+        )
     return bytes((0, _mask(chans), 0, ipi, code >> 8, code & 0xFF, 0))
 
 
@@ -299,8 +325,7 @@ class RehaStim2:
     current_step_mA = 2.0
     watchdog_s = 1.2
 
-    def __init__(self, port: Any, *, ack_timeout_s: float = 0.1,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, port: Any, *, ack_timeout_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
         if not (isinstance(ack_timeout_s, (int, float)) and 0.0 < ack_timeout_s <= 1.0):
             raise InputError(f"RehaStim 2: ack_timeout_s must be in (0, 1] s, got {ack_timeout_s!r}")
         self.ack_timeout_s = float(ack_timeout_s)
@@ -326,8 +351,10 @@ class RehaStim2:
     def _open(self, url: str) -> Any:
         try:
             import serial
-            return serial.serial_for_url(url, baudrate=460800, bytesize=8, parity="E", stopbits=1, timeout=0,
-                                         write_timeout=self.ack_timeout_s)
+
+            return serial.serial_for_url(
+                url, baudrate=460800, bytesize=8, parity="E", stopbits=1, timeout=0, write_timeout=self.ack_timeout_s
+            )
         except ImportError as exc:
             raise self._fault("port", f"RehaStim 2: opening {url} needs pyserial ({exc})") from exc
         except _PORT_ERRORS as exc:
@@ -386,7 +413,7 @@ class RehaStim2:
             kind, text = decode_stimulation_error(packet) if packet.data else ("module", "stimulation error")
             self._settings = None  # the device has stopped and is back in start mode (section 1.3)
             chans = self._channels
-            where = (f" on channel{'s' if len(chans) > 1 else ''} {', '.join(map(str, chans))}" if chans else "")
+            where = f" on channel{'s' if len(chans) > 1 else ''} {', '.join(map(str, chans))}" if chans else ""
             raise self._fault(kind, f"RehaStim 2: {text}{where}", chans[0] if len(chans) == 1 else None)
         if packet.command == Command.Init:
             self.device_version = packet.data[0] if packet.data else None
@@ -421,8 +448,11 @@ class RehaStim2:
                 self._unsolicited(packet)
             remaining = deadline - self._clock()
             if remaining <= 0.0:
-                raise self._fault("no_ack", f"RehaStim 2 on {self.port_name} did not acknowledge {command.name} "
-                                            f"within {self.ack_timeout_s * 1e3:.0f} ms")
+                raise self._fault(
+                    "no_ack",
+                    f"RehaStim 2 on {self.port_name} did not acknowledge {command.name} "
+                    f"within {self.ack_timeout_s * 1e3:.0f} ms",
+                )
             self._read(min(remaining, 0.02))
 
     def _command(self, command: Command, data: bytes = b"", check: bool = True) -> int:
@@ -459,10 +489,15 @@ class RehaStim2:
             now = self._clock()
             if now - t0 >= HANDSHAKE_S:
                 self._connected = False
-                what = ("sent nothing" if not heard and self.decoder.errors == errors0
-                        else "sent no Init and did not answer GetStimulationMode")
-                raise self._fault("no_ack", f"RehaStim 2 on {self.port_name} {what} within {HANDSHAKE_S:g} s "
-                                            "(unplugged or switched off?)")
+                what = (
+                    "sent nothing"
+                    if not heard and self.decoder.errors == errors0
+                    else "sent no Init and did not answer GetStimulationMode"
+                )
+                raise self._fault(
+                    "no_ack",
+                    f"RehaStim 2 on {self.port_name} {what} within {HANDSHAKE_S:g} s (unplugged or switched off?)",
+                )
             if probe is None and now >= probe_at:
                 probe = self._send(Command.GetStimulationMode)
             next_event = t0 + HANDSHAKE_S if probe is not None else probe_at
@@ -496,8 +531,9 @@ class RehaStim2:
         code = main_interval_code(1000.0 / f)
         limit = float(settings.current_limit_mA)
         if not (math.isfinite(limit) and 0.0 <= limit <= CURRENT_MAX_MA):
-            raise InputError(f"RehaStim 2: current_limit_mA must be in [0, {CURRENT_MAX_MA:g}] mA, got "
-                             f"{settings.current_limit_mA!r}")
+            raise InputError(
+                f"RehaStim 2: current_limit_mA must be in [0, {CURRENT_MAX_MA:g}] mA, got {settings.current_limit_mA!r}"
+            )
         init_data = encode_init_channel_list_mode(chans, main_interval_ms(code))
         start_data = encode_start_channel_list_mode(settings.pulse_width_us, (0.0,) * len(chans))
 
@@ -526,8 +562,10 @@ class RehaStim2:
             raise ScienceMode2Error("RehaStim 2: update() before initialise() (or after a stop or a fault)")
         currents = tuple(currents_mA)
         if len(currents) != len(settings.channels):
-            raise InputError(f"RehaStim 2: currents_mA must have {len(settings.channels)} entries (channels "
-                             f"{settings.channels}), got {len(currents)}")
+            raise InputError(
+                f"RehaStim 2: currents_mA must have {len(settings.channels)} entries (channels "
+                f"{settings.channels}), got {len(currents)}"
+            )
         for ch, cur in zip(settings.channels, currents, strict=True):
             _current(cur, f"currents_mA (channel {ch})", float(settings.current_limit_mA))
         self.poll()  # a fault the device already reported stops here, before anything is sent

@@ -114,8 +114,14 @@ class StimulationMode(IntEnum):
 
 
 #: Result byte of an acknowledgement (signed), and its meaning (sections 4.1–4.3 and 5.1).
-ACK_RESULTS: dict[int, str] = {0: "ok", -1: "transfer error", -2: "parameter error", -3: "wrong mode",
-                               -5: "incompatible protocol version", -8: "busy"}
+ACK_RESULTS: dict[int, str] = {
+    0: "ok",
+    -1: "transfer error",
+    -2: "parameter error",
+    -3: "wrong mode",
+    -5: "incompatible protocol version",
+    -8: "busy",
+}
 #: Error byte of a StimulationError packet (signed) -> (fault kind, meaning) (section 4.3).
 STIMULATION_ERRORS: dict[int, tuple[str, str]] = {
     -1: ("emergency_switch", "emergency switch pressed or not connected"),
@@ -198,8 +204,6 @@ def decode_stimulation_error(packet: Packet) -> tuple[str, str]:
     """
     code = ack_result(packet)
     return STIMULATION_ERRORS.get(code, ("module", f"stimulation error {code}"))
-
-
 
 
 def crc8(data: bytes) -> int:
@@ -336,7 +340,7 @@ def _parse_at(buf: bytes | bytearray, i: int) -> tuple[int, Packet | None, int, 
     if not 2 <= length <= _MAX_STUFFED:
         return _BAD, None, i, f"length {length} outside [2, {_MAX_STUFFED}]"
     p0, p1 = i + _HEADER, i + _HEADER + length
-    payload = bytes(buf[p0:min(p1, n)])
+    payload = bytes(buf[p0 : min(p1, n)])
     if p1 >= n:  # incomplete: fail early if what has come cannot begin a stuffed payload
         body = payload[:-1] if payload.endswith(bytes((ESCAPE,))) else payload  # an escape awaiting its value
         prefix, reason = _unstuff(body)

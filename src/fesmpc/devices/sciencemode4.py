@@ -147,8 +147,9 @@ class P24:
     def __init__(self, port: str, ack_timeout_s: float = 0.1, *, device_stops_on_error: bool = False) -> None:
         if not isinstance(port, str) or not port:
             raise InputError(f"`port` must be a non-empty serial port path, got {port!r}")
-        if not (isinstance(ack_timeout_s, (int, float)) and math.isfinite(ack_timeout_s)
-                and 0.01 <= ack_timeout_s <= 1.0):
+        if not (
+            isinstance(ack_timeout_s, (int, float)) and math.isfinite(ack_timeout_s) and 0.01 <= ack_timeout_s <= 1.0
+        ):
             raise InputError(f"`ack_timeout_s` must be in [0.01, 1] s for the P24, got {ack_timeout_s!r}")
         self.port = port
         self.ack_timeout_s = float(ack_timeout_s)
@@ -226,11 +227,16 @@ class P24:
             elif status.stim_status in (StimStatus.MID_LEVEL_INITIALIZED, StimStatus.MID_LEVEL_RUNNING):
                 self._call("Ml_stop", self._mid.stop)
             self.device_id = self._call("GetDeviceId", self._device.get_layer_general().get_device_id)
-            self.firmware_version = self._call("GetExtendedVersion",
-                                               self._device.get_layer_general().get_version).firmware_version
+            self.firmware_version = self._call(
+                "GetExtendedVersion", self._device.get_layer_general().get_version
+            ).firmware_version
             self._call("Ml_init", lambda: self._mid.init(self.device_stops_on_error))
-            self._indices, self._pulse_width_us, self._period_ms, self._limit_mA = \
-                indices, width_us, period_ms, limit_mA
+            self._indices, self._pulse_width_us, self._period_ms, self._limit_mA = (
+                indices,
+                width_us,
+                period_ms,
+                limit_mA,
+            )
             zero = tuple(0.0 for _ in indices)
             self._commanded = zero
             self._call("Ml_update", lambda: self._mid.update(self._configuration(zero)))
@@ -352,43 +358,64 @@ class P24:
     # ------------------------------------------------------------------ checks
     def _check_settings(self, settings: StimulationSettings) -> tuple[tuple[int, ...], int, int, float]:
         chans = tuple(settings.channels) if isinstance(settings.channels, (tuple, list)) else None
-        if (not chans or any(isinstance(c, bool) or not isinstance(c, int) or not 1 <= c <= 8 for c in chans)
-                or len(set(chans)) != len(chans)):
-            raise InputError(f"`channels` must be distinct channel numbers in [1, 8] for the P24, got "
-                             f"{settings.channels!r}")
+        if (
+            not chans
+            or any(isinstance(c, bool) or not isinstance(c, int) or not 1 <= c <= 8 for c in chans)
+            or len(set(chans)) != len(chans)
+        ):
+            raise InputError(
+                f"`channels` must be distinct channel numbers in [1, 8] for the P24, got {settings.channels!r}"
+            )
         width = settings.pulse_width_us
-        if not (isinstance(width, (int, float)) and math.isfinite(width) and 1 <= width <= self.point_max_us
-                and _is_step(width, 1.0)):
-            raise InputError(f"`pulse_width_us` must be a whole number of microseconds in [1, "
-                             f"{self.point_max_us}] us (per phase) for the P24, got {width!r}")
+        if not (
+            isinstance(width, (int, float))
+            and math.isfinite(width)
+            and 1 <= width <= self.point_max_us
+            and _is_step(width, 1.0)
+        ):
+            raise InputError(
+                f"`pulse_width_us` must be a whole number of microseconds in [1, "
+                f"{self.point_max_us}] us (per phase) for the P24, got {width!r}"
+            )
         freq = settings.frequency_hz
         lo, hi = self.frequency_range_hz
         if not (isinstance(freq, (int, float)) and math.isfinite(freq) and lo <= freq <= hi):
             raise InputError(f"`frequency_hz` must be in [{lo:g}, {hi:g}] Hz for the P24, got {freq!r}")
         limit = settings.current_limit_mA
         if not (isinstance(limit, (int, float)) and math.isfinite(limit) and 0.0 < limit <= self.current_max_mA):
-            raise InputError(f"`current_limit_mA` must be in (0, {self.current_max_mA:g}] mA for the P24, got "
-                             f"{limit!r}")
+            raise InputError(
+                f"`current_limit_mA` must be in (0, {self.current_max_mA:g}] mA for the P24, got {limit!r}"
+            )
         width_us = round(width)
         period_ms = max(1, math.floor(1000.0 / freq + 0.5))
         if 2 * width_us > 1000 * period_ms:
-            raise InputError(f"`pulse_width_us` must be in [1, {500 * period_ms}] us at `frequency_hz` "
-                             f"{freq:g} Hz: both phases ({2 * width_us} us) must fit in the P24's period "
-                             f"({period_ms} ms), got {width!r}")
+            raise InputError(
+                f"`pulse_width_us` must be in [1, {500 * period_ms}] us at `frequency_hz` "
+                f"{freq:g} Hz: both phases ({2 * width_us} us) must fit in the P24's period "
+                f"({period_ms} ms), got {width!r}"
+            )
         return tuple(c - 1 for c in chans), width_us, period_ms, float(limit)
 
     def _check_currents(self, currents_mA: tuple[float, ...]) -> tuple[float, ...]:
         values = tuple(currents_mA)
         channels = tuple(i + 1 for i in self._indices)
         if len(values) != len(channels):
-            raise InputError(f"`currents_mA` must have one current per channel ({len(channels)} for channels "
-                             f"{channels}), got {len(values)}")
+            raise InputError(
+                f"`currents_mA` must have one current per channel ({len(channels)} for channels "
+                f"{channels}), got {len(values)}"
+            )
         for pos, value in enumerate(values):
-            if not (isinstance(value, (int, float)) and math.isfinite(value)
-                    and 0.0 <= value <= self._limit_mA and _is_step(value, self.current_step_mA)):
-                raise InputError(f"`currents_mA[{pos}]` (channel {channels[pos]}) must be in [0, "
-                                 f"{self._limit_mA:g}] mA (the current limit) in {self.current_step_mA:g} mA "
-                                 f"steps, got {value!r}")
+            if not (
+                isinstance(value, (int, float))
+                and math.isfinite(value)
+                and 0.0 <= value <= self._limit_mA
+                and _is_step(value, self.current_step_mA)
+            ):
+                raise InputError(
+                    f"`currents_mA[{pos}]` (channel {channels[pos]}) must be in [0, "
+                    f"{self._limit_mA:g}] mA (the current limit) in {self.current_step_mA:g} mA "
+                    f"steps, got {value!r}"
+                )
         return tuple(round(float(v) / self.current_step_mA) * self.current_step_mA for v in values)
 
     # ------------------------------------------------------------------ device I/O
@@ -397,17 +424,20 @@ class P24:
         config: list[MidLevelChannelConfiguration | None] = [None] * 8
         for index, current in zip(self._indices, currents_mA):
             config[index] = MidLevelChannelConfiguration(
-                is_active=True, ramp=0, period_in_ms=self._period_ms,
-                points=[ChannelPoint(self._pulse_width_us, current), ChannelPoint(self._pulse_width_us, -current)])
+                is_active=True,
+                ramp=0,
+                period_in_ms=self._period_ms,
+                points=[ChannelPoint(self._pulse_width_us, current), ChannelPoint(self._pulse_width_us, -current)],
+            )
         return config
 
     def _pull_states(self) -> None:
-        ack = self._call("Ml_get_current_data",
-                         lambda: self._mid.send_packet_and_wait(PacketMidLevelGetCurrentData()))
+        ack = self._call("Ml_get_current_data", lambda: self._mid.send_packet_and_wait(PacketMidLevelGetCurrentData()))
         self._last_pull = time.monotonic()
         if not isinstance(ack, PacketMidLevelGetCurrentDataAck):
-            raise self._fault("protocol", f"{self._where()}: Ml_get_current_data was answered with "
-                                          f"{type(ack).__name__}")
+            raise self._fault(
+                "protocol", f"{self._where()}: Ml_get_current_data was answered with {type(ack).__name__}"
+            )
         for index, commanded in zip(self._indices, self._commanded):
             state = ack.channel_error[index]
             if state not in _CHANNEL_FAULTS:
@@ -423,8 +453,9 @@ class P24:
         if result in _CHANNEL_FAULTS and result in ack.channel_error:
             return  # the overall result repeats a channel state ignored above
         kind = _CHANNEL_FAULTS[result][0] if result in _CHANNEL_FAULTS else "error_ack"
-        raise self._fault(kind, f"{self._where()}: Ml_get_current_data answered {result.name} "
-                                f"(no channel state explains it)")
+        raise self._fault(
+            kind, f"{self._where()}: Ml_get_current_data answered {result.name} (no channel state explains it)"
+        )
 
     def _open_port(self) -> None:
         try:
@@ -442,8 +473,9 @@ class P24:
         try:
             return loop.run_until_complete(asyncio.wait_for(make(), self.ack_timeout_s))
         except TimeoutError as err:  # asyncio.TimeoutError is TimeoutError since 3.11
-            raise self._fault("no_ack", f"{self._where()} did not answer {what} within "
-                                        f"{self.ack_timeout_s * 1000:.0f} ms") from err
+            raise self._fault(
+                "no_ack", f"{self._where()} did not answer {what} within {self.ack_timeout_s * 1000:.0f} ms"
+            ) from err
         except _PortFailure as err:
             raise self._fault("port", f"{self._where()}: {what}: {err}") from err
         except ProtocolError as err:
@@ -452,8 +484,9 @@ class P24:
                 raise self._fault("no_ack", f"{self._where()} did not answer {what}: {text}") from err
             raise self._fault("error_ack", f"{self._where()} refused {what}: {text}") from err
         except (ValueError, KeyError, IndexError) as err:  # an answer the library could not decode
-            raise self._fault("protocol", f"{self._where()}: undecodable answer to {what}: "
-                                          f"{type(err).__name__}: {err}") from err
+            raise self._fault(
+                "protocol", f"{self._where()}: undecodable answer to {what}: {type(err).__name__}: {err}"
+            ) from err
         finally:
             self._cancel_leftovers(loop)
 
@@ -473,8 +506,10 @@ class P24:
     def _check_thread(self) -> None:
         me = threading.get_ident()
         if self._owner is not None and self._owner != me:
-            raise DeviceError(f"{self._where()} is owned by thread {self._owner}; called from thread {me} "
-                              f"(one thread must own the port)")
+            raise DeviceError(
+                f"{self._where()} is owned by thread {self._owner}; called from thread {me} "
+                f"(one thread must own the port)"
+            )
 
     def _enter(self) -> None:
         self._check_thread()
@@ -483,8 +518,10 @@ class P24:
         except RuntimeError:
             pass
         else:
-            raise DeviceError(f"{self._where()}: called from inside a running asyncio event loop; call it from "
-                              f"a plain thread (it runs the library on its own loop)")
+            raise DeviceError(
+                f"{self._where()}: called from inside a running asyncio event loop; call it from "
+                f"a plain thread (it runs the library on its own loop)"
+            )
         if self._loop is None:
             self._loop = asyncio.new_event_loop()
             self._owner = threading.get_ident()

@@ -21,8 +21,10 @@ from ._crc import crc16_xmodem
 try:  # POSIX: a failed tcflush raises termios.error, which is not an OSError
     from termios import error as _TermiosError
 except ImportError:  # pragma: no cover - Windows
+
     class _TermiosError(Exception):  # type: ignore[no-redef]
         """Stand-in where there is no termios."""
+
 
 __all__ = ["sm4_frame_is_valid"]
 
@@ -30,6 +32,7 @@ _T = TypeVar("_T")
 
 #: Errors a serial port raises when it fails (unplugged, I/O error, closed under us, write timeout).
 _SERIAL_ERRORS = (serial.SerialException, OSError, _TermiosError)
+
 
 class _PortFailure(Exception):
     """The serial port failed inside a library call (raised by :class:`_BoundedSerialConnection`)."""
@@ -96,8 +99,8 @@ class _StrictPacketBuffer(PacketBuffer):
             if found is None:
                 return None
             start, stop = found
-            frame = self._buffer[start:stop + 1]
-            self._buffer = self._buffer[stop + 1:]
+            frame = self._buffer[start : stop + 1]
+            self._buffer = self._buffer[stop + 1 :]
             if not sm4_frame_is_valid(frame):
                 self.rejected += 1
                 continue

@@ -13,8 +13,9 @@ import contextlib
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from ..errors import InputError
 from ..model import Participant
@@ -91,17 +92,27 @@ class StimCheckResult:
         """One line for the operator."""
         if self.fault is not None:
             return f"{self.device}: {self.fault['detail']}; stimulation stopped" + (
-                "" if self.stop_acknowledged else " (the stop was not acknowledged: the device's watchdog stops it)")
+                "" if self.stop_acknowledged else " (the stop was not acknowledged: the device's watchdog stops it)"
+            )
         if not self.stop_acknowledged:
             return f"{self.device}: stimulated {self.stimulated_s:.1f} s but the stop was not acknowledged"
-        return (f"{self.device}: {self.sent_mA:g} mA for {self.stimulated_s:.1f} s, "
-                f"{self.updates_acknowledged} command(s) acknowledged, period {self.stimulation_period_s * 1e3:.1f} ms,"
-                " stop acknowledged")
+        return (
+            f"{self.device}: {self.sent_mA:g} mA for {self.stimulated_s:.1f} s, "
+            f"{self.updates_acknowledged} command(s) acknowledged, period {self.stimulation_period_s * 1e3:.1f} ms,"
+            " stop acknowledged"
+        )
 
 
-def stim_check(rig: RigFile, participant: Participant, current_mA: float, duration_s: float, *,
-               protocol: StimulatorProtocol | None = None, start_timeout_s: float = 1.9,
-               clock: Callable[[], float] = time.monotonic) -> StimCheckResult:
+def stim_check(
+    rig: RigFile,
+    participant: Participant,
+    current_mA: float,
+    duration_s: float,
+    *,
+    protocol: StimulatorProtocol | None = None,
+    start_timeout_s: float = 1.9,
+    clock: Callable[[], float] = time.monotonic,
+) -> StimCheckResult:
     """Stimulate at ``current_mA`` for ``duration_s`` and report what the device acknowledged.
 
     Parameters
@@ -131,16 +142,20 @@ def stim_check(rig: RigFile, participant: Participant, current_mA: float, durati
     """
     limit = rig.current_limit_mA(participant.stimulation.I_max_mA)
     if not 0.0 < current_mA <= limit:
-        raise InputError(f"`current_mA` must be in (0, {limit:g}] mA (the hard limit of participant "
-                         f"{participant.name} and this rig), got {current_mA:g}; nothing was sent")
+        raise InputError(
+            f"`current_mA` must be in (0, {limit:g}] mA (the hard limit of participant "
+            f"{participant.name} and this rig), got {current_mA:g}; nothing was sent"
+        )
     if not 0.0 < duration_s <= 600.0:
         raise InputError(f"`duration_s` must be in (0, 600] s, got {duration_s:g}")
     if protocol is None:
         protocol = open_stimulator(rig)
     sent = quantise_current(current_mA, protocol.current_step_mA, limit)
     if sent <= 0.0:
-        raise InputError(f"`current_mA` {current_mA:g} mA is below the {protocol.name}'s {protocol.current_step_mA:g} "
-                         "mA step: it would stimulate at 0 mA; nothing was sent")
+        raise InputError(
+            f"`current_mA` {current_mA:g} mA is below the {protocol.name}'s {protocol.current_step_mA:g} "
+            "mA step: it would stimulate at 0 mA; nothing was sent"
+        )
     io = StimulatorIO(protocol, settings_for(rig, participant), start_timeout_s=start_timeout_s, clock=clock)
     fault: DeviceFault | None = None
     stimulated = 0.0
@@ -159,7 +174,14 @@ def stim_check(rig: RigFile, participant: Participant, current_mA: float, durati
             io.close()
     fault = fault or io.fault
     return StimCheckResult(
-        ok=fault is None and io.stop_acknowledged, device=protocol.name, requested_mA=float(current_mA),
-        sent_mA=sent, stimulation_period_s=io.period_s, updates_acknowledged=io.stats.updates,
-        keepalives=io.stats.keepalives, stimulated_s=stimulated, stop_acknowledged=io.stop_acknowledged,
-        fault=None if fault is None else {"kind": fault.kind, "detail": fault.detail, "channel": fault.channel})
+        ok=fault is None and io.stop_acknowledged,
+        device=protocol.name,
+        requested_mA=float(current_mA),
+        sent_mA=sent,
+        stimulation_period_s=io.period_s,
+        updates_acknowledged=io.stats.updates,
+        keepalives=io.stats.keepalives,
+        stimulated_s=stimulated,
+        stop_acknowledged=io.stop_acknowledged,
+        fault=None if fault is None else {"kind": fault.kind, "detail": fault.detail, "channel": fault.channel},
+    )

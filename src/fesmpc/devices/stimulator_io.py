@@ -23,8 +23,8 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from ..errors import InputError
 from .base import DeviceError, DeviceFault, DeviceFaultError, StimulationSettings, StimulatorProtocol, quantise_current
@@ -97,8 +97,10 @@ class StimulatorIO:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if not 0.0 < keepalive_s <= min(0.5, protocol.watchdog_s / 3):
-            raise InputError(f"`keepalive_s` must be in (0, {min(0.5, protocol.watchdog_s / 3):g}] s for "
-                             f"{protocol.name} (watchdog {protocol.watchdog_s:g} s), got {keepalive_s!r}")
+            raise InputError(
+                f"`keepalive_s` must be in (0, {min(0.5, protocol.watchdog_s / 3):g}] s for "
+                f"{protocol.name} (watchdog {protocol.watchdog_s:g} s), got {keepalive_s!r}"
+            )
         if not 0.0 < poll_s <= 0.01:
             raise InputError(f"`poll_s` must be in (0, 0.01] s (one control period), got {poll_s!r}")
         self.protocol = protocol
@@ -142,8 +144,13 @@ class StimulatorIO:
         self._thread.start()
         if not self._ready.wait(self.start_timeout_s):
             self.close()
-            raise DeviceFaultError(DeviceFault("no_ack", f"{self.protocol.name} did not initialise within "
-                                                         f"{self.start_timeout_s:g} s", t_s=self._clock()))
+            raise DeviceFaultError(
+                DeviceFault(
+                    "no_ack",
+                    f"{self.protocol.name} did not initialise within {self.start_timeout_s:g} s",
+                    t_s=self._clock(),
+                )
+            )
         if self._start_error is not None:
             self.close()
             err = self._start_error
@@ -161,13 +168,19 @@ class StimulatorIO:
             Current per configured channel [mA] (a single value: the same on every channel); NaN or <= 0 is
             off.
         """
-        values = (currents_mA,) * len(self.settings.channels) if isinstance(currents_mA, (int, float)) \
+        values = (
+            (currents_mA,) * len(self.settings.channels)
+            if isinstance(currents_mA, (int, float))
             else tuple(currents_mA)
+        )
         if len(values) != len(self.settings.channels):
-            raise InputError(f"expected {len(self.settings.channels)} currents (one per channel "
-                             f"{self.settings.channels}), got {len(values)}")
-        q = tuple(quantise_current(float(v), self.protocol.current_step_mA, self.settings.current_limit_mA)
-                  for v in values)
+            raise InputError(
+                f"expected {len(self.settings.channels)} currents (one per channel "
+                f"{self.settings.channels}), got {len(values)}"
+            )
+        q = tuple(
+            quantise_current(float(v), self.protocol.current_step_mA, self.settings.current_limit_mA) for v in values
+        )
         with self._cv:
             if q != self._wanted:
                 if self._pending:
@@ -304,8 +317,9 @@ class StimulatorIO:
             self.fault = err.fault
         except BaseException as err:  # noqa: BLE001 - any failure of the I/O thread is a device fault
             kind = "port" if isinstance(err, OSError) else "protocol"  # unplugged, or the driver refused / broke
-            self.fault = DeviceFault(kind, f"{self.protocol.name}: I/O thread failed: {type(err).__name__}: {err}",
-                                     t_s=self._clock())
+            self.fault = DeviceFault(
+                kind, f"{self.protocol.name}: I/O thread failed: {type(err).__name__}: {err}", t_s=self._clock()
+            )
         finally:
             self.stop_acknowledged = self._safe_stop()
             self._safe_close()
@@ -316,8 +330,9 @@ class StimulatorIO:
             self.protocol.stop()
         except BaseException as err:  # noqa: BLE001 - the stop is tried on every way out; its failure is reported
             if self.fault is None and not self._closing:
-                self.fault = DeviceFault("no_ack", f"{self.protocol.name}: stop not acknowledged: {err}",
-                                         t_s=self._clock())
+                self.fault = DeviceFault(
+                    "no_ack", f"{self.protocol.name}: stop not acknowledged: {err}", t_s=self._clock()
+                )
             self.stop_error = f"{type(err).__name__}: {err}"
             return False
         self.sent = tuple(0.0 for _ in self.settings.channels)

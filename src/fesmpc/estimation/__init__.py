@@ -3,7 +3,14 @@
 muscle's fitness for the offset-free and fatigue-aware NMPC (:mod:`~fesmpc.estimation.ekf`)."""
 
 from .derivative import InvalidMeasurementError, StateEstimator
-from .ekf import DisturbanceEKF, EKFNoise, OBSERVERS, UnobservableDisturbanceError, check_offset_free
+from .ekf import OBSERVERS, DisturbanceEKF, EKFNoise, UnobservableDisturbanceError, check_offset_free
 
-__all__ = ["StateEstimator", "InvalidMeasurementError", "DisturbanceEKF", "EKFNoise", "OBSERVERS",
-           "UnobservableDisturbanceError", "check_offset_free"]
+__all__ = [
+    "StateEstimator",
+    "InvalidMeasurementError",
+    "DisturbanceEKF",
+    "EKFNoise",
+    "OBSERVERS",
+    "UnobservableDisturbanceError",
+    "check_offset_free",
+]

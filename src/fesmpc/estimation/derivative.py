@@ -81,7 +81,6 @@ class StateEstimator:
         x[2] = u_sent + (x[2] - u_sent) * self._decay
         return x
 
-
     def invalidate(self, u_sent: float) -> np.ndarray:
         """No valid angle this sample: keep integrating the activation, hold the angle, and restart the
         velocity derivative at the next valid reading (velocity 0 until then)."""

@@ -36,8 +36,9 @@ multiplies a zero torque.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -47,8 +48,14 @@ from ..model.kernels import bind, load_kernels
 from ..model.params import PARAM_INDEX
 from .derivative import InvalidMeasurementError
 
-__all__ = ["DisturbanceEKF", "EKFNoise", "OBSERVERS", "DISTURBANCES", "UnobservableDisturbanceError",
-           "check_offset_free"]
+__all__ = [
+    "DisturbanceEKF",
+    "EKFNoise",
+    "OBSERVERS",
+    "DISTURBANCES",
+    "UnobservableDisturbanceError",
+    "check_offset_free",
+]
 
 #: Observer choices of ``fesmpc run --observer``: none (the chapter's estimator), offset, fatigue.
 OBSERVERS: tuple[str, ...] = ("none", "offset", "fatigue")
@@ -103,8 +110,16 @@ class EKFNoise:
     initial_fitness: float = 0.02
 
     def __post_init__(self) -> None:
-        for name in ("angle_rad", "theta_rad", "omega_rad_s", "activation", "disturbance", "fitness",
-                     "initial_disturbance", "initial_fitness"):
+        for name in (
+            "angle_rad",
+            "theta_rad",
+            "omega_rad_s",
+            "activation",
+            "disturbance",
+            "fitness",
+            "initial_disturbance",
+            "initial_fitness",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"EKFNoise.{name} must be a finite number > 0, got {v!r}")
@@ -135,8 +150,9 @@ def _augmented(model: KneeModel, kind: str, disturbance: str, theta: float) -> t
     return A, C
 
 
-def check_offset_free(model: KneeModel, angles: Iterable[float], *, kind: str = "offset",
-                      disturbances: tuple[str, ...] = ("torque",)) -> None:
+def check_offset_free(
+    model: KneeModel, angles: Iterable[float], *, kind: str = "offset", disturbances: tuple[str, ...] = ("torque",)
+) -> None:
     """Check the conditions for offset-free tracking of the angle at each reference angle.
 
     Parameters
@@ -162,26 +178,37 @@ def check_offset_free(model: KneeModel, angles: Iterable[float], *, kind: str = 
     if len(disturbances) != 1:
         raise UnobservableDisturbanceError(
             f"{len(disturbances)} disturbances {list(disturbances)} but one measured output (the angle): offset-free "
-            "tracking needs exactly as many disturbances as tracked outputs; keep one (\"torque\" is observable "
-            "at every angle)")
+            'tracking needs exactly as many disturbances as tracked outputs; keep one ("torque" is observable '
+            "at every angle)"
+        )
     if kind == "fatigue" and disturbances != ("torque",):
-        raise InputError("the fatigue observer estimates the fitness and a torque offset; a gain disturbance "
-                         "would be the fitness again (use disturbances=('torque',))")
+        raise InputError(
+            "the fatigue observer estimates the fitness and a torque offset; a gain disturbance "
+            "would be the fitness again (use disturbances=('torque',))"
+        )
     d = disturbances[0]
     for theta in angles:
         A, C = _augmented(model, kind, d, float(theta))
         nz = A.shape[0]
-        if _rank_deficient(np.block([[A[: nz - 1, : nz - 1], A[: nz - 1, nz - 1 :]], [C[:, : nz - 1], np.zeros((1, 1))]])):
+        if _rank_deficient(
+            np.block([[A[: nz - 1, : nz - 1], A[: nz - 1, nz - 1 :]], [C[:, : nz - 1], np.zeros((1, 1))]])
+        ):
             raise UnobservableDisturbanceError(
                 f"a {d} disturbance is not observable at {math.degrees(theta):.1f} deg (rank [[A, B_d], [C, 0]] < "
                 f"n + n_d: it does not change the steady angle there"
-                + (", as the muscle is not stimulated at that angle and a gain multiplies a zero torque); use "
-                   "disturbance \"torque\"" if d == "gain" else "); choose another disturbance model"))
+                + (
+                    ", as the muscle is not stimulated at that angle and a gain multiplies a zero torque); use "
+                    'disturbance "torque"'
+                    if d == "gain"
+                    else "); choose another disturbance model"
+                )
+            )
         for lam in np.linalg.eigvals(A):
             if lam.real >= -1e-9 and _rank_deficient(np.vstack([lam * np.eye(nz) - A, C])):
                 raise UnobservableDisturbanceError(
                     f"the augmented system is not detectable at {math.degrees(theta):.1f} deg (mode {lam:.3g} "
-                    f"unseen by the angle); choose another disturbance model")
+                    f"unseen by the angle); choose another disturbance model"
+                )
 
 
 class DisturbanceEKF:
@@ -207,9 +234,16 @@ class DisturbanceEKF:
         known input of the prediction.
     """
 
-    def __init__(self, model: KneeModel, dt: float, kind: Literal["offset", "fatigue"] = "offset", *,
-                 disturbance: Literal["torque", "gain"] = "torque", noise: EKFNoise | None = None,
-                 measured_torque: bool = True) -> None:
+    def __init__(
+        self,
+        model: KneeModel,
+        dt: float,
+        kind: Literal["offset", "fatigue"] = "offset",
+        *,
+        disturbance: Literal["torque", "gain"] = "torque",
+        noise: EKFNoise | None = None,
+        measured_torque: bool = True,
+    ) -> None:
         if kind not in ("offset", "fatigue"):
             raise InputError(f"`kind` must be 'offset' or 'fatigue', got {kind!r}")
         if disturbance not in DISTURBANCES:
@@ -234,12 +268,18 @@ class DisturbanceEKF:
         self._work = [np.zeros((nz, nz)) for _ in range(4)]
         self._K = np.zeros(nz)
         nz_ = self.noise
-        q = [nz_.theta_rad, nz_.omega_rad_s, nz_.activation] + ([nz_.fitness] if kind == "fatigue" else []) + [nz_.disturbance]
+        q = (
+            [nz_.theta_rad, nz_.omega_rad_s, nz_.activation]
+            + ([nz_.fitness] if kind == "fatigue" else [])
+            + [nz_.disturbance]
+        )
         self._Qn = np.diag(np.square(q) * self.dt)
         self._Rn = nz_.angle_rad**2
         mu_min = model.params.mu_min
         inf = 1e300
-        self._lo = np.array([-inf, -inf, 0.0] + ([mu_min] if kind == "fatigue" else []) + [-inf if disturbance == "torque" else -0.9])
+        self._lo = np.array(
+            [-inf, -inf, 0.0] + ([mu_min] if kind == "fatigue" else []) + [-inf if disturbance == "torque" else -0.9]
+        )
         self._hi = np.array([inf, inf, 1.0] + ([1.0] if kind == "fatigue" else []) + [inf])
         self._tau_meas = 0.0
         self._started = False
@@ -247,8 +287,9 @@ class DisturbanceEKF:
         self.reset()
 
     @classmethod
-    def for_participant(cls, participant: Participant, model: KneeModel, dt: float,
-                        kind: Literal["offset", "fatigue"] = "offset", **kw) -> "DisturbanceEKF":
+    def for_participant(
+        cls, participant: Participant, model: KneeModel, dt: float, kind: Literal["offset", "fatigue"] = "offset", **kw
+    ) -> DisturbanceEKF:
         """The observer for ``participant``; the fatigue observer needs the participant's ``[fatigue]`` table.
 
         Parameters
@@ -273,7 +314,8 @@ class DisturbanceEKF:
             raise InputError(
                 f"participant {participant.name!r} ({participant.source}) has no [fatigue] table, so its fatigue "
                 "parameters are defaults, not this person's: add [fatigue] with mu_min, T_fat_s and T_rec_s "
-                "(`fesmpc identify` fits them from the id-fatigue test), or use the offset observer")
+                "(`fesmpc identify` fits them from the id-fatigue test), or use the offset observer"
+            )
         return cls(model, dt, kind, **kw)
 
     # ------------------------------------------------------------------ estimator interface
@@ -341,8 +383,9 @@ class DisturbanceEKF:
             self._started = True
         else:
             self._predict(u_sent)
-            self.innovation = float(self._k.update_angle(self.z, self.P, float(theta_meas), self._Rn, self._K,
-                                                         self._work[3]))
+            self.innovation = float(
+                self._k.update_angle(self.z, self.P, float(theta_meas), self._Rn, self._K, self._work[3])
+            )
             self._k.clamp(self.z, self._lo, self._hi)
         self._tau_meas = float(torque_Nm) if self.measured_torque and math.isfinite(torque_Nm) else 0.0
         return self.x

@@ -62,9 +62,8 @@ class _Staircase(StrictModel):
     on_s: float = Field(ge=0.05, le=60, allow_inf_nan=False)
     rest_s: float = Field(ge=0, le=600, allow_inf_nan=False)
 
-
     @model_validator(mode="after")
-    def _top(self) -> "_Staircase":
+    def _top(self) -> _Staircase:
         if self.top_mA is not None and self.top_mA < self.first_mA:
             raise InputError(f"`top_mA` ({self.top_mA}) must not be below first_mA ({self.first_mA})")
         return self
@@ -79,7 +78,7 @@ class _Random(StrictModel):
     seed: int = Field(default=0, ge=0)
 
     @model_validator(mode="after")
-    def _order(self) -> "_Random":
+    def _order(self) -> _Random:
         if not self.low_u < self.high_u:
             raise InputError(f"`low_u` must be below high_u (got low_u={self.low_u}, high_u={self.high_u})")
         if not self.min_hold_s <= self.max_hold_s:
@@ -96,7 +95,7 @@ class _Phase(StrictModel):
     random: _Random | None = None
 
     @model_validator(mode="after")
-    def _consistent(self) -> "_Phase":
+    def _consistent(self) -> _Phase:
         if self.setup in ("locked", "release") and self.angle_deg is None:
             raise InputError(f"`angle_deg` is required with setup = {self.setup!r} (the lock or release angle)")
         if self.setup == "free" and self.angle_deg is not None:
@@ -116,8 +115,10 @@ class _Phase(StrictModel):
                     raise InputError(f"`current_mA` entry {i} must be a pair [t_s, mA] (got {pair})")
                 t, c = pair
                 if not (math.isfinite(t) and 0 <= t < self.duration_s and t > prev):  # type: ignore[operator]
-                    raise InputError(f"`current_mA` entry {i}: times must increase within the phase's "
-                                     f"[0, {self.duration_s}) s (got {t})")
+                    raise InputError(
+                        f"`current_mA` entry {i}: times must increase within the phase's "
+                        f"[0, {self.duration_s}) s (got {t})"
+                    )
                 if not (math.isfinite(c) and 0 <= c <= 150):
                     raise InputError(f"`current_mA` entry {i}: current must be in [0, 150] mA (got {c})")
                 prev = t
@@ -134,7 +135,7 @@ class _IdFile(StrictModel):
     phase: list[_Phase] = Field(min_length=1)
 
     @model_validator(mode="after")
-    def _needs(self) -> "_IdFile":
+    def _needs(self) -> _IdFile:
         locked = [p.setup == "locked" for p in self.phase]
         if self.test in ("recruitment", "force_angle", "activation", "fatigue") and not any(locked):
             raise InputError(f"`phase`: a {self.test} test measures torque, so it needs a locked phase")
@@ -182,8 +183,10 @@ class Phase:
             s = sched["staircase"]
             top = s["top_mA"] if s["top_mA"] is not None else participant.stimulation.I_max_mA
             if s["first_mA"] > top:  # a staircase that would start above its top is refused, never clipped
-                raise InputError(f"staircase `first_mA` = {s['first_mA']:g} mA is above its top, {top:g} mA "
-                                 f"(participant {participant.name}'s limit I_max_mA unless top_mA is given)")
+                raise InputError(
+                    f"staircase `first_mA` = {s['first_mA']:g} mA is above its top, {top:g} mA "
+                    f"(participant {participant.name}'s limit I_max_mA unless top_mA is given)"
+                )
             levels = list(np.arange(s["first_mA"], top - 1e-9, s["step_mA"])) + [top]
             n_on, n_rest = int(round(s["on_s"] / dt)), int(round(s["rest_s"] / dt))
             parts = [np.zeros(int(round(s["start_s"] / dt)))]
@@ -203,7 +206,7 @@ class Phase:
             while k < n:
                 hold = int(round(rng.uniform(r["min_hold_s"], r["max_hold_s"]) / dt))
                 u = rng.uniform(r["low_u"], r["high_u"])
-                out[k:k + max(hold, 1)] = float(participant.stimulation.current_mA(u))
+                out[k : k + max(hold, 1)] = float(participant.stimulation.current_mA(u))
                 k += max(hold, 1)
         return out
 

@@ -11,9 +11,9 @@ starts and ends, how the arm was set up, and the sensors' noise, which is what t
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -48,8 +48,13 @@ def current_scale(participant: Participant) -> Stimulation:
         Whose limit.
     """
     s = participant.stimulation
-    return Stimulation(I_thr_mA=0.0, I_sat_mA=s.I_max_mA, I_max_mA=s.I_max_mA, frequency_Hz=s.frequency_Hz,
-                       pulse_width_us=s.pulse_width_us)
+    return Stimulation(
+        I_thr_mA=0.0,
+        I_sat_mA=s.I_max_mA,
+        I_max_mA=s.I_max_mA,
+        frequency_Hz=s.frequency_Hz,
+        pulse_width_us=s.pulse_width_us,
+    )
 
 
 def join_series(parts: list[TimeSeries]) -> TimeSeries:
@@ -105,13 +110,17 @@ def check_rig(cfg, protocols: list[IdentificationProtocol], part: Participant) -
         Whose current limit.
     """
     if cfg.log or cfg.lsl:
-        raise InputError("identification tests do not write the crash-safe session log or LSL streams yet "
-                         "(each test's folder holds its data); leave out --log / --lsl")
+        raise InputError(
+            "identification tests do not write the crash-safe session log or LSL streams yet "
+            "(each test's folder holds its data); leave out --log / --lsl"
+        )
     if cfg.rig is None:
         return
     if cfg.rig.startswith("udp://"):
-        raise InputError("identification tests need currents in mA from 0, which the UDP rig protocol (normalised "
-                         "stimulation in the rig's own participant range) cannot carry; use a rig file (--rig RIG.toml)")
+        raise InputError(
+            "identification tests need currents in mA from 0, which the UDP rig protocol (normalised "
+            "stimulation in the rig's own participant range) cannot carry; use a rig file (--rig RIG.toml)"
+        )
     from ..devices.rigfile import load_rig_file
 
     rig_file = load_rig_file(cfg.rig)
@@ -120,19 +129,29 @@ def check_rig(cfg, protocols: list[IdentificationProtocol], part: Participant) -
     rig_limit = rig_file.stimulator.limit_mA
     for proto in protocols:
         if proto.locked and rig_file.torque is None:
-            raise InputError(f"test {proto.test!r} measures isometric torque, but rig file {cfg.rig} has no [torque] "
-                             "sensor")
+            raise InputError(
+                f"test {proto.test!r} measures isometric torque, but rig file {cfg.rig} has no [torque] sensor"
+            )
         top = max((c.max(initial=0.0) for c in proto.currents_mA(part, DT_S)), default=0.0)
         if rig_limit is not None and top > min(limit, rig_limit) + 1e-9:
-            raise InputError(f"test {proto.test!r} sends up to {top:g} mA, above rig file {cfg.rig}'s limit "
-                             f"{rig_limit:g} mA (refused, not clipped: lower the participant's I_max_mA)")
+            raise InputError(
+                f"test {proto.test!r} sends up to {top:g} mA, above rig file {cfg.rig}'s limit "
+                f"{rig_limit:g} mA (refused, not clipped: lower the participant's I_max_mA)"
+            )
 
 
 def _simulated(cfg, truth: Participant, proto: IdentificationProtocol, scale: Stimulation, dt: float):
     """The in-process simulated leg of ``truth`` as a rig, and the leg."""
-    leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, fatigue=proto.fatigue,
-                     encoder_counts=cfg.encoder_counts, torque_noise_Nm=cfg.torque_noise_Nm,
-                     noise_seed=noise_seed(cfg.seed, proto.test))
+    leg = make_plant(
+        truth,
+        cfg.plant,
+        dt=dt,
+        seed=cfg.seed,
+        fatigue=proto.fatigue,
+        encoder_counts=cfg.encoder_counts,
+        torque_noise_Nm=cfg.torque_noise_Nm,
+        noise_seed=noise_seed(cfg.seed, proto.test),
+    )
     felt = truth.stimulation
     return SimulatedRig(leg, lambda u: felt.u_for_current(float(scale.current_mA(u)))), leg
 
@@ -143,8 +162,11 @@ def _hardware(cfg, part: Participant, scale: Stimulation):
     from ..runtime.hardware import open_hardware_rig
 
     rig_file = load_rig_file(cfg.rig)
-    hw = open_hardware_rig(rig_file, replace(part, stimulation=scale),
-                           realtime_priority=cfg.realtime_priority or rig_file.realtime.priority)
+    hw = open_hardware_rig(
+        rig_file,
+        replace(part, stimulation=scale),
+        realtime_priority=cfg.realtime_priority or rig_file.realtime.priority,
+    )
     try:
         hw.start()
     except BaseException:
@@ -178,8 +200,9 @@ class _BetweenPhases:
         io.stop_now()
         self.hw.stimulating = False
         if not io.wait_off():
-            self.hw.events.append({"kind": "stop_not_acknowledged",
-                                   "detail": "zero current after a phase not acknowledged: rig stopped"})
+            self.hw.events.append(
+                {"kind": "stop_not_acknowledged", "detail": "zero current after a phase not acknowledged: rig stopped"}
+            )
             self.hw.close()
 
     def true_state(self) -> None:
@@ -192,25 +215,35 @@ class _BetweenPhases:
         self.hw.close()
 
 
-def _metadata(cfg, part: Participant, truth: Participant, proto: IdentificationProtocol, leg,
-              bounds: list[dict]) -> dict:
+def _metadata(
+    cfg, part: Participant, truth: Participant, proto: IdentificationProtocol, leg, bounds: list[dict]
+) -> dict:
     sensors = {}
     if leg is not None:
         c = leg.config
-        sensors = {"encoder_counts": c.encoder_counts, "noise_deg": c.noise_deg, "torque_noise_Nm": c.torque_noise_Nm,
-                   "delay_s": c.delay_s}
+        sensors = {
+            "encoder_counts": c.encoder_counts,
+            "noise_deg": c.noise_deg,
+            "torque_noise_Nm": c.torque_noise_Nm,
+            "delay_s": c.delay_s,
+        }
     return {
         **common_metadata(cfg, part, proto),
         "plant_participant_source": truth.name if truth.source == "built-in" else truth.source,
         "controller": "open-loop",
-        "identification": {"test": proto.test, "phases": bounds, "sensors": sensors,
-                           "current_scale": "u = I / I_max_mA"},
+        "identification": {
+            "test": proto.test,
+            "phases": bounds,
+            "sensors": sensors,
+            "current_scale": "u = I / I_max_mA",
+        },
         "windows": {"transient": [], "steady": [], "current": [0.0, bounds[-1]["end_s"] if bounds else 0.0]},
     }
 
 
-def run_identification(cfg, part: Participant, proto: IdentificationProtocol,
-                       operator: Operator | None = None) -> TrialResult:
+def run_identification(
+    cfg, part: Participant, proto: IdentificationProtocol, operator: Operator | None = None
+) -> TrialResult:
     """Run an identification test and return its trial (all phases in one series).
 
     Parameters
@@ -229,15 +262,19 @@ def run_identification(cfg, part: Participant, proto: IdentificationProtocol,
     proto.check_for(part, dt)
     check_rig(cfg, [proto], part)
     if cfg.rig is not None and operator is None:
-        raise InputError("an identification test on a rig needs the experimenter: give an operator (the command "
-                         "line asks before each phase)")
+        raise InputError(
+            "an identification test on a rig needs the experimenter: give an operator (the command "
+            "line asks before each phase)"
+        )
     scale = current_scale(part)
     currents = proto.currents_mA(part, dt)
     estimator = StateEstimator(part.params.Ta, dt, cfg.velocity_filter_s)
-    options = SessionOptions(realtime=bool(cfg.realtime or cfg.rig),
-                             stop_file=None if cfg.stop_file is None else Path(cfg.stop_file))
-    off = ReferenceTrajectory(KneeModel(part.params), ReferenceSchedule(((0.0, None),)), dt,
-                              max(c.size for c in currents), HORIZON)
+    options = SessionOptions(
+        realtime=bool(cfg.realtime or cfg.rig), stop_file=None if cfg.stop_file is None else Path(cfg.stop_file)
+    )
+    off = ReferenceTrajectory(
+        KneeModel(part.params), ReferenceSchedule(((0.0, None),)), dt, max(c.size for c in currents), HORIZON
+    )
     truth = leg_participant(cfg, part)
     leg = None
     if cfg.rig is None:
@@ -253,16 +290,31 @@ def run_identification(cfg, part: Participant, proto: IdentificationProtocol,
             else:
                 operator(i, phase)  # the experimenter sets the arm up, the device at zero current
             supervisor = Supervisor(SupervisorConfig(u_max=min(1.0, getattr(rig, "u_max", 1.0))), dt=dt)
-            rec = run_session(rig, estimator, OpenLoopStimulation(amps / scale.I_max_mA, dt), off, amps.size, scale,
-                              supervisor=supervisor, options=options, t_offset=t)
+            rec = run_session(
+                rig,
+                estimator,
+                OpenLoopStimulation(amps / scale.I_max_mA, dt),
+                off,
+                amps.size,
+                scale,
+                supervisor=supervisor,
+                options=options,
+                t_offset=t,
+            )
             parts.append(rec.series)
             events += [e.to_dict() for e in rec.events]
             # the phase spans its schedule on the sampling grid (a real-time loop that skipped a late sample has
             # a gap in its rows, which the fit refuses rather than misplace)
             n = amps.size if rec.completed else (round((rec.series.t[-1] - t) / dt) + 1 if len(rec.series) else 0)
-            bounds.append({"index": i, "setup": phase.setup,
-                           "angle_deg": None if phase.angle is None else math.degrees(phase.angle),
-                           "start_s": t, "end_s": t + n * dt})
+            bounds.append(
+                {
+                    "index": i,
+                    "setup": phase.setup,
+                    "angle_deg": None if phase.angle is None else math.degrees(phase.angle),
+                    "start_s": t,
+                    "end_s": t + n * dt,
+                }
+            )
             t += n * dt
             timing.append(rec.timing)
             if not rec.completed:

@@ -37,8 +37,6 @@ from .idprotocols import IdentificationProtocol, ProtocolFileError, identificati
 __all__ = ["Protocol", "IsometricTest", "ProtocolFileError", "load_protocol", "builtin_protocols"]
 
 
-
-
 class _Disturbance(StrictModel):
     t_s: float = Field(ge=0, allow_inf_nan=False)
     duration_s: float = Field(gt=0, le=10, allow_inf_nan=False)
@@ -113,7 +111,7 @@ class _ProtocolFile(StrictModel):
         return v
 
     @model_validator(mode="after")
-    def _inside(self) -> "_ProtocolFile":
+    def _inside(self) -> _ProtocolFile:
         T = self.duration_s
         for i, (t, _) in enumerate(self.reference):
             if t >= T:
@@ -128,7 +126,9 @@ class _ProtocolFile(StrictModel):
                 raise InputError(f"windows.current = [{a}, {b}] must satisfy 0 <= start < end <= duration_s = {T}")
         for i, d in enumerate(self.disturbance):
             if d.t_s + d.duration_s > T:
-                raise InputError(f"disturbance[{i}] at {d.t_s} s lasting {d.duration_s} s ends after duration_s = {T} s")
+                raise InputError(
+                    f"disturbance[{i}] at {d.t_s} s lasting {d.duration_s} s ends after duration_s = {T} s"
+                )
         return self
 
 
@@ -254,13 +254,13 @@ def builtin_protocols() -> list[str]:
     return sorted(p.name[:-5] for p in data.iterdir() if p.name.endswith(".toml"))
 
 
-def _from_dict(data: dict[str, Any], source: str) -> "Protocol | IdentificationProtocol":
+def _from_dict(data: dict[str, Any], source: str) -> Protocol | IdentificationProtocol:
     if isinstance(data, dict) and "test" in data:  # an identification test (open-loop, see idprotocols)
         return identification_protocol_from_dict(data, source)
     return protocol_from_dict(data, source)
 
 
-def load_protocol(name_or_path: str | os.PathLike[str]) -> "Protocol | IdentificationProtocol":
+def load_protocol(name_or_path: str | os.PathLike[str]) -> Protocol | IdentificationProtocol:
     """Load a protocol: a closed-loop one (:class:`Protocol`) or an identification test
     (:class:`~fesmpc.experiments.idprotocols.IdentificationProtocol`, a file with a ``test`` key).
 

@@ -68,6 +68,13 @@ def provenance() -> dict[str, Any]:
     import numba
     import scipy
 
-    return {"versions": {"fesmpc": __version__, "python": platform.python_version(), "numpy": np.__version__,
-                         "scipy": scipy.__version__, "numba": numba.__version__},
-            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+    return {
+        "versions": {
+            "fesmpc": __version__,
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "scipy": scipy.__version__,
+            "numba": numba.__version__,
+        },
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }

@@ -6,12 +6,11 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Literal
 
-
 from ..control.base import Controller
 from ..control.constant import ConstantStimulation
+from ..control.defaults import DT_S, HORIZON
 from ..control.lqr import LQR
 from ..control.nmpc import NMPC
-from ..control.defaults import DT_S, HORIZON
 from ..control.pid import PID
 from ..control.reference import ReferenceSchedule, ReferenceTrajectory
 from ..errors import InputError
@@ -110,7 +109,7 @@ class RunConfig:
     fallback: Literal["none", "pid"] = "none"
     lsl: bool = False
     realtime_priority: bool = False
-    plant_participant: "str | Participant | None" = None
+    plant_participant: str | Participant | None = None
     encoder_counts: int | None = None
     torque_noise_Nm: float = 0.0
     observer: Literal["none", "offset", "fatigue"] = "none"
@@ -120,12 +119,17 @@ class RunConfig:
         if self.observer not in OBSERVERS:
             raise InputError(f"`observer` must be one of {', '.join(OBSERVERS)}, got {self.observer!r}")
         if self.observer != "none" and self.controller != "nmpc":
-            raise InputError(f"the {self.observer} observer feeds the NMPC; controller {self.controller!r} uses the "
-                             "chapter's estimator (drop --observer or use --controller nmpc)")
+            raise InputError(
+                f"the {self.observer} observer feeds the NMPC; controller {self.controller!r} uses the "
+                "chapter's estimator (drop --observer or use --controller nmpc)"
+            )
         if self.fatigue_weight is not None and self.observer != "fatigue":
             raise InputError("`fatigue_weight` needs the fatigue observer (--observer fatigue)")
-        if self.fatigue_weight is not None and not (isinstance(self.fatigue_weight, (int, float))
-                                                    and math.isfinite(self.fatigue_weight) and self.fatigue_weight >= 0):
+        if self.fatigue_weight is not None and not (
+            isinstance(self.fatigue_weight, (int, float))
+            and math.isfinite(self.fatigue_weight)
+            and self.fatigue_weight >= 0
+        ):
             raise InputError(f"`fatigue_weight` must be a finite number >= 0, got {self.fatigue_weight!r}")
         if self.fallback not in ("none", "pid"):
             raise InputError(f"`fallback` must be 'none' or 'pid', got {self.fallback!r}")
@@ -133,10 +137,16 @@ class RunConfig:
             raise InputError(f"`plant` must be one of {', '.join(PLANTS)}, got {self.plant!r}")
         if self.controller not in CONTROLLERS:
             raise InputError(f"`controller` must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
-        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or not 1 <= self.iterations <= 1000:
+        if (
+            isinstance(self.iterations, bool)
+            or not isinstance(self.iterations, int)
+            or not 1 <= self.iterations <= 1000
+        ):
             raise InputError(f"`iterations` must be an integer in [1, 1000], got {self.iterations!r}")
         if not (isinstance(self.rig_spin_ms, (int, float)) and 0.0 <= self.rig_spin_ms < 5.0):
-            raise InputError(f"`rig_spin_ms` must be in [0, 5) ms (below half the 10 ms period), got {self.rig_spin_ms!r}")
+            raise InputError(
+                f"`rig_spin_ms` must be in [0, 5) ms (below half the 10 ms period), got {self.rig_spin_ms!r}"
+            )
         if self.plant_participant is not None and self.rig is not None:
             raise InputError("`plant_participant` sets the simulated leg; a rig has a real one (drop one of them)")
         if self.encoder_counts is not None and not (isinstance(self.encoder_counts, int) and self.encoder_counts >= 16):
@@ -144,7 +154,9 @@ class RunConfig:
         if not (isinstance(self.torque_noise_Nm, (int, float)) and 0.0 <= self.torque_noise_Nm <= 20.0):
             raise InputError(f"`torque_noise_Nm` must be in [0, 20] N m, got {self.torque_noise_Nm!r}")
         if (self.encoder_counts is not None or self.torque_noise_Nm) and self.rig is not None:
-            raise InputError("`encoder_counts` and `torque_noise_Nm` set the simulated leg's sensors; a rig has real ones")
+            raise InputError(
+                "`encoder_counts` and `torque_noise_Nm` set the simulated leg's sensors; a rig has real ones"
+            )
         if not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"`seed` must be a non-negative integer, got {self.seed!r}")
 
@@ -155,22 +167,40 @@ def _controller(cfg: RunConfig, part: Participant, model: KneeModel, protocol: P
         observer = None
         if cfg.observer != "none":
             observer = DisturbanceEKF.for_participant(part, model, dt, cfg.observer)
-        ctrl = NMPC.for_participant(part, model=model, terminal_angle=protocol.terminal_angle,
-                                    iterations=cfg.iterations, step=cfg.step, dt=dt, terminal=cfg.terminal,
-                                    preview=cfg.preview, observer=observer, fatigue_weight=cfg.fatigue_weight)
+        ctrl = NMPC.for_participant(
+            part,
+            model=model,
+            terminal_angle=protocol.terminal_angle,
+            iterations=cfg.iterations,
+            step=cfg.step,
+            dt=dt,
+            terminal=cfg.terminal,
+            preview=cfg.preview,
+            observer=observer,
+            fatigue_weight=cfg.fatigue_weight,
+        )
         return ctrl, observer
     if cfg.controller == "pid":
         return PID.for_participant(part, dt=dt), None
     return LQR.for_participant(part, model=model, dt=dt), None
 
 
-def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Controller,
-              observer: DisturbanceEKF | None) -> dict:
+def _metadata(
+    cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Controller, observer: DisturbanceEKF | None
+) -> dict:
     if isinstance(ctrl, NMPC):  # the settings of the controller actually built
-        settings = {"iterations": cfg.iterations, "step": cfg.step, "terminal": cfg.terminal,
-                    "preview": cfg.preview, "terminal_angle_deg": math.degrees(protocol.terminal_angle),
-                    "horizon": ctrl.ocp.N, "dt_s": ctrl.dt, "observer": cfg.observer,
-                    "fatigue_weight": ctrl.fatigue_weight, "states": ctrl.ocp.nx}
+        settings = {
+            "iterations": cfg.iterations,
+            "step": cfg.step,
+            "terminal": cfg.terminal,
+            "preview": cfg.preview,
+            "terminal_angle_deg": math.degrees(protocol.terminal_angle),
+            "horizon": ctrl.ocp.N,
+            "dt_s": ctrl.dt,
+            "observer": cfg.observer,
+            "fatigue_weight": ctrl.fatigue_weight,
+            "states": ctrl.ocp.nx,
+        }
     elif isinstance(ctrl, PID):
         settings = asdict(part.pid)
     else:
@@ -179,12 +209,25 @@ def _metadata(cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Contr
         **common_metadata(cfg, part, protocol),
         "controller": cfg.controller,
         "controller_settings": settings,
-        "estimator": ({"velocity": "backward difference", "velocity_filter_s": cfg.velocity_filter_s,
-                       "activation": "activation equation integrated with the stimulation sent"} if observer is None
-                      else {"kind": f"extended Kalman filter ({observer.kind})", "disturbance": observer.disturbance,
-                            "measured_torque": observer.measured_torque, "noise": asdict(observer.noise)}),
-        "windows": {"transient": [list(w) for w in protocol.transient_windows],
-                    "steady": [list(w) for w in protocol.steady_windows], "current": list(protocol.current_window)},
+        "estimator": (
+            {
+                "velocity": "backward difference",
+                "velocity_filter_s": cfg.velocity_filter_s,
+                "activation": "activation equation integrated with the stimulation sent",
+            }
+            if observer is None
+            else {
+                "kind": f"extended Kalman filter ({observer.kind})",
+                "disturbance": observer.disturbance,
+                "measured_torque": observer.measured_torque,
+                "noise": asdict(observer.noise),
+            }
+        ),
+        "windows": {
+            "transient": [list(w) for w in protocol.transient_windows],
+            "steady": [list(w) for w in protocol.steady_windows],
+            "current": list(protocol.current_window),
+        },
         "load_kg": protocol.load_kg,
     }
 
@@ -201,7 +244,7 @@ def run_protocol(
     seed: int = 0,
     velocity_filter_s: float | None = 0.02,
     preview: bool = False,
-    plant_participant: "str | Participant | None" = None,
+    plant_participant: str | Participant | None = None,
     observer: Literal["none", "offset", "fatigue"] = "none",
     fatigue_weight: float | None = None,
 ) -> TrialResult:
@@ -238,8 +281,21 @@ def run_protocol(
     """
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
     part = participant if isinstance(participant, Participant) else load_participant(participant)
-    cfg = RunConfig(proto.name, part.name, plant, controller, iterations, step, terminal, seed, velocity_filter_s,
-                    preview, plant_participant=plant_participant, observer=observer, fatigue_weight=fatigue_weight)
+    cfg = RunConfig(
+        proto.name,
+        part.name,
+        plant,
+        controller,
+        iterations,
+        step,
+        terminal,
+        seed,
+        velocity_filter_s,
+        preview,
+        plant_participant=plant_participant,
+        observer=observer,
+        fatigue_weight=fatigue_weight,
+    )
     return _run(cfg, part, proto)
 
 
@@ -267,8 +323,12 @@ def _session_options(cfg: RunConfig, rig_kind: str, stop_sources: tuple = ()):
 
     from ..runtime.loop import SessionOptions
 
-    return SessionOptions(realtime=cfg.realtime or rig_kind != "simulated", sync_to_rig=rig_kind == "udp",
-                          stop_file=Path(cfg.stop_file) if cfg.stop_file else None, stop_sources=stop_sources)
+    return SessionOptions(
+        realtime=cfg.realtime or rig_kind != "simulated",
+        sync_to_rig=rig_kind == "udp",
+        stop_file=Path(cfg.stop_file) if cfg.stop_file else None,
+        stop_sources=stop_sources,
+    )
 
 
 def _open_rig(cfg: RunConfig, part: Participant, proto: Protocol, dt: float, grants: list) -> tuple:
@@ -277,16 +337,25 @@ def _open_rig(cfg: RunConfig, part: Participant, proto: Protocol, dt: float, gra
     started here)."""
     if cfg.rig is None:
         truth = leg_participant(cfg, part)
-        leg = make_plant(truth, cfg.plant, dt=dt, seed=cfg.seed, m_load=proto.load_kg, fatigue=proto.fatigue,
-                         disturbances=proto.disturbances)
+        leg = make_plant(
+            truth,
+            cfg.plant,
+            dt=dt,
+            seed=cfg.seed,
+            m_load=proto.load_kg,
+            fatigue=proto.fatigue,
+            disturbances=proto.disturbances,
+        )
         if truth.stimulation == part.stimulation:  # the same current conversion: u passes as it is
             return SimulatedRig(leg), leg, "simulated"
         # the controller's current reaches a muscle with its own threshold and saturation
         sent, felt = part.stimulation, truth.stimulation
         return SimulatedRig(leg, lambda u: felt.u_for_current(float(sent.current_mA(u)))), leg, "simulated"
     if proto.isometric is not None:
-        raise InputError(f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
-                         "leg (locking the arm); run its regulation part as a protocol of its own on the rig")
+        raise InputError(
+            f"protocol {proto.name!r} has isometric tests, which need the in-process simulated "
+            "leg (locking the arm); run its regulation part as a protocol of its own on the rig"
+        )
     if cfg.rig.startswith("udp://"):
         from ..runtime.udp import UdpRig
 
@@ -294,15 +363,18 @@ def _open_rig(cfg: RunConfig, part: Participant, proto: Protocol, dt: float, gra
         rig = UdpRig(cfg.rig, dt=dt, read_timeout_s=1.5 * dt, spin_s=cfg.rig_spin_ms * 1e-3)
         if rig.participant_name and rig.participant_name != part.name:
             rig.close()
-            raise InputError(f"the rig at {cfg.rig} is set up for participant {rig.participant_name!r}, "
-                             f"but this session is for {part.name!r}")
+            raise InputError(
+                f"the rig at {cfg.rig} is set up for participant {rig.participant_name!r}, "
+                f"but this session is for {part.name!r}"
+            )
         return rig, None, "udp"
     from ..devices.rigfile import load_rig_file
     from ..runtime.hardware import open_hardware_rig
 
     rig_file = load_rig_file(cfg.rig)
-    hw = open_hardware_rig(rig_file, part, realtime_priority=cfg.realtime_priority or rig_file.realtime.priority,
-                           grants=grants)
+    hw = open_hardware_rig(
+        rig_file, part, realtime_priority=cfg.realtime_priority or rig_file.realtime.priority, grants=grants
+    )
     hw.start()
     return hw, None, "hardware"
 
@@ -318,8 +390,10 @@ def _taps(cfg: RunConfig) -> list:
 def _run(cfg: RunConfig, part: Participant, proto, operator=None, monitor=None) -> TrialResult:
     if not isinstance(proto, Protocol):  # an identification test: open loop, phase by phase
         if monitor is not None:
-            raise InputError("the live monitor does not show identification tests yet (each test's folder holds "
-                             "its data); leave out --monitor")
+            raise InputError(
+                "the live monitor does not show identification tests yet (each test's folder holds "
+                "its data); leave out --monitor"
+            )
         from .idrun import run_identification
 
         return run_identification(cfg, part, proto, operator)
@@ -341,9 +415,22 @@ def _run(cfg: RunConfig, part: Participant, proto, operator=None, monitor=None) 
             rig.close()
 
 
-def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel, ref: ReferenceTrajectory,
-            n: int, dt: float, rig, leg, rig_kind: str, grants: list, ctrl, observer,
-            monitor=None) -> TrialResult:
+def _run_on(
+    cfg: RunConfig,
+    part: Participant,
+    proto: Protocol,
+    model: KneeModel,
+    ref: ReferenceTrajectory,
+    n: int,
+    dt: float,
+    rig,
+    leg,
+    rig_kind: str,
+    grants: list,
+    ctrl,
+    observer,
+    monitor=None,
+) -> TrialResult:
     fallback = PID.for_participant(part, dt=dt) if cfg.fallback == "pid" else None
     u_limit = min(1.0, part.stimulation.u_max, getattr(rig, "u_max", 1.0))  # the stricter of file and rig
     supervisor = Supervisor(SupervisorConfig(u_max=u_limit), dt=dt)
@@ -353,11 +440,13 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
     t_reg = 0.0
     if proto.isometric is not None:
         iso = proto.isometric
-        off = ReferenceTrajectory(model, ReferenceSchedule(((0.0, None),)), dt,
-                                  int(round(max(iso.pre_s, iso.post_s) / dt)), HORIZON)
+        off = ReferenceTrajectory(
+            model, ReferenceSchedule(((0.0, None),)), dt, int(round(max(iso.pre_s, iso.post_s) / dt)), HORIZON
+        )
         leg.lock(iso.angle)
-        rec = run_session(rig, estimator, ConstantStimulation(iso.stimulation, dt), off,
-                          int(round(iso.pre_s / dt)), part.stimulation)
+        rec = run_session(
+            rig, estimator, ConstantStimulation(iso.stimulation, dt), off, int(round(iso.pre_s / dt)), part.stimulation
+        )
         pre, events = rec.series, events + rec.events
         leg.unlock()
         t_reg = leg.t
@@ -387,8 +476,19 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
 
         log = SessionLog(cfg.log, meta)  # its windows let `fesmpc log convert` compute the metrics
     try:
-        rec = run_session(rig, observer or estimator, ctrl, ref, n, part.stimulation, supervisor=supervisor,
-                          fallback=fallback, log=log, options=options, taps=taps)
+        rec = run_session(
+            rig,
+            observer or estimator,
+            ctrl,
+            ref,
+            n,
+            part.stimulation,
+            supervisor=supervisor,
+            fallback=fallback,
+            log=log,
+            options=options,
+            taps=taps,
+        )
     finally:
         if loop_grant is not None:
             loop_grant.release()
@@ -401,11 +501,13 @@ def _run_on(cfg: RunConfig, part: Participant, proto: Protocol, model: KneeModel
     if proto.isometric is not None:
         iso = proto.isometric
         leg.lock(iso.angle)
-        rec2 = run_session(rig, estimator, ConstantStimulation(iso.stimulation, dt), off,
-                           int(round(iso.post_s / dt)), part.stimulation)
+        rec2 = run_session(
+            rig, estimator, ConstantStimulation(iso.stimulation, dt), off, int(round(iso.post_s / dt)), part.stimulation
+        )
         post, events = rec2.series, events + rec2.events
-    metrics = compute_metrics(series, proto.transient_windows, proto.steady_windows, proto.current_window,
-                              pre=pre, post=post, dt=dt)
+    metrics = compute_metrics(
+        series, proto.transient_windows, proto.steady_windows, proto.current_window, pre=pre, post=post, dt=dt
+    )
     if proto.isometric is not None:
         meta["isometric"] = asdict(proto.isometric) | {"angle_deg": math.degrees(proto.isometric.angle)}
         meta["regulation_starts_after_s"] = t_reg

@@ -15,5 +15,15 @@ from .data import BatteryData, BatteryDataError, TestData, load_battery
 from .fit import FitOptions, identify
 from .result import IdentificationResult, ParameterEstimate
 
-__all__ = ["SegmentInputs", "winter_segment", "BatteryData", "BatteryDataError", "TestData", "load_battery",
-           "FitOptions", "identify", "IdentificationResult", "ParameterEstimate"]
+__all__ = [
+    "SegmentInputs",
+    "winter_segment",
+    "BatteryData",
+    "BatteryDataError",
+    "TestData",
+    "load_battery",
+    "FitOptions",
+    "identify",
+    "IdentificationResult",
+    "ParameterEstimate",
+]

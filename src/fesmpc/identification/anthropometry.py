@@ -48,8 +48,10 @@ class SegmentInputs:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
                 raise InputError(f"segment input `{name}` must be in [{lo}, {hi}] {unit}, got {v!r}")
         if self.J < self.m * self.l**2:
-            raise InputError(f"segment inertia J = {self.J:g} kg m^2 is below m l^2 = {self.m * self.l**2:.4g} "
-                             "kg m^2, which no rigid body about the knee can have")
+            raise InputError(
+                f"segment inertia J = {self.J:g} kg m^2 is below m l^2 = {self.m * self.l**2:.4g} "
+                "kg m^2, which no rigid body about the knee can have"
+            )
 
 
 def winter_segment(body_mass_kg: float, shank_length_m: float) -> SegmentInputs:
@@ -69,10 +71,15 @@ def winter_segment(body_mass_kg: float, shank_length_m: float) -> SegmentInputs:
     fm, fc, fr = WINTER_LEG_FOOT
     m = fm * body_mass_kg
     try:
-        return SegmentInputs(m=m, l=fc * shank_length_m, J=m * (fr * shank_length_m) ** 2,
-                             source=f"Winter (2009) Table 4.1 from body mass {body_mass_kg:g} kg, "
-                                    f"shank {shank_length_m:g} m")
+        return SegmentInputs(
+            m=m,
+            l=fc * shank_length_m,
+            J=m * (fr * shank_length_m) ** 2,
+            source=f"Winter (2009) Table 4.1 from body mass {body_mass_kg:g} kg, shank {shank_length_m:g} m",
+        )
     except InputError as err:
-        raise InputError(f"`body_mass_kg` = {body_mass_kg:g} kg with `shank_length_m` = {shank_length_m:g} m give "
-                         f"a segment outside what the fit accepts ({err}); measure the segment and give it directly "
-                         "(--mass-kg, --com-m, --inertia-kgm2)") from None
+        raise InputError(
+            f"`body_mass_kg` = {body_mass_kg:g} kg with `shank_length_m` = {shank_length_m:g} m give "
+            f"a segment outside what the fit accepts ({err}); measure the segment and give it directly "
+            "(--mass-kg, --com-m, --inertia-kgm2)"
+        ) from None

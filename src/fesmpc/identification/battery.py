@@ -10,9 +10,9 @@ the arm up before each phase.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable, Sequence
 
 from ..errors import InputError
 from ..experiments.idprotocols import TESTS
@@ -26,15 +26,26 @@ __all__ = ["BATTERY", "collect"]
 
 #: Built-in protocol of each test, in the battery's order.
 BATTERY: dict[str, str] = {
-    "pendulum": "id-pendulum", "recruitment": "id-recruitment", "force_angle": "id-force-angle",
-    "activation": "id-activation", "dynamic": "id-dynamic", "fatigue": "id-fatigue",
+    "pendulum": "id-pendulum",
+    "recruitment": "id-recruitment",
+    "force_angle": "id-force-angle",
+    "activation": "id-activation",
+    "dynamic": "id-dynamic",
+    "fatigue": "id-fatigue",
 }
 
 
-def collect(cfg: RunConfig, out: str | Path, *, tests: Sequence[str] = TESTS, rest_s: float = 60.0,
-            operator: Operator | None = None, overwrite: bool = False,
-            progress: Callable[[str, TrialResult], None] | None = None,
-            sleep: Callable[[float], None] = time.sleep) -> dict[str, TrialResult]:
+def collect(
+    cfg: RunConfig,
+    out: str | Path,
+    *,
+    tests: Sequence[str] = TESTS,
+    rest_s: float = 60.0,
+    operator: Operator | None = None,
+    overwrite: bool = False,
+    progress: Callable[[str, TrialResult], None] | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> dict[str, TrialResult]:
     """Run the battery and save every test under ``out/<test>/``.
 
     Parameters
@@ -68,8 +79,9 @@ def collect(cfg: RunConfig, out: str | Path, *, tests: Sequence[str] = TESTS, re
         proto.check_for(part)  # every test's currents within the limit before anything is stimulated
     check_rig(cfg, list(protocols.values()), part)  # and what the rig can do, before the first test
     if cfg.rig is not None and operator is None:
-        raise InputError("the battery on a rig needs the experimenter: give an operator (the command line asks "
-                         "before each phase)")
+        raise InputError(
+            "the battery on a rig needs the experimenter: give an operator (the command line asks before each phase)"
+        )
     root = prepare_output_dir(out, overwrite=overwrite)
     results: dict[str, TrialResult] = {}
     for k, test in enumerate(order):

@@ -132,19 +132,26 @@ def _phase_bounds(mp: Path, ident: Any) -> list[dict[str, Any]]:
     from ..experiments.idprotocols import TESTS
 
     if not isinstance(ident, dict) or ident.get("test") not in TESTS:
-        raise BatteryDataError(f"{mp}: identification.test must be one of {', '.join(TESTS)} "
-                               f"(got {ident.get('test') if isinstance(ident, dict) else ident!r})")
+        raise BatteryDataError(
+            f"{mp}: identification.test must be one of {', '.join(TESTS)} "
+            f"(got {ident.get('test') if isinstance(ident, dict) else ident!r})"
+        )
     bounds = ident.get("phases")
     if not isinstance(bounds, list) or not bounds:
         raise BatteryDataError(f"{mp}: identification.phases must be a non-empty list")
     for i, b in enumerate(bounds):
-        ok = (isinstance(b, dict) and b.get("setup") in _SETUPS
-              and all(isinstance(b.get(k), (int, float)) and math.isfinite(b[k]) for k in ("start_s", "end_s"))
-              and b["end_s"] > b["start_s"] >= 0
-              and (b.get("angle_deg") is None or isinstance(b["angle_deg"], (int, float))))
+        ok = (
+            isinstance(b, dict)
+            and b.get("setup") in _SETUPS
+            and all(isinstance(b.get(k), (int, float)) and math.isfinite(b[k]) for k in ("start_s", "end_s"))
+            and b["end_s"] > b["start_s"] >= 0
+            and (b.get("angle_deg") is None or isinstance(b["angle_deg"], (int, float)))
+        )
         if not ok:
-            raise BatteryDataError(f"{mp}: identification.phases[{i}] needs setup ({', '.join(_SETUPS)}), "
-                                   f"0 <= start_s < end_s and a numeric angle_deg or none (got {b!r})")
+            raise BatteryDataError(
+                f"{mp}: identification.phases[{i}] needs setup ({', '.join(_SETUPS)}), "
+                f"0 <= start_s < end_s and a numeric angle_deg or none (got {b!r})"
+            )
     return bounds
 
 
@@ -162,8 +169,9 @@ def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
         header = fh.readline().strip().split(",")
     missing = [c for c in NEEDED_COLUMNS if c not in header]
     if missing:
-        raise BatteryDataError(f"{csv}: column(s) {', '.join(missing)} missing (the fit needs "
-                               f"{', '.join(NEEDED_COLUMNS)})")
+        raise BatteryDataError(
+            f"{csv}: column(s) {', '.join(missing)} missing (the fit needs {', '.join(NEEDED_COLUMNS)})"
+        )
     try:
         series = TimeSeries.read_csv(csv)
     except (ValueError, IndexError, TypeError) as err:
@@ -179,30 +187,42 @@ def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
         m = series.window(b["start_s"], b["end_s"])
         n_expected = int(round((b["end_s"] - b["start_s"]) / dt))
         if m.sum() < n_expected:
-            raise BatteryDataError(f"{csv}: phase {i} should have {n_expected} samples "
-                                   f"({b['start_s']:g}-{b['end_s']:g} s), the record has {int(m.sum())}: too short "
-                                   "(or samples skipped by a late real-time loop)")
+            raise BatteryDataError(
+                f"{csv}: phase {i} should have {n_expected} samples "
+                f"({b['start_s']:g}-{b['end_s']:g} s), the record has {int(m.sum())}: too short "
+                "(or samples skipped by a late real-time loop)"
+            )
         steps = np.diff(series.t[m])
         if steps.size and not np.allclose(steps, dt, rtol=0.01):
-            raise BatteryDataError(f"{csv}: phase {i} has gaps in column t_s (a sample skipped at "
-                                   f"t = {series.t[m][1:][~np.isclose(steps, dt, rtol=0.01)][0]:g} s); the fit "
-                                   "needs every sample")
+            raise BatteryDataError(
+                f"{csv}: phase {i} has gaps in column t_s (a sample skipped at "
+                f"t = {series.t[m][1:][~np.isclose(steps, dt, rtol=0.01)][0]:g} s); the fit "
+                "needs every sample"
+            )
         if n_expected * dt < MIN_PHASE_S:
-            raise BatteryDataError(f"{csv}: phase {i} lasts {n_expected * dt:g} s, below the {MIN_PHASE_S:g} s the fit needs")
+            raise BatteryDataError(
+                f"{csv}: phase {i} lasts {n_expected * dt:g} s, below the {MIN_PHASE_S:g} s the fit needs"
+            )
         theta, current, torque = series.theta[m], series.current_mA[m], series.torque[m]
         for name, col, values in (("angle", "theta_meas_deg", theta), ("current", "current_mA", current)):
             bad = np.flatnonzero(~np.isfinite(values))
             if bad.size:
-                raise BatteryDataError(f"{csv}: column {col} has {bad.size} NaN sample(s) in phase {i} "
-                                       f"(first at t = {series.t[m][bad[0]]:g} s); the fit needs every {name} sample")
+                raise BatteryDataError(
+                    f"{csv}: column {col} has {bad.size} NaN sample(s) in phase {i} "
+                    f"(first at t = {series.t[m][bad[0]]:g} s); the fit needs every {name} sample"
+                )
         if b["setup"] == "locked":
             bad = np.flatnonzero(~np.isfinite(torque))
             if bad.size == torque.size:
-                raise BatteryDataError(f"{csv}: phase {i} is isometric (arm locked) but column torque_Nm has no "
-                                       "samples: the test needs the rig's torque channel")
+                raise BatteryDataError(
+                    f"{csv}: phase {i} is isometric (arm locked) but column torque_Nm has no "
+                    "samples: the test needs the rig's torque channel"
+                )
             if bad.size:
-                raise BatteryDataError(f"{csv}: column torque_Nm has {bad.size} NaN sample(s) in isometric phase {i} "
-                                       f"(first at t = {series.t[m][bad[0]]:g} s)")
+                raise BatteryDataError(
+                    f"{csv}: column torque_Nm has {bad.size} NaN sample(s) in isometric phase {i} "
+                    f"(first at t = {series.t[m][bad[0]]:g} s)"
+                )
         angle = b.get("angle_deg")
         phases.append(PhaseData(b["setup"], None if angle is None else math.radians(angle), theta, current, torque))
     return TestData(test, folder, dt, tuple(phases), meta)
@@ -245,11 +265,15 @@ def load_battery(folder: str | Path, *, required: tuple[str, ...] = REQUIRED_TES
     for key in ("participant", "plant", "seed"):
         values = {str(td.metadata.get(key)) for td in tests.values()}
         if len(values) > 1:
-            raise BatteryDataError(f"battery folder {root}: its tests differ in `{key}` ({', '.join(sorted(values))}): "
-                                   "one battery is one participant on one leg")
+            raise BatteryDataError(
+                f"battery folder {root}: its tests differ in `{key}` ({', '.join(sorted(values))}): "
+                "one battery is one participant on one leg"
+            )
     missing = [t for t in required if t not in tests]
     if missing:
         found = ", ".join(sorted(tests)) or "none"
-        raise BatteryDataError(f"battery folder {root}: test(s) {', '.join(missing)} missing (found: {found}); "
-                               "run them with fesmpc collect-id or fesmpc run id-<test> --out")
+        raise BatteryDataError(
+            f"battery folder {root}: test(s) {', '.join(missing)} missing (found: {found}); "
+            "run them with fesmpc collect-id or fesmpc run id-<test> --out"
+        )
     return BatteryData(tests, root)

@@ -34,9 +34,21 @@ FIXABLE: tuple[str, ...] = ("k2", "B2", "c2", "mu_min", "k3", "c1", "B1", "w")
 
 #: Physical bounds of the fitted parameters (SI units; the currents' bounds come from the data).
 BOUNDS: dict[str, tuple[float, float]] = {
-    "k1": (0.0, 60.0), "k2": (0.1, 8.0), "k3": (0.0, 2.5), "B1": (0.0, 5.0), "B2": (0.5, 50.0), "B3": (0.0, 20.0),
-    "Fmax": (100.0, 6000.0), "theta_opt": (0.0, 2.0), "w": (0.2, 3.0), "Ta": (0.02, 1.0),
-    "c1": (0.0, 0.95), "c2": (0.1, 20.0), "mu_min": (0.01, 1.0), "T_fat": (5.0, 3000.0), "T_rec": (5.0, 3000.0),
+    "k1": (0.0, 60.0),
+    "k2": (0.1, 8.0),
+    "k3": (0.0, 2.5),
+    "B1": (0.0, 5.0),
+    "B2": (0.5, 50.0),
+    "B3": (0.0, 20.0),
+    "Fmax": (100.0, 6000.0),
+    "theta_opt": (0.0, 2.0),
+    "w": (0.2, 3.0),
+    "Ta": (0.02, 1.0),
+    "c1": (0.0, 0.95),
+    "c2": (0.1, 20.0),
+    "mu_min": (0.01, 1.0),
+    "T_fat": (5.0, 3000.0),
+    "T_rec": (5.0, 3000.0),
 }
 _ANGLE_SIGMA = math.radians(0.05)  # first guesses of the channels' noise (refined after each stage)
 _TORQUE_SIGMA = 0.2
@@ -112,15 +124,26 @@ class _State:
     sigma: dict[str, float]
     counter: SimulationCounter
     delay_s: float = 0.0
-    fixed: dict[str, str] | None = None       # name -> why it was fixed
+    fixed: dict[str, str] | None = None  # name -> why it was fixed
     conditional: dict[str, str] | None = None  # name -> which fixed parameter it depends on
     pinned: set[str] = field(default_factory=set)  # fixed by a stage, determined by the joint fit
     collinear: list = field(default_factory=list)  # (tests, a, b, correlation) of each stage's first fit
     undetermined: dict[str, str] = field(default_factory=dict)  # flagged, nothing to fix it at: name -> why
 
     def problem(self, free: list[str], tests: tuple[str, ...]) -> Problem:
-        return Problem(self.battery, self.values, free, tests, self.bounds, self.scale, self.sigma, self.delay_s,
-                       self.opts.substeps, self.counter, self.opts.sparse_jacobian)
+        return Problem(
+            self.battery,
+            self.values,
+            free,
+            tests,
+            self.bounds,
+            self.scale,
+            self.sigma,
+            self.delay_s,
+            self.opts.substeps,
+            self.counter,
+            self.opts.sparse_jacobian,
+        )
 
 
 def _initial_values(battery: BatteryData, template: Participant, segment: SegmentInputs) -> dict[str, float]:
@@ -168,22 +191,29 @@ def _current_bounds(state: _State) -> None:
     src = state.battery["recruitment"].source
     noise = state.sigma.get("recruitment", _TORQUE_SIGMA)
     if not tmax > 10 * noise:
-        raise BatteryDataError(f"{src}: the torque rose by at most {tmax:.3g} N m with the current in the recruitment "
-                               f"test, not clearly above the load cell's noise (~{noise:.2g} N m): is the torque "
-                               "channel connected, the arm locked, the current reaching the muscle?")
+        raise BatteryDataError(
+            f"{src}: the torque rose by at most {tmax:.3g} N m with the current in the recruitment "
+            f"test, not clearly above the load cell's noise (~{noise:.2g} N m): is the torque "
+            "channel connected, the arm locked, the current reaching the muscle?"
+        )
     low = float(levels[np.argmax(torques > 0.2 * tmax)])
     below = levels[(torques < 0.8 * tmax) & (levels > low)]
     high = float(below.max()) if below.size else low
     if not low < top:
-        raise BatteryDataError(f"{src}: only the top level of the staircase ({top:g} mA) moved the muscle: the "
-                               "threshold is not bracketed (start the staircase lower or step it finer)")
+        raise BatteryDataError(
+            f"{src}: only the top level of the staircase ({top:g} mA) moved the muscle: the "
+            "threshold is not bracketed (start the staircase lower or step it finer)"
+        )
     high = min(max(high, low + 1e-3), top - 1e-3)
     state.bounds["I_thr_mA"] = (0.0, low)
     state.bounds["I_sat_mA"] = (high, top)
     v = state.values
     above = torques > 0.05 * tmax
-    slope, icpt = np.polyfit(levels[above & (torques < 0.9 * tmax)], torques[above & (torques < 0.9 * tmax)], 1) \
-        if np.sum(above & (torques < 0.9 * tmax)) >= 2 else (tmax / top, 0.0)
+    slope, icpt = (
+        np.polyfit(levels[above & (torques < 0.9 * tmax)], torques[above & (torques < 0.9 * tmax)], 1)
+        if np.sum(above & (torques < 0.9 * tmax)) >= 2
+        else (tmax / top, 0.0)
+    )
     thr = float(np.clip(-icpt / slope if slope > 0 else low / 2, 0.0, low - 1e-3))
     v["I_thr_mA"], v["I_sat_mA"] = thr, top
     p = KneeParams(**{k: v[k] for k in MODEL_FIELDS})
@@ -229,8 +259,9 @@ def _record_collinear(state: _State, cov: Covariance, params: list[str], tests: 
                 state.collinear.append((label, a, params[j], float(corr[i, j])))
 
 
-def _stage(state: _State, free: list[str], tests: tuple[str, ...], *, loss: str = "linear",
-           reopen: bool = False) -> Covariance:
+def _stage(
+    state: _State, free: list[str], tests: tuple[str, ...], *, loss: str = "linear", reopen: bool = False
+) -> Covariance:
     """Fit ``free`` to ``tests``, fixing undeterminable parameters one at a time; returns the covariance.
     With ``reopen`` the parameters earlier stages fixed are fitted again (another test may pin them)."""
     nuisance = [n for n in state.values if _nuisance_of(n, tests)]
@@ -270,7 +301,9 @@ def _stage(state: _State, free: list[str], tests: tuple[str, ...], *, loss: str 
             return cov
         name = fixable[0]
         reason = flags[name]
-        state.fixed[name] = f"not identifiable from the {', '.join(tests)} data ({reason}); fixed at the template's value"
+        state.fixed[name] = (
+            f"not identifiable from the {', '.join(tests)} data ({reason}); fixed at the template's value"
+        )
         state.values[name] = float(getattr(state.template.params, name))
         if name in params and len(params) >= 2:  # the parameters it was collinear with are now fitted given its value
             row = cov.correlation(params)[params.index(name)]
@@ -320,14 +353,15 @@ def identify(battery: BatteryData, options: FitOptions | None = None) -> Identif
     opts = options or FitOptions()
     t0 = time.perf_counter()
     template = opts.template if isinstance(opts.template, Participant) else load_participant(opts.template)
-    segment = opts.segment or SegmentInputs(template.params.m, template.params.l, template.params.J,
-                                            source=f"template {template.name}")
+    segment = opts.segment or SegmentInputs(
+        template.params.m, template.params.l, template.params.J, source=f"template {template.name}"
+    )
     values = _initial_values(battery, template, segment)
     scale = {n: max(abs(values.get(n, 1.0)), 0.1) for n in (*PASSIVE, *ACTIVE, *DYNAMIC, *FATIGUE)}
     bounds = dict(BOUNDS)
     for n in values:
         if nuisance_test(n) is not None:
-            kind = n[:n.index("[")]
+            kind = n[: n.index("[")]
             scale[n] = {"theta0": 0.1, "omega0": 0.5, "tare": 0.1}[kind]
             bounds[n] = {"theta0": (-0.5, 2.5), "omega0": (-10.0, 10.0), "tare": (-100.0, 100.0)}[kind]
     sigma = {t: (_ANGLE_SIGMA if t in ("pendulum", "dynamic") else _TORQUE_SIGMA) for t in battery.tests}
@@ -350,7 +384,9 @@ def identify(battery: BatteryData, options: FitOptions | None = None) -> Identif
     return _result(state, stages, segment, time.perf_counter() - t0)
 
 
-def _result(state: _State, stages: dict[str, Covariance], segment: SegmentInputs, elapsed: float) -> IdentificationResult:
+def _result(
+    state: _State, stages: dict[str, Covariance], segment: SegmentInputs, elapsed: float
+) -> IdentificationResult:
     final = [stages.get("joint")] if "joint" in stages else [stages["passive"], stages["active"], stages["dynamic"]]
     if "fatigue" in stages:
         final.append(stages["fatigue"])
@@ -366,35 +402,62 @@ def _result(state: _State, stages: dict[str, Covariance], segment: SegmentInputs
         if why == "bound":
             lo, hi = state.bounds[n]
             side = "upper" if state.values[n] >= (lo + hi) / 2 else "lower"
-            note = ("at the top of the staircase: saturation not reached below it, so u = 1 there"
-                    if n == "I_sat_mA" and side == "upper" else f"on its {side} bound [{lo:g}, {hi:g}]")
+            note = (
+                "at the top of the staircase: saturation not reached below it, so u = 1 there"
+                if n == "I_sat_mA" and side == "upper"
+                else f"on its {side} bound [{lo:g}, {hi:g}]"
+            )
             estimates[n] = ParameterEstimate(n, state.values[n], None, "bound", note)
         elif why is not None:
             estimates[n] = ParameterEstimate(n, state.values[n], None, "fixed", why)
         elif n in state.undetermined:
-            estimates[n] = ParameterEstimate(n, state.values[n], se.get(n), "undetermined",
-                                             f"fitted, but the data do not determine it ({state.undetermined[n]})")
+            estimates[n] = ParameterEstimate(
+                n,
+                state.values[n],
+                se.get(n),
+                "undetermined",
+                f"fitted, but the data do not determine it ({state.undetermined[n]})",
+            )
         elif n in state.conditional:
-            estimates[n] = ParameterEstimate(n, state.values[n], se.get(n), "conditional",
-                                             f"fitted with {state.conditional[n]} fixed (they are collinear in these data)")
+            estimates[n] = ParameterEstimate(
+                n,
+                state.values[n],
+                se.get(n),
+                "conditional",
+                f"fitted with {state.conditional[n]} fixed (they are collinear in these data)",
+            )
         else:
             note = "not determined by its own test; pinned by the joint fit of all tests" if n in state.pinned else ""
             estimates[n] = ParameterEstimate(n, state.values[n], se.get(n), "measured", note)
     for n in ("r0", "r1", "r2"):
-        estimates[n] = ParameterEstimate(n, state.values[n], None, "template",
-                                         "moment arm from the template (literature): the force-angle test measures "
-                                         "force-length and moment arm only as their product")
+        estimates[n] = ParameterEstimate(
+            n,
+            state.values[n],
+            None,
+            "template",
+            "moment arm from the template (literature): the force-angle test measures "
+            "force-length and moment arm only as their product",
+        )
     if "fatigue" not in stages:
         for n in FATIGUE:
             estimates[n] = ParameterEstimate(n, state.values[n], None, "template", "no fatigue test in the battery")
     main = final[0]
     names = [n for n in main.names if nuisance_test(n) is None]
     return IdentificationResult(
-        name=state.opts.name, estimates=estimates, values=dict(state.values), delay_s=state.delay_s,
-        delay_resolution_s=0.01 / state.opts.substeps, correlation_names=names,
+        name=state.opts.name,
+        estimates=estimates,
+        values=dict(state.values),
+        delay_s=state.delay_s,
+        delay_resolution_s=0.01 / state.opts.substeps,
+        correlation_names=names,
         correlation=main.correlation(names) if names else np.zeros((0, 0)),
-        residual_rms={t: c.sigma[t] for c in final for t in c.sigma}, inflation={t: c.inflation[t] for c in final for t in c.inflation},
-        simulations=state.counter.simulations, samples_simulated=state.counter.samples, elapsed_s=elapsed,
-        template=state.template, battery=state.battery, substeps=state.opts.substeps,
+        residual_rms={t: c.sigma[t] for c in final for t in c.sigma},
+        inflation={t: c.inflation[t] for c in final for t in c.inflation},
+        simulations=state.counter.simulations,
+        samples_simulated=state.counter.samples,
+        elapsed_s=elapsed,
+        template=state.template,
+        battery=state.battery,
+        substeps=state.opts.substeps,
         collinear=list(state.collinear),
     )

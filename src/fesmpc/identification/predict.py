@@ -17,8 +17,18 @@ from ..model.participants import normalised_stimulation
 from ..plant import PlantConfig, SimulatedLeg
 from .data import PhaseData, TestData
 
-__all__ = ["Unit", "units_of", "predict_unit", "MODEL_FIELDS", "release_start", "release_window", "torque_baseline",
-           "tare_name", "nuisance_test", "measured"]
+__all__ = [
+    "Unit",
+    "units_of",
+    "predict_unit",
+    "MODEL_FIELDS",
+    "release_start",
+    "release_window",
+    "torque_baseline",
+    "tare_name",
+    "nuisance_test",
+    "measured",
+]
 
 #: The :class:`~fesmpc.model.KneeParams` fields (the rest of a parameter dict is the stimulation's).
 MODEL_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(KneeParams))
@@ -56,7 +66,7 @@ def release_window(theta: np.ndarray, dt: float) -> tuple[int, int]:
         Sampling period [s].
     """
     start = release_start(theta)
-    final = float(np.mean(theta[-max(1, int(0.5 / dt)):]))
+    final = float(np.mean(theta[-max(1, int(0.5 / dt)) :]))
     away = np.flatnonzero(np.abs(theta - final) > SETTLED)
     stop = theta.size if away.size == 0 else min(theta.size, int(away[-1]) + 1 + int(SETTLED_TAIL_S / dt))
     return start, max(stop, start + 2)
@@ -87,7 +97,7 @@ def nuisance_test(name: str) -> str | None:
     if name.startswith(("theta0[", "omega0[")):
         return "pendulum"
     if name.startswith("tare["):
-        return name[5:name.index(":")]
+        return name[5 : name.index(":")]
     return None
 
 
@@ -164,8 +174,15 @@ def measured(data: TestData, unit: Unit) -> list[np.ndarray]:
     return out
 
 
-def predict_unit(values: dict[str, float], data: TestData, unit: Unit, *, delay_s: float, substeps: int,
-                 initial: dict[int, tuple[float, float]] | None = None) -> list[np.ndarray]:
+def predict_unit(
+    values: dict[str, float],
+    data: TestData,
+    unit: Unit,
+    *,
+    delay_s: float,
+    substeps: int,
+    initial: dict[int, tuple[float, float]] | None = None,
+) -> list[np.ndarray]:
     """Simulate ``unit`` of a test with the parameters ``values``.
 
     Parameters

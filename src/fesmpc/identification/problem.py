@@ -49,7 +49,7 @@ def _acts_on(name: str, unit: Unit, free_leg: bool, stimulated: bool) -> bool:
     torques act only where the leg moves (a locked arm's load cell reads the muscle alone), the muscle's
     parameters only where it is stimulated, force-velocity only where both, fatigue only in the fatigue test."""
     if name.startswith(("theta0[", "omega0[")):
-        return unit.key == f"pendulum[{name[name.index('[') + 1:-1]}]"
+        return unit.key == f"pendulum[{name[name.index('[') + 1 : -1]}]"
     if name.startswith("tare["):
         return unit.test == nuisance_test(name)
     if name in PASSIVE:
@@ -147,8 +147,9 @@ class Problem:
         self._content = []
         for u, _ in self._units:
             phases = [self.battery[u.test].phases[i] for i in u.phases]
-            self._content.append((any(p.setup != "locked" for p in phases),
-                                  any(bool(np.any(p.current_mA > 0)) for p in phases)))
+            self._content.append(
+                (any(p.setup != "locked" for p in phases), any(bool(np.any(p.current_mA > 0)) for p in phases))
+            )
 
     # ------------------------------------------------------------------ vector <-> values
     def x(self) -> np.ndarray:
@@ -162,8 +163,7 @@ class Problem:
 
     def _unit_residual(self, values: dict[str, float], unit: Unit, meas: list[np.ndarray]) -> np.ndarray:
         data = self.battery[unit.test]
-        initial = {i: (values[f"theta0[{i}]"], values[f"omega0[{i}]"]) for i in unit.phases
-                   if f"theta0[{i}]" in values}
+        initial = {i: (values[f"theta0[{i}]"], values[f"omega0[{i}]"]) for i in unit.phases if f"theta0[{i}]" in values}
         pred = predict_unit(values, data, unit, delay_s=self.delay_s, substeps=self.substeps, initial=initial)
         self.counter.simulations += 1
         self.counter.samples += sum(p.size for p in pred)
@@ -198,7 +198,7 @@ class Problem:
             v = self._with(xj)
             for k, (unit, meas) in enumerate(self._units):
                 if not self.sparse or _acts_on(name, unit, *self._content[k]):
-                    jac[offsets[k]:offsets[k + 1], j] = (self._unit_residual(v, unit, meas) - base[k]) / h
+                    jac[offsets[k] : offsets[k + 1], j] = (self._unit_residual(v, unit, meas) - base[k]) / h
         return jac
 
     # ------------------------------------------------------------------ solving
@@ -210,9 +210,20 @@ class Problem:
         lo = np.array([self.bounds[n][0] for n in self.free])
         hi = np.array([self.bounds[n][1] for n in self.free])
         x0 = np.clip(self.x(), lo, hi)
-        res = least_squares(self.residual, x0, jac=self.jacobian, bounds=(lo, hi),
-                            x_scale=np.array([self.scale[n] for n in self.free]), loss=loss, f_scale=f_scale,
-                            method="trf", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+        res = least_squares(
+            self.residual,
+            x0,
+            jac=self.jacobian,
+            bounds=(lo, hi),
+            x_scale=np.array([self.scale[n] for n in self.free]),
+            loss=loss,
+            f_scale=f_scale,
+            method="trf",
+            max_nfev=max_nfev,
+            xtol=1e-10,
+            ftol=1e-10,
+            gtol=1e-10,
+        )
         self.values.update(zip(self.free, map(float, res.x)))
         return float(res.cost)
 
@@ -247,12 +258,12 @@ class Problem:
         for (unit, _), r in zip(self._units, blocks):
             n = max(1, int(round(CLUSTER_S / self.battery[unit.test].dt)))
             n_clusters += -(-r.size // n)
-            g = jac[row:row + r.size] * r[:, None]
+            g = jac[row : row + r.size] * r[:, None]
             row += r.size
             for a in range(0, r.size, n):
-                s = g[a:a + n].sum(axis=0)
+                s = g[a : a + n].sum(axis=0)
                 meat += np.outer(s, s)
-                inflation.setdefault(unit.test, [0.0, 0.0])[0] += float(r[a:a + n].sum() ** 2)
+                inflation.setdefault(unit.test, [0.0, 0.0])[0] += float(r[a : a + n].sum() ** 2)
             inflation[unit.test][1] += float(r @ r)
             sigma.setdefault(unit.test, []).extend(r.tolist())
         bread = np.linalg.pinv(jac.T @ jac)
@@ -261,6 +272,9 @@ class Problem:
         # the usual small-sample correction of a cluster-robust covariance (few clusters understate it)
         cr1 = clusters / (clusters - 1) * (n_obs - 1) / max(1, n_obs - k)
         cov = cr1 * (bread @ meat @ bread)
-        return Covariance(names, 0.5 * (cov + cov.T),
-                          {t: float(np.sqrt(np.mean(np.square(v)))) * self.sigma[t] for t, v in sigma.items()},
-                          {t: v[0] / v[1] if v[1] > 0 else 1.0 for t, v in inflation.items()})
+        return Covariance(
+            names,
+            0.5 * (cov + cov.T),
+            {t: float(np.sqrt(np.mean(np.square(v)))) * self.sigma[t] for t, v in sigma.items()},
+            {t: v[0] / v[1] if v[1] > 0 else 1.0 for t, v in inflation.items()},
+        )

@@ -3,9 +3,9 @@ participant file (with its ``[identification]`` table) written from them.
 
 Statuses: ``measured`` (determined by the data, with a standard error), ``conditional`` (determined given a
 collinear partner that was fixed), ``undetermined`` (fitted, but the data do not determine it and there is no
-stated value to fix it at: its value is a guess, its standard error large), ``fixed`` (not identifiable from the data: held at the template's value,
-with the reason), ``bound`` (ended on a bound, e.g. saturation never reached), ``input`` (mass, centre of mass,
-inertia: given, not fitted) and ``template`` (no test for it in the battery).
+stated value to fix it at: its value is a guess, its standard error large), ``fixed`` (not identifiable from
+the data: held at the template's value, with the reason), ``bound`` (ended on a bound, e.g. saturation never
+reached), ``input`` (mass, centre of mass, inertia: given, not fitted) and ``template`` (no test for it in the battery).
 """
 
 from __future__ import annotations
@@ -28,9 +28,29 @@ __all__ = ["ParameterEstimate", "IdentificationResult"]
 
 #: Units of the identified parameters, for tables and the file.
 UNITS: dict[str, str] = {
-    "J": "kg m^2", "m": "kg", "l": "m", "k1": "N m", "k2": "1/rad", "k3": "rad", "B1": "N m", "B2": "s/rad",
-    "B3": "N m s/rad", "Fmax": "N", "theta_opt": "rad", "w": "rad", "Ta": "s", "I_thr_mA": "mA", "I_sat_mA": "mA",
-    "c1": "-", "c2": "s/rad", "mu_min": "-", "T_fat": "s", "T_rec": "s", "r0": "m", "r1": "m/rad", "r2": "m/rad^2",
+    "J": "kg m^2",
+    "m": "kg",
+    "l": "m",
+    "k1": "N m",
+    "k2": "1/rad",
+    "k3": "rad",
+    "B1": "N m",
+    "B2": "s/rad",
+    "B3": "N m s/rad",
+    "Fmax": "N",
+    "theta_opt": "rad",
+    "w": "rad",
+    "Ta": "s",
+    "I_thr_mA": "mA",
+    "I_sat_mA": "mA",
+    "c1": "-",
+    "c2": "s/rad",
+    "mu_min": "-",
+    "T_fat": "s",
+    "T_rec": "s",
+    "r0": "m",
+    "r1": "m/rad",
+    "r2": "m/rad^2",
 }
 
 
@@ -118,7 +138,7 @@ class IdentificationResult:
     samples_simulated: int
     elapsed_s: float
     template: Participant
-    battery: "BatteryData" = field(repr=False)
+    battery: BatteryData = field(repr=False)
     substeps: int = 5
     collinear: list[tuple[str, str, str, float]] = field(default_factory=list)
 
@@ -136,8 +156,12 @@ class IdentificationResult:
             Absolute correlation.
         """
         names, c = self.correlation_names, self.correlation
-        out = [(a, b, float(c[i, j])) for i, a in enumerate(names) for j, b in enumerate(names)
-               if j > i and abs(c[i, j]) >= threshold]
+        out = [
+            (a, b, float(c[i, j]))
+            for i, a in enumerate(names)
+            for j, b in enumerate(names)
+            if j > i and abs(c[i, j]) >= threshold
+        ]
         return sorted(out, key=lambda p: -abs(p[2]))
 
     def to_file_dict(self) -> dict[str, Any]:
@@ -148,10 +172,13 @@ class IdentificationResult:
         model = {k: v[k] for k in ("J", "m", "l", "k1", "k2", "k3", "B1", "B2", "B3", "Fmax")}
         model["theta_opt_deg"] = math.degrees(v["theta_opt"])
         model.update({k: v[k] for k in ("w", "Ta", "r0", "r1", "r2", "c1", "c2", "g", "L_load")})
-        stim = {"I_thr_mA": v["I_thr_mA"], "I_sat_mA": v["I_sat_mA"],
-                "I_max_mA": min(limit, v["I_sat_mA"]),
-                "frequency_Hz": float(data_stim.get("frequency_Hz", t.stimulation.frequency_Hz)),
-                "pulse_width_us": float(data_stim.get("pulse_width_us", t.stimulation.pulse_width_us))}
+        stim = {
+            "I_thr_mA": v["I_thr_mA"],
+            "I_sat_mA": v["I_sat_mA"],
+            "I_max_mA": min(limit, v["I_sat_mA"]),
+            "frequency_Hz": float(data_stim.get("frequency_Hz", t.stimulation.frequency_Hz)),
+            "pulse_width_us": float(data_stim.get("pulse_width_us", t.stimulation.pulse_width_us)),
+        }
         virtual = {**asdict(t.virtual), "delay_s": self.delay_s}  # the template's profile, the measured delay
         meta = self.battery.metadata
         ident = {
@@ -164,11 +191,13 @@ class IdentificationResult:
             "electromechanical_delay_s": self.delay_s,
             "delay_resolution_s": self.delay_resolution_s,
             "parameters": {n: e.to_dict() for n, e in self.estimates.items()},
-            "rms_residual": {k: (math.degrees(x) if k in ("pendulum", "dynamic") else x)
-                             for k, x in self.residual_rms.items()},
+            "rms_residual": {
+                k: (math.degrees(x) if k in ("pendulum", "dynamic") else x) for k, x in self.residual_rms.items()
+            },
             "rms_residual_units": {k: ("deg" if k in ("pendulum", "dynamic") else "N m") for k in self.residual_rms},
-            "not_identifiable": [n for n, e in self.estimates.items()
-                                 if e.status in ("fixed", "conditional", "undetermined")],
+            "not_identifiable": [
+                n for n, e in self.estimates.items() if e.status in ("fixed", "conditional", "undetermined")
+            ],
             "collinear": [{"data": d, "a": a, "b": b, "correlation": r} for d, a, b, r in self.collinear],
             "simulations": self.simulations,
         }
@@ -200,8 +229,10 @@ class IdentificationResult:
 
         self.participant()  # refuse to write a file that would not load
         p = Path(path)
-        p.write_text("# Written by fesmpc identify; see [identification] for the data, errors and statuses.\n"
-                     + tomli_w.dumps(self.to_file_dict()))
+        p.write_text(
+            "# Written by fesmpc identify; see [identification] for the data, errors and statuses.\n"
+            + tomli_w.dumps(self.to_file_dict())
+        )
         return p
 
     def predictions(self) -> dict[str, list[tuple[Unit, list[np.ndarray], list[np.ndarray]]]]:
@@ -209,10 +240,14 @@ class IdentificationResult:
         out: dict[str, list] = {}
         for test, td in self.battery.tests.items():
             for unit in units_of(td):
-                initial = {i: (self.values[f"theta0[{i}]"], self.values[f"omega0[{i}]"]) for i in unit.phases
-                           if f"theta0[{i}]" in self.values}
-                pred = predict_unit(self.values, td, unit, delay_s=self.delay_s, substeps=self.substeps,
-                                    initial=initial)
+                initial = {
+                    i: (self.values[f"theta0[{i}]"], self.values[f"omega0[{i}]"])
+                    for i in unit.phases
+                    if f"theta0[{i}]" in self.values
+                }
+                pred = predict_unit(
+                    self.values, td, unit, delay_s=self.delay_s, substeps=self.substeps, initial=initial
+                )
                 out.setdefault(test, []).append((unit, measured(td, unit), pred))
         return out
 
@@ -235,7 +270,9 @@ def _q_entry(q: np.ndarray) -> list:
     return [[float(x) for x in row] for row in q]
 
 
-def static_balance(participant: Participant, angles_deg: tuple[float, ...] = (20.0, 40.0, 60.0)) -> dict[float, dict[str, float]]:
+def static_balance(
+    participant: Participant, angles_deg: tuple[float, ...] = (20.0, 40.0, 60.0)
+) -> dict[float, dict[str, float]]:
     """Per angle: holding torque [N m], equilibrium activation [-] and holding current [mA] of a participant.
 
     Parameters

@@ -2,6 +2,7 @@
 
 Regenerate with ``python -m fesmpc.model.codegen``.
 """
+
 # fmt: off
 # ruff: noqa
 import math

@@ -16,9 +16,9 @@ import importlib.util
 import os
 import re
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from types import ModuleType
-from typing import Mapping
 
 from ..errors import InputError
 from .symbolic import HILL, MuscleModel
@@ -97,7 +97,7 @@ def bind(template: str, muscle: MuscleModel = HILL, *, imports: Mapping[str, str
         pattern = re.compile(rf"^from {re.escape(old)} import (.*)$", re.MULTILINE)
         if not pattern.search(source):
             raise RuntimeError(f"{template} does not import {old}; cannot bind it to {new}")
-        source = pattern.sub(lambda m: f"from {new} import {m.group(1)}", source)
+        source = pattern.sub(lambda m, new=new: f"from {new} import {m.group(1)}", source)
     if source == original:
         if muscle is not HILL:
             raise RuntimeError(f"{template} does not import fesmpc.model._kernels_hill; cannot bind it")

@@ -127,7 +127,7 @@ class KneeModel:
     def fatigue_p(self, *, fatigue: bool = True) -> np.ndarray:
         """Parameter vector for the 4-state model (fatigue state evolving if ``fatigue``)."""
         base = self.params.vector(tau_d=self.tau_d, mu=1.0, fatigue=fatigue)
-        return np.concatenate([base, self.p[len(base):]])
+        return np.concatenate([base, self.p[len(base) :]])
 
     def rhs_fatigue(self, x: np.ndarray, u: float, *, fatigue: bool = True) -> np.ndarray:
         """``f(x, u)`` of the 4-state model ``x = [theta, omega, a, mu]``."""

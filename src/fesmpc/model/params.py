@@ -21,9 +21,32 @@ LB_TO_KG = 0.45359237
 
 #: Layout of the parameter vector shared by the symbolic model, the generated kernels and the solver.
 PARAM_NAMES: tuple[str, ...] = (
-    "J", "m", "l", "k1", "k2", "k3", "B1", "B2", "B3", "Fmax", "theta_opt", "w", "Ta",
-    "r0", "r1", "r2", "c1", "c2", "g", "m_load", "L_load", "tau_d", "mu",
-    "mu_min", "fat_rate", "rec_rate",
+    "J",
+    "m",
+    "l",
+    "k1",
+    "k2",
+    "k3",
+    "B1",
+    "B2",
+    "B3",
+    "Fmax",
+    "theta_opt",
+    "w",
+    "Ta",
+    "r0",
+    "r1",
+    "r2",
+    "c1",
+    "c2",
+    "g",
+    "m_load",
+    "L_load",
+    "tau_d",
+    "mu",
+    "mu_min",
+    "fat_rate",
+    "rec_rate",
 )
 PARAM_INDEX: dict[str, int] = {name: i for i, name in enumerate(PARAM_NAMES)}
 
@@ -117,7 +140,7 @@ class KneeParams:
         """Inertia of leg plus added load about the knee axis [kg m^2]."""
         return self.J + self.m_load * self.L_load**2
 
-    def with_load(self, m_load: float, L_load: float | None = None) -> "KneeParams":
+    def with_load(self, m_load: float, L_load: float | None = None) -> KneeParams:
         """Return a copy with mass ``m_load`` [kg] added at ``L_load`` [m] (default: keep ``L_load``)."""
         return replace(self, m_load=float(m_load), L_load=self.L_load if L_load is None else float(L_load))
 

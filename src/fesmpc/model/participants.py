@@ -82,7 +82,7 @@ class _StimulationSection(StrictModel):
     pulse_width_us: float = Field(default=400.0, gt=0, allow_inf_nan=False)
 
     @model_validator(mode="after")
-    def _order(self) -> "_StimulationSection":
+    def _order(self) -> _StimulationSection:
         if self.I_sat_mA <= self.I_thr_mA:
             raise InputError(
                 f"I_sat_mA must be greater than I_thr_mA (got I_thr_mA={self.I_thr_mA}, I_sat_mA={self.I_sat_mA})"

@@ -10,8 +10,9 @@ with the fatigue state, ``[theta, omega, a, mu]`` (fitness [-]). Input ``u``: no
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, Mapping, TypeAlias
+from typing import TYPE_CHECKING, TypeAlias
 
 import numpy as np
 

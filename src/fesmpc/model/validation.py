@@ -57,7 +57,7 @@ def format_validation_errors(kind: str, source: str, err: ValidationError) -> st
             field = _LEADING_FIELD.match(str(e.get("ctx", {}).get("error", "")))
             if field:  # "`name` must ...": the message is about that field of the table
                 loc = f"{loc}.{field.group(1)}" if loc else field.group(1)
-                msg = str(e["ctx"]["error"])[field.end():]
+                msg = str(e["ctx"]["error"])[field.end() :]
         lines.append(f"  field `{loc or '(top level)'}`: {msg}{got}")
     return f"invalid {kind} file {source}:\n" + "\n".join(lines)
 

@@ -88,6 +88,7 @@ def simulate(x, p, u, h, n, delay_sub, ring, head, pulses, t0, dt, locked, theta
             torque_out[k] = isometric_torque(x, p)
         else:
             torque_out[k] = disturbance(t, pulses)
-        head = advance(x, p, u[k], t, h, n, delay_sub, ring, head, pulses, locked,
-                       work[0], work[1], work[2], work[3], work[4])
+        head = advance(
+            x, p, u[k], t, h, n, delay_sub, ring, head, pulses, locked, work[0], work[1], work[2], work[3], work[4]
+        )
     return head

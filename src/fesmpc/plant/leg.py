@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -287,8 +288,22 @@ class SimulatedLeg:
             raise InputError(f"stimulation must be in [0, 1], got {u!r}")
         w = self._work
         self._head = self._k.advance(
-            self.x, self._p, u, self.t, self.h, self.config.substeps, self._delay_sub, self._ring, self._head,
-            self._pulses, self.locked_angle is not None, w[0], w[1], w[2], w[3], w[4],
+            self.x,
+            self._p,
+            u,
+            self.t,
+            self.h,
+            self.config.substeps,
+            self._delay_sub,
+            self._ring,
+            self._head,
+            self._pulses,
+            self.locked_angle is not None,
+            w[0],
+            w[1],
+            w[2],
+            w[3],
+            w[4],
         )
         self._step += 1
         self._last_u = u
@@ -311,8 +326,21 @@ class SimulatedLeg:
         theta = np.empty(u.size)
         torque = np.empty(u.size)
         self._head = self._k.simulate(
-            self.x, self._p, u, self.h, self.config.substeps, self._delay_sub, self._ring, self._head,
-            self._pulses, self.t, self.dt, self.locked_angle is not None, theta, torque, self._work,
+            self.x,
+            self._p,
+            u,
+            self.h,
+            self.config.substeps,
+            self._delay_sub,
+            self._ring,
+            self._head,
+            self._pulses,
+            self.t,
+            self.dt,
+            self.locked_angle is not None,
+            theta,
+            torque,
+            self._work,
         )
         self._step += u.size
         if u.size:
@@ -324,8 +352,24 @@ class SimulatedLeg:
         w = np.zeros((5, 4))
         x = self.x.copy()
         ring = np.zeros_like(self._ring)
-        self._k.advance(x, self._p.copy(), 0.0, 0.0, self.h, 1, self._delay_sub, ring, 0, self._pulses,
-                        self.locked_angle is not None, w[0], w[1], w[2], w[3], w[4])
+        self._k.advance(
+            x,
+            self._p.copy(),
+            0.0,
+            0.0,
+            self.h,
+            1,
+            self._delay_sub,
+            ring,
+            0,
+            self._pulses,
+            self.locked_angle is not None,
+            w[0],
+            w[1],
+            w[2],
+            w[3],
+            w[4],
+        )
         self._k.isometric_torque(x, self._p)
         self._k.disturbance(0.0, self._pulses)
 
@@ -388,12 +432,21 @@ def make_plant(
         prof = participant.virtual
         params = virtual_params(participant, seed).with_load(m_load)
         config = PlantConfig(
-            delay_s=prof.delay_s, encoder_counts=prof.encoder_counts, noise_deg=prof.noise_deg,
-            tremor_deg=prof.tremor_deg, tremor_Hz=prof.tremor_Hz, fatigue=fatigue or prof.fatigue, seed=seed,
+            delay_s=prof.delay_s,
+            encoder_counts=prof.encoder_counts,
+            noise_deg=prof.noise_deg,
+            tremor_deg=prof.tremor_deg,
+            tremor_Hz=prof.tremor_Hz,
+            fatigue=fatigue or prof.fatigue,
+            seed=seed,
         )
         slow = 1.0 if fatigue else 0.25
     else:
         raise InputError(f"plant kind must be 'exact' or 'virtual', got {kind!r}")
-    config = replace(config, torque_noise_Nm=float(torque_noise_Nm), seed=seed if noise_seed is None else int(noise_seed),
-                     encoder_counts=config.encoder_counts if encoder_counts is None else int(encoder_counts))
+    config = replace(
+        config,
+        torque_noise_Nm=float(torque_noise_Nm),
+        seed=seed if noise_seed is None else int(noise_seed),
+        encoder_counts=config.encoder_counts if encoder_counts is None else int(encoder_counts),
+    )
     return SimulatedLeg(params, dt, config, disturbances, x0=x0, locked_angle=locked_angle, fatigue_slow=slow)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -11,8 +11,14 @@ from ..errors import InputError
 from .series import TimeSeries
 from .trial import Metrics
 
-__all__ = ["rms_error_deg", "rms_current_mA", "ntt_integral_s", "peak_torque_Nm", "step_time_stats_us",
-           "compute_metrics"]
+__all__ = [
+    "rms_error_deg",
+    "rms_current_mA",
+    "ntt_integral_s",
+    "peak_torque_Nm",
+    "step_time_stats_us",
+    "compute_metrics",
+]
 
 
 def rms_error_deg(series: TimeSeries, window: tuple[float, float]) -> float:

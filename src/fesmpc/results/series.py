@@ -40,7 +40,6 @@ COLUMNS: tuple[tuple[str, str, float], ...] = (
 )
 
 
-
 @dataclass(frozen=True)
 class TimeSeries:
     """Samples of one phase of a session, one row per control sample ``k`` (all arrays shape (K,)).
@@ -98,7 +97,7 @@ class TimeSeries:
         return len(self.t)
 
     @classmethod
-    def empty(cls) -> "TimeSeries":
+    def empty(cls) -> TimeSeries:
         """A series with no samples."""
         return cls(**{f.name: np.zeros(0) for f in fields(cls)})
 
@@ -128,7 +127,7 @@ class TimeSeries:
                 w.writerow([f"{v:.10g}" for v in row])
 
     @classmethod
-    def read_csv(cls, path: Path) -> "TimeSeries":
+    def read_csv(cls, path: Path) -> TimeSeries:
         """Read a CSV written by :meth:`write_csv`."""
         with open(path, newline="") as fh:
             rows = list(csv.reader(fh))

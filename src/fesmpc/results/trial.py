@@ -108,7 +108,7 @@ class TrialResult:
         return out
 
     @classmethod
-    def load(cls, folder: str | Path) -> "TrialResult":
+    def load(cls, folder: str | Path) -> TrialResult:
         """Read a folder written by :meth:`save`."""
         p = Path(folder)
         m = json.loads((p / "summary.json").read_text())
@@ -116,5 +116,11 @@ class TrialResult:
         pre = TimeSeries.read_csv(p / "isometric_pre.csv") if (p / "isometric_pre.csv").exists() else None
         post = TimeSeries.read_csv(p / "isometric_post.csv") if (p / "isometric_post.csv").exists() else None
         events = json.loads((p / "events.json").read_text()) if (p / "events.json").exists() else []
-        return cls(TimeSeries.read_csv(p / "timeseries.csv"), metrics, json.loads((p / "metadata.json").read_text()),
-                   pre, post, events)
+        return cls(
+            TimeSeries.read_csv(p / "timeseries.csv"),
+            metrics,
+            json.loads((p / "metadata.json").read_text()),
+            pre,
+            post,
+            events,
+        )

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal, Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -177,8 +178,9 @@ class LoopTimer:
         Handling of missed deadlines.
     """
 
-    def __init__(self, dt: float, clock: Clock | None = None, *, realtime: bool = True,
-                 policy: OverrunPolicy | None = None) -> None:
+    def __init__(
+        self, dt: float, clock: Clock | None = None, *, realtime: bool = True, policy: OverrunPolicy | None = None
+    ) -> None:
         self.dt = float(dt)
         self.clock = clock or MonotonicClock()
         self.realtime = bool(realtime)

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -57,8 +58,15 @@ class HardwareRig:
         Monotonic time source [s].
     """
 
-    def __init__(self, stimulator: StimulatorIO, angle: Sensor, stimulation: Stimulation, *,
-                 torque: Sensor | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        stimulator: StimulatorIO,
+        angle: Sensor,
+        stimulation: Stimulation,
+        *,
+        torque: Sensor | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.stimulator, self.angle, self.torque, self.stimulation = stimulator, angle, torque, stimulation
         self._clock = clock
         self._t0 = math.nan
@@ -88,7 +96,7 @@ class HardwareRig:
         self._t0 = self._clock()
         self._started = True
 
-    def __enter__(self) -> "HardwareRig":
+    def __enter__(self) -> HardwareRig:
         self.start()
         return self
 
@@ -149,12 +157,17 @@ class HardwareRig:
     def metadata(self) -> dict[str, Any]:
         """What the session log records about the rig: devices, the stimulator's own period, I/O statistics."""
         io = self.stimulator
-        return {"stimulator": io.protocol.name, "channels": list(io.settings.channels),
-                "pulse_width_us": io.settings.pulse_width_us, "frequency_hz": io.settings.frequency_hz,
-                "stimulation_period_s": io.period_s, "current_limit_mA": io.settings.current_limit_mA,
-                "current_step_mA": io.protocol.current_step_mA,
-                "angle_sensor": type(self.angle).__name__,
-                "torque_sensor": type(self.torque).__name__ if self.torque is not None else None}
+        return {
+            "stimulator": io.protocol.name,
+            "channels": list(io.settings.channels),
+            "pulse_width_us": io.settings.pulse_width_us,
+            "frequency_hz": io.settings.frequency_hz,
+            "stimulation_period_s": io.period_s,
+            "current_limit_mA": io.settings.current_limit_mA,
+            "current_step_mA": io.protocol.current_step_mA,
+            "angle_sensor": type(self.angle).__name__,
+            "torque_sensor": type(self.torque).__name__ if self.torque is not None else None,
+        }
 
     def io_summary(self) -> dict[str, Any]:
         """What the stimulator's I/O thread did: updates, keep-alives, commands superseded (latest wins), the
@@ -164,12 +177,19 @@ class HardwareRig:
 
         def q(values: list[float]) -> dict[str, float | None]:
             a = np.asarray([v for v in values if math.isfinite(v)]) * 1e6
-            return {"median_us": float(np.median(a)) if a.size else None,
-                    "p99_us": float(np.percentile(a, 99)) if a.size else None}
+            return {
+                "median_us": float(np.median(a)) if a.size else None,
+                "p99_us": float(np.percentile(a, 99)) if a.size else None,
+            }
 
-        return {"updates": st.updates, "keepalives": st.keepalives, "superseded": st.superseded,
-                "max_gap_s": st.max_gap_s, "decision_to_written": q(st.write_latency_s),
-                "decision_to_acknowledged": q(st.update_latency_s)}
+        return {
+            "updates": st.updates,
+            "keepalives": st.keepalives,
+            "superseded": st.superseded,
+            "max_gap_s": st.max_gap_s,
+            "decision_to_written": q(st.write_latency_s),
+            "decision_to_acknowledged": q(st.update_latency_s),
+        }
 
     # ------------------------------------------------------------------ internals
     def _check(self) -> None:
@@ -195,16 +215,26 @@ class HardwareRig:
         if fault is not None and not self._fault_raised:  # after the last sample (or while stopping): log it too
             self.events.append({"kind": f"device_{fault.kind}", "detail": fault.detail + " (after the last sample)"})
         if not io.stop_acknowledged:
-            self.events.append({"kind": "stop_not_acknowledged",
-                                "detail": f"{io.protocol.name}: the stop command was not acknowledged "
-                                          f"({io.stop_error}); the device's own watchdog stops it"})
+            self.events.append(
+                {
+                    "kind": "stop_not_acknowledged",
+                    "detail": f"{io.protocol.name}: the stop command was not acknowledged "
+                    f"({io.stop_error}); the device's own watchdog stops it",
+                }
+            )
         else:
-            self.events.append({"kind": "stimulator_stopped",
-                                "detail": f"{io.protocol.name}: stop command acknowledged"})
+            self.events.append(
+                {"kind": "stimulator_stopped", "detail": f"{io.protocol.name}: stop command acknowledged"}
+            )
 
 
-def open_hardware_rig(rig: RigFile, participant: Participant, *, realtime_priority: bool | None = None,
-                      grants: list[RealtimeGrant] | None = None) -> HardwareRig:
+def open_hardware_rig(
+    rig: RigFile,
+    participant: Participant,
+    *,
+    realtime_priority: bool | None = None,
+    grants: list[RealtimeGrant] | None = None,
+) -> HardwareRig:
     """Build (not start) the hardware rig a rig file describes, for a participant.
 
     Parameters

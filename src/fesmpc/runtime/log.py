@@ -13,9 +13,10 @@ import json
 import math
 import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -44,8 +45,9 @@ class SessionLog:
         Longest time between flushes [s].
     """
 
-    def __init__(self, path: str | Path, metadata: dict[str, Any], *, flush_interval_s: float = 0.1,
-                 overwrite: bool = False) -> None:
+    def __init__(
+        self, path: str | Path, metadata: dict[str, Any], *, flush_interval_s: float = 0.1, overwrite: bool = False
+    ) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             raise PathExistsError(f"log file {self.path} exists; choose another path")

@@ -13,9 +13,10 @@ import math
 import signal
 import threading
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -278,8 +279,9 @@ class _Recorder:
         return TimeSeries(**{name: col[: self.n].copy() for name, col in self.cols.items()})
 
 
-def _supervised_step(sup: Supervisor, active: Controller, x: np.ndarray, k: int, t: float, ok: bool,
-                     have_fallback: bool) -> tuple[float, float, float]:
+def _supervised_step(
+    sup: Supervisor, active: Controller, x: np.ndarray, k: int, t: float, ok: bool, have_fallback: bool
+) -> tuple[float, float, float]:
     """Ask the active controller for a command where the supervisor allows it, and check the command.
 
     Returns ``(u_cmd, u, step_time)``: the controller's output (NaN if it did not run), the stimulation the
@@ -304,8 +306,13 @@ def _supervised_step(sup: Supervisor, active: Controller, x: np.ndarray, k: int,
     return u_cmd, v, step_time
 
 
-def _prepare(controller: Controller, fallback: Controller | None, rig: Rig, estimator: StateEstimator,
-             reference: ReferenceTrajectory) -> None:
+def _prepare(
+    controller: Controller,
+    fallback: Controller | None,
+    rig: Rig,
+    estimator: StateEstimator,
+    reference: ReferenceTrajectory,
+) -> None:
     """Set the reference, load the compiled code before the first sample (so that no control step pays for
     it), and reset every role."""
     for ctrl in (controller, fallback):
@@ -323,10 +330,21 @@ def _prepare(controller: Controller, fallback: Controller | None, rig: Rig, esti
 class _Session:
     """One session's roles and running state; :meth:`sample` is one pass of the loop."""
 
-    def __init__(self, rig: Rig, estimator: StateEstimator, controller: Controller, fallback: Controller | None,
-                 reference: ReferenceTrajectory, stimulation: Stimulation, sup: Supervisor, timer: LoopTimer,
-                 opts: SessionOptions, rec: _Recorder, t_offset: float,
-                 on_sample: Callable[[int, dict[str, float]], None] | None) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        estimator: StateEstimator,
+        controller: Controller,
+        fallback: Controller | None,
+        reference: ReferenceTrajectory,
+        stimulation: Stimulation,
+        sup: Supervisor,
+        timer: LoopTimer,
+        opts: SessionOptions,
+        rec: _Recorder,
+        t_offset: float,
+        on_sample: Callable[[int, dict[str, float]], None] | None,
+    ) -> None:
         self.rig, self.estimator, self.reference, self.sup, self.timer = rig, estimator, reference, sup, timer
         self.controller, self.fallback = controller, fallback
         self.opts, self.rec, self.t_offset, self.on_sample = opts, rec, t_offset, on_sample
@@ -381,9 +399,23 @@ class _Session:
         u = sup.applied(u)
         self.rig.write(u)
         written = self.timer.clock.now()
-        row = _row(t, r, x, u_cmd, u, self.thr + u * self.span if u > 0.0 else 0.0, step_time, active.info(),
-                   s.late, written - s.started, self.reference, k, self.rig.true_state(),
-                   getattr(est, "disturbance_Nm", math.nan), getattr(est, "fitness", math.nan))
+        row = _row(
+            t,
+            r,
+            x,
+            u_cmd,
+            u,
+            self.thr + u * self.span if u > 0.0 else 0.0,
+            step_time,
+            active.info(),
+            s.late,
+            written - s.started,
+            self.reference,
+            k,
+            self.rig.true_state(),
+            getattr(est, "disturbance_Nm", math.nan),
+            getattr(est, "fitness", math.nan),
+        )
         self.rec.add(row)
         if self.rec.failed_taps:
             for reason in self.rec.failed_taps:
@@ -399,8 +431,9 @@ class _Session:
         nxt, too_many = self.pacing.finish(s, sup, t)
         if too_many:
             self.timer.consecutive = 0
-            sup.controller_failed(k, t, f"{self.opts.overrun.max_consecutive} deadlines missed in a row",
-                                  self.fallback is not None)
+            sup.controller_failed(
+                k, t, f"{self.opts.overrun.max_consecutive} deadlines missed in a row", self.fallback is not None
+            )
         return nxt
 
 
@@ -467,8 +500,9 @@ def run_session(
     timer = LoopTimer(dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
     _prepare(controller, fallback, rig, estimator, reference)
     rec = _Recorder(n_steps, log, taps)
-    session = _Session(rig, estimator, controller, fallback, reference, stimulation, sup, timer, opts, rec,
-                       t_offset, on_sample)
+    session = _Session(
+        rig, estimator, controller, fallback, reference, stimulation, sup, timer, opts, rec, t_offset, on_sample
+    )
     stop_reason, completed = "completed", False
     old_handler = None
     # a paced loop runs with the cyclic garbage collector off: a full collection of this process's objects
@@ -517,18 +551,45 @@ def run_session(
     return SessionRecord(rec.series(), list(sup.events), completed, stop_reason, timing)
 
 
-def _row(t: float, r: Reading, x: np.ndarray, u_cmd: float, u: float, current_mA: float, step_time: float,
-         info: StepInfo, late: float, latency: float, reference: ReferenceTrajectory, k: int,
-         truth: np.ndarray | None, d_est: float, mu_est: float) -> dict[str, float]:
+def _row(
+    t: float,
+    r: Reading,
+    x: np.ndarray,
+    u_cmd: float,
+    u: float,
+    current_mA: float,
+    step_time: float,
+    info: StepInfo,
+    late: float,
+    latency: float,
+    reference: ReferenceTrajectory,
+    k: int,
+    truth: np.ndarray | None,
+    d_est: float,
+    mu_est: float,
+) -> dict[str, float]:
     """One sample's values by :class:`TimeSeries` field name."""
     nan = math.nan
     return {
-        "t": t, "theta": r.angle_rad, "theta_true": truth[0] if truth is not None else nan,
-        "theta_ref": reference.theta[k] if reference.active[k] else nan, "omega_est": x[1], "a_est": x[2],
-        "a_true": truth[2] if truth is not None else nan, "mu_true": truth[3] if truth is not None else nan,
-        "u_cmd": u_cmd, "u": u, "current_mA": current_mA, "torque": r.torque_Nm, "step_time": step_time,
-        "cost": info.J, "iterations": float(info.iterations), "lateness": late, "latency": latency,
-        "d_est": d_est, "mu_est": mu_est,
+        "t": t,
+        "theta": r.angle_rad,
+        "theta_true": truth[0] if truth is not None else nan,
+        "theta_ref": reference.theta[k] if reference.active[k] else nan,
+        "omega_est": x[1],
+        "a_est": x[2],
+        "a_true": truth[2] if truth is not None else nan,
+        "mu_true": truth[3] if truth is not None else nan,
+        "u_cmd": u_cmd,
+        "u": u,
+        "current_mA": current_mA,
+        "torque": r.torque_Nm,
+        "step_time": step_time,
+        "cost": info.J,
+        "iterations": float(info.iterations),
+        "lateness": late,
+        "latency": latency,
+        "d_est": d_est,
+        "mu_est": mu_est,
     }
 
 

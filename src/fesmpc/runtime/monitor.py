@@ -42,17 +42,17 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 from ..errors import FesmpcError, InputError
 from ..results.series import FIELDS
 from . import monitor_server
 from .monitor_server import STOP_REASON, is_loopback, pack_close, pack_event, pack_sample, sample_struct
 
-__all__ = ["MonitorConfig", "MonitorFeed", "MonitorServer", "parse_address", "STOP_REASON", "SERVER_GONE",
-           "COLUMNS"]
+__all__ = ["MonitorConfig", "MonitorFeed", "MonitorServer", "parse_address", "STOP_REASON", "SERVER_GONE", "COLUMNS"]
 
 #: The reason a session stops when the monitor's server process dies under it.
 SERVER_GONE = "the monitor's server process ended unexpectedly (its STOP button no longer works)"
@@ -74,8 +74,10 @@ def parse_address(text: str) -> tuple[str, int]:
         For anything else, naming the expected form.
     """
     t = str(text).strip()
-    bad = InputError(f"the monitor's address must be [HOST:]PORT with PORT in 0..65535 (e.g. 8765, "
-                     f"127.0.0.1:8765, 0.0.0.0:8765 or [::1]:8765), got {text!r}")
+    bad = InputError(
+        f"the monitor's address must be [HOST:]PORT with PORT in 0..65535 (e.g. 8765, "
+        f"127.0.0.1:8765, 0.0.0.0:8765 or [::1]:8765), got {text!r}"
+    )
     if t.startswith("["):
         host, sep, rest = t[1:].partition("]")
         if not sep or not rest.startswith(":"):
@@ -147,14 +149,24 @@ class MonitorConfig:
             raise InputError(f"the monitor's `host` must be an address or host name, got {self.host!r}")
         if isinstance(self.port, bool) or not isinstance(self.port, int) or not 0 <= self.port <= 65535:
             raise InputError(f"the monitor's `port` must be an integer in 0..65535, got {self.port!r}")
-        for name, lo, hi in (("history_s", 1.0, 600.0), ("update_hz", 1.0, 100.0), ("stale_after_s", 0.05, 10.0),
-                             ("messages_per_s", 0.1, 100.0), ("client_backlog_s", 0.1, 60.0),
-                             ("ping_interval_s", 0.1, 60.0)):
+        for name, lo, hi in (
+            ("history_s", 1.0, 600.0),
+            ("update_hz", 1.0, 100.0),
+            ("stale_after_s", 0.05, 10.0),
+            ("messages_per_s", 0.1, 100.0),
+            ("client_backlog_s", 0.1, 60.0),
+            ("ping_interval_s", 0.1, 60.0),
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and lo <= v <= hi):
                 raise InputError(f"the monitor's `{name}` must be in [{lo:g}, {hi:g}], got {v!r}")
-        for name, lo in (("max_message_bytes", 16), ("max_frame_bytes", 16), ("message_burst", 1),
-                         ("max_clients", 1), ("feed_samples", 16)):
+        for name, lo in (
+            ("max_message_bytes", 16),
+            ("max_frame_bytes", 16),
+            ("message_burst", 1),
+            ("max_clients", 1),
+            ("feed_samples", 16),
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise InputError(f"the monitor's `{name}` must be an integer >= {lo}, got {v!r}")
@@ -164,7 +176,7 @@ class MonitorConfig:
             raise InputError("the monitor's `stale_after_s` must be longer than one update period (1 / update_hz)")
 
     @classmethod
-    def from_address(cls, address: str, **limits: Any) -> "MonitorConfig":
+    def from_address(cls, address: str, **limits: Any) -> MonitorConfig:
         """The configuration for ``[HOST:]PORT`` (see :func:`parse_address`).
 
         Parameters
@@ -205,8 +217,15 @@ class MonitorFeed:
         A stop requested already (STOP pressed before the session began).
     """
 
-    def __init__(self, fd: int, columns: Sequence[str], incidents: "deque[tuple[str, str]]", *,
-                 blocking: bool = False, stop_reason: str | None = None) -> None:
+    def __init__(
+        self,
+        fd: int,
+        columns: Sequence[str],
+        incidents: deque[tuple[str, str]],
+        *,
+        blocking: bool = False,
+        stop_reason: str | None = None,
+    ) -> None:
         self._fd = fd
         self._fields = tuple(columns[1:])
         self._fmt = sample_struct(len(self._fields))
@@ -278,9 +297,14 @@ class MonitorFeed:
         if self.dropped_samples != self._reported_drops:
             now = time.monotonic()
             if now - self._drops_reported_at >= 1.0:
-                self.incidents.append(("monitor_behind", f"{self.dropped_samples - self._reported_drops} "
-                                       "sample(s) not handed to the monitor (its process was behind); the "
-                                       "session is unaffected"))
+                self.incidents.append(
+                    (
+                        "monitor_behind",
+                        f"{self.dropped_samples - self._reported_drops} "
+                        "sample(s) not handed to the monitor (its process was behind); the "
+                        "session is unaffected",
+                    )
+                )
                 self._reported_drops, self._drops_reported_at = self.dropped_samples, now
         q = self.incidents
         if not q:
@@ -356,7 +380,7 @@ class MonitorServer:
         self._closing = False
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> "MonitorServer":
+    def start(self) -> MonitorServer:
         """Start the server's process and wait until it listens (:attr:`port`, :attr:`url` are then known).
 
         Raises
@@ -376,17 +400,21 @@ class MonitorServer:
         os.set_blocking(data_w, False)
         script = Path(monitor_server.__file__).resolve()
         try:
-            self._proc = subprocess.Popen([sys.executable, str(script), "--fds", f"{data_r},{ctrl_r},{back_w}"],
-                                          pass_fds=(data_r, ctrl_r, back_w), stdin=subprocess.DEVNULL,
-                                          stdout=subprocess.DEVNULL)
+            self._proc = subprocess.Popen(
+                [sys.executable, str(script), "--fds", f"{data_r},{ctrl_r},{back_w}"],
+                pass_fds=(data_r, ctrl_r, back_w),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+            )
         finally:
             for fd in (data_r, ctrl_r, back_w):
                 os.close(fd)
         self.pid = self._proc.pid
         self._data_w = data_w
         self._ctrl = os.fdopen(ctrl_w, "w", buffering=1)
-        self._reader = threading.Thread(target=self._read_back, args=(os.fdopen(back_r, "r"),),
-                                        name="fesmpc-monitor-reader", daemon=True)
+        self._reader = threading.Thread(
+            target=self._read_back, args=(os.fdopen(back_r, "r"),), name="fesmpc-monitor-reader", daemon=True
+        )
         self._reader.start()
         self._send({"type": "config", "config": asdict(self.config), "token": self.token})
         if not self._ready.wait(20.0) or self.port is None:
@@ -425,7 +453,7 @@ class MonitorServer:
         if self._reader is not None:
             self._reader.join(5.0)
 
-    def __enter__(self) -> "MonitorServer":
+    def __enter__(self) -> MonitorServer:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
@@ -451,8 +479,12 @@ class MonitorServer:
     def describe(self) -> dict[str, Any]:
         """For the session's metadata: where the monitor listened and whether a token was needed (never the
         token itself)."""
-        return {"host": self.config.host, "port": self.port, "token_required": self.token is not None,
-                "update_hz": self.config.update_hz}
+        return {
+            "host": self.config.host,
+            "port": self.port,
+            "token_required": self.token is not None,
+            "update_hz": self.config.update_hz,
+        }
 
     # ------------------------------------------------------------------ sessions
     def begin(self, metadata: Mapping[str, Any], *, mode: str = "live", speed: float = 1.0) -> MonitorFeed:
@@ -486,8 +518,16 @@ class MonitorServer:
             self._pending_stop = None
             feed = MonitorFeed(self._data_w, COLUMNS, self._incidents, blocking=mode == "replay", stop_reason=stop)
             self._feed = feed
-        self._command({"type": "begin", "meta": self._meta, "mode": mode, "speed": float(speed),
-                       "columns": list(COLUMNS), "stop_requested": stop is not None})
+        self._command(
+            {
+                "type": "begin",
+                "meta": self._meta,
+                "mode": mode,
+                "speed": float(speed),
+                "columns": list(COLUMNS),
+                "stop_requested": stop is not None,
+            }
+        )
         return feed
 
     def end(self, stop_reason: str, folder: str | Path | None = None, files: Sequence[str | Path] = ()) -> None:
@@ -511,9 +551,15 @@ class MonitorServer:
                 self._feed.closed = True
         if self._gone.is_set():
             return
-        self._command({"type": "end", "reason": str(stop_reason), "name": name,
-                       "folder": None if folder is None else str(Path(folder).resolve()),
-                       "files": [str(Path(f).resolve()) for f in files]})
+        self._command(
+            {
+                "type": "end",
+                "reason": str(stop_reason),
+                "name": name,
+                "folder": None if folder is None else str(Path(folder).resolve()),
+                "files": [str(Path(f).resolve()) for f in files],
+            }
+        )
 
     def linger(self, seconds: float) -> None:
         """Keep serving (the download) for ``seconds`` [s], or until Ctrl-C or the server's end.

@@ -34,12 +34,23 @@ import sys
 import time
 import zipfile
 from collections import deque
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
-__all__ = ["MonitorProcess", "sample_struct", "pack_sample", "pack_event", "pack_close", "FrameReader", "is_loopback",
-           "MAX_FRAME", "STOP_REASON", "main"]
+__all__ = [
+    "MonitorProcess",
+    "sample_struct",
+    "pack_sample",
+    "pack_event",
+    "pack_close",
+    "FrameReader",
+    "is_loopback",
+    "MAX_FRAME",
+    "STOP_REASON",
+    "main",
+]
 
 #: The reason a STOP from a page gives the session (its ``stop_reason``: ``emergency stop: ...``).
 STOP_REASON = "stopped from the monitor"
@@ -95,8 +106,12 @@ def pack_event(event: dict[str, Any]) -> bytes:
     event : dict
         The event.
     """
-    e = {"k": int(event.get("k", -1)), "t": _finite(event.get("t")), "kind": str(event.get("kind", "?"))[:60],
-         "detail": str(event.get("detail", ""))[:1000]}
+    e = {
+        "k": int(event.get("k", -1)),
+        "t": _finite(event.get("t")),
+        "kind": str(event.get("kind", "?"))[:60],
+        "detail": str(event.get("detail", ""))[:1000],
+    }
     payload = json.dumps(e).encode()
     while len(payload) > MAX_FRAME - _HEAD.size:  # non-ASCII details escape to 6 bytes a character
         e["detail"] = e["detail"][: len(e["detail"]) // 2]
@@ -129,7 +144,7 @@ class FrameReader:
             kind, size = _HEAD.unpack_from(self.buf, pos)
             if n - pos - _HEAD.size < size:
                 break
-            out.append((kind, bytes(self.buf[pos + _HEAD.size: pos + _HEAD.size + size])))
+            out.append((kind, bytes(self.buf[pos + _HEAD.size : pos + _HEAD.size + size])))
             pos += _HEAD.size + size
         del self.buf[:pos]
         return out
@@ -200,7 +215,7 @@ class _Client:
 class _IncidentLog(logging.Handler):
     """Turns the websockets library's warnings and errors into incidents."""
 
-    def __init__(self, server: "MonitorProcess") -> None:
+    def __init__(self, server: MonitorProcess) -> None:
         super().__init__(logging.WARNING)
         self.server = server
 
@@ -284,8 +299,13 @@ class MonitorProcess:
         for (kind, key), (last, suppressed, detail) in list(self.throttle.items()):
             if suppressed and now - last >= 1.0:
                 self.throttle[(kind, key)] = (now, 0, detail)
-                self.send_back({"type": "incident", "kind": kind,
-                                "detail": f"{suppressed} more in the last second, the last: {detail}"})
+                self.send_back(
+                    {
+                        "type": "incident",
+                        "kind": kind,
+                        "detail": f"{suppressed} more in the last second, the last: {detail}",
+                    }
+                )
 
     # ------------------------------------------------------------------ the pipes
     def _read_data(self) -> None:
@@ -364,9 +384,14 @@ class MonitorProcess:
         self.zip_data = _zip(name, folder, files) if folder is not None or files else None
         self.zip_name = name + ".zip"
         q = f"?token={self.token}" if self.token else ""
-        self.end_msg = json.dumps({"type": "end", "reason": str(msg.get("reason", "")),
-                                   "download": f"result.zip{q}" if self.zip_data is not None else None,
-                                   "filename": self.zip_name})
+        self.end_msg = json.dumps(
+            {
+                "type": "end",
+                "reason": str(msg.get("reason", "")),
+                "download": f"result.zip{q}" if self.zip_data is not None else None,
+                "filename": self.zip_name,
+            }
+        )
         self._broadcast(self.end_msg)
 
     # ------------------------------------------------------------------ the pages
@@ -387,26 +412,51 @@ class MonitorProcess:
             self.missed += e.get("kind") == "deadline_missed"
             self.event_history.append(e)
         stats = {"missed": self.missed, "pages": len(self.clients), "dropped": self.dropped}
-        msg = ('{"type":"update","state":' + json.dumps(self.state) + ',"rows":[' + frag + '],"events":'
-               + json.dumps(events, allow_nan=False) + ',"stats":' + json.dumps(stats) + "}")
+        msg = (
+            '{"type":"update","state":'
+            + json.dumps(self.state)
+            + ',"rows":['
+            + frag
+            + '],"events":'
+            + json.dumps(events, allow_nan=False)
+            + ',"stats":'
+            + json.dumps(stats)
+            + "}"
+        )
         backlog = self.cfg["client_backlog_s"]
         for client in list(self.clients):
             if not client.push(msg) and client.full_since is not None and now - client.full_since > backlog:
-                self.incident("monitor_page_disconnected", f"page at {client.peer} read nothing for "
-                                                           f"{backlog:g} s; disconnected")
+                self.incident(
+                    "monitor_page_disconnected", f"page at {client.peer} read nothing for {backlog:g} s; disconnected"
+                )
                 self.clients.discard(client)
                 client.ws.transport.abort()
 
     def _hello(self) -> str:
         c = self.cfg
-        return json.dumps({"type": "hello", "mode": self.mode, "state": self.state, "speed": self.speed,
-                           "columns": self.columns, "meta": self.meta, "history_s": c["history_s"],
-                           "update_hz": c["update_hz"], "stale_after_s": c["stale_after_s"],
-                           "stop_requested": self.stop_sent})
+        return json.dumps(
+            {
+                "type": "hello",
+                "mode": self.mode,
+                "state": self.state,
+                "speed": self.speed,
+                "columns": self.columns,
+                "meta": self.meta,
+                "history_s": c["history_s"],
+                "update_hz": c["update_hz"],
+                "stale_after_s": c["stale_after_s"],
+                "stop_requested": self.stop_sent,
+            }
+        )
 
     def _history_message(self) -> str:
-        return ('{"type":"history","rows":[' + ",".join(f for _, f in self.history if f) + '],"events":'
-                + json.dumps(list(self.event_history), allow_nan=False) + "}")
+        return (
+            '{"type":"history","rows":['
+            + ",".join(f for _, f in self.history if f)
+            + '],"events":'
+            + json.dumps(list(self.event_history), allow_nan=False)
+            + "}"
+        )
 
     def _broadcast(self, msg: str) -> None:
         for client in list(self.clients):
@@ -417,9 +467,17 @@ class MonitorProcess:
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
-        headers = Headers([("Connection", "close"), ("Content-Length", str(len(body))), ("Content-Type", ctype),
-                           ("Cache-Control", "no-store"), ("X-Content-Type-Options", "nosniff"),
-                           ("Referrer-Policy", "no-referrer"), *extra])
+        headers = Headers(
+            [
+                ("Connection", "close"),
+                ("Content-Length", str(len(body))),
+                ("Content-Type", ctype),
+                ("Cache-Control", "no-store"),
+                ("X-Content-Type-Options", "nosniff"),
+                ("Referrer-Policy", "no-referrer"),
+                *extra,
+            ]
+        )
         return Response(status, http.HTTPStatus(status).phrase, headers, body)
 
     def _refuse(self, status: int, text: str) -> Any:
@@ -433,42 +491,61 @@ class MonitorProcess:
         upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
         what = "websocket" if upgrade else f"request for {url.path[:60]!r}"
         if self.loopback and not is_loopback(urlsplit("//" + host).hostname or ""):
-            self.incident("monitor_refused", f"{what} from {peer} for host {host[:80]!r} refused (the monitor "
-                                             "answers to loopback names only)", key="host")
+            self.incident(
+                "monitor_refused",
+                f"{what} from {peer} for host {host[:80]!r} refused (the monitor answers to loopback names only)",
+                key="host",
+            )
             return self._refuse(403, "forbidden: this monitor answers to 127.0.0.1 and localhost only")
         if self.token is not None:
             given = parse_qs(url.query).get("token", [""])[0]
             if not hmac.compare_digest(given.encode(), self.token.encode()):
                 self.incident("monitor_refused", f"{what} from {peer} without a valid token refused", key="token")
-                return self._refuse(403, "forbidden: open the address printed when the monitor started (it has "
-                                         "the token)")
+                return self._refuse(
+                    403, "forbidden: open the address printed when the monitor started (it has the token)"
+                )
         if url.path == "/ws":
             if not upgrade:
                 return self._refuse(400, "bad request: /ws is the websocket")
             origin = request.headers.get("Origin")
             if origin is not None and urlsplit(origin).netloc != host:
-                self.incident("monitor_refused", f"websocket from {peer} with origin {origin[:80]!r} refused "
-                                                 "(another site's page)", key="origin")
+                self.incident(
+                    "monitor_refused",
+                    f"websocket from {peer} with origin {origin[:80]!r} refused (another site's page)",
+                    key="origin",
+                )
                 return self._refuse(403, "forbidden: another site's page")
             if len(self.clients) >= self.cfg["max_clients"]:
-                self.incident("monitor_refused", f"websocket from {peer} refused: {self.cfg['max_clients']} "
-                                                 "pages are connected already", key="clients")
+                self.incident(
+                    "monitor_refused",
+                    f"websocket from {peer} refused: {self.cfg['max_clients']} pages are connected already",
+                    key="clients",
+                )
                 return self._refuse(503, "too many pages connected")
             return None
         if url.path == "/result.zip" and not upgrade:
             if self.zip_data is None:
                 return self._refuse(404, "not found: the result folder is offered once the session has ended")
-            return self._response(200, self.zip_data, "application/zip",
-                                  [("Content-Disposition", f'attachment; filename="{self.zip_name}"')])
+            return self._response(
+                200,
+                self.zip_data,
+                "application/zip",
+                [("Content-Disposition", f'attachment; filename="{self.zip_name}"')],
+            )
         asset = self.assets.get(url.path)
         if asset is None or upgrade:
             return self._refuse(404, "not found")
         extra = []
         if url.path == "/":
             ws_self = f" ws://{host}" if re.fullmatch(r"[A-Za-z0-9.:\[\]-]{1,300}", host) else ""
-            extra = [("Content-Security-Policy", "default-src 'none'; script-src 'self'; style-src 'self'; "
-                      f"img-src 'self' data:; connect-src 'self'{ws_self}; frame-ancestors 'none'; "
-                      "base-uri 'none'; form-action 'none'")]
+            extra = [
+                (
+                    "Content-Security-Policy",
+                    "default-src 'none'; script-src 'self'; style-src 'self'; "
+                    f"img-src 'self' data:; connect-src 'self'{ws_self}; frame-ancestors 'none'; "
+                    "base-uri 'none'; form-action 'none'",
+                )
+            ]
         return self._response(200, asset[0], asset[1], extra)
 
     async def _handler(self, ws: Any) -> None:
@@ -496,9 +573,11 @@ class MonitorProcess:
             code = ws.close_code
             sent = getattr(ws.protocol, "close_sent", None)  # what this side closed with: 1009, message too big
             if sent is not None and sent.code == 1009:
-                self.incident("monitor_message_dropped", f"message from page at {peer} larger than "
-                                                         f"{c['max_frame_bytes']} bytes: dropped, connection closed",
-                              key="frame")
+                self.incident(
+                    "monitor_message_dropped",
+                    f"message from page at {peer} larger than {c['max_frame_bytes']} bytes: dropped, connection closed",
+                    key="frame",
+                )
             self.incident("monitor_page_disconnected", f"page at {peer} disconnected (code {code})")
 
     async def _send(self, client: _Client) -> None:
@@ -515,35 +594,51 @@ class MonitorProcess:
         c, peer = self.cfg, client.peer
         if not client.allow(time.monotonic(), c["messages_per_s"]):
             client.dropped_in_a_row += 1
-            self.incident("monitor_message_dropped", f"page at {peer} sends more than {c['messages_per_s']:g} "
-                                                     "messages/s: message dropped", key="rate")
+            self.incident(
+                "monitor_message_dropped",
+                f"page at {peer} sends more than {c['messages_per_s']:g} messages/s: message dropped",
+                key="rate",
+            )
             if client.dropped_in_a_row >= 100:
                 self.incident("monitor_page_disconnected", f"page at {peer} kept flooding; disconnected")
                 client.ws.transport.abort()
             return
         client.dropped_in_a_row = 0
         if not isinstance(message, str):
-            self.incident("monitor_message_dropped", f"binary message of {len(message)} bytes from page at "
-                                                     f"{peer} dropped (a page only sends STOP)", key="binary")
+            self.incident(
+                "monitor_message_dropped",
+                f"binary message of {len(message)} bytes from page at {peer} dropped (a page only sends STOP)",
+                key="binary",
+            )
             return
         size = len(message.encode("utf-8", "replace"))
         if size > c["max_message_bytes"]:
-            self.incident("monitor_message_dropped", f"message of {size} bytes from page at {peer} dropped "
-                                                     f"(limit {c['max_message_bytes']} bytes)", key="size")
+            self.incident(
+                "monitor_message_dropped",
+                f"message of {size} bytes from page at {peer} dropped (limit {c['max_message_bytes']} bytes)",
+                key="size",
+            )
             return
         try:
             obj = json.loads(message)
         except ValueError:
-            self.incident("monitor_message_dropped", f"malformed message (not JSON) from page at {peer} "
-                                                     f"dropped: {message[:60]!r}", key="json")
+            self.incident(
+                "monitor_message_dropped",
+                f"malformed message (not JSON) from page at {peer} dropped: {message[:60]!r}",
+                key="json",
+            )
             return
         if obj != {"type": "stop"}:
-            self.incident("monitor_message_dropped", f"message {message[:60]!r} from page at {peer} dropped: "
-                                                     "a page can only stop the session", key="type")
+            self.incident(
+                "monitor_message_dropped",
+                f"message {message[:60]!r} from page at {peer} dropped: a page can only stop the session",
+                key="type",
+            )
             return
         if self.mode == "replay" or self.state == "ended":
-            self.incident("monitor_message_dropped", f"STOP from page at {peer} dropped: no session is running",
-                          key="idle")
+            self.incident(
+                "monitor_message_dropped", f"STOP from page at {peer} dropped: no session is running", key="idle"
+            )
             client.push('{"type":"stop_ack","accepted":false}')
             return
         if not self.stop_sent:
@@ -588,10 +683,21 @@ class MonitorProcess:
         host = "127.0.0.1" if c["host"].lower() == "localhost" else c["host"]
         try:
             server = await serve(
-                self._handler, host, c["port"], process_request=self._http, compression=None,
-                max_size=c["max_frame_bytes"], max_queue=4, write_limit=1 << 16,
-                ping_interval=c["ping_interval_s"], ping_timeout=c["ping_interval_s"], close_timeout=1.0,
-                open_timeout=5.0, server_header=None, logger=self.logger)
+                self._handler,
+                host,
+                c["port"],
+                process_request=self._http,
+                compression=None,
+                max_size=c["max_frame_bytes"],
+                max_queue=4,
+                write_limit=1 << 16,
+                ping_interval=c["ping_interval_s"],
+                ping_timeout=c["ping_interval_s"],
+                close_timeout=1.0,
+                open_timeout=5.0,
+                server_header=None,
+                logger=self.logger,
+            )
         except OSError as err:
             self.send_back({"type": "error", "message": err.strerror or str(err)})
             return
@@ -609,7 +715,7 @@ class MonitorProcess:
             server.close()
             try:
                 await asyncio.wait_for(server.wait_closed(), 3.0)
-            except asyncio.TimeoutError:  # a page that does not answer the close: its connection is dropped
+            except TimeoutError:  # a page that does not answer the close: its connection is dropped
                 for client in list(self.clients):
                     client.ws.transport.abort()
 

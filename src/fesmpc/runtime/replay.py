@@ -32,8 +32,11 @@ def check_speed(speed: float) -> float:
     speed : float
         Replay speed (1: real time) [-].
     """
-    if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not (
-            math.isfinite(speed) and 0.0 < speed <= MAX_SPEED):
+    if (
+        isinstance(speed, bool)
+        or not isinstance(speed, (int, float))
+        or not (math.isfinite(speed) and 0.0 < speed <= MAX_SPEED)
+    ):
         raise InputError(f"the replay speed must be in (0, {MAX_SPEED:g}] (1: real time), got {speed!r}")
     return float(speed)
 

@@ -25,13 +25,14 @@ import struct
 import sys
 import time
 from array import array
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..errors import InputError
-from .clock import sleep_until_ns
 from ..priority import request_realtime
+from .clock import sleep_until_ns
 from .wire import (
     _U32,
     Command,
@@ -67,8 +68,12 @@ def _enable_rx_timestamps(sock: socket.socket) -> bool:
     """Ask the kernel to stamp received datagrams; whether it will (Linux on the common architectures)."""
     import platform
 
-    if sys.platform != "linux" or not _CMSG_STAMP_SPACE or platform.machine() not in (
-            "x86_64", "aarch64", "i686", "i386", "armv7l", "armv6l", "riscv64", "ppc64le", "s390x"):
+    if (
+        sys.platform != "linux"
+        or not _CMSG_STAMP_SPACE
+        or platform.machine()
+        not in ("x86_64", "aarch64", "i686", "i386", "armv7l", "armv6l", "riscv64", "ppc64le", "s390x")
+    ):
         return False
     try:
         sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
@@ -117,8 +122,7 @@ def _percentiles_us(values_ns: array) -> dict[str, float | None]:
     if len(values_ns) == 0:
         return {"n": 0, "median": None, "p99": None, "max": None}
     v = np.frombuffer(values_ns, dtype=np.int64) / 1e3
-    return {"n": int(v.size), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max())}
+    return {"n": int(v.size), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
 class RigSimServer:
@@ -170,7 +174,7 @@ class RigSimServer:
 
     def __init__(
         self,
-        participant: "Participant | str",
+        participant: Participant | str,
         *,
         host: str = "127.0.0.1",
         port: int = 0,
@@ -180,7 +184,7 @@ class RigSimServer:
         seed: int = 0,
         m_load: float = 0.0,
         fatigue: bool = False,
-        disturbances: "Sequence[Disturbance]" = (),
+        disturbances: Sequence[Disturbance] = (),
         locked_angle: float | None = None,
         session_timeout_s: float = 5.0,
         spin_s: float = 0.0008,
@@ -198,8 +202,14 @@ class RigSimServer:
         self.session_timeout_s = float(session_timeout_s)
         self.spin_s = float(spin_s)
         self.leg = make_plant(
-            self.participant, plant_kind, dt=self.dt, seed=seed, m_load=m_load,  # type: ignore[arg-type]
-            fatigue=fatigue, disturbances=disturbances, locked_angle=locked_angle,
+            self.participant,
+            plant_kind,
+            dt=self.dt,
+            seed=seed,
+            m_load=m_load,  # type: ignore[arg-type]
+            fatigue=fatigue,
+            disturbances=disturbances,
+            locked_angle=locked_angle,
         )
         self.leg.write(0.0)  # load / compile the kernels now, not at the first tick
         self.leg.reset()
@@ -237,9 +247,28 @@ class RigSimServer:
         self._lateness = array("q")
         self._latency = array("q")
         self._c: dict[str, int] = dict.fromkeys(
-            ("ticks", "skipped", "sensors_sent", "sessions", "commands", "commands_late", "stops", "rejected",
-             "reordered", "heartbeats", "malformed", "unexpected", "watchdog_trips", "errors_sent", "busy",
-             "version_refused", "send_errors", "recv_errors"), 0)
+            (
+                "ticks",
+                "skipped",
+                "sensors_sent",
+                "sessions",
+                "commands",
+                "commands_late",
+                "stops",
+                "rejected",
+                "reordered",
+                "heartbeats",
+                "malformed",
+                "unexpected",
+                "watchdog_trips",
+                "errors_sent",
+                "busy",
+                "version_refused",
+                "send_errors",
+                "recv_errors",
+            ),
+            0,
+        )
 
     # -- public
     @property
@@ -298,8 +327,11 @@ class RigSimServer:
     def stats(self) -> dict[str, Any]:
         """Counters, tick lateness [us] (actual tick start minus deadline) and command latency [us] (rig
         sends SENSOR j -> receives the COMMAND answering j)."""
-        return {**self._c, "tick_lateness_us": _percentiles_us(self._lateness),
-                "command_latency_us": _percentiles_us(self._latency)}
+        return {
+            **self._c,
+            "tick_lateness_us": _percentiles_us(self._lateness),
+            "command_latency_us": _percentiles_us(self._latency),
+        }
 
     # -- internals
     def _say(self, text: str) -> None:
@@ -325,7 +357,6 @@ class RigSimServer:
         """Sleep until ``until_ns`` [ns], datagrams waiting in the socket; whether to go on (no :meth:`stop`)."""
         sleep_until_ns(until_ns)
         return not self._stopping
-
 
     def _send(self, data: bytes, addr: Any) -> None:
         try:
@@ -438,8 +469,7 @@ class RigSimServer:
             self._c["rejected"] += 1
             self._u, self._u_seq, self._rejected = 0.0, 0, True
             self._say(f"rejected command u={msg.u!r} (seq {msg.seq}): stimulation off")
-            self._error(addr, ErrorCode.BAD_COMMAND,
-                        f"u={msg.u!r} outside [0, u_max={self.u_max:g}]; stimulation off")
+            self._error(addr, ErrorCode.BAD_COMMAND, f"u={msg.u!r} outside [0, u_max={self.u_max:g}]; stimulation off")
             return
         self._c["commands"] += 1
         self._u, self._u_seq = float(msg.u), msg.seq
@@ -462,8 +492,9 @@ class RigSimServer:
             if (silent or stale) and not self._wd:
                 self._wd = True
                 self._c["watchdog_trips"] += 1
-                self._say(f"watchdog: no {'datagram' if silent else 'command'} for {self._wd_ns / 1e9:g} s, "
-                          "stimulation off")
+                self._say(
+                    f"watchdog: no {'datagram' if silent else 'command'} for {self._wd_ns / 1e9:g} s, stimulation off"
+                )
             if self._wd:
                 self._u, self._u_seq = 0.0, 0
             if now - self._last_rx_ns > int(self.session_timeout_s * 1e9):
@@ -482,13 +513,14 @@ class RigSimServer:
         if not send or self._peer is None:
             return
         r = self.leg.read()
-        flags = ((SensorFlag.STIMULATING if j > 0 and u > 0.0 else 0)
-                 | (SensorFlag.WATCHDOG if self._wd else 0)
-                 | (SensorFlag.LOCKED if self.leg.locked_angle is not None else 0)
-                 | (SensorFlag.REJECTED if self._rejected else 0))
+        flags = (
+            (SensorFlag.STIMULATING if j > 0 and u > 0.0 else 0)
+            | (SensorFlag.WATCHDOG if self._wd else 0)
+            | (SensorFlag.LOCKED if self.leg.locked_angle is not None else 0)
+            | (SensorFlag.REJECTED if self._rejected else 0)
+        )
         sample = j & _U32
-        data = encode_sensor(self._tx.next(), sample, r.t, r.angle_rad, r.torque_Nm, u_seq if j > 0 else 0,
-                             int(flags))
+        data = encode_sensor(self._tx.next(), sample, r.t, r.angle_rad, r.torque_Nm, u_seq if j > 0 else 0, int(flags))
         self._send(data, self._peer)
         i = sample & 255
         self._ring_j[i] = j
@@ -510,16 +542,26 @@ def _parse_listen(text: str) -> tuple[str, int]:
 
 def _argument_parser() -> argparse.ArgumentParser:
     """The options of ``fesmpc rig-sim``."""
-    ap = argparse.ArgumentParser(prog="fesmpc rig-sim", description="Simulated leg-extension rig speaking the "
-                                 "fesmpc UDP rig protocol (docs/rig-protocol.md).")
-    ap.add_argument("--listen", default="127.0.0.1:5005", metavar="HOST:PORT",
-                    help="address to listen on (port 0: any free port; default %(default)s)")
+    ap = argparse.ArgumentParser(
+        prog="fesmpc rig-sim",
+        description="Simulated leg-extension rig speaking the fesmpc UDP rig protocol (docs/rig-protocol.md).",
+    )
+    ap.add_argument(
+        "--listen",
+        default="127.0.0.1:5005",
+        metavar="HOST:PORT",
+        help="address to listen on (port 0: any free port; default %(default)s)",
+    )
     ap.add_argument("--participant", default="P1", help="built-in participant or a participant file")
     ap.add_argument("--plant", choices=("exact", "virtual"), default="exact")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dt", type=float, default=0.01, help="tick period [s] (default %(default)s)")
-    ap.add_argument("--watchdog-s", type=float, default=0.1,
-                    help="stimulation off after this long without commands [s] (default %(default)s)")
+    ap.add_argument(
+        "--watchdog-s",
+        type=float,
+        default=0.1,
+        help="stimulation off after this long without commands [s] (default %(default)s)",
+    )
     ap.add_argument("--session-timeout-s", type=float, default=5.0)
     ap.add_argument("--duration-s", type=float, default=None, help="stop after this long [s]")
     ap.add_argument("--load-kg", type=float, default=0.0, help="added load on the arm [kg]")
@@ -527,8 +569,11 @@ def _argument_parser() -> argparse.ArgumentParser:
     ap.add_argument("--lock-deg", type=float, default=None, help="lock the arm at this flexion [deg]")
     ap.add_argument("--quiet", action="store_true", help="no incident lines on stderr")
     ap.add_argument("--trace", default=None, help="write the stimulation applied at every tick to this CSV file")
-    ap.add_argument("--realtime-priority", action="store_true",
-                    help="tick under SCHED_FIFO with locked memory where allowed (what was not granted is said)")
+    ap.add_argument(
+        "--realtime-priority",
+        action="store_true",
+        help="tick under SCHED_FIFO with locked memory where allowed (what was not granted is said)",
+    )
     return ap
 
 
@@ -556,10 +601,19 @@ def rig_sim_main(argv: list[str] | None = None) -> int:
         ap.error(f"--listen: {err}")
     try:
         server = RigSimServer(
-            args.participant, host=host, port=port, plant_kind=args.plant, dt=args.dt,
-            watchdog_s=args.watchdog_s, seed=args.seed, m_load=args.load_kg, fatigue=args.fatigue,
+            args.participant,
+            host=host,
+            port=port,
+            plant_kind=args.plant,
+            dt=args.dt,
+            watchdog_s=args.watchdog_s,
+            seed=args.seed,
+            m_load=args.load_kg,
+            fatigue=args.fatigue,
             locked_angle=None if args.lock_deg is None else math.radians(args.lock_deg),
-            session_timeout_s=args.session_timeout_s, log=None if args.quiet else _log_line, trace=args.trace,
+            session_timeout_s=args.session_timeout_s,
+            log=None if args.quiet else _log_line,
+            trace=args.trace,
         )
     except (ValueError, OSError) as err:
         print(f"rig-sim: error: {err}", file=sys.stderr)
@@ -572,8 +626,10 @@ def rig_sim_main(argv: list[str] | None = None) -> int:
             print(f"rig-sim: real-time priority: {problem}", file=sys.stderr)
     try:
         print(f"rig-sim listening on {_format_addr(server.address)}", flush=True)
-        server._say(f"participant {server.participant.name}, plant {args.plant}, dt {server.dt:g} s, "
-            f"watchdog {server.watchdog_s:g} s, u_max {server.u_max:g}")
+        server._say(
+            f"participant {server.participant.name}, plant {args.plant}, dt {server.dt:g} s, "
+            f"watchdog {server.watchdog_s:g} s, u_max {server.u_max:g}"
+        )
         stats = server.serve(args.duration_s)
         if grant is not None:
             stats["realtime_priority"] = grant.to_dict()

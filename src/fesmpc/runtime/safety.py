@@ -84,7 +84,8 @@ class SupervisorConfig:
             raise InputError(f"`max_rise_per_s` must be > 0 1/s, got {self.max_rise_per_s!r}")
         if not -10.0 <= self.angle_min_deg < self.angle_max_deg <= 180.0:
             raise InputError(
-                f"safe angle range must satisfy -10 <= min < max <= 180 deg, got [{self.angle_min_deg}, {self.angle_max_deg}]"
+                "safe angle range must satisfy -10 <= min < max <= 180 deg, got "
+                f"[{self.angle_min_deg}, {self.angle_max_deg}]"
             )
         if not self.max_speed_deg_s > 0:
             raise InputError(f"`max_speed_deg_s` must be > 0, got {self.max_speed_deg_s!r}")
@@ -161,8 +162,10 @@ class Supervisor:
         elif math.isfinite(self.last_angle):
             jump = abs(math.degrees(r.angle_rad - self.last_angle))
             if jump > c.max_speed_deg_s * self.dt * max(1, k - self._last_k):
-                problem = ("sensor_implausible", f"angle jumped {jump:.1f} deg in one sample "
-                                                 f"(limit {c.max_speed_deg_s * self.dt:.1f} deg)")
+                problem = (
+                    "sensor_implausible",
+                    f"angle jumped {jump:.1f} deg in one sample (limit {c.max_speed_deg_s * self.dt:.1f} deg)",
+                )
         if problem is None:
             self.last_angle = r.angle_rad
             self._last_k = k
@@ -173,8 +176,13 @@ class Supervisor:
             deg = math.degrees(r.angle_rad)
             out = not c.angle_min_deg <= deg <= c.angle_max_deg
             if out and not self._out_of_range:
-                self.event(k, t, "angle_guard", f"angle {deg:.1f} deg outside the safe range "
-                                                f"[{c.angle_min_deg}, {c.angle_max_deg}] deg; stimulation off")
+                self.event(
+                    k,
+                    t,
+                    "angle_guard",
+                    f"angle {deg:.1f} deg outside the safe range "
+                    f"[{c.angle_min_deg}, {c.angle_max_deg}] deg; stimulation off",
+                )
             elif not out and self._out_of_range:
                 self.event(k, t, "angle_guard_cleared", f"angle {deg:.1f} deg back in the safe range")
             self._out_of_range = out
@@ -208,9 +216,14 @@ class Supervisor:
         rise = c.max_rise_per_s * self.dt
         if u > self.last_u + rise:
             if not self._slewing:  # one event per episode: a long ramp is one event, not one per sample
-                self.event(k, t, "slew_limit", f"command {u:.4f} rises faster than {c.max_rise_per_s:g}/s; "
-                                               f"limited to {self.last_u + rise:.4f} (and until the command "
-                                               "falls within the limit again)")
+                self.event(
+                    k,
+                    t,
+                    "slew_limit",
+                    f"command {u:.4f} rises faster than {c.max_rise_per_s:g}/s; "
+                    f"limited to {self.last_u + rise:.4f} (and until the command "
+                    "falls within the limit again)",
+                )
             self._slew_limited = True
             u = self.last_u + rise
         return u
@@ -232,7 +245,12 @@ class Supervisor:
         """Handle a controller failure: switch to the fallback (latched) or stop the session."""
         if have_fallback and not self.using_fallback:
             self.using_fallback = True
-            self.event(k, t, "controller_failure", f"{reason}; stimulation off this sample, switching to the fallback controller")
+            self.event(
+                k,
+                t,
+                "controller_failure",
+                f"{reason}; stimulation off this sample, switching to the fallback controller",
+            )
             return
         self.failed = True
         self.event(k, t, "controller_failure", f"{reason}; stimulation off, session stopped")

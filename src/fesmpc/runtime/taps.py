@@ -8,7 +8,8 @@ saying so, and the session goes on.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Protocol, runtime_checkable
+from collections.abc import Mapping
+from typing import Any, Protocol, runtime_checkable
 
 __all__ = ["Tap", "LslTap", "LSL_CHANNELS"]
 
@@ -64,7 +65,9 @@ class LslTap:
             ch.append_child_value("unit", unit)
         info.desc().append_child_value("manufacturer", "fesmpc")
         self.outlet = pylsl.StreamOutlet(info)
-        markers = pylsl.StreamInfo(f"{name}_events", "Markers", 1, pylsl.IRREGULAR_RATE, "string", source_id + "-events")
+        markers = pylsl.StreamInfo(
+            f"{name}_events", "Markers", 1, pylsl.IRREGULAR_RATE, "string", source_id + "-events"
+        )
         self.markers = pylsl.StreamOutlet(markers)
         self._buf = [0.0] * len(LSL_CHANNELS)
 

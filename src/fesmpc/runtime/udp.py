@@ -100,8 +100,13 @@ class UdpRig:
         spin_s: float = 0.0008,
     ) -> None:
         self.host, self.port = _rig_address(address)
-        for name, v in (("timeout_s", timeout_s), ("read_timeout_s", read_timeout_s), ("dt", dt),
-                        ("watchdog_s", watchdog_s), ("spin_s", spin_s)):
+        for name, v in (
+            ("timeout_s", timeout_s),
+            ("read_timeout_s", read_timeout_s),
+            ("dt", dt),
+            ("watchdog_s", watchdog_s),
+            ("spin_s", spin_s),
+        ):
             if not (math.isfinite(v) and v >= 0):
                 raise InputError(f"`{name}` must be finite and >= 0, got {v!r}")
         if timeout_s <= 0 or attempts < 1:
@@ -143,14 +148,30 @@ class UdpRig:
         self._ring_cmd_sample = np.full(256, -1, dtype=np.int64)
         self._ring_answered = np.full(256, -1, dtype=np.int64)  # sample -> answered at all
         self._c: dict[str, int] = dict.fromkeys(
-            ("received", "sensors", "malformed", "stale_reads", "seq_gaps", "superseded", "reordered",
-             "duplicates", "unexpected", "errors_received", "commands_sent", "commands_on_time",
-             "commands_late", "send_errors", "recv_errors"), 0)
+            (
+                "received",
+                "sensors",
+                "malformed",
+                "stale_reads",
+                "seq_gaps",
+                "superseded",
+                "reordered",
+                "duplicates",
+                "unexpected",
+                "errors_received",
+                "commands_sent",
+                "commands_on_time",
+                "commands_late",
+                "send_errors",
+                "recv_errors",
+            ),
+            0,
+        )
         if connect:
             self.connect()
 
     # -- context manager
-    def __enter__(self) -> "UdpRig":
+    def __enter__(self) -> UdpRig:
         """The rig itself (connected by the constructor or :meth:`connect`)."""
         return self
 
@@ -177,16 +198,21 @@ class UdpRig:
                 self._wait_readable(end - time.monotonic())
                 self._drain()
             if self._newest is None:
-                raise RigConnectionError(f"rig at {url} acknowledged the session but sent no sample within "
-                                         f"{self.timeout_s * self.attempts:g} s")
+                raise RigConnectionError(
+                    f"rig at {url} acknowledged the session but sent no sample within "
+                    f"{self.timeout_s * self.attempts:g} s"
+                )
         except BaseException:
             self.connected = False
             if ack is not None:
                 self._send_stop(release=True)
             self._close_socket()
             raise
-        self._event("connected", f"{url}: participant {self.participant_name!r}, dt {self.dt:g} s, "
-                                 f"u_max {self.u_max:g}, watchdog {self.watchdog_s:g} s")
+        self._event(
+            "connected",
+            f"{url}: participant {self.participant_name!r}, dt {self.dt:g} s, "
+            f"u_max {self.u_max:g}, watchdog {self.watchdog_s:g} s",
+        )
 
     def _open_socket(self, url: str) -> socket.socket:
         """A non-blocking UDP socket connected to the rig (at ``url``, for messages)."""
@@ -219,19 +245,23 @@ class UdpRig:
                 if isinstance(msg, HelloAck):
                     return msg
                 if isinstance(msg, Error):
-                    raise RigConnectionError(f"rig at {url} refused the session: {msg.code_name}: "
-                                             f"{msg.message}")
-        why = ("nothing is listening there (connection refused)" if refused else
-               "is the rig running, reachable, and is the address right?")
-        raise RigConnectionError(f"no answer from the rig at {url} to {self.attempts} HELLO "
-                                 f"(waited {self.timeout_s:g} s each): {why}")
+                    raise RigConnectionError(f"rig at {url} refused the session: {msg.code_name}: {msg.message}")
+        why = (
+            "nothing is listening there (connection refused)"
+            if refused
+            else "is the rig running, reachable, and is the address right?"
+        )
+        raise RigConnectionError(
+            f"no answer from the rig at {url} to {self.attempts} HELLO (waited {self.timeout_s:g} s each): {why}"
+        )
 
     def _accept(self, ack: HelloAck, url: str) -> None:
         """Take the rig's period, limit and watchdog from ``ack``; :class:`RigConnectionError` if they do not
         suit the controller."""
         if self.requested_dt and abs(ack.dt_s - self.requested_dt) > 1e-9 * self.requested_dt:
-            raise RigConnectionError(f"rig at {url} runs at dt={ack.dt_s:g} s, the controller at "
-                                     f"{self.requested_dt:g} s")
+            raise RigConnectionError(
+                f"rig at {url} runs at dt={ack.dt_s:g} s, the controller at {self.requested_dt:g} s"
+            )
         if not (math.isfinite(ack.u_max) and 0 < ack.u_max <= 1 and math.isfinite(ack.dt_s) and ack.dt_s > 0):
             raise RigConnectionError(f"rig at {url} sent an invalid HELLO_ACK: {ack}")
         self.dt, self.u_max, self.watchdog_s = ack.dt_s, ack.u_max, ack.watchdog_s
@@ -283,8 +313,11 @@ class UdpRig:
         if not self._has_new():
             end = now + self.read_timeout_s
             spin = self.spin_s
-            start = (self._newest.t_s + self.dt + self._arrival_offset - _SPIN_LEAD_S
-                     if self._newest is not None and math.isfinite(self.dt) else math.inf)
+            start = (
+                self._newest.t_s + self.dt + self._arrival_offset - _SPIN_LEAD_S
+                if self._newest is not None and math.isfinite(self.dt)
+                else math.inf
+            )
             while not self._has_new():
                 t = time.monotonic()
                 remaining = end - t
@@ -307,8 +340,9 @@ class UdpRig:
             self._c["stale_reads"] += 1
             if not self._stale_episode:
                 self._stale_episode = True
-                self._event("stale", f"no new sample within {self.read_timeout_s:g} s; using sample "
-                                     f"{self._newest_index} again")
+                self._event(
+                    "stale", f"no new sample within {self.read_timeout_s:g} s; using sample {self._newest_index} again"
+                )
         return Reading(s.t_s, s.angle_rad, s.torque_Nm, self._newest_index, fresh)
 
     def write(self, u: float) -> None:
@@ -324,8 +358,9 @@ class UdpRig:
         if not (math.isfinite(u) and 0.0 <= u <= 1.0):
             raise InputError(f"stimulation must be finite and in [0, 1], got {u!r}")
         if u > self.u_max:
-            raise InputError(f"stimulation {u!r} above the rig's limit u_max={self.u_max:g} "
-                             f"(participant {self.participant_name!r})")
+            raise InputError(
+                f"stimulation {u!r} above the rig's limit u_max={self.u_max:g} (participant {self.participant_name!r})"
+            )
         if self._sock is None:
             raise RigConnectionError("UdpRig is not connected (call connect())")
         sample = self._answer_sample()
@@ -512,6 +547,9 @@ class UdpRig:
         prev_index = self._newest_index - 1
         if prev_index >= 0 and self._ring_answered[prev_index & 255] == prev_index:
             i = msg.cmd_seq & 255
-            on_time = (msg.cmd_seq != 0 and self._ring_cmd_seq[i] == msg.cmd_seq
-                       and self._ring_cmd_sample[i] == self._newest_index - 1)
+            on_time = (
+                msg.cmd_seq != 0
+                and self._ring_cmd_seq[i] == msg.cmd_seq
+                and self._ring_cmd_sample[i] == self._newest_index - 1
+            )
             self._c["commands_on_time" if on_time else "commands_late"] += 1

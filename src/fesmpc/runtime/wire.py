@@ -18,17 +18,39 @@ from __future__ import annotations
 
 import struct
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
-from typing import Any, Sequence, Union
+from typing import Any
 
 from ..errors import InputError
 
 __all__ = [
-    "MAGIC", "VERSION", "HEADER", "SIZES", "MsgType", "ErrorCode", "SensorFlag", "CommandFlag",
-    "Hello", "HelloAck", "Sensor", "Command", "Heartbeat", "Error", "Message", "ProtocolError",
-    "encode", "decode", "encode_hello", "encode_hello_ack", "encode_sensor", "encode_command",
-    "encode_heartbeat", "encode_error", "parse_rig_url",
+    "MAGIC",
+    "VERSION",
+    "HEADER",
+    "SIZES",
+    "MsgType",
+    "ErrorCode",
+    "SensorFlag",
+    "CommandFlag",
+    "Hello",
+    "HelloAck",
+    "Sensor",
+    "Command",
+    "Heartbeat",
+    "Error",
+    "Message",
+    "ProtocolError",
+    "encode",
+    "decode",
+    "encode_hello",
+    "encode_hello_ack",
+    "encode_sensor",
+    "encode_command",
+    "encode_heartbeat",
+    "encode_error",
+    "parse_rig_url",
 ]
 
 # ------------------------------------------------------------------------------------------ wire format
@@ -106,8 +128,7 @@ class ProtocolError(InputError):
         The header's type byte, where the datagram had one [:class:`MsgType` value]; kept as an attribute.
     """
 
-    def __init__(self, message: str, *, reason: str, version: int | None = None,
-                 msg_type: int | None = None) -> None:
+    def __init__(self, message: str, *, reason: str, version: int | None = None, msg_type: int | None = None) -> None:
         super().__init__(message)
         self.reason = reason
         self.version = version
@@ -302,10 +323,14 @@ class Error:
             return f"E{self.code}"
 
 
-Message = Union[Hello, HelloAck, Sensor, Command, Heartbeat, Error]
+Message = Hello | HelloAck | Sensor | Command | Heartbeat | Error
 _TYPE_OF: dict[type, MsgType] = {
-    Hello: MsgType.HELLO, HelloAck: MsgType.HELLO_ACK, Sensor: MsgType.SENSOR, Command: MsgType.COMMAND,
-    Heartbeat: MsgType.HEARTBEAT, Error: MsgType.ERROR,
+    Hello: MsgType.HELLO,
+    HelloAck: MsgType.HELLO_ACK,
+    Sensor: MsgType.SENSOR,
+    Command: MsgType.COMMAND,
+    Heartbeat: MsgType.HEARTBEAT,
+    Error: MsgType.ERROR,
 }
 
 
@@ -370,15 +395,17 @@ def decode(datagram: bytes) -> Message:
     if magic != MAGIC:
         raise ProtocolError(f"bad magic {magic!r} (expected {MAGIC!r})", reason="magic")
     if version != VERSION:
-        raise ProtocolError(f"unsupported version {version} (this side speaks {VERSION})", reason="version",
-                            version=version, msg_type=t)
+        raise ProtocolError(
+            f"unsupported version {version} (this side speaks {VERSION})", reason="version", version=version, msg_type=t
+        )
     try:
         mt = MsgType(t)
     except ValueError:
         raise ProtocolError(f"unknown message type {t}", reason="type", version=version, msg_type=t) from None
     if n != SIZES[mt]:
-        raise ProtocolError(f"{mt.name} datagram must be {SIZES[mt]} bytes, got {n}", reason="size",
-                            version=version, msg_type=t)
+        raise ProtocolError(
+            f"{mt.name} datagram must be {SIZES[mt]} bytes, got {n}", reason="size", version=version, msg_type=t
+        )
     f = _PAYLOAD[mt].unpack_from(datagram, HEADER.size)
     if mt is MsgType.HELLO:
         return Hello(f[0], f[1], seq, stamp)
@@ -414,8 +441,9 @@ def encode_hello(seq: int, dt_s: float, watchdog_s: float, *, stamp_ns: int | No
     return encode(Hello(dt_s, watchdog_s, seq, _stamp(stamp_ns)))
 
 
-def encode_hello_ack(seq: int, dt_s: float, u_max: float, watchdog_s: float, participant: str, *,
-                     stamp_ns: int | None = None) -> bytes:
+def encode_hello_ack(
+    seq: int, dt_s: float, u_max: float, watchdog_s: float, participant: str, *, stamp_ns: int | None = None
+) -> bytes:
     """HELLO_ACK datagram (the name is cut to 32 bytes of UTF-8).
 
     Parameters
@@ -436,8 +464,17 @@ def encode_hello_ack(seq: int, dt_s: float, u_max: float, watchdog_s: float, par
     return encode(HelloAck(dt_s, u_max, watchdog_s, participant, seq, _stamp(stamp_ns)))
 
 
-def encode_sensor(seq: int, sample: int, t_s: float, angle_rad: float, torque_Nm: float, cmd_seq: int,
-                  flags: int, *, stamp_ns: int | None = None) -> bytes:
+def encode_sensor(
+    seq: int,
+    sample: int,
+    t_s: float,
+    angle_rad: float,
+    torque_Nm: float,
+    cmd_seq: int,
+    flags: int,
+    *,
+    stamp_ns: int | None = None,
+) -> bytes:
     """SENSOR datagram.
 
     Parameters
@@ -535,14 +572,15 @@ _URL_FORM = "udp://HOST:PORT (e.g. udp://192.168.0.20:5005, udp://[::1]:5005)"
 
 def _split_host_port(text: str, *, allow_port_zero: bool, form: str) -> tuple[str, int]:
     """``(host, port)`` of ``HOST:PORT`` or ``[IPV6]:PORT``; ValueError naming ``form`` otherwise."""
+
     def bad() -> ValueError:
         return ValueError(f"expected {form}, got {text!r}")
 
     if text.startswith("["):
         end = text.find("]")
-        if end < 0 or not text[end + 1:].startswith(":"):
+        if end < 0 or not text[end + 1 :].startswith(":"):
             raise bad()
-        host, port_s = text[1:end], text[end + 2:]
+        host, port_s = text[1:end], text[end + 2 :]
     else:
         host, sep, port_s = text.rpartition(":")
         if not sep or ":" in host:
@@ -565,7 +603,7 @@ def parse_rig_url(url: str) -> tuple[str, int]:
     """
     if not isinstance(url, str) or not url.startswith("udp://"):
         raise InputError(f"rig URL must be {_URL_FORM}, got {url!r}")
-    return _split_host_port(url[len("udp://"):], allow_port_zero=False, form=f"rig URL {_URL_FORM}")
+    return _split_host_port(url[len("udp://") :], allow_port_zero=False, form=f"rig URL {_URL_FORM}")
 
 
 def _rig_address(address: str | tuple[str, int]) -> tuple[str, int]:

@@ -12,5 +12,17 @@ from .runner import StudyRun, run_study
 from .store import ResultStore
 from .study import EXAMPLE, METRICS, Study, TrialSpec, load_study, study_from_dict
 
-__all__ = ["Population", "SampledParticipant", "population_from_dict", "StudyRun", "run_study", "ResultStore",
-           "EXAMPLE", "METRICS", "Study", "TrialSpec", "load_study", "study_from_dict"]
+__all__ = [
+    "Population",
+    "SampledParticipant",
+    "population_from_dict",
+    "StudyRun",
+    "run_study",
+    "ResultStore",
+    "EXAMPLE",
+    "METRICS",
+    "Study",
+    "TrialSpec",
+    "load_study",
+    "study_from_dict",
+]

@@ -43,13 +43,45 @@ from ..errors import InputError
 from ..model import Participant, load_participant
 from ..model.validation import StrictModel, validated
 
-__all__ = ["Population", "SampledParticipant", "PopulationFileError", "population_from_dict", "SAMPLED_NAMES",
-           "build_participant"]
+__all__ = [
+    "Population",
+    "SampledParticipant",
+    "PopulationFileError",
+    "population_from_dict",
+    "SAMPLED_NAMES",
+    "build_participant",
+]
 
-_MODEL = ("J", "m", "l", "k1", "k2", "k3", "B1", "B2", "B3", "Fmax", "theta_opt_deg", "w", "Ta", "r0", "r1", "r2",
-          "c1", "c2")
+_MODEL = (
+    "J",
+    "m",
+    "l",
+    "k1",
+    "k2",
+    "k3",
+    "B1",
+    "B2",
+    "B3",
+    "Fmax",
+    "theta_opt_deg",
+    "w",
+    "Ta",
+    "r0",
+    "r1",
+    "r2",
+    "c1",
+    "c2",
+)
 #: Names a population may sample (as in a participant file, plus the sensors of the simulated leg).
-SAMPLED_NAMES: tuple[str, ...] = _MODEL + ("I_thr_mA", "I_sat_mA", "mu_min", "T_fat_s", "T_rec_s", "delay_s", "noise_deg")
+SAMPLED_NAMES: tuple[str, ...] = _MODEL + (
+    "I_thr_mA",
+    "I_sat_mA",
+    "mu_min",
+    "T_fat_s",
+    "T_rec_s",
+    "delay_s",
+    "noise_deg",
+)
 
 
 def participant_identity(name_or_path: str) -> str:
@@ -86,7 +118,7 @@ class _Dist(StrictModel):
     high: float | None = Field(default=None, allow_inf_nan=False)
 
     @model_validator(mode="after")
-    def _shape(self) -> "_Dist":
+    def _shape(self) -> _Dist:
         need = {"normal": ("mean", "sd"), "lognormal": ("median", "sigma"), "uniform": ("low", "high")}[self.dist]
         missing = [k for k in need if getattr(self, k) is None]
         if missing:
@@ -106,7 +138,7 @@ class _Dist(StrictModel):
         return stats.uniform(self.low, self.high - self.low)
 
 
-def _parse(name: str, v: Any) -> "_Dist | float":
+def _parse(name: str, v: Any) -> _Dist | float:
     """A parameter's entry: a number (a constant) or a distribution table."""
     if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
         return float(v)
@@ -132,11 +164,12 @@ class _PopulationFile(StrictModel):
     participants: list[str] | None = None
 
     @model_validator(mode="after")
-    def _kind(self) -> "_PopulationFile":
+    def _kind(self) -> _PopulationFile:
         if self.participants is not None:
             if self.base is not None or self.size is not None or self.parameters or self.correlations:
-                raise InputError("`participants` makes a degenerate population: leave out base, size, parameters "
-                                 "and correlations")
+                raise InputError(
+                    "`participants` makes a degenerate population: leave out base, size, parameters and correlations"
+                )
             if not self.participants:
                 raise InputError("`participants` must name at least one participant")
             return self
@@ -231,13 +264,25 @@ def build_participant(base: str, values: dict[str, float], name: str) -> Partici
         for k, lo, hi, unit in (("delay_s", 0.0, 0.2, "s"), ("noise_deg", 0.0, 5.0, "deg")):
             if k in values and not lo <= values[k] <= hi:
                 raise InputError(f"`{k}` must be in [{lo:g}, {hi:g}] {unit}, got {values[k]!r}")
-        virtual = replace(p.virtual, param_spread=0.0, static_spread=0.0, param_scale={},
-                          delay_s=values.get("delay_s", p.virtual.delay_s),
-                          noise_deg=values.get("noise_deg", p.virtual.noise_deg))
+        virtual = replace(
+            p.virtual,
+            param_spread=0.0,
+            static_spread=0.0,
+            param_scale={},
+            delay_s=values.get("delay_s", p.virtual.delay_s),
+            noise_deg=values.get("noise_deg", p.virtual.noise_deg),
+        )
     except InputError as err:
         raise InputError(f"participant {name}: {err}") from None
-    return replace(p, name=name, params=params, stimulation=stim, virtual=virtual,
-                   description=f"sampled from {base}", source=f"population:{name}")
+    return replace(
+        p,
+        name=name,
+        params=params,
+        stimulation=stim,
+        virtual=virtual,
+        description=f"sampled from {base}",
+        source=f"population:{name}",
+    )
 
 
 @dataclass(frozen=True)
@@ -286,8 +331,9 @@ class Population:
     def _members(self) -> tuple[SampledParticipant, ...]:
         """The members, drawn once per population (validation, the trial list and the keys all use them)."""
         if self.participants is not None:
-            return tuple(SampledParticipant(i, {}, name, load_participant(name).name)
-                         for i, name in enumerate(self.participants))
+            return tuple(
+                SampledParticipant(i, {}, name, load_participant(name).name) for i, name in enumerate(self.participants)
+            )
         names = sorted(self.distributions)  # the file's order of parameters does not change the members
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x5EED]))
         e = rng.standard_normal((self.size, len(names)))
@@ -301,7 +347,6 @@ class Population:
                 values[n] = float(column[i])
             out.append(SampledParticipant(i, values, self.base, f"{self.name}-{i:04d}"))  # type: ignore[arg-type]
         return tuple(out)
-
 
 
 def population_from_dict(data: dict[str, Any], source: str = "<dict>") -> Population:
@@ -325,15 +370,19 @@ def population_from_dict(data: dict[str, Any], source: str = "<dict>") -> Popula
     if f.participants is not None:
         ids = [named(f"participants[{i}]", n) for i, n in enumerate(f.participants)]
         definition = hashlib.sha256(json.dumps({"participants": ids}).encode()).hexdigest()[:16]
-        return Population(f.name, None, len(f.participants), f.seed, {}, {}, np.eye(0), tuple(f.participants),
-                          definition)
+        return Population(
+            f.name, None, len(f.participants), f.seed, {}, {}, np.eye(0), tuple(f.participants), definition
+        )
     table = f.model_dump()
     table["base"] = named("base", f.base)  # type: ignore[arg-type]
     table.pop("description", None)
     definition = hashlib.sha256(json.dumps(table, sort_keys=True).encode()).hexdigest()[:16]
     parsed = {n: _parse(n, v) for n, v in f.parameters.items()}
-    dists = {n: (d.frozen(), -math.inf if d.low is None else d.low, math.inf if d.high is None else d.high)
-             for n, d in parsed.items() if isinstance(d, _Dist)}
+    dists = {
+        n: (d.frozen(), -math.inf if d.low is None else d.low, math.inf if d.high is None else d.high)
+        for n, d in parsed.items()
+        if isinstance(d, _Dist)
+    }
     consts = {n: float(d) for n, d in parsed.items() if not isinstance(d, _Dist)}
     names = sorted(dists)
     corr = np.eye(len(names))
@@ -341,18 +390,31 @@ def population_from_dict(data: dict[str, Any], source: str = "<dict>") -> Popula
         a, b = (p.strip() for p in key.split(","))
         i, j = names.index(a), names.index(b)
         if corr[i, j] != 0:
-            raise PopulationFileError(f"invalid population file {source}:\n  field `correlations.{key}`: the pair "
-                                      f"{a}, {b} is given twice")
+            raise PopulationFileError(
+                f"invalid population file {source}:\n  field `correlations.{key}`: the pair {a}, {b} is given twice"
+            )
         corr[i, j] = corr[j, i] = r
     for n, (dist, lo, hi) in dists.items():
         if not max(dist.cdf(hi) - dist.cdf(lo), dist.sf(lo) - dist.sf(hi)) > 0:
-            raise PopulationFileError(f"invalid population file {source}:\n  field `parameters.{n}`: the window "
-                                      f"[{lo:g}, {hi:g}] holds almost none of the distribution")
+            raise PopulationFileError(
+                f"invalid population file {source}:\n  field `parameters.{n}`: the window "
+                f"[{lo:g}, {hi:g}] holds almost none of the distribution"
+            )
     if names and np.linalg.eigvalsh(corr).min() <= 0:
-        raise PopulationFileError(f"invalid population file {source}:\n  field `correlations`: the correlation "
-                                  "matrix is not positive definite")
-    pop = Population(f.name, f.base, int(f.size), f.seed, dists, consts, corr,  # type: ignore[arg-type]
-                     definition=definition)
+        raise PopulationFileError(
+            f"invalid population file {source}:\n  field `correlations`: the correlation "
+            "matrix is not positive definite"
+        )
+    pop = Population(
+        f.name,
+        f.base,
+        int(f.size),
+        f.seed,
+        dists,
+        consts,
+        corr,  # type: ignore[arg-type]
+        definition=definition,
+    )
     try:
         pop.sample()[0].participant()  # a value no participant can have is found now, naming the field
     except InputError as err:

@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from ..errors import InputError
 from .store import ResultStore
@@ -102,8 +103,9 @@ def _local(todo: list[TrialSpec], workers: int) -> Iterator[dict[str, Any]]:
     env = {n: os.environ.get(n) for n in _BLAS}
     pin_blas_threads()  # inherited by the spawned workers
     try:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                                   initializer=_exit_with_parent, initargs=(os.getpid(),))
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), initializer=_exit_with_parent, initargs=(os.getpid(),)
+        )
     finally:
         for n, v in env.items():  # the caller's environment as it was
             if v is None:
@@ -127,7 +129,7 @@ def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
     try:
         from distributed import Client, as_completed as dask_completed
     except ImportError as err:
-        raise InputError("--scheduler needs Dask's distributed: pip install \"fesmpc[dask]\"") from err
+        raise InputError('--scheduler needs Dask\'s distributed: pip install "fesmpc[dask]"') from err
     try:
         client = Client(scheduler, timeout=10)
     except (OSError, TimeoutError) as err:
@@ -136,9 +138,11 @@ def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
         threads = client.nthreads()
         many = {w: n for w, n in threads.items() if n != 1}
         if many:
-            raise InputError(f"the Dask workers at {scheduler} must run one trial at a time (one thread each); "
-                             f"{', '.join(f'{w} has {n}' for w, n in many.items())}: start them with --nthreads 1 "
-                             "(and OMP_NUM_THREADS=1)")
+            raise InputError(
+                f"the Dask workers at {scheduler} must run one trial at a time (one thread each); "
+                f"{', '.join(f'{w} has {n}' for w, n in many.items())}: start them with --nthreads 1 "
+                "(and OMP_NUM_THREADS=1)"
+            )
         if not threads:
             raise InputError(f"the Dask scheduler at {scheduler} has no workers")
         futures = {client.submit(run_trial, _payload(s), key=f"fesmpc-trial-{s.key}", pure=False): s for s in todo}
@@ -154,8 +158,14 @@ def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
         client.close()
 
 
-def run_study(study: Study, out: str | Path, *, workers: int | None = None, scheduler: str | None = None,
-              on_row: Callable[[dict[str, Any], int, int], None] | None = None) -> StudyRun:
+def run_study(
+    study: Study,
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    on_row: Callable[[dict[str, Any], int, int], None] | None = None,
+) -> StudyRun:
     """Run the trials of ``study`` not yet in ``out`` and store every row as it completes.
 
     Parameters

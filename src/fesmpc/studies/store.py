@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import os
 import uuid
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 __all__ = ["ResultStore", "TIMING_COLUMNS"]
 
@@ -87,9 +88,11 @@ class ResultStore:
             if held.get("identity") != identity:
                 from ..errors import InputError
 
-                raise InputError(f"{self.folder} holds the rows of study {held.get('name')!r} with other trials "
-                                 f"(identity {held.get('identity')}; this one {identity}): the study file changed or "
-                                 "another study uses the folder; choose another --out")
+                raise InputError(
+                    f"{self.folder} holds the rows of study {held.get('name')!r} with other trials "
+                    f"(identity {held.get('identity')}; this one {identity}): the study file changed or "
+                    "another study uses the folder; choose another --out"
+                )
             return
         manifest.write_text(json.dumps({"name": name, "identity": identity}, indent=2))
 

@@ -41,13 +41,30 @@ from ..experiments.protocols import load_protocol
 from ..model.validation import StrictModel, read_toml, validated
 from .population import Population, population_from_dict
 
-__all__ = ["Study", "TrialSpec", "ControllerSpec", "StudyFileError", "load_study", "METRICS", "EXAMPLE",
-           "NMPC_SETTINGS"]
+__all__ = [
+    "Study",
+    "TrialSpec",
+    "ControllerSpec",
+    "StudyFileError",
+    "load_study",
+    "METRICS",
+    "EXAMPLE",
+    "NMPC_SETTINGS",
+]
 
 #: Metrics a trial row can keep.
-METRICS: tuple[str, ...] = ("ssrms_max_deg", "ssrms_mean_deg", "transient_rms_max_deg", "transient_rms_mean_deg",
-                            "ssrms_deg", "transient_rms_deg", "rms_current_mA", "ntt_s", "peak_torque_Nm",
-                            "stop_reason")
+METRICS: tuple[str, ...] = (
+    "ssrms_max_deg",
+    "ssrms_mean_deg",
+    "transient_rms_max_deg",
+    "transient_rms_mean_deg",
+    "ssrms_deg",
+    "transient_rms_deg",
+    "rms_current_mA",
+    "ntt_s",
+    "peak_torque_Nm",
+    "stop_reason",
+)
 
 
 class StudyFileError(InputError):
@@ -69,12 +86,12 @@ class _Controller(StrictModel):
     fatigue_weight: float | None = Field(default=None, ge=0, allow_inf_nan=False)
 
     @model_validator(mode="after")
-    def _nmpc_only(self) -> "_Controller":
+    def _nmpc_only(self) -> _Controller:
         extra = sorted(self.model_fields_set & set(NMPC_SETTINGS))
         if self.kind != "nmpc" and extra:
             raise InputError(f"`{extra[0]}` is an NMPC setting; a {self.kind!r} controller has none")
         if self.fatigue_weight is not None and self.observer != "fatigue":
-            raise InputError("`fatigue_weight` needs observer = \"fatigue\"")
+            raise InputError('`fatigue_weight` needs observer = "fatigue"')
         return self
 
     def settings(self) -> dict[str, Any]:
@@ -106,7 +123,7 @@ class _StudyFile(StrictModel):
     output: _Output = Field(default_factory=_Output)
 
     @model_validator(mode="after")
-    def _check(self) -> "_StudyFile":
+    def _check(self) -> _StudyFile:
         for m in self.metrics or []:
             if m not in METRICS:
                 raise InputError(f"`metrics`: unknown metric {m!r} (allowed: {', '.join(METRICS)})")
@@ -135,8 +152,11 @@ def _label(c: _Controller) -> str:
         return c.name
     if c.kind != "nmpc":
         return c.kind
-    return f"nmpc-{c.iterations}-{c.step}" + ("" if c.observer == "none" else f"-{c.observer}") + (
-        "" if c.fatigue_weight is None else f"-w{c.fatigue_weight:g}")
+    return (
+        f"nmpc-{c.iterations}-{c.step}"
+        + ("" if c.observer == "none" else f"-{c.observer}")
+        + ("" if c.fatigue_weight is None else f"-w{c.fatigue_weight:g}")
+    )
 
 
 @dataclass(frozen=True)
@@ -240,17 +260,38 @@ class Study:
             for proto, proto_id in zip(self.protocols, self.protocol_ids):
                 for c in self.controllers:
                     for seed in self.seeds:
-                        what = {"population": self.population.definition, "member": member.index,
-                                "protocol": proto_id, "controller": c.label, "settings": c.settings,
-                                "plant": self.plant, "model": self.model, "seed": seed}
+                        what = {
+                            "population": self.population.definition,
+                            "member": member.index,
+                            "protocol": proto_id,
+                            "controller": c.label,
+                            "settings": c.settings,
+                            "plant": self.plant,
+                            "model": self.model,
+                            "seed": seed,
+                        }
                         key = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
                         keep = series_dir is not None and member.index in self.series_participants
-                        out.append(TrialSpec(key, {
-                            "participant": member.index, "member": member.name, "base": member.base,
-                            "nominal": self.population.base, "values": dict(member.values), "protocol": proto,
-                            "controller": c.label, "settings": dict(c.settings), "plant": self.plant,
-                            "model": self.model, "seed": seed, "metrics": list(self.metrics),
-                            "series_dir": os.path.join(series_dir, key) if keep else None}))
+                        out.append(
+                            TrialSpec(
+                                key,
+                                {
+                                    "participant": member.index,
+                                    "member": member.name,
+                                    "base": member.base,
+                                    "nominal": self.population.base,
+                                    "values": dict(member.values),
+                                    "protocol": proto,
+                                    "controller": c.label,
+                                    "settings": dict(c.settings),
+                                    "plant": self.plant,
+                                    "model": self.model,
+                                    "seed": seed,
+                                    "metrics": list(self.metrics),
+                                    "series_dir": os.path.join(series_dir, key) if keep else None,
+                                },
+                            )
+                        )
         return out
 
 
@@ -283,22 +324,39 @@ def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | N
         except InputError as err:
             raise StudyFileError(f"study {source}: field `protocols[{i}]`: {err}") from None
         if not hasattr(proto, "reference"):
-            raise StudyFileError(f"study {source}: field `protocols[{i}]`: {p!r} is an identification test, "
-                                 "not a controller protocol")
+            raise StudyFileError(
+                f"study {source}: field `protocols[{i}]`: {p!r} is an identification test, not a controller protocol"
+            )
         protocols.append(resolved)
         ids.append(_protocol_identity(proto.source))
     for i in f.output.series_participants:
         if not 0 <= i < pop.size:
-            raise StudyFileError(f"study {source}: field `output.series_participants`: {i} is not a member "
-                                 f"(0 to {pop.size - 1})")
-    controllers = tuple(ControllerSpec(_label(c), c.settings() if c.kind == "nmpc"
-                                       else {"kind": c.kind}) for c in f.controller)
+            raise StudyFileError(
+                f"study {source}: field `output.series_participants`: {i} is not a member (0 to {pop.size - 1})"
+            )
+    controllers = tuple(
+        ControllerSpec(_label(c), c.settings() if c.kind == "nmpc" else {"kind": c.kind}) for c in f.controller
+    )
     if f.model == "nominal" and pop.base is None:
-        raise StudyFileError(f"study {source}: field `model`: a degenerate population (participants = [...]) has "
-                             "no nominal participant; use model = \"own\"")
-    return Study(f.name, f.description, pop, tuple(protocols), controllers, f.plant, f.model, tuple(f.seeds),
-                 tuple(f.metrics or METRICS), dict(f.tolerances), tuple(f.output.series_participants), source,
-                 tuple(ids))
+        raise StudyFileError(
+            f"study {source}: field `model`: a degenerate population (participants = [...]) has "
+            'no nominal participant; use model = "own"'
+        )
+    return Study(
+        f.name,
+        f.description,
+        pop,
+        tuple(protocols),
+        controllers,
+        f.plant,
+        f.model,
+        tuple(f.seeds),
+        tuple(f.metrics or METRICS),
+        dict(f.tolerances),
+        tuple(f.output.series_participants),
+        source,
+        tuple(ids),
+    )
 
 
 def _protocol_identity(source: str) -> str:
@@ -325,7 +383,7 @@ def load_study(path: str | os.PathLike[str]) -> Study:
 
 
 #: What ``fesmpc study --example`` prints: a small study (12 participants x 1 protocol x 3 controllers = 36 trials).
-EXAMPLE = '''# A small study: 12 virtual participants around P1, the chapter's NMPC at 2 and 5 iterations and the PID,
+EXAMPLE = """# A small study: 12 virtual participants around P1, the chapter's NMPC at 2 and 5 iterations and the PID,
 # on the regulation protocol. Run it with: fesmpc study example.toml --out example_study
 name = "example"
 description = "P1-like participants: NMPC (2 and 5 iterations) against PID on the regulation protocol"
@@ -364,4 +422,4 @@ ssrms_max_deg = 2.0
 
 [output]
 series_participants = [0]
-'''
+"""

@@ -39,9 +39,11 @@ def row_of(fields: dict[str, Any], metrics: Any, stop_reason: str) -> dict[str, 
         "ssrms_mean_deg": sum(finite_ss) / len(finite_ss) if finite_ss else math.nan,
         "transient_rms_max_deg": max(finite_tr) if finite_tr else math.nan,
         "transient_rms_mean_deg": sum(finite_tr) / len(finite_tr) if finite_tr else math.nan,
-        "ssrms_deg": ss, "transient_rms_deg": tr,
+        "ssrms_deg": ss,
+        "transient_rms_deg": tr,
         "rms_current_mA": _finite_or_nan(metrics.rms_current_mA),
-        "ntt_s": _finite_or_nan(metrics.ntt_s), "peak_torque_Nm": _finite_or_nan(metrics.peak_torque_Nm),
+        "ntt_s": _finite_or_nan(metrics.ntt_s),
+        "peak_torque_Nm": _finite_or_nan(metrics.peak_torque_Nm),
         "stop_reason": stop_reason,
     }
     return {k: all_metrics[k] for k in fields["metrics"]}
@@ -61,9 +63,16 @@ def run_trial(fields: dict[str, Any]) -> dict[str, Any]:
     import socket
 
     t0 = time.perf_counter()
-    row: dict[str, Any] = {"key": fields["key"], "participant": fields["participant"], "member": fields["member"],
-                           "protocol": fields["protocol"], "controller": fields["controller"],
-                           "seed": fields["seed"], "plant": fields["plant"], "model": fields["model"]}
+    row: dict[str, Any] = {
+        "key": fields["key"],
+        "participant": fields["participant"],
+        "member": fields["member"],
+        "protocol": fields["protocol"],
+        "controller": fields["controller"],
+        "seed": fields["seed"],
+        "plant": fields["plant"],
+        "model": fields["model"],
+    }
     row.update({f"p_{k}": float(v) for k, v in sorted(fields["values"].items())})
     try:
         from ..experiments.run import run_protocol
@@ -74,19 +83,31 @@ def run_trial(fields: dict[str, Any]) -> dict[str, Any]:
         s = fields["settings"]
         nmpc = {k: s[k] for k in NMPC_SETTINGS if k in s} if s["kind"] == "nmpc" else {}
         if fields["model"] == "own" or fields["nominal"] is None:
-            result = run_protocol(fields["protocol"], leg, plant=fields["plant"], controller=s["kind"],
-                                  seed=fields["seed"], **nmpc)
+            result = run_protocol(
+                fields["protocol"], leg, plant=fields["plant"], controller=s["kind"], seed=fields["seed"], **nmpc
+            )
         else:
             controller = build_participant(fields["nominal"], {}, fields["nominal"])
-            result = run_protocol(fields["protocol"], controller, plant=fields["plant"], controller=s["kind"],
-                                  seed=fields["seed"], plant_participant=leg, **nmpc)
+            result = run_protocol(
+                fields["protocol"],
+                controller,
+                plant=fields["plant"],
+                controller=s["kind"],
+                seed=fields["seed"],
+                plant_participant=leg,
+                **nmpc,
+            )
         if fields.get("series_dir"):
             result.save(fields["series_dir"], overwrite=True)
         row.update(row_of(fields, result.metrics, str(result.metadata.get("stop_reason", "completed"))))
         row["status"], row["error"] = "ok", ""
     except Exception as err:  # noqa: BLE001 - a trial that raises is one failed row
-        row.update({m: ([] if m in ("ssrms_deg", "transient_rms_deg") else "" if m == "stop_reason" else math.nan)
-                    for m in fields["metrics"]})
+        row.update(
+            {
+                m: ([] if m in ("ssrms_deg", "transient_rms_deg") else "" if m == "stop_reason" else math.nan)
+                for m in fields["metrics"]
+            }
+        )
         row["status"] = "failed"
         row["error"] = f"{type(err).__name__}: {err}"
         row["traceback"] = traceback.format_exc(limit=6)

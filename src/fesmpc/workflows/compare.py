@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 from tqdm import tqdm
 
@@ -96,35 +97,79 @@ class ComparisonData:
 def _trial(job: dict[str, Any]) -> tuple[dict[str, Any], TrialResult | None]:
     from ..experiments.run import run_protocol
 
-    res = run_protocol(job["protocol"], job["participant"], plant="virtual", controller=job["controller"],
-                       observer=job["observer"], fatigue_weight=job.get("fatigue_weight"), seed=job["seed"],
-                       iterations=job["iterations"])
+    res = run_protocol(
+        job["protocol"],
+        job["participant"],
+        plant="virtual",
+        controller=job["controller"],
+        observer=job["observer"],
+        fatigue_weight=job.get("fatigue_weight"),
+        seed=job["seed"],
+        iterations=job["iterations"],
+    )
     m = res.metrics
     row = {k: job[k] for k in ("protocol", "participant", "seed", "label", "kind")}
-    row.update(protocol_name=res.metadata["protocol"], participant_name=res.metadata["participant"],
-               fatigue_weight=job.get("fatigue_weight"), ssrms_deg=list(m.ssrms_deg),
-               transient_rms_deg=list(m.transient_rms_deg), rms_current_mA=m.rms_current_mA,
-               ntt_s=m.ntt_s)
+    row.update(
+        protocol_name=res.metadata["protocol"],
+        participant_name=res.metadata["participant"],
+        fatigue_weight=job.get("fatigue_weight"),
+        ssrms_deg=list(m.ssrms_deg),
+        transient_rms_deg=list(m.transient_rms_deg),
+        rms_current_mA=m.rms_current_mA,
+        ntt_s=m.ntt_s,
+    )
     return row, (res if job["keep"] else None)
 
 
 def _jobs(cfg: ComparisonConfig) -> list[dict[str, Any]]:
     jobs = []
-    for proto, part, seed, (label, ctrl, obs) in itertools.product(cfg.protocols, cfg.participants, cfg.seeds,
-                                                                   CONTENDERS):
-        jobs.append({"protocol": proto, "participant": part, "seed": seed, "label": label, "controller": ctrl,
-                     "observer": obs, "iterations": cfg.iterations, "kind": "contender",
-                     "keep": part == cfg.example_participant and seed == cfg.seeds[0]})
+    for proto, part, seed, (label, ctrl, obs) in itertools.product(
+        cfg.protocols, cfg.participants, cfg.seeds, CONTENDERS
+    ):
+        jobs.append(
+            {
+                "protocol": proto,
+                "participant": part,
+                "seed": seed,
+                "label": label,
+                "controller": ctrl,
+                "observer": obs,
+                "iterations": cfg.iterations,
+                "kind": "contender",
+                "keep": part == cfg.example_participant and seed == cfg.seeds[0],
+            }
+        )
     if "fatigue" in cfg.protocols:
         for part, seed in itertools.product(cfg.participants, cfg.tradeoff_seeds):
             for w in cfg.fatigue_weights:
-                jobs.append({"protocol": "fatigue", "participant": part, "seed": seed, "label": "fatigue-aware NMPC",
-                             "controller": "nmpc", "observer": "fatigue", "fatigue_weight": float(w),
-                             "iterations": cfg.iterations, "kind": "tradeoff", "keep": False})
+                jobs.append(
+                    {
+                        "protocol": "fatigue",
+                        "participant": part,
+                        "seed": seed,
+                        "label": "fatigue-aware NMPC",
+                        "controller": "nmpc",
+                        "observer": "fatigue",
+                        "fatigue_weight": float(w),
+                        "iterations": cfg.iterations,
+                        "kind": "tradeoff",
+                        "keep": False,
+                    }
+                )
             for label, ctrl, obs in (CONTENDERS[0], CONTENDERS[3]):
-                jobs.append({"protocol": "fatigue", "participant": part, "seed": seed, "label": label,
-                             "controller": ctrl, "observer": obs, "iterations": cfg.iterations,
-                             "kind": "tradeoff", "keep": False})
+                jobs.append(
+                    {
+                        "protocol": "fatigue",
+                        "participant": part,
+                        "seed": seed,
+                        "label": label,
+                        "controller": ctrl,
+                        "observer": obs,
+                        "iterations": cfg.iterations,
+                        "kind": "tradeoff",
+                        "keep": False,
+                    }
+                )
     return jobs
 
 
@@ -153,8 +198,9 @@ def run_comparison(cfg: ComparisonConfig = ComparisonConfig(), *, progress: bool
     """
     jobs = _jobs(cfg)
     data = ComparisonData(config=cfg)
-    for row, res in tqdm(_results(jobs, cfg.jobs), total=len(jobs), desc="observer comparison", unit="trial",
-                         disable=not progress):
+    for row, res in tqdm(
+        _results(jobs, cfg.jobs), total=len(jobs), desc="observer comparison", unit="trial", disable=not progress
+    ):
         (data.rows if row["kind"] == "contender" else data.tradeoff).append(row)
         if res is not None:
             data.examples[(row["protocol_name"], row["label"])] = res

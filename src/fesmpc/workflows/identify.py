@@ -120,8 +120,9 @@ def _traces(result: IdentificationResult) -> list[TestTrace]:
         for unit, meas, pred in units:
             for i, m, p in zip(unit.phases, meas, pred):
                 ph = td.phases[i]
-                start = sum(len(td.phases[j]) for j in range(i)) + (release_window(ph.theta, td.dt)[0]
-                                                                     if ph.setup == "release" else 0)
+                start = sum(len(td.phases[j]) for j in range(i)) + (
+                    release_window(ph.theta, td.dt)[0] if ph.setup == "release" else 0
+                )
                 t = (start + np.arange(len(m))) * td.dt
                 label = f"phase {i} ({ph.setup}{'' if ph.angle is None else f' {math.degrees(ph.angle):.0f} deg'})"
                 phases.append((label, t, m * scale, p * scale))
@@ -130,17 +131,22 @@ def _traces(result: IdentificationResult) -> list[TestTrace]:
     return out
 
 
-def _closed_loop(fitted: Participant, truth_src: str | None, plant: str, seed: int) -> tuple[list[tuple[str, TrialResult]], str]:
+def _closed_loop(
+    fitted: Participant, truth_src: str | None, plant: str, seed: int
+) -> tuple[list[tuple[str, TrialResult]], str]:
     if truth_src is None:
         r = run_protocol("regulation", fitted, plant="virtual", seed=seed)
         return [("NMPC on the fitted model (its own virtual participant)", r)], (
             "The data came from a rig, whose true leg is unknown: the fitted NMPC regulates the fitted model's "
-            f"virtual participant (seed {seed}).")
+            f"virtual participant (seed {seed})."
+        )
     a = run_protocol("regulation", fitted, plant=plant, plant_participant=truth_src, seed=seed)
     b = run_protocol("regulation", truth_src, plant=plant, seed=seed)
     ref = "true parameters" if plant == "exact" else "nominal participant file"
-    note = (f"Both NMPCs control the leg the data came from ({plant} plant of {Path(truth_src).stem}, seed {seed}): "
-            f"one built on the fitted participant, one on the {ref}.")
+    note = (
+        f"Both NMPCs control the leg the data came from ({plant} plant of {Path(truth_src).stem}, seed {seed}): "
+        f"one built on the fitted participant, one on the {ref}."
+    )
     return [("NMPC on the fitted model", a), (f"NMPC on the {ref}", b)], note
 
 
@@ -178,16 +184,32 @@ def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutc
     out.parent.mkdir(parents=True, exist_ok=True)
     result.write(out)
     fitted = load_participant(out)
-    rows = [ParameterRow(n, UNITS.get(n, ""), e.value, e.se, e.status, e.note,
-                         None if truth is None else _reference_value(truth, plant, seed, n))
-            for n, e in result.estimates.items()]
+    rows = [
+        ParameterRow(
+            n,
+            UNITS.get(n, ""),
+            e.value,
+            e.se,
+            e.status,
+            e.note,
+            None if truth is None else _reference_value(truth, plant, seed, n),
+        )
+        for n, e in result.estimates.items()
+    ]
     balance = []
     fb = static_balance(fitted)
     tb = static_balance(truth) if truth is not None else {}
     for a, v in fb.items():
         r = tb.get(a)
-        balance.append(BalanceRow(a, v["torque_Nm"], None if r is None else r["torque_Nm"], v["current_mA"],
-                                  None if r is None else r["current_mA"]))
+        balance.append(
+            BalanceRow(
+                a,
+                v["torque_Nm"],
+                None if r is None else r["torque_Nm"],
+                v["current_mA"],
+                None if r is None else r["current_mA"],
+            )
+        )
     closed: list[tuple[str, TrialResult]] = []
     note = ""
     if cfg.closed_loop:
@@ -196,17 +218,26 @@ def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutc
         closed, note = _closed_loop(fitted, truth_src, plant, seed)
     summary = [
         f"data: {battery.folder} ({', '.join(battery.tests)}), plant {plant}"
-        + (f", seed {seed}" if plant == "virtual" else "") + (f", leg of {truth_src}" if truth_src else ""),
+        + (f", seed {seed}" if plant == "virtual" else "")
+        + (f", leg of {truth_src}" if truth_src else ""),
         f"template: {result.template.name}; segment inputs: {result.estimates['m'].note}",
-        f"electromechanical delay: {1e3 * result.delay_s:.0f} ms (grid resolution {1e3 * result.delay_resolution_s:.0f} ms)",
+        f"electromechanical delay: {1e3 * result.delay_s:.0f} ms "
+        f"(grid resolution {1e3 * result.delay_resolution_s:.0f} ms)",
         f"fit: {result.simulations} model simulations ({result.samples_simulated} samples) in {result.elapsed_s:.1f} s",
         f"participant file: {out}",
     ]
     data = IdReportData(
-        title=f"Identification of {name}", summary=summary,
+        title=f"Identification of {name}",
+        summary=summary,
         reference_label="" if truth is None else ("true value" if plant == "exact" else "virtual participant's value"),
-        parameters=rows, correlation_names=result.correlation_names, correlation=result.correlation,
-        collinear=result.collinear, traces=_traces(result), balance=balance, closed_loop=closed, closed_loop_note=note,
+        parameters=rows,
+        correlation_names=result.correlation_names,
+        correlation=result.correlation,
+        collinear=result.collinear,
+        traces=_traces(result),
+        balance=balance,
+        closed_loop=closed,
+        closed_loop_note=note,
     )
     md_html = write_identification_report(report_dir, data)
     return IdentifyOutcome(result, out, md_html, closed)

@@ -79,8 +79,15 @@ def jobs(cfg: ReproduceConfig) -> list[dict[str, Any]]:
         for part in cfg.participants:
             for plant in cfg.plants:
                 for ctrl in controllers:
-                    out.append({"protocol": proto, "protocol_name": name, "participant": part, "plant": plant,
-                                "controller": ctrl})
+                    out.append(
+                        {
+                            "protocol": proto,
+                            "protocol_name": name,
+                            "participant": part,
+                            "plant": plant,
+                            "controller": ctrl,
+                        }
+                    )
     return out
 
 
@@ -96,26 +103,34 @@ def _comparison_section(cfg: ComparisonConfig, out: Path, fig_dir: Path, progres
     data = run_comparison(cfg, progress=progress)
     labels = [c[0] for c in CONTENDERS]
     figs: dict[str, list[Path]] = {
-        "Steady-state RMS error of every trial, worst window (virtual participant)":
-            save_figure(plot_contenders(data.rows, labels), fig_dir / "observers_ssrms"),
+        "Steady-state RMS error of every trial, worst window (virtual participant)": save_figure(
+            plot_contenders(data.rows, labels), fig_dir / "observers_ssrms"
+        ),
     }
     for proto in dict.fromkeys(r["protocol_name"] for r in data.rows):
         runs = [(lab, data.examples[(proto, lab)]) for lab in labels if (proto, lab) in data.examples]
         if runs:
             part = runs[0][1].metadata["participant"]
             figs[f"{proto}: the four controllers, {part}, virtual participant seed {cfg.seeds[0]}"] = save_figure(
-                plot_comparison([r for _, r in runs], labels=[lab for lab, _ in runs],
-                                title=f"{proto}: {part}, virtual participant"), fig_dir / f"observers_{proto}")
+                plot_comparison(
+                    [r for _, r in runs], labels=[lab for lab, _ in runs], title=f"{proto}: {part}, virtual participant"
+                ),
+                fig_dir / f"observers_{proto}",
+            )
     if data.tradeoff:
         figs["Fatigue protocol: tracking against fatigue as the weight varies"] = save_figure(
-            plot_fatigue_tradeoff(tradeoff_points(data.tradeoff)), fig_dir / "fatigue_tradeoff")
+            plot_fatigue_tradeoff(tradeoff_points(data.tradeoff)), fig_dir / "fatigue_tradeoff"
+        )
     (out / "observers").mkdir(exist_ok=True)
     (out / "observers" / "trials.json").write_text(
-        json.dumps({"rows": data.rows, "tradeoff": data.tradeoff}, indent=1), encoding="utf-8")
+        json.dumps({"rows": data.rows, "tradeoff": data.tradeoff}, indent=1), encoding="utf-8"
+    )
     return comparison_blocks(data.rows, data.tradeoff, labels, cfg.seeds, figures=figs, out_dir=out)
 
 
-def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True) -> dict[str, Path]:
+def reproduce(
+    out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True
+) -> dict[str, Path]:
     """Run :func:`jobs`, save every trial under ``runs/``, the figures under ``figures/``, and the report.
 
     Parameters
@@ -140,16 +155,24 @@ def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, 
     bar = tqdm(todo, desc="fesmpc reproduce", unit="trial", disable=not progress)
     for job in bar:
         bar.set_postfix_str(f"{job['protocol']} {job['participant']} {job['plant']} {job['controller']}")
-        res = run_protocol(job["protocol"], job["participant"], plant=job["plant"], controller=job["controller"],
-                           iterations=cfg.iterations, seed=cfg.seed)
+        res = run_protocol(
+            job["protocol"],
+            job["participant"],
+            plant=job["plant"],
+            controller=job["controller"],
+            iterations=cfg.iterations,
+            seed=cfg.seed,
+        )
         name = f"{job['protocol_name']}_{res.metadata['participant']}_{job['plant']}_{job['controller']}"
         res.save(out / "runs" / name, overwrite=True)
         results.append(res)
     figures: dict[str, list[Path]] = {}
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
-    by = {(r.metadata["protocol"], r.metadata["participant"], r.metadata["plant"], r.metadata["controller"]): r
-          for r in results}
+    by = {
+        (r.metadata["protocol"], r.metadata["participant"], r.metadata["plant"], r.metadata["controller"]): r
+        for r in results
+    }
     names = {"regulation": "Fig. 4.2", "steps": "Fig. 4.3", "disturbance": "Fig. 4.4", "fatigue": "Fig. 4.5"}
     participants = sorted({r.metadata["participant"] for r in results}, key=lambda s: (len(s), s))
     for proto in dict.fromkeys(job["protocol_name"] for job in todo):
@@ -165,7 +188,8 @@ def reproduce(out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, 
                 if runs:
                     key = f"{names.get(proto, proto)} ({proto}, {part})"
                     figures[key] = save_figure(
-                        plot_comparison(runs, title=f"{proto}: participant {part}"), fig_dir / f"{proto}_{part}")
+                        plot_comparison(runs, title=f"{proto}: participant {part}"), fig_dir / f"{proto}_{part}"
+                    )
     extra = [] if cfg.observers is None else _comparison_section(cfg.observers, out, fig_dir, progress)
     md, html = write_report(out, results, figures=figures, extra=extra)
     elapsed = time.perf_counter() - t0

@@ -25,8 +25,9 @@ class StudyOutcome(dict):
     """``run`` (:class:`~fesmpc.studies.runner.StudyRun`), ``report_md``, ``report_html``, ``out``."""
 
 
-def study(path: str, out: str | Path, *, workers: int | None = None, scheduler: str | None = None,
-          progress: bool = True) -> StudyOutcome:
+def study(
+    path: str, out: str | Path, *, workers: int | None = None, scheduler: str | None = None, progress: bool = True
+) -> StudyOutcome:
     """Run (or resume) the study of file ``path`` into ``out`` and write its report.
 
     Parameters
@@ -54,7 +55,9 @@ def study(path: str, out: str | Path, *, workers: int | None = None, scheduler: 
         bar.update(1)
         bar.set_postfix_str(f"{failed[0]} failed" if failed[0] else "")
 
-    previous = signal.signal(signal.SIGTERM, _interrupt) if threading.current_thread() is threading.main_thread() else None
+    previous = (
+        signal.signal(signal.SIGTERM, _interrupt) if threading.current_thread() is threading.main_thread() else None
+    )
     try:
         run: StudyRun = run_study(st, out, workers=workers, scheduler=scheduler, on_row=on_row)
     finally:
@@ -62,11 +65,13 @@ def study(path: str, out: str | Path, *, workers: int | None = None, scheduler: 
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     rows = ResultStore(out).rows(keys)
-    summary = [f"study file: {path}; population {st.population.name} ({st.population.size} participants, "
-               f"seed {st.population.seed}); plant {st.plant}; controller model {st.model}",
-               f"{run.total} trials: {run.ran} run now ({run.mode}), {run.skipped} done before, "
-               f"{sum(r['status'] != 'ok' for r in rows)} failed in all"
-               + (f", {run.lost} lost with their worker (rerun to complete)" if run.lost else ""),
-               f"rows: {run.trials_path}"]
+    summary = [
+        f"study file: {path}; population {st.population.name} ({st.population.size} participants, "
+        f"seed {st.population.seed}); plant {st.plant}; controller model {st.model}",
+        f"{run.total} trials: {run.ran} run now ({run.mode}), {run.skipped} done before, "
+        f"{sum(r['status'] != 'ok' for r in rows)} failed in all"
+        + (f", {run.lost} lost with their worker (rerun to complete)" if run.lost else ""),
+        f"rows: {run.trials_path}",
+    ]
     md, html = write_study_report(out, rows, title=f"Study {st.name}", summary=summary, tolerances=st.tolerances)
     return StudyOutcome(run=run, report_md=md, report_html=html, out=out)

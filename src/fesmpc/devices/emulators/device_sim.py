@@ -17,13 +17,14 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from ...errors import InputError
-from ...priority import request_realtime
 from ...model import Participant, load_participant
 from ...plant import SimulatedLeg, make_plant
+from ...priority import request_realtime
 from .encoder import EncoderEmulator
 from .faults import FaultSpec
 from .p24 import P24Emulator
@@ -57,9 +58,19 @@ class DeviceSim:
         The stimulation channel that drives the quadriceps (counting from 1).
     """
 
-    def __init__(self, participant: Participant, *, stimulator: str = "rehastim2", plant: str = "exact",
-                 seed: int = 0, dt: float = 0.01, counts_per_rev: int = 4000, encoder_rate_hz: float = 500.0,
-                 faults: Sequence[FaultSpec] = (), channel: int = 1) -> None:
+    def __init__(
+        self,
+        participant: Participant,
+        *,
+        stimulator: str = "rehastim2",
+        plant: str = "exact",
+        seed: int = 0,
+        dt: float = 0.01,
+        counts_per_rev: int = 4000,
+        encoder_rate_hz: float = 500.0,
+        faults: Sequence[FaultSpec] = (),
+        channel: int = 1,
+    ) -> None:
         if stimulator not in ("rehastim2", "p24"):
             raise InputError(f"`stimulator` must be 'rehastim2' or 'p24', got {stimulator!r}")
         self.participant = participant
@@ -107,7 +118,7 @@ class DeviceSim:
             nxt += period
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> "DeviceSim":
+    def start(self) -> DeviceSim:
         """Start the emulators and the leg."""
         self.stim.start()
         self.encoder.start()
@@ -123,20 +134,27 @@ class DeviceSim:
         self.encoder.stop()
         self.stim.stop()
 
-    def __enter__(self) -> "DeviceSim":
+    def __enter__(self) -> DeviceSim:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
     def stats(self) -> dict[str, Any]:
-        """What the emulators saw: watchdog trips (and those that stopped stimulation), the longest gap between valid packets [s], frames received
-        (and how many were bad), encoder lines sent, and leg steps that ran late."""
+        """What the emulators saw: watchdog trips (and those that stopped stimulation), the longest gap between
+        valid packets [s], frames received (and how many were bad), encoder lines sent, and leg steps that ran
+        late."""
         stim = self.stim
-        return {"device": stim.name, "watchdog_trips": stim.watchdog_trips, "watchdog_stops": stim.watchdog_stops,
-                "max_gap_s": stim.max_gap_s,
-                "frames": len(stim.frames), "bad_frames": sum(1 for f in stim.frames if not f.valid),
-                "encoder_lines": self.encoder.lines_sent, "leg_late_steps": self.late_steps}
+        return {
+            "device": stim.name,
+            "watchdog_trips": stim.watchdog_trips,
+            "watchdog_stops": stim.watchdog_stops,
+            "max_gap_s": stim.max_gap_s,
+            "frames": len(stim.frames),
+            "bad_frames": sum(1 for f in stim.frames if not f.valid),
+            "encoder_lines": self.encoder.lines_sent,
+            "leg_late_steps": self.late_steps,
+        }
 
     @property
     def u_delivered(self) -> float:
@@ -159,26 +177,35 @@ class DeviceSim:
         if self.stimulator_kind == "rehastim2":
             pw = min(pw, 500.0)
         f = s.frequency_Hz if frequency_hz is None else frequency_hz
-        return (f"# written by fesmpc device-sim for participant {self.participant.name}\n"
-                f"[stimulator]\ndevice = \"{self.stimulator_kind}\"\nport = \"{self.stim.port}\"\n"
-                f"channel = {self.channel}\npulse_width_us = {pw:g}\nfrequency_hz = {f:g}\n\n"
-                f"[angle]\ndevice = \"serial-encoder\"\nport = \"{self.encoder.port}\"\n"
-                f"counts_per_rev = {self.counts_per_rev}\noffset_deg = 0.0\n")
+        return (
+            f"# written by fesmpc device-sim for participant {self.participant.name}\n"
+            f'[stimulator]\ndevice = "{self.stimulator_kind}"\nport = "{self.stim.port}"\n'
+            f"channel = {self.channel}\npulse_width_us = {pw:g}\nfrequency_hz = {f:g}\n\n"
+            f'[angle]\ndevice = "serial-encoder"\nport = "{self.encoder.port}"\n'
+            f"counts_per_rev = {self.counts_per_rev}\noffset_deg = 0.0\n"
+        )
 
 
 def _argument_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="fesmpc device-sim", description=(
-        "Emulated stimulator and serial encoder on pseudo-terminals, coupled through the simulated leg; "
-        "prints a rig file pointing at them and runs until Ctrl-C or SIGTERM."))
+    ap = argparse.ArgumentParser(
+        prog="fesmpc device-sim",
+        description=(
+            "Emulated stimulator and serial encoder on pseudo-terminals, coupled through the simulated leg; "
+            "prints a rig file pointing at them and runs until Ctrl-C or SIGTERM."
+        ),
+    )
     ap.add_argument("--participant", default="P1", help="built-in name or path to a participant file")
     ap.add_argument("--stimulator", choices=("rehastim2", "p24"), default="rehastim2", help="device to emulate")
     ap.add_argument("--plant", choices=("exact", "virtual"), default="exact", help="the simulated leg")
     ap.add_argument("--seed", type=int, default=0, help="seed of the virtual participant")
     ap.add_argument("--rig-file", default=None, help="also write the rig file here")
     ap.add_argument("--duration-s", type=float, default=math.inf, help="stop after this long [s]")
-    ap.add_argument("--realtime-priority", action="store_true",
-                    help="run the emulators and the leg under SCHED_FIFO where allowed (they stand in for devices "
-                         "with processors of their own)")
+    ap.add_argument(
+        "--realtime-priority",
+        action="store_true",
+        help="run the emulators and the leg under SCHED_FIFO where allowed (they stand in for devices "
+        "with processors of their own)",
+    )
     return ap
 
 
@@ -194,8 +221,7 @@ def device_sim_main(argv: Sequence[str] | None = None) -> int:
     if args.realtime_priority:  # before the threads start: they inherit the policy
         for problem in request_realtime(fifo_priority=60).problems:
             print(f"# device-sim: real-time priority: {problem}", file=sys.stderr)
-    sim = DeviceSim(load_participant(args.participant), stimulator=args.stimulator, plant=args.plant,
-                    seed=args.seed)
+    sim = DeviceSim(load_participant(args.participant), stimulator=args.stimulator, plant=args.plant, seed=args.seed)
     stop = threading.Event()
 
     def _on_signal(signum: int, frame: Any) -> None:

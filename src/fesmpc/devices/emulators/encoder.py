@@ -74,10 +74,21 @@ class EncoderEmulator:
         Seed of the noise bytes of the ``garbled`` fault.
     """
 
-    def __init__(self, angle_source: Callable[[], float], *, counts_per_rev: int = 4000, offset_deg: float = 0.0,
-                 invert: bool = False, rate_hz: float = SAMPLE_RATE_HZ,
-                 torque_source: Callable[[], float] | None = None, torque_Nm_per_count: float = 0.01,
-                 torque_offset_counts: int = 0, seq0: int = 0, t0_us: int = 0, seed: int = 0) -> None:
+    def __init__(
+        self,
+        angle_source: Callable[[], float],
+        *,
+        counts_per_rev: int = 4000,
+        offset_deg: float = 0.0,
+        invert: bool = False,
+        rate_hz: float = SAMPLE_RATE_HZ,
+        torque_source: Callable[[], float] | None = None,
+        torque_Nm_per_count: float = 0.01,
+        torque_offset_counts: int = 0,
+        seq0: int = 0,
+        t0_us: int = 0,
+        seed: int = 0,
+    ) -> None:
         if not rate_hz > 0:
             raise ValueError(f"`rate_hz` must be > 0 Hz, got {rate_hz!r}")
         self.angle_source = angle_source
@@ -164,8 +175,9 @@ class EncoderEmulator:
     def __enter__(self) -> EncoderEmulator:
         return self.start() if self._thread is None else self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.stop()
 
     # ------------------------------------------------------------------ faults

@@ -105,8 +105,12 @@ _OK, _TRANSFER, _PARAMETER, _PROTOCOL, _NOT_INITIALISED, _INVALID_CMD = 0, 1, 2,
 _NONE, _LOW_LEVEL, _MID_INIT, _MID_RUNNING = 0, 1, 2, 3
 _N_CHANNELS = 8
 #: Length of each answer's data (an error answer is padded with zeros to it).
-_ACK_LEN = {_C["GetDeviceIdAck"]: 11, _C["GetStimStatusAck"]: 3, _C["GetExtendedVersionAck"]: 13,
-            _C["MidLevelGetCurrentDataAck"]: 7}
+_ACK_LEN = {
+    _C["GetDeviceIdAck"]: 11,
+    _C["GetStimStatusAck"]: 3,
+    _C["GetExtendedVersionAck"]: 13,
+    _C["MidLevelGetCurrentDataAck"]: 7,
+}
 
 
 @dataclass(frozen=True)
@@ -149,8 +153,15 @@ def sm4_frame(command: int, number: int, data: bytes = b"") -> bytes:
     payload = stuff(word.to_bytes(2, "big") + bytes(data))
     length = len(payload) + 10
     crc = crc16_xmodem(payload)
-    return (bytes((START,)) + stuffed_byte(length >> 8) + stuffed_byte(length) + stuffed_byte(crc >> 8)
-            + stuffed_byte(crc) + payload + bytes((STOP,)))
+    return (
+        bytes((START,))
+        + stuffed_byte(length >> 8)
+        + stuffed_byte(length)
+        + stuffed_byte(crc >> 8)
+        + stuffed_byte(crc)
+        + payload
+        + bytes((STOP,))
+    )
 
 
 @dataclass
@@ -203,8 +214,14 @@ class P24Emulator(PtyDevice):
         science_mode_version: tuple[int, int, int] = (4, 0, 0),
         seed: int = 0,
     ) -> None:
-        super().__init__(n_channels=_N_CHANNELS, ack_delay_s=ack_delay_s, on_pulse=on_pulse, faults=faults,
-                         fault_kinds=SM4_FAULTS, seed=seed)
+        super().__init__(
+            n_channels=_N_CHANNELS,
+            ack_delay_s=ack_delay_s,
+            on_pulse=on_pulse,
+            faults=faults,
+            fault_kinds=SM4_FAULTS,
+            seed=seed,
+        )
         if watchdog_s <= 0 or start_latency_s < 0:
             raise ValueError("watchdog_s must be > 0 and start_latency_s >= 0")
         ident = device_id.encode("ascii")
@@ -433,7 +450,7 @@ class P24Emulator(PtyDevice):
                 return None
             peak, width = 0.0, 0
             for k in range(n_points):
-                point = int.from_bytes(data[i + 4 * k: i + 4 * k + 4], "big")
+                point = int.from_bytes(data[i + 4 * k : i + 4 * k + 4], "big")
                 current = (((point >> 10) & 0x3FF) - 300) / 2.0
                 if abs(current) > 130.0:
                     return None

@@ -233,13 +233,23 @@ class PtyDevice(ABC):
     def __enter__(self) -> Self:
         return self.start() if math.isnan(self._t_start) else self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.stop()
 
     # ------------------------------------------------------------------------------------------- faults
-    def inject(self, kind: str, *, at_s: float | None = None, after_s: float | None = None, channel: int = 1,
-               code: int | None = None, delay_s: float = 0.3, count: int | None = None) -> None:
+    def inject(
+        self,
+        kind: str,
+        *,
+        at_s: float | None = None,
+        after_s: float | None = None,
+        channel: int = 1,
+        code: int | None = None,
+        delay_s: float = 0.3,
+        count: int | None = None,
+    ) -> None:
         """Arm a fault (see the emulator's class docstring for what each kind does on the wire).
 
         Parameters
@@ -467,7 +477,7 @@ class PtyDevice(ABC):
     def _count_rx_error(self, kind: str) -> None:
         self._rx_errors[kind] = self._rx_errors.get(kind, 0) + 1
 
-    def _on_start(self, now_s: float) -> None:
+    def _on_start(self, now_s: float) -> None:  # noqa: B027 - a hook whose default is to do nothing
         """Called once under the lock when the device powers on."""
 
     @abstractmethod
@@ -478,10 +488,10 @@ class PtyDevice(ABC):
     def _handle_packet(self, packet: object, t_s: float) -> None:
         """Act on a valid packet received at ``t_s`` (lock held)."""
 
-    def _handle_invalid(self, packet: object | None, error: str, t_s: float) -> None:
+    def _handle_invalid(self, packet: object | None, error: str, t_s: float) -> None:  # noqa: B027 - a hook whose default is to do nothing
         """Act on an invalid frame (lock held); by default nothing."""
 
-    def _tick(self, now_s: float) -> None:
+    def _tick(self, now_s: float) -> None:  # noqa: B027 - a hook whose default is to do nothing
         """Run the timers (lock held)."""
 
     def _next_deadline(self, now_s: float) -> float:
@@ -509,8 +519,11 @@ class PtyDevice(ABC):
             with self._lock:
                 self._tick(now)
                 self._flush(now)
-                nxt = min(self._next_deadline(now), self._faults.next_time(now),
-                          self._outbox[0][0] if self._outbox else math.inf)
+                nxt = min(
+                    self._next_deadline(now),
+                    self._faults.next_time(now),
+                    self._outbox[0][0] if self._outbox else math.inf,
+                )
                 callbacks, self._callbacks = self._callbacks, []
             self._call_back(callbacks)
             wait = min(max(nxt - time.monotonic(), 0.0), _MAX_WAIT_S)

@@ -202,8 +202,14 @@ class RehaStim2Emulator(PtyDevice):
         max_current_mA: float = 130.0,
         seed: int = 0,
     ) -> None:
-        super().__init__(n_channels=_N_CHANNELS, ack_delay_s=ack_delay_s, on_pulse=on_pulse, faults=faults,
-                         fault_kinds=SM2_FAULTS, seed=seed)
+        super().__init__(
+            n_channels=_N_CHANNELS,
+            ack_delay_s=ack_delay_s,
+            on_pulse=on_pulse,
+            faults=faults,
+            fault_kinds=SM2_FAULTS,
+            seed=seed,
+        )
         if watchdog_s <= 0 or init_interval_s <= 0 or start_latency_s < 0 or current_step_mA <= 0:
             raise ValueError("watchdog_s, init_interval_s and current_step_mA must be > 0, start_latency_s >= 0")
         self.watchdog_s = watchdog_s
@@ -358,15 +364,24 @@ class RehaStim2Emulator(PtyDevice):
         return self._suppressed == before
 
     def _handle_invalid(self, packet: Sm2Packet | None, error: str, t_s: float) -> None:
-        if packet is not None and self._connected and packet.command in (
-                _C["GetStimulationMode"], _C["InitChannelListMode"], _C["StartChannelListMode"],
-                _C["StopChannelListMode"], _C["SinglePulse"]):
+        if (
+            packet is not None
+            and self._connected
+            and packet.command
+            in (
+                _C["GetStimulationMode"],
+                _C["InitChannelListMode"],
+                _C["StartChannelListMode"],
+                _C["StopChannelListMode"],
+                _C["SinglePulse"],
+            )
+        ):
             self._answer(packet, _TRANSFER, t_s)
 
     def _handle_packet(self, packet: Sm2Packet, t_s: float) -> None:
         cmd = packet.command
         if not self._connected:
-            if (cmd == _C["InitAck"] and packet.data == b"\x00" and packet.number in self._init_numbers):
+            if cmd == _C["InitAck"] and packet.data == b"\x00" and packet.number in self._init_numbers:
                 self._connected = True
                 self._last_valid_s = t_s
                 self._next_init_s = math.inf
@@ -428,7 +443,7 @@ class RehaStim2Emulator(PtyDevice):
             return
         commanded = {}
         for i, ch in enumerate(self._active):
-            group, pw_msb, pw_lsb, current = d[4 * i: 4 * i + 4]
+            group, pw_msb, pw_lsb, current = d[4 * i : 4 * i + 4]
             width = (pw_msb << 8) | pw_lsb
             if group > 2 or width > 500 or current > self.max_current_mA:
                 self._answer(packet, _PARAMETER, t_s)
@@ -475,8 +490,7 @@ class RehaStim2Emulator(PtyDevice):
         for kind in ("electrode", "emergency_switch", "module"):
             if self._faults.take(kind, t_s) is not None:
                 self._stim_errors.append((t_s, _STIM_ERROR[kind]))
-                self._emit(sm2_frame(self._counter, _C["StimulationError"], bytes((_s8(_STIM_ERROR[kind]),))),
-                           t_s)
+                self._emit(sm2_frame(self._counter, _C["StimulationError"], bytes((_s8(_STIM_ERROR[kind]),))), t_s)
                 self._counter = (self._counter + 1) & 0xFF
                 self._stop_stimulation(t_s)
                 return
