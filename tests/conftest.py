@@ -1,5 +1,7 @@
 import copy
 import inspect
+import signal
+import zlib
 from collections.abc import Callable
 from typing import Any
 
@@ -28,11 +30,23 @@ def model_p1(p1):
     return KneeModel(p1.params)
 
 
+def pytest_configure(config):
+    # A process started in the background by a non-interactive shell inherits SIGINT ignored, and so would every
+    # child a test starts: a session told Ctrl-C by a test would never see it. Python's own handler here makes
+    # the children start with the default disposition (a handler is reset at exec, an ignored signal is not).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def stable_seed(nodeid: str) -> int:
+    """The seed of a test's ``rng``: CRC-32 of its node id (``hash`` is salted per process, so it would draw
+    other data on every run)."""
+    return zlib.crc32(nodeid.encode("utf-8"))
+
+
 @pytest.fixture
 def rng(request):
-    # locally seeded per test (deterministic, independent of test order)
-    seed = abs(hash(request.node.nodeid)) % (2**32)
-    return np.random.default_rng(seed)
+    # locally seeded per test (deterministic, independent of test order and of the process)
+    return np.random.default_rng(stable_seed(request.node.nodeid))
 
 
 @pytest.fixture(scope="session")

@@ -31,9 +31,10 @@ assert REGRESSION.CONFIG["iterations"] == 5 and REGRESSION.CONFIG["seed"] == 0
 
 
 def recorded(value, want):
-    """``value`` is the recorded number(s) ``want``: relative REL_TOL = 1e-6, because the simulations are
-    deterministic (the same bits on one machine) and only floating-point noise of another platform may differ;
-    any change of an experiment moves a number by far more (see tests/data/make_report_regression.py)."""
+    """``value`` is the recorded number(s) ``want``: relative REL_TOL = 2e-4, below the finest change the
+    report's 3 significant figures show (5e-4) and above the noise another platform's last bits make through a
+    closed loop (4e-5 seen); any change of an experiment moves a number by more (see
+    tests/data/make_report_regression.py)."""
     return value == pytest.approx(want, rel=REGRESSION.REL_TOL, abs=REGRESSION.ABS_TOL)
 
 

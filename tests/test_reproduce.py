@@ -184,10 +184,12 @@ def test_short_report_fatigue_cells_and_findings_are_the_trials(short_run):
 def test_full_report_numbers_are_the_recorded_ones(tmp_path, monkeypatch, shared_run):
     """Every number of our columns of Tables 4.1-4.3 and the fatigue tables, against the recorded run.
 
-    Tolerance: relative ``REL_TOL`` = 1e-6 (with an absolute floor of 1e-12 for numbers near zero). The
-    simulations are deterministic, so a rerun on one machine gives the same bits; the tolerance leaves room only
-    for floating-point noise of another CPU or library build, and any change of an experiment moves its numbers
-    by far more. To regenerate (only for an intended change of the numbers), see the script's docstring.
+    Tolerance: relative ``REL_TOL`` = 2e-4 (with an absolute floor of 1e-12 for numbers near zero), chosen from
+    the printed precision: 2.5 times below the finest change a reader of the report's 3 significant figures can
+    see (5e-4), 5 times above the noise a thousands-step closed loop makes of another library build's last
+    bits (4e-5 seen), and one NMPC iteration more or fewer per step moves these numbers by 5e-4 to 5e-3 (the
+    reasoning is in tests/data/make_report_regression.py). The printed cells are checked to the printed digit
+    below. To regenerate (only for an intended change of the numbers), see the script's docstring.
 
     The reproduce's trials go through the session's ``shared_run``: run_protocol with the arguments the
     reproduce passes, run once per session (test_experiments runs 16 of these 30 trials already).

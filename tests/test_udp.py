@@ -431,6 +431,7 @@ def test_client_survives_malformed_datagrams_gaps_and_rig_errors():
         ),
         (encode_hello_ack(1, 0.02, 1.0, 0.1, "P1"), "runs at dt=0.02 s, the controller at 0.01 s"),
     ],
+    ids=["busy", "other-period"],  # the datagrams carry a time stamp: not an id that two collections share
 )
 def test_connect_refused_or_mismatched(ack, message):
     fake = FakeRig(ack=ack)

@@ -43,11 +43,17 @@ CONFIG: dict[str, Any] = {
     "iterations": 5,
     "seed": 0,
 }
-#: Relative tolerance of the comparison. The simulations are deterministic (seeded virtual participants, fixed
-#: step, fixed iteration count, no wall-clock in the loop: two runs on one machine give the same bits), so
-#: anything beyond floating-point noise of another CPU or library build is a change of an experiment; 1e-6 is
-#: far above that noise and far below the printed precision (3 significant figures, 5e-3 relative).
-REL_TOL = 1e-6
+#: Relative tolerance of the comparison, from what the numbers mean. The report prints them to 3 significant
+#: figures, so the finest change a reader can see is half a unit of the third figure: 5e-4 relative (of a
+#: mantissa of 9.99; up to 5e-3 of 1.00). The simulations are deterministic (seeded virtual participants, fixed
+#: step, fixed iteration count, no wall-clock in the loop: two runs on one machine give the same bits), but a
+#: closed loop of thousands of steps amplifies the last bits of another CPU or library build: 4e-5 was seen
+#: (steps/P1/exact/ssrms_deg/2 with numpy 2.4.6, numba 0.68.1, scipy 1.17.1 against the recording machine).
+#: 2e-4 sits 2.5 times below the finest printed half-unit and 5 times above that noise; a real change of an
+#: experiment moves the numbers by far more (one NMPC iteration more or fewer per step moves the SSRMS of
+#: regulation and steps, P1, exact plant, by 5e-4 to 5e-3; another seed of the virtual participant by 30 %
+#: and more).
+REL_TOL = 2e-4
 #: Absolute floor [unit of the metric: deg, mA, N m, s] for numbers near zero (none of the report's is below
 #: 1e-3), so that noise in a last digit of a tiny number is not a failure.
 ABS_TOL = 1e-12
