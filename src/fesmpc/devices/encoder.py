@@ -21,6 +21,7 @@ import time
 from typing import Any
 
 from ..errors import InputError
+from ..extras import require
 from ._reader import _ReaderSensor
 from .base import DeviceError, SensorSample
 from .encoder_lines import (
@@ -160,14 +161,13 @@ class SerialEncoder(_ReaderSensor):
         Raises
         ------
         DeviceError
-            If pyserial is missing or the port cannot be opened (the message names the port).
+            If the port cannot be opened (the message names the port).
+        MissingExtraError
+            If pyserial is missing (``fesmpc[hardware]``).
         """
         if self._thread is not None:
             return
-        try:
-            import serial
-        except ImportError as e:  # pragma: no cover - pyserial is a dependency
-            raise DeviceError("the serial encoder needs pyserial: pip install pyserial") from e
+        serial = require("serial", "hardware", "the serial encoder")
         try:
             port = serial.serial_for_url(
                 self.port, baudrate=self.baud, timeout=self.read_timeout_s, write_timeout=0.1, exclusive=True

@@ -5,6 +5,7 @@ Nothing is opened here: a protocol object opens its port when initialised, a sen
 
 from __future__ import annotations
 
+from ..extras import require
 from ..model import Participant
 from .base import Sensor, StimulationSettings, StimulatorProtocol
 from .rigfile import RigFile, SensorSection
@@ -42,6 +43,7 @@ def open_stimulator(rig: RigFile) -> StimulatorProtocol:
         from .sciencemode2 import RehaStim2
 
         return RehaStim2(s.port)
+    require("science_mode_4", "hardware", "the P24 driver")
     from .sciencemode4 import P24
 
     return P24(s.port)

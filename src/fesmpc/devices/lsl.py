@@ -18,6 +18,7 @@ import time
 from typing import Any
 
 from ..errors import InputError
+from ..extras import require
 from ._reader import _ReaderSensor
 from .base import DeviceError, SensorSample
 
@@ -33,10 +34,9 @@ UNITS: dict[str, tuple[str, float]] = {
 
 def _pylsl() -> Any:
     try:
-        import pylsl
-    except (ImportError, RuntimeError) as e:  # RuntimeError: pylsl found no liblsl
-        raise DeviceError(f"LSL streams need pylsl with its liblsl: pip install pylsl ({e})") from e
-    return pylsl
+        return require("pylsl", "hardware", "LSL streams")
+    except RuntimeError as e:  # pylsl found no liblsl
+        raise DeviceError(f"LSL streams need pylsl with its liblsl ({e})") from e
 
 
 #: LSL's channel formats, by their number in liblsl.

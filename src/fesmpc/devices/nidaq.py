@@ -1,5 +1,5 @@
 """Angle and torque from an NI-DAQmx device: a quadrature encoder on a counter input, or a potentiometer or
-torque cell on an analog input (optional: ``pip install "fesmpc[nidaq]"`` plus NI's NI-DAQmx driver).
+torque cell on an analog input (optional: ``pip install "fesmpc[hardware]"`` plus NI's NI-DAQmx driver).
 
 Both sensors are hardware-timed (``cfg_samp_clk_timing``, continuous) at ``sample_rate_hz``; a reader thread
 reads the device buffer with ``read(number_of_samples_per_channel=..., timeout=...)`` and keeps the newest
@@ -19,6 +19,7 @@ from abc import abstractmethod
 from typing import Any
 
 from ..errors import InputError
+from ..extras import require
 from ._reader import _ReaderSensor
 from .base import DeviceError, SensorSample
 
@@ -38,19 +39,16 @@ DRIVER_HINT = (
     "distributions and kernels NI supports)"
 )
 #: What to install for NI-DAQmx support.
-INSTALL_HINT = f'the Python package nidaqmx (pip install "fesmpc[nidaq]", or pip install nidaqmx) and {DRIVER_HINT}'
+INSTALL_HINT = f'the Python package nidaqmx (pip install "fesmpc[hardware]") and {DRIVER_HINT}'
 
 _SAMPLES_NOT_YET_AVAILABLE = -200284  # DAQmx error: a read timed out before enough samples arrived
 _TERMINALS = ("default", "rse", "nrse", "diff", "pseudo_diff")
 
 
 def _import_nidaqmx() -> Any:
-    try:
-        import nidaqmx
-        import nidaqmx.constants
-        import nidaqmx.errors
-    except ImportError as e:
-        raise DeviceError(f"NI-DAQmx sensors need {INSTALL_HINT}; importing nidaqmx failed: {e}") from e
+    nidaqmx = require("nidaqmx", "hardware", f"NI-DAQmx sensors (with {DRIVER_HINT})")
+    require("nidaqmx.constants", "hardware", "NI-DAQmx sensors")
+    require("nidaqmx.errors", "hardware", "NI-DAQmx sensors")
     return nidaqmx
 
 

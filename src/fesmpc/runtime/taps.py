@@ -11,6 +11,8 @@ import math
 from collections.abc import Mapping
 from typing import Any, Protocol, runtime_checkable
 
+from ..extras import require
+
 __all__ = ["Tap", "LslTap", "LSL_CHANNELS"]
 
 #: The channels of the LSL sample stream: (name, unit, TimeSeries field, scale from SI).
@@ -54,8 +56,7 @@ class LslTap:
     """
 
     def __init__(self, name: str = "fesmpc", *, rate_hz: float = 100.0, source_id: str = "fesmpc-session") -> None:
-        import pylsl
-
+        pylsl = require("pylsl", "hardware", "the LSL outlet (--lsl)")
         self._pylsl = pylsl
         info = pylsl.StreamInfo(name, "FES", len(LSL_CHANNELS), rate_hz, "double64", source_id)
         chans = info.desc().append_child("channels")

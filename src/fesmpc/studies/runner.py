@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..extras import require
 from .store import ResultStore
 from .study import Study, TrialSpec
 from .trial import run_trial
@@ -126,10 +127,8 @@ def _local(todo: list[TrialSpec], workers: int) -> Iterator[dict[str, Any]]:
 
 
 def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
-    try:
-        from distributed import Client, as_completed as dask_completed
-    except ImportError as err:
-        raise InputError('--scheduler needs Dask\'s distributed: pip install "fesmpc[dask]"') from err
+    distributed = require("distributed", "study", "a study on a Dask cluster (--scheduler)")
+    Client, dask_completed = distributed.Client, distributed.as_completed
     try:
         client = Client(scheduler, timeout=10)
     except (OSError, TimeoutError) as err:

@@ -16,6 +16,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from ..extras import require
+
 __all__ = ["ResultStore", "TIMING_COLUMNS"]
 
 #: Columns that describe how a trial ran rather than what it found (kept in ``timing.parquet``).
@@ -23,11 +25,8 @@ TIMING_COLUMNS: tuple[str, ...] = ("elapsed_s", "worker", "traceback")
 
 
 def _pa():
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError as err:  # pragma: no cover - pyarrow is a dependency
-        raise ImportError("studies write Parquet with pyarrow: pip install pyarrow") from err
+    pa = require("pyarrow", "study", "a study's rows in Parquet")
+    pq = require("pyarrow.parquet", "study", "a study's rows in Parquet")
     return pa, pq
 
 
