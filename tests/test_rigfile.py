@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -101,3 +102,44 @@ def test_cli_reports_a_bad_rig_file_before_opening_anything(tmp_path):
         r = subprocess.run([sys.executable, "-m", "fesmpc.cli", *args], capture_output=True, text=True)
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
         assert "field `stimulator.pulse_width_us`: must be in [20, 500] us for the RehaStim 2, got 900" in r.stderr
+
+
+@pytest.mark.parametrize(
+    "device, stimulator, message",
+    [
+        (
+            "rehastim2",
+            "pulse_width_us = 300.5\nfrequency_hz = 33",
+            "field `stimulator.pulse_width_us`: must be a whole number of microseconds in [20, 500] us for the "
+            "RehaStim 2",
+        ),
+        ("rehastim2", "channels = [2, 1]\npulse_width_us = 300\nfrequency_hz = 33", "increasing order"),
+        (
+            "p24",
+            "pulse_width_us = 600\nfrequency_hz = 1000",
+            "field `stimulator.pulse_width_us`: must be in [1, 500] us at `frequency_hz` 1000 Hz",
+        ),
+    ],
+)
+def test_what_the_driver_refuses_the_rig_file_refuses_before_any_port_is_opened(tmp_path, device, stimulator, message):
+    """The rig file checks each stimulator with the limits its driver declares: a setting the driver would
+    refuse in its I/O thread (exit 3, "device error", after the port was opened) is a field error of the file
+    (exit 2), and the stimulator's port (a pseudo-terminal here) never sees a byte."""
+    master, slave = os.openpty()
+    try:
+        channel = "" if "channels" in stimulator else "channel = 1\n"
+        p = tmp_path / "rig.toml"
+        p.write_text(
+            f'[stimulator]\ndevice = "{device}"\nport = "{os.ttyname(slave)}"\n{channel}{stimulator}\n'
+            '[angle]\ndevice = "serial-encoder"\nport = "/dev/null"\ncounts_per_rev = 4000\n'
+        )
+        for args in (["run", "regulation", "--rig", str(p)], ["stim-check", "--rig", str(p), "--current-mA", "20"]):
+            r = subprocess.run([sys.executable, "-m", "fesmpc.cli", *args], capture_output=True, text=True)
+            assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+            assert message in r.stderr, r.stderr
+        os.set_blocking(master, False)
+        with pytest.raises(BlockingIOError):
+            os.read(master, 1024)  # nothing was written to the port
+    finally:
+        os.close(master)
+        os.close(slave)

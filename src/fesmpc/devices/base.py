@@ -23,6 +23,7 @@ from typing import Protocol, runtime_checkable
 from ..errors import FesmpcError, InputError
 
 __all__ = [
+    "DeviceLimits",
     "DeviceError",
     "DeviceFault",
     "DeviceFaultError",
@@ -99,6 +100,126 @@ class StimulationSettings:
     pulse_width_us: float
     frequency_hz: float
     current_limit_mA: float
+
+
+@dataclass(frozen=True)
+class DeviceLimits:
+    """What a stimulator can do, declared once by its driver (from its protocol description) and checked both
+    by the rig file, before anything is opened, and by the driver itself before it sends a setting.
+
+    Attributes
+    ----------
+    name : str
+        The device's name in messages.
+    pulse_width_us : (float, float)
+        Allowed pulse width (of each phase of a biphasic pulse) [us].
+    pulse_width_step_us : float
+        The device's pulse-width resolution [us]: a width that is not a whole number of steps is refused.
+    frequency_hz : (float, float)
+        Allowed pulse frequency [Hz].
+    current_max_mA : float
+        Largest current the device delivers [mA].
+    current_step_mA : float
+        The device's current resolution [mA] (a command is rounded down to it, see :func:`quantise_current`).
+    channels : (int, int)
+        Channel numbers, counting from 1.
+    channels_increasing : bool
+        Whether the device needs its channel list in increasing order.
+    pulse_within_period : bool
+        Whether both phases of a pulse must fit in one stimulation period rounded to whole milliseconds
+        (the P24's mid level).
+    """
+
+    name: str
+    pulse_width_us: tuple[float, float]
+    pulse_width_step_us: float
+    frequency_hz: tuple[float, float]
+    current_max_mA: float
+    current_step_mA: float
+    channels: tuple[int, int]
+    channels_increasing: bool = False
+    pulse_within_period: bool = False
+
+    def check(self, settings: StimulationSettings) -> None:
+        """Raise :class:`~fesmpc.errors.InputError` naming the first setting outside what the device can do.
+
+        Parameters
+        ----------
+        settings : StimulationSettings
+            Channels, pulse width, frequency and current limit of a session.
+        """
+        self.check_channels(settings.channels)
+        self.check_pulse_width(settings.pulse_width_us)
+        f = settings.frequency_hz
+        lo, hi = self.frequency_hz
+        if not (_is_number(f) and lo <= f <= hi):
+            raise InputError(f"`frequency_hz` must be in [{lo:.4g}, {hi:.4g}] Hz for the {self.name}, got {f!r}")
+        limit = settings.current_limit_mA
+        if not (_is_number(limit) and 0.0 < limit <= self.current_max_mA):
+            raise InputError(
+                f"`current_limit_mA` must be at most the {self.name}'s {self.current_max_mA:g} mA, in "
+                f"(0, {self.current_max_mA:g}] mA, got {limit!r}"
+            )
+        if self.pulse_within_period:
+            period_ms = max(1, math.floor(1000.0 / f + 0.5))
+            if 2 * settings.pulse_width_us > 1000 * period_ms:
+                raise InputError(
+                    f"`pulse_width_us` must be in [{self.pulse_width_us[0]:g}, {500 * period_ms}] us at "
+                    f"`frequency_hz` {f:g} Hz: both phases ({2 * settings.pulse_width_us:g} us) must fit in the "
+                    f"{self.name}'s period ({period_ms} ms), got {settings.pulse_width_us!r}"
+                )
+
+    def check_channels(self, channels: tuple[int, ...]) -> None:
+        """Raise :class:`~fesmpc.errors.InputError` unless ``channels`` are distinct channel numbers of the
+        device (in increasing order where it needs them).
+
+        Parameters
+        ----------
+        channels : tuple of int
+            Channels, counting from 1.
+        """
+        lo, hi = self.channels
+        chans = tuple(channels) if isinstance(channels, tuple | list) else ()
+        if (
+            not chans
+            or any(isinstance(c, bool) or not isinstance(c, int) or not lo <= c <= hi for c in chans)
+            or len(set(chans)) != len(chans)
+        ):
+            raise InputError(
+                f"`channels` must be distinct channel numbers in [{lo}, {hi}] for the {self.name}, got {channels!r}"
+            )
+        if self.channels_increasing and list(chans) != sorted(chans):
+            raise InputError(f"`channels` must be in increasing order for the {self.name}, got {list(chans)}")
+
+    def check_pulse_width(self, pulse_width_us: float) -> None:
+        """Raise :class:`~fesmpc.errors.InputError` unless the width is in range and a whole number of the
+        device's steps.
+
+        Parameters
+        ----------
+        pulse_width_us : float
+            Width of each phase [us].
+        """
+        lo, hi = self.pulse_width_us
+        if not (_is_number(pulse_width_us) and lo <= pulse_width_us <= hi):
+            raise InputError(
+                f"`pulse_width_us` must be in [{lo:g}, {hi:g}] us for the {self.name}, got {pulse_width_us!r}"
+            )
+        steps = pulse_width_us / self.pulse_width_step_us
+        if abs(steps - round(steps)) > 1e-9:
+            what = (
+                "a whole number of microseconds"
+                if self.pulse_width_step_us == 1.0
+                else (f"a multiple of {self.pulse_width_step_us:g} us")
+            )
+            raise InputError(
+                f"`pulse_width_us` must be {what} in [{lo:g}, {hi:g}] us for the {self.name} (its resolution), "
+                f"got {pulse_width_us!r}"
+            )
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def quantise_current(current_mA: float, step_mA: float, limit_mA: float) -> float:

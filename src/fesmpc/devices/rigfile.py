@@ -41,6 +41,9 @@ from pydantic import Field, model_validator
 
 from ..errors import InputError
 from ..model.validation import StrictModel, read_toml, validated
+from .base import DeviceLimits, StimulationSettings
+from .sciencemode2 import LIMITS as REHASTIM2_LIMITS
+from .sciencemode4_limits import LIMITS as P24_LIMITS
 
 __all__ = ["RigFile", "RigFileError", "DEVICE_LIMITS", "DeviceLimits", "load_rig_file", "rig_file_from_dict"]
 
@@ -49,37 +52,8 @@ class RigFileError(InputError):
     """A rig file is missing, unreadable or invalid; the message names the file and the field."""
 
 
-@dataclass(frozen=True)
-class DeviceLimits:
-    """What a stimulator can do (from its protocol description).
-
-    Attributes
-    ----------
-    name : str
-        The device's name in messages.
-    pulse_width_us : (float, float)
-        Allowed pulse width (per phase) [us].
-    frequency_hz : (float, float)
-        Allowed pulse frequency [Hz].
-    current_max_mA : float
-        Largest current the device delivers [mA].
-    channels : (int, int)
-        Channel numbers, counting from 1.
-    """
-
-    name: str
-    pulse_width_us: tuple[float, float]
-    frequency_hz: tuple[float, float]
-    current_max_mA: float
-    channels: tuple[int, int]
-
-
-#: The stimulators fesmpc drives. RehaStim 2: main interval 8-1025 ms (so 0.98-125 Hz), 20-500 us, 0-126 mA in
-#: 2 mA steps, 8 channels. P24: 0.5-2000 Hz, pulse points up to 4095 us, 0-130 mA in 0.5 mA steps, 8 channels.
-DEVICE_LIMITS: dict[str, DeviceLimits] = {
-    "rehastim2": DeviceLimits("RehaStim 2", (20.0, 500.0), (1000.0 / 1025.0, 125.0), 126.0, (1, 8)),
-    "p24": DeviceLimits("P24", (10.0, 4095.0), (0.5, 2000.0), 130.0, (1, 8)),
-}
+#: The stimulators fesmpc drives, each with the limits its driver declares (and checks again itself).
+DEVICE_LIMITS: dict[str, DeviceLimits] = {"rehastim2": REHASTIM2_LIMITS, "p24": P24_LIMITS}
 
 
 def _port() -> Any:
@@ -99,22 +73,12 @@ class StimulatorSection(StrictModel):
 
     @model_validator(mode="after")
     def _within_the_device(self) -> StimulatorSection:
-        lim = DEVICE_LIMITS[self.device]
         if (self.channel is None) == (self.channels is None):
             raise ValueError("give exactly one of `channel` (one number) or `channels` (a list)")
-        chans = self.channel_list
-        lo, hi = lim.channels
-        if any(not lo <= c <= hi for c in chans) or len(set(chans)) != len(chans):
-            raise ValueError(
-                f"`channels` must be distinct channel numbers in [{lo}, {hi}] for the {lim.name}, got {chans}"
-            )
-        _check_range("pulse_width_us", self.pulse_width_us, lim.pulse_width_us, lim.name, "us")
-        _check_range("frequency_hz", self.frequency_hz, lim.frequency_hz, lim.name, "Hz")
-        if self.current_limit_mA is not None and self.current_limit_mA > lim.current_max_mA:
-            raise ValueError(
-                f"`current_limit_mA` must be at most the {lim.name}'s {lim.current_max_mA:g} mA, "
-                f"got {self.current_limit_mA:g}"
-            )
+        lim = DEVICE_LIMITS[self.device]
+        limit = lim.current_max_mA if self.current_limit_mA is None else self.current_limit_mA
+        # the driver's own check (InputError is a ValueError: its "`field` must ..." names the field)
+        lim.check(StimulationSettings(self.channel_list, self.pulse_width_us, self.frequency_hz, limit))
         return self
 
     @property
@@ -127,12 +91,6 @@ class StimulatorSection(StrictModel):
         """The rig's hard limit [mA]: ``current_limit_mA`` if given, else the device's maximum."""
         lim = DEVICE_LIMITS[self.device].current_max_mA
         return lim if self.current_limit_mA is None else min(lim, self.current_limit_mA)
-
-
-def _check_range(name: str, value: float, bounds: tuple[float, float], device: str, unit: str) -> None:
-    lo, hi = bounds
-    if not lo <= value <= hi:
-        raise ValueError(f"`{name}` must be in [{lo:.4g}, {hi:.4g}] {unit} for the {device}, got {value:g}")
 
 
 class SensorSection(StrictModel):

@@ -20,7 +20,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from ..errors import InputError
-from .base import DeviceFault, DeviceFaultError, StimulationSettings
+from ..extras import require
+from .base import DeviceFault, DeviceFaultError, DeviceLimits, StimulationSettings
 from .sciencemode2_frames import (
     ACK_RESULTS,
     ESCAPE,
@@ -46,6 +47,7 @@ from .sciencemode2_frames import (
 )
 
 __all__ = [
+    "LIMITS",
     "CURRENT_MAX_MA",
     "HANDSHAKE_S",
     "main_interval_code",
@@ -80,14 +82,26 @@ __all__ = [
 ]
 
 
-#: Highest current sent [mA]: the protocol allows 130 in its byte, the device delivers 2 mA steps up to 126.
-CURRENT_MAX_MA = 126.0
+#: What the RehaStim 2 can do (section 4.3): 8 channels, given in increasing order; pulse width 20-500 us in
+#: whole microseconds; main interval 8-1025 ms (so 0.98-125 Hz); 0-126 mA in 2 mA steps (the protocol's byte
+#: allows 130, the device delivers up to 126). The rig file checks its ``[stimulator]`` table with it.
+LIMITS = DeviceLimits(
+    name="RehaStim 2",
+    pulse_width_us=(20.0, 500.0),
+    pulse_width_step_us=1.0,
+    frequency_hz=(1000.0 / 1025.0, 125.0),
+    current_max_mA=126.0,
+    current_step_mA=2.0,
+    channels=(1, 8),
+    channels_increasing=True,
+)
+#: Highest current sent [mA].
+CURRENT_MAX_MA = LIMITS.current_max_mA
 #: Longest the handshake waits for the device (an Init, or an answer to GetStimulationMode) [s].
 HANDSHAKE_S = 1.5
 _POLL_S = 0.0005  # how often a wait looks at the port [s]
 _INIT_WAIT_S = 1.0  # the device repeats Init every 500 ms: after this long without one, probe
 _CHANNELS = range(1, 9)
-_PULSE_WIDTH_US = (20, 500)
 _MAIN_CODE = (14, 2048)  # main stimulation interval = code * 0.5 ms + 1 ms, at least 8 ms (section 4.3)
 _INTER_PULSE_CODE = (13, 255)  # inter pulse interval = code * 0.5 ms + 1.5 ms, at least 8 ms (section 4.3)
 
@@ -163,7 +177,7 @@ def _mask(channels: Sequence[int]) -> int:
 
 def _pulse_width(pulse_width_us: float) -> int:
     pw = float(pulse_width_us)
-    lo, hi = _PULSE_WIDTH_US
+    lo, hi = (int(v) for v in LIMITS.pulse_width_us)
     if not (math.isfinite(pw) and lo <= pw <= hi and pw == round(pw)):
         raise InputError(
             f"RehaStim 2: pulse_width_us must be a whole number of microseconds in [{lo}, {hi}] "
@@ -322,7 +336,9 @@ class RehaStim2:
     """
 
     name = "RehaStim 2"
-    current_step_mA = 2.0
+    current_step_mA = LIMITS.current_step_mA
+    #: What the device can do.
+    limits = LIMITS
     watchdog_s = 1.2
 
     def __init__(self, port: Any, *, ack_timeout_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
@@ -349,14 +365,11 @@ class RehaStim2:
         self.device_version: int | None = None
 
     def _open(self, url: str) -> Any:
+        serial = require("serial", "hardware", "the RehaStim 2 driver")
         try:
-            import serial
-
             return serial.serial_for_url(
                 url, baudrate=460800, bytesize=8, parity="E", stopbits=1, timeout=0, write_timeout=self.ack_timeout_s
             )
-        except ImportError as exc:
-            raise self._fault("port", f"RehaStim 2: opening {url} needs pyserial ({exc})") from exc
         except _PORT_ERRORS as exc:
             raise self._fault("port", f"RehaStim 2: cannot open {url}: {exc}") from exc
 
@@ -519,21 +532,9 @@ class RehaStim2:
         float
             The stimulation period in force [s] (``1 / frequency_hz`` rounded to the device's 0.5 ms).
         """
+        LIMITS.check(settings)  # the rig file's check, before the port is touched
         chans = _channels(settings.channels, "channels")
-        if not chans:
-            raise InputError("RehaStim 2: channels must name at least one channel in [1, 8], got none")
-        if tuple(settings.channels) != chans:
-            raise InputError(f"RehaStim 2: channels must be in increasing order, got {settings.channels}")
-        _pulse_width(settings.pulse_width_us)
-        f = float(settings.frequency_hz)
-        if not (math.isfinite(f) and f > 0.0):
-            raise InputError(f"RehaStim 2: frequency_hz must be in [0.976, 125] Hz, got {settings.frequency_hz!r}")
-        code = main_interval_code(1000.0 / f)
-        limit = float(settings.current_limit_mA)
-        if not (math.isfinite(limit) and 0.0 <= limit <= CURRENT_MAX_MA):
-            raise InputError(
-                f"RehaStim 2: current_limit_mA must be in [0, {CURRENT_MAX_MA:g}] mA, got {settings.current_limit_mA!r}"
-            )
+        code = main_interval_code(1000.0 / float(settings.frequency_hz))
         init_data = encode_init_channel_list_mode(chans, main_interval_ms(code))
         start_data = encode_start_channel_list_mode(settings.pulse_width_us, (0.0,) * len(chans))
 

@@ -57,6 +57,7 @@ from science_mode_4.mid_level.mid_level_current_data import (
 
 from ..errors import InputError
 from .base import DeviceError, DeviceFault, DeviceFaultError, StimulationSettings
+from .sciencemode4_limits import LIMITS
 from .sciencemode4_link import (
     _SERIAL_ERRORS,
     _BoundedSerialConnection,
@@ -128,16 +129,14 @@ class P24:
 
     #: Device name for messages.
     name: str = "P24"
+    #: What the device can do (:mod:`~fesmpc.devices.sciencemode4_limits`).
+    limits = LIMITS
     #: Current resolution [mA].
-    current_step_mA: float = 0.5
+    current_step_mA: float = LIMITS.current_step_mA
     #: The P24 stops by itself about this long after the last command [s].
     watchdog_s: float = 2.0
     #: Largest current this driver sends [mA] (the device's mid-level maximum).
-    current_max_mA: float = 130.0
-    #: Longest duration of one pulse point the library encodes [us] (12 bits).
-    point_max_us: int = 4095
-    #: Pulse frequencies accepted [Hz] (the period sent is the nearest whole ms, at least 1 ms).
-    frequency_range_hz: tuple[float, float] = (0.5, 2000.0)
+    current_max_mA: float = LIMITS.current_max_mA
     #: Smallest commanded current at which a low-current channel state is trusted [mA]: the P24's
     #: electrode/current detection needs at least 15 mA, so below it the state is not a fault.
     detection_min_mA: float = 15.0
@@ -357,44 +356,10 @@ class P24:
 
     # ------------------------------------------------------------------ checks
     def _check_settings(self, settings: StimulationSettings) -> tuple[tuple[int, ...], int, int, float]:
-        chans = tuple(settings.channels) if isinstance(settings.channels, (tuple, list)) else None
-        if (
-            not chans
-            or any(isinstance(c, bool) or not isinstance(c, int) or not 1 <= c <= 8 for c in chans)
-            or len(set(chans)) != len(chans)
-        ):
-            raise InputError(
-                f"`channels` must be distinct channel numbers in [1, 8] for the P24, got {settings.channels!r}"
-            )
-        width = settings.pulse_width_us
-        if not (
-            isinstance(width, (int, float))
-            and math.isfinite(width)
-            and 1 <= width <= self.point_max_us
-            and _is_step(width, 1.0)
-        ):
-            raise InputError(
-                f"`pulse_width_us` must be a whole number of microseconds in [1, "
-                f"{self.point_max_us}] us (per phase) for the P24, got {width!r}"
-            )
-        freq = settings.frequency_hz
-        lo, hi = self.frequency_range_hz
-        if not (isinstance(freq, (int, float)) and math.isfinite(freq) and lo <= freq <= hi):
-            raise InputError(f"`frequency_hz` must be in [{lo:g}, {hi:g}] Hz for the P24, got {freq!r}")
-        limit = settings.current_limit_mA
-        if not (isinstance(limit, (int, float)) and math.isfinite(limit) and 0.0 < limit <= self.current_max_mA):
-            raise InputError(
-                f"`current_limit_mA` must be in (0, {self.current_max_mA:g}] mA for the P24, got {limit!r}"
-            )
-        width_us = round(width)
-        period_ms = max(1, math.floor(1000.0 / freq + 0.5))
-        if 2 * width_us > 1000 * period_ms:
-            raise InputError(
-                f"`pulse_width_us` must be in [1, {500 * period_ms}] us at `frequency_hz` "
-                f"{freq:g} Hz: both phases ({2 * width_us} us) must fit in the P24's period "
-                f"({period_ms} ms), got {width!r}"
-            )
-        return tuple(c - 1 for c in chans), width_us, period_ms, float(limit)
+        LIMITS.check(settings)  # the rig file's check: nothing is sent for a setting the P24 cannot do
+        width_us = round(settings.pulse_width_us)
+        period_ms = max(1, math.floor(1000.0 / settings.frequency_hz + 0.5))
+        return tuple(c - 1 for c in settings.channels), width_us, period_ms, float(settings.current_limit_mA)
 
     def _check_currents(self, currents_mA: tuple[float, ...]) -> tuple[float, ...]:
         values = tuple(currents_mA)
