@@ -62,8 +62,13 @@ class Controller(Protocol):
     Controllers return 0 where the reference is inactive (regulation off).
     """
 
+    #: Name in the metadata ("nmpc", "pid", ...).
     name: str
+    #: Control period [s].
     dt: float
+    #: Stages of the reference the controller reads beyond the current sample (the NMPC's horizon N; 0 for
+    #: the others): a session's reference is built that far past its last sample.
+    horizon: int
 
     def reset(self) -> None:
         """Forget all internal state (warm starts, integrators)."""

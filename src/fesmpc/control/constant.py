@@ -24,6 +24,8 @@ class ConstantStimulation:
     """
 
     name = "constant"
+    #: Stages of the reference read beyond the current sample: none.
+    horizon = 0
 
     def __init__(self, u: float, dt: float = DT_S) -> None:
         if not 0.0 <= float(u) <= 1.0:

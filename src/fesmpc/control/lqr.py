@@ -36,6 +36,8 @@ class LQR:
     """
 
     name = "lqr"
+    #: Stages of the reference read beyond the current sample: none.
+    horizon = 0
 
     def __init__(
         self,

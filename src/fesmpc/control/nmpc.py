@@ -13,6 +13,7 @@ from ..model import KneeModel, Participant
 from ..model.kernels import bind
 from ..model.params import PARAM_INDEX
 from .base import DisturbanceSource, StepInfo, check_estimate
+from .defaults import DT_S, HORIZON
 from .gpm import GPMSolver, GradientProjection
 from .ocp import OCP, InputBox, OCPDefinitionError, QuadraticCost
 from .reference import ReferenceTrajectory
@@ -65,8 +66,8 @@ class NMPC:
         model: KneeModel,
         cost: QuadraticCost,
         bounds: InputBox | None = None,
-        horizon: int = 50,
-        dt: float = 0.01,
+        horizon: int = HORIZON,
+        dt: float = DT_S,
         method: GradientProjection | None = None,
         terminal: Literal["fixed", "per_reference"] = "fixed",
         preview: bool = False,
@@ -75,7 +76,7 @@ class NMPC:
     ) -> None:
         if terminal not in ("fixed", "per_reference"):
             raise OCPDefinitionError(f"`terminal` must be 'fixed' or 'per_reference', got {terminal!r}")
-        kind = None if observer is None else getattr(observer, "kind", None)
+        kind = None if observer is None else observer.kind
         if observer is not None and kind not in ("offset", "fatigue"):
             raise OCPDefinitionError(f"`observer` must be an offset or fatigue observer, got {observer!r}")
         if fatigue_weight is not None and kind != "fatigue":
@@ -90,6 +91,8 @@ class NMPC:
         self.ocp = OCP(model, cost, bounds or InputBox(), horizon, dt, fatigue_weight)
         self.model = model
         self.dt = float(dt)
+        #: Stages of the reference read beyond the current sample: the OCP's N.
+        self.horizon = self.ocp.N
         self.terminal = terminal
         self.preview = bool(preview)
         self.solver = GPMSolver(self.ocp, method)
@@ -120,8 +123,8 @@ class NMPC:
         terminal_angle: float = math.radians(40.0),
         iterations: int = 2,
         step: Literal["adaptive", "bb", "newton"] = "adaptive",
-        horizon: int = 50,
-        dt: float = 0.01,
+        horizon: int = HORIZON,
+        dt: float = DT_S,
         terminal: Literal["fixed", "per_reference"] = "fixed",
         preview: bool = False,
         observer: DisturbanceSource | None = None,

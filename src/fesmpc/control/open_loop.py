@@ -24,6 +24,8 @@ class OpenLoopStimulation:
     """
 
     name = "open-loop"
+    #: Stages of the reference read beyond the current sample: none.
+    horizon = 0
 
     def __init__(self, u: np.ndarray, dt: float = DT_S) -> None:
         u = np.asarray(u, dtype=float)

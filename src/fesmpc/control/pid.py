@@ -34,6 +34,8 @@ class PID:
     """
 
     name = "pid"
+    #: Stages of the reference read beyond the current sample: none.
+    horizon = 0
 
     def __init__(self, gains: PIDGains, bounds: InputBox | None = None, dt: float = DT_S) -> None:
         self.gains = gains

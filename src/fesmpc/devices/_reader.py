@@ -10,12 +10,12 @@ import threading
 from abc import ABC, abstractmethod
 from typing import Any, Self
 
-from .base import DeviceError
+from .base import DeviceError, SensorBase
 
 __all__ = ["_ReaderSensor"]
 
 
-class _ReaderSensor(ABC):
+class _ReaderSensor(SensorBase, ABC):
     """A sensor whose reader thread keeps the newest sample (the base of the streaming sensors).
 
     A subclass defines ``start`` (it opens the device, then calls :meth:`_start_reader`), ``_run``, the thread's

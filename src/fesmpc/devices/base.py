@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 from ..errors import FesmpcError, InputError
 
@@ -31,6 +31,7 @@ __all__ = [
     "StimulatorProtocol",
     "StimulationSettings",
     "Sensor",
+    "SensorBase",
     "SensorSample",
     "quantise_current",
 ]
@@ -270,6 +271,10 @@ class StimulatorProtocol(Protocol):
     watchdog_s: float
     #: When the last frame's last byte was handed to the port (monotonic clock) [s]; NaN before any.
     last_write_s: float
+    #: Deadline for each acknowledgement [s].
+    ack_timeout_s: float
+    #: What the device can do (checked by the rig file and by :meth:`initialise`).
+    limits: DeviceLimits
 
     def initialise(self, settings: StimulationSettings) -> float:
         """Bring the device from power-on (or after a stop) to ready, configured with ``settings``, current
@@ -348,3 +353,14 @@ class Sensor(Protocol):
 
     def close(self) -> None:
         """Stop acquiring and release the device."""
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        """The sensor's incidents since the last call (``kind``, ``detail``, ``t_host_s``), for the log."""
+
+
+class SensorBase:
+    """What a :class:`Sensor` without incidents of its own does: it reports none."""
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        """None to report (the sensor whose stream this one reads reports them)."""
+        return []

@@ -23,7 +23,7 @@ from typing import Any
 from ..errors import InputError
 from ..extras import require
 from ._reader import _ReaderSensor
-from .base import DeviceError, SensorSample
+from .base import DeviceError, SensorBase, SensorSample
 from .encoder_lines import (
     _U32,
     BAUD,
@@ -383,7 +383,7 @@ class SerialEncoder(_ReaderSensor):
             self.lines += 1
 
 
-class EncoderTorque:
+class EncoderTorque(SensorBase):
     """The torque field of a :class:`SerialEncoder`'s lines, as a :class:`~fesmpc.devices.base.Sensor`.
 
     Parameters

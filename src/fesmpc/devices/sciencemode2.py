@@ -348,6 +348,8 @@ class RehaStim2:
         self._clock = clock
         self._url = port if isinstance(port, str) else None
         self._port: Any = None if isinstance(port, str) else port  # a path or URL opens at the first I/O
+        # pyserial opens it: missing, that is said now, not from the I/O thread as a device fault
+        self._serial = require("serial", "hardware", "the RehaStim 2 driver") if self._url is not None else None
         self.port_name = port if isinstance(port, str) else str(getattr(port, "port", None) or port)
         self._closed = False
         self._number = 0
@@ -365,9 +367,9 @@ class RehaStim2:
         self.device_version: int | None = None
 
     def _open(self, url: str) -> Any:
-        serial = require("serial", "hardware", "the RehaStim 2 driver")
+        assert self._serial is not None  # required in __init__ for a port given by name
         try:
-            return serial.serial_for_url(
+            return self._serial.serial_for_url(
                 url, baudrate=460800, bytesize=8, parity="E", stopbits=1, timeout=0, write_timeout=self.ack_timeout_s
             )
         except _PORT_ERRORS as exc:

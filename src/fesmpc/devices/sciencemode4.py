@@ -184,8 +184,7 @@ class P24:
     @property
     def last_write_s(self) -> float:
         """When the last frame's last byte was handed to the port (monotonic clock) [s]; NaN before any."""
-        conn = getattr(self, "_conn", None)
-        return math.nan if conn is None else float(getattr(conn, "last_write_s", math.nan))
+        return float(self._conn.last_write_s)
 
     def initialise(self, settings: StimulationSettings) -> float:
         """Open the port, bring the device to mid level with zero current on the configured channels.

@@ -206,7 +206,7 @@ class StimulatorIO:
         timeout_s : float, optional
             Longest wait [s].
         """
-        ack = float(getattr(self.protocol, "ack_timeout_s", 0.1))
+        ack = float(self.protocol.ack_timeout_s)
         deadline = time.monotonic() + (timeout_s if timeout_s is not None else max(1.0, 6 * ack + 0.5))
         while time.monotonic() < deadline:
             if not self.running:
@@ -238,7 +238,7 @@ class StimulatorIO:
             return
         if thread is threading.current_thread():
             return
-        ack = float(getattr(self.protocol, "ack_timeout_s", 0.1))
+        ack = float(self.protocol.ack_timeout_s)
         deadline = time.monotonic() + (timeout_s if timeout_s is not None else max(1.0, 6 * ack + 0.5))
         interrupted = False
         while thread.is_alive():
@@ -304,7 +304,7 @@ class StimulatorIO:
                     self.sent = wanted
                     self.stats.updates += 1
                     self.stats.update_latency_s.append(done - wanted_at)
-                    self.stats.write_latency_s.append(getattr(self.protocol, "last_write_s", math.nan) - wanted_at)
+                    self.stats.write_latency_s.append(self.protocol.last_write_s - wanted_at)
                     self.stats.max_gap_s = max(self.stats.max_gap_s, now - last_packet)
                     last_update = last_packet = done
                 elif self._clock() - last_packet >= self.keepalive_s:

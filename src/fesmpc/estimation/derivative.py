@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
+from .base import EstimatorBase
 
 __all__ = ["StateEstimator", "InvalidMeasurementError"]
 
@@ -20,7 +21,7 @@ class InvalidMeasurementError(InputError):
     """A sensor reading is not a finite number."""
 
 
-class StateEstimator:
+class StateEstimator(EstimatorBase):
     """Estimate ``[theta, omega, a]`` from the measured angle and the stimulation sent.
 
     Parameters

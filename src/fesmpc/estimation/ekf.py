@@ -46,6 +46,7 @@ from ..errors import InputError
 from ..model import KneeModel, Participant
 from ..model.kernels import bind, load_kernels
 from ..model.params import PARAM_INDEX
+from .base import EstimatorBase
 from .derivative import InvalidMeasurementError
 
 __all__ = [
@@ -211,7 +212,7 @@ def check_offset_free(
                 )
 
 
-class DisturbanceEKF:
+class DisturbanceEKF(EstimatorBase):
     """Extended Kalman filter on the augmented state (see the module docstring), with the interface of
     :class:`~fesmpc.estimation.StateEstimator`: :meth:`update` / :meth:`invalidate` per sample return the
     estimate ``[theta, omega, a]`` for the controller; :attr:`disturbance_Nm`, :attr:`gain_error` and

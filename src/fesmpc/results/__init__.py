@@ -4,7 +4,7 @@ files. Data and arithmetic only (numpy): no controller, plant or plotting code, 
 
 from .metrics import compute_metrics, ntt_integral_s, peak_torque_Nm, rms_current_mA, rms_error_deg, step_time_stats_us
 from .series import COLUMNS, TimeSeries
-from .trial import Metrics, OutputFolderError, TrialResult, prepare_output_dir
+from .trial import Metrics, OutputFolderError, TrialResult, check_output_dir, prepare_output_dir
 
 __all__ = [
     "TimeSeries",
@@ -13,6 +13,7 @@ __all__ = [
     "TrialResult",
     "OutputFolderError",
     "prepare_output_dir",
+    "check_output_dir",
     "compute_metrics",
     "rms_error_deg",
     "rms_current_mA",

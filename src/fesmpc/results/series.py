@@ -37,6 +37,7 @@ COLUMNS: tuple[tuple[str, str, float], ...] = (
     ("latency", "read_to_write_us", 1e6),
     ("d_est", "d_est_Nm", 1.0),
     ("mu_est", "mu_est", 1.0),
+    ("current_req_mA", "current_req_mA", 1.0),
 )
 
 
@@ -53,7 +54,11 @@ class TimeSeries:
     omega_est, a_est : estimated velocity [rad/s] and activation [-]
     a_true, mu_true : true activation and fitness of the simulated leg [-] (NaN on a rig)
     u_cmd : controller output [-]; u : stimulation applied after the safety supervisor [-]
-    current_mA : stimulation current applied [mA]
+    current_mA : stimulation current delivered [mA]: what the stimulator acknowledged (rounded down to its
+        step; a command it never received does not count), what a network rig reported applying, or on the
+        simulated leg the current requested (no device in between)
+    current_req_mA : current the command requested through the participant's conversion
+        ``I_thr + u (I_sat - I_thr)`` [mA] (0 for ``u = 0``), before any device's rounding
     torque : load-cell torque [N m]
     step_time : time spent in the controller's step [s]
     cost : NMPC cost J of the step (NaN for other controllers)
@@ -83,6 +88,7 @@ class TimeSeries:
     latency: np.ndarray | None = None
     d_est: np.ndarray | None = None
     mu_est: np.ndarray | None = None
+    current_req_mA: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.t)

@@ -17,13 +17,36 @@ class OutputFolderError(InputError):
     """The output folder exists and is not empty (never overwritten silently)."""
 
 
-def prepare_output_dir(path: str | Path, *, overwrite: bool = False) -> Path:
-    """Create ``path``; refuse an existing non-empty folder unless ``overwrite``."""
+def check_output_dir(path: str | Path, *, overwrite: bool = False) -> Path:
+    """Refuse ``path`` as an output folder if it is a file, or a non-empty folder unless ``overwrite``;
+    creates nothing (so that a run checks its folder before it asks anyone anything).
+
+    Parameters
+    ----------
+    path : str or Path
+        The folder.
+    overwrite : bool
+        Allow a non-empty folder.
+    """
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise OutputFolderError(f"output path {p} exists and is not a folder")
     if p.is_dir() and any(p.iterdir()) and not overwrite:
         raise OutputFolderError(f"output folder {p} exists and is not empty; choose another or pass --overwrite")
+    return p
+
+
+def prepare_output_dir(path: str | Path, *, overwrite: bool = False) -> Path:
+    """Create ``path`` after :func:`check_output_dir`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The folder.
+    overwrite : bool
+        Allow a non-empty folder.
+    """
+    p = check_output_dir(path, overwrite=overwrite)
     p.mkdir(parents=True, exist_ok=True)
     return p
 

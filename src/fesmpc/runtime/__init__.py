@@ -1,7 +1,5 @@
-"""The session loop and what it needs to drive a leg: rigs, clocks, the safety supervisor."""
+"""The session loop and what it needs to drive a leg: rigs, clocks, the safety supervisor, the log, taps and
+the live monitor. Import from the submodules (``fesmpc.runtime.loop`` ...): importing this package loads none
+of them."""
 
-from .loop import SessionRecord, run_session
-from .rig import Rig, SimulatedRig
-from .safety import Supervisor, SupervisorConfig
-
-__all__ = ["SessionRecord", "run_session", "Rig", "SimulatedRig", "Supervisor", "SupervisorConfig"]
+__all__: list[str] = []

@@ -24,6 +24,7 @@ from ..devices.stimulator_io import StimulatorIO
 from ..model import Participant, Stimulation
 from ..plant import Reading
 from ..priority import RealtimeGrant, request_realtime
+from .rig import RigBase
 from .safety import RigFault
 
 __all__ = ["HardwareRig", "open_hardware_rig"]
@@ -41,7 +42,7 @@ class _Priority:
         self.grants.append(request_realtime(fifo_priority=self.fifo_priority, cpu=self.cpu))
 
 
-class HardwareRig:
+class HardwareRig(RigBase):
     """A stimulator (through its I/O thread) and sensors as a :class:`~fesmpc.runtime.rig.Rig`.
 
     Parameters
@@ -51,7 +52,8 @@ class HardwareRig:
     angle : Sensor
         The knee-angle sensor [rad].
     stimulation : Stimulation
-        The participant's current conversion ``I = I_thr + u (I_sat - I_thr)`` [mA].
+        The participant's stimulation settings (its current conversion sets :attr:`u_max` from the hard
+        limit; the loop sends the current itself).
     torque : Sensor, optional
         A torque sensor [N m].
     clock : callable
@@ -67,19 +69,17 @@ class HardwareRig:
         torque: Sensor | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        super().__init__()
         self.stimulator, self.angle, self.torque, self.stimulation = stimulator, angle, torque, stimulation
         self._clock = clock
         self._t0 = math.nan
-        self.events: list[dict[str, Any]] = []
         self.stimulating = False
         self._started = False
         self._closed = False
         self._stop_reported = False
         self._fault_raised = False
-        limit = stimulator.settings.current_limit_mA
-        span = stimulation.I_sat_mA - stimulation.I_thr_mA
         #: Largest normalised stimulation the rig's hard limit allows [-].
-        self.u_max = float(np.clip((limit - stimulation.I_thr_mA) / span, 0.0, 1.0))
+        self.u_max = stimulation.u_for_current(stimulator.settings.current_limit_mA)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -127,32 +127,49 @@ class HardwareRig:
         if self.torque is not None:
             s = self.torque.read()
             torque = s.value if s.fresh else math.nan
-        self._drain(self.angle)
-        self._drain(self.torque)
+        self.events.extend(self.angle.drain_events())
+        if self.torque is not None:
+            self.events.extend(self.torque.drain_events())
         t = a.t_host_s - self._t0 if math.isfinite(a.t_host_s) else self._clock() - self._t0
         return Reading(t, a.value if a.fresh else math.nan, torque, a.seq, a.fresh)
 
-    def write(self, u: float) -> None:
+    def write(self, u: float, current_mA: float) -> None:
         """Hand the stimulation for the next period to the I/O thread (returns at once).
 
         Parameters
         ----------
         u : float
             Normalised stimulation [-] (the supervisor's output, in [0, u_max]).
+        current_mA : float
+            The current it stands for [mA] (quantised by the I/O thread as the device does, never above the
+            hard limit).
         """
         self._check()
-        current = float(self.stimulation.current_mA(u)) if u > 0.0 else 0.0
-        sent = self.stimulator.set_currents(current)
+        sent = self.stimulator.set_currents(current_mA if u > 0.0 else 0.0)
         self.stimulating = any(c > 0.0 for c in sent)
+
+    def delivered_mA(self) -> float:
+        """The current the stimulator last acknowledged [mA] (the largest of its channels): rounded down to
+        the device's step, and a command superseded before the I/O thread sent it never counts."""
+        return max(self.stimulator.sent, default=0.0)
+
+    def pause(self) -> None:
+        """Between phases: zero current at once and wait for the device to acknowledge it, instead of the stop
+        that ends the rig; if the zero is not acknowledged, the rig is stopped and closed (and the next phase
+        faults at its first read)."""
+        io = self.stimulator
+        io.stop_now()
+        self.stimulating = False
+        if not io.wait_off():
+            self.events.append(
+                {"kind": "stop_not_acknowledged", "detail": "zero current after a phase not acknowledged: rig stopped"}
+            )
+            self.close()
 
     def stop_stimulation(self) -> None:
         """Stimulation off: the stop command, acknowledgement awaited (the session is over)."""
         self.stimulating = False
         self._stop_and_report()
-
-    def true_state(self) -> None:
-        """A person has no simulated state."""
-        return None
 
     def metadata(self) -> dict[str, Any]:
         """What the session log records about the rig: devices, the stimulator's own period, I/O statistics."""
@@ -199,11 +216,6 @@ class HardwareRig:
             raise RigFault(f"device_{fault.kind}", fault.detail)
         if self._started and not self.stimulator.running:
             raise RigFault("device_port", f"{self.stimulator.protocol.name}: the I/O thread stopped")
-
-    def _drain(self, sensor: Sensor | None) -> None:
-        drain = getattr(sensor, "drain_events", None)
-        if drain is not None:
-            self.events.extend(drain())
 
     def _stop_and_report(self) -> None:
         io = self.stimulator

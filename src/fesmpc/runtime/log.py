@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from ..control.defaults import DT_S
 from ..errors import InputError, PathExistsError, PathNotFoundError
 from ..results import Metrics, TimeSeries, TrialResult
 from ..results.metrics import compute_metrics
@@ -126,7 +127,7 @@ class LogContents:
         n = len(s)
         overruns = int((self.summary or {}).get("timing", {}).get("overruns", 0))
         if not self.summary and n:
-            overruns = int(np.sum(np.nan_to_num(s.lateness) > 0.01))
+            overruns = int(np.sum(np.nan_to_num(s.lateness) > DT_S))  # a sample started a period late
         kinds: dict[str, int] = {}
         for e in self.events:
             kinds[e.get("kind", "?")] = kinds.get(e.get("kind", "?"), 0) + 1

@@ -4,6 +4,10 @@ Every sample: wait for the deadline (real time only), read the rig, check the re
 estimate the state, ask the controller (or the fallback), check and limit the command, write the rig, record
 and log. Stimulation is set to zero on every way out of the loop (``finally``): normal end, supervisor abort,
 Ctrl-C, SIGTERM, a stop file, a stop source (the live monitor's STOP), or any exception.
+
+The roles it runs are complete protocols, called directly: :class:`~fesmpc.runtime.rig.Rig`,
+:class:`~fesmpc.estimation.base.Estimator`, :class:`~fesmpc.control.base.Controller`,
+:class:`~fesmpc.runtime.stops.StopSource` and :class:`~fesmpc.runtime.taps.Tap`.
 """
 
 from __future__ import annotations
@@ -16,47 +20,25 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from types import FrameType
 
 import numpy as np
 
-from ..control.base import Controller, StepInfo
+from ..control.base import Controller
 from ..control.reference import ReferenceTrajectory
-from ..estimation import StateEstimator
+from ..estimation import Estimator
 from ..model import Stimulation
-from ..plant import Reading
 from ..results import TimeSeries
 from ..results.series import FIELDS
 from .clock import Clock, LoopTimer, OverrunPolicy
 from .log import SessionLog
+from .pacing import Pacing, RigPacing, Sample, TimerPacing
 from .rig import Rig
 from .safety import Event, RigFault, SessionAbort, Supervisor, SupervisorConfig
+from .stops import EmergencyStop, StopCause, StopSource
 from .taps import Tap
 
-__all__ = ["SessionRecord", "SessionOptions", "EmergencyStop", "StopSource", "run_session"]
-
-
-class EmergencyStop(Exception):
-    """The operator stopped the session (SIGTERM, a stop file or a stop source); stimulation is off."""
-
-
-@runtime_checkable
-class StopSource(Protocol):
-    """One more way for the operator to stop a session, beside SIGTERM and the stop file (the live monitor's
-    STOP button). Both methods are called from the loop's thread and must return at once.
-
-    The loop asks :meth:`stop_requested` before every sample and again when the sample's deadline has come,
-    before the controller runs: a request that reached the loop is obeyed within one control period (the
-    sample in progress, if any, is the last one), by an :class:`EmergencyStop` with the reason given, which
-    sets stimulation to zero on the way out. :meth:`drain_events` hands over the source's own incidents (a
-    refused connection, a dropped message), which become events in the log.
-    """
-
-    def stop_requested(self) -> str | None:
-        """The reason to stop now (e.g. ``"stopped from the monitor"``), or None to go on."""
-
-    def drain_events(self) -> Sequence[tuple[str, str]]:
-        """The incidents since the last call, as ``(kind, detail)`` pairs (empty: nothing new)."""
+__all__ = ["SessionRecord", "SessionOptions", "EmergencyStop", "StopCause", "StopSource", "run_session"]
 
 
 @dataclass(frozen=True)
@@ -79,8 +61,8 @@ class SessionOptions:
         More ways to stop (the live monitor): asked before every sample and again when its deadline has
         come; a reason they give ends the session like the stop file, with that reason in the log.
     handle_signals : bool
-        Turn SIGTERM into an emergency stop while the loop runs (main thread only). Ctrl-C (SIGINT) always
-        stops the loop.
+        Turn SIGTERM into an emergency stop (:attr:`~fesmpc.runtime.stops.StopCause.SIGTERM`) while the loop
+        runs (main thread only). Ctrl-C (SIGINT) always stops the loop.
     sync_to_rig : bool
         The rig is the clock master (a network rig streaming one sample per period): the loop runs on the
         rig's samples (``read`` waits for the next one) and takes the sample number from the rig, so two
@@ -123,104 +105,8 @@ class SessionRecord:
     timing: dict[str, float] = field(default_factory=dict)
 
 
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise EmergencyStop("SIGTERM received")
-
-
-@dataclass
-class _Sample:
-    """One acquired sample: its index ``k``, the reading, when the loop started on it [s] and how late [s]."""
-
-    k: int
-    reading: Reading
-    started: float
-    late: float
-
-
-class _TimerPacing:
-    """The host's clock paces the loop: wait for the deadline ``t0 + k dt``, then read the rig."""
-
-    def __init__(self, rig: Rig, timer: LoopTimer) -> None:
-        self.rig, self.timer, self.clock = rig, timer, timer.clock
-
-    def start(self) -> None:
-        """Start the clock."""
-        self.timer.start()
-
-    def acquire(self, k: int) -> _Sample:
-        """Wait for sample ``k``'s deadline and read the rig."""
-        late = self.timer.wait(k)
-        started = self.clock.now()
-        return _Sample(k, self.rig.read(), started, late)
-
-    def finish(self, s: _Sample, sup: Supervisor, t: float) -> tuple[int, bool]:
-        """The next sample to run and whether too many deadlines were missed in a row."""
-        k = s.k
-        nxt, too_many = self.timer.finish(k, s.started)
-        if nxt > k + 1:
-            sup.event(k, t, "deadline_missed", f"sample {k} overran; skipped {nxt - k - 1} sample(s)")
-        elif self.timer.consecutive:
-            sup.event(k, t, "deadline_missed", f"sample {k} overran the next deadline")
-        return nxt, too_many
-
-
-class _RigPacing:
-    """The rig is the clock master: the loop runs on its samples (``read`` waits for the next one) and takes
-    the sample number from the rig, so two clocks never drift apart.
-
-    Lateness is how much later a sample arrived, relative to the rig's stamp on it, than the quickest sample
-    so far: arrival minus stamp is the clock offset plus the transit, and its running minimum is the baseline
-    (a first sample that happened to arrive late must not bias it). The baseline creeps up 1e-4 dt per
-    sample to follow a drift of the two clocks (100 ppm); a sample stamped more than dt in the future (a
-    glitch) does not move it.
-    """
-
-    def __init__(self, rig: Rig, timer: LoopTimer, dt: float) -> None:
-        self.rig, self.timer, self.clock, self.dt = rig, timer, timer.clock, dt
-        self.seq0 = 0
-        self.offset = math.inf
-        self.pending: Reading | None = None
-
-    def start(self) -> None:
-        """Wait for the rig's first numbered sample and start on it."""
-        first = self.rig.read()
-        if not first.fresh or first.seq < 0:
-            raise SessionAbort("the rig sent no numbered sample to start the session on")
-        t_first = self.clock.now()
-        self.seq0, self.pending = first.seq, first
-        self.offset = t_first - first.t if math.isfinite(first.t) else math.inf
-        self.timer.start(t_first)
-
-    def acquire(self, k: int) -> _Sample:
-        """The rig's next sample (a stale reading keeps ``k``)."""
-        if self.pending is not None:
-            r, self.pending = self.pending, None
-        else:
-            r = self.rig.read()
-        started = self.clock.now()
-        if r.fresh:
-            k = r.seq - self.seq0
-        late = math.nan
-        if r.fresh and math.isfinite(r.t):
-            seen = started - r.t
-            if not math.isfinite(self.offset):
-                self.offset = seen
-            elif seen >= self.offset - self.dt:
-                self.offset = min(self.offset + 1e-4 * self.dt, seen)
-            late = started - (r.t + self.offset)
-        return _Sample(k, r, started, late)
-
-    def finish(self, s: _Sample, sup: Supervisor, t: float) -> tuple[int, bool]:
-        """The next sample and whether too many deadlines were missed in a row. An overrun is a sample
-        finished after the next one was due; unknown for a stale reading (no sample to be late for), which
-        leaves the overrun count as it is."""
-        done = self.clock.now()
-        r = s.reading
-        overran = done > r.t + self.offset + self.dt if r.fresh and math.isfinite(s.late) else None
-        too_many = self.timer.record_external(s.late, done - s.started, overran)
-        if overran:
-            sup.event(s.k, t, "deadline_missed", f"sample {s.k} finished after the next sample was due")
-        return s.k + 1, too_many
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    raise EmergencyStop("SIGTERM received", StopCause.SIGTERM)
 
 
 class _Recorder:
@@ -246,7 +132,8 @@ class _Recorder:
         if self.log is not None:
             self.log.sample(row)
         if self.taps:
-            self._to_taps("sample", self.n - 1, row)
+            n = self.n - 1
+            self._to_taps(lambda tap: tap.sample(n, row))
 
     def events(self, events: list[Event]) -> None:
         """Log (and tap) the events not logged yet."""
@@ -255,13 +142,13 @@ class _Recorder:
             if self.log is not None:
                 self.log.event(e)
             if self.taps:
-                self._to_taps("event", e)
+                self._to_taps(lambda tap, e=e: tap.event(e))
             self.logged_events += 1
 
-    def _to_taps(self, method: str, *args: Any) -> None:
+    def _to_taps(self, feed: Callable[[Tap], None]) -> None:
         for tap in list(self.taps):
             try:
-                getattr(tap, method)(*args)
+                feed(tap)
             except Exception as err:  # noqa: BLE001 - a tap never stops a session: it is dropped
                 self.taps.remove(tap)
                 self.failed_taps.append(f"{type(tap).__name__}: {type(err).__name__}: {err}")
@@ -310,7 +197,7 @@ def _prepare(
     controller: Controller,
     fallback: Controller | None,
     rig: Rig,
-    estimator: StateEstimator,
+    estimator: Estimator,
     reference: ReferenceTrajectory,
 ) -> None:
     """Set the reference, load the compiled code before the first sample (so that no control step pays for
@@ -320,10 +207,8 @@ def _prepare(
             ctrl.set_reference(reference)
             ctrl.warmup()
             ctrl.reset()
-    for role in (rig, estimator):  # optional: rigs and estimators with compiled code (leg, observers)
-        warmup = getattr(role, "warmup", None)
-        if warmup is not None:
-            warmup()
+    rig.warmup()
+    estimator.warmup()
     estimator.reset()
 
 
@@ -333,9 +218,8 @@ class _Session:
     def __init__(
         self,
         rig: Rig,
-        estimator: StateEstimator,
-        controller: Controller,
-        fallback: Controller | None,
+        estimator: Estimator,
+        controllers: tuple[Controller, Controller | None],
         reference: ReferenceTrajectory,
         stimulation: Stimulation,
         sup: Supervisor,
@@ -346,12 +230,16 @@ class _Session:
         on_sample: Callable[[int, dict[str, float]], None] | None,
     ) -> None:
         self.rig, self.estimator, self.reference, self.sup, self.timer = rig, estimator, reference, sup, timer
-        self.controller, self.fallback = controller, fallback
+        self.controller, self.fallback = controllers
+        self.stimulation = stimulation
         self.opts, self.rec, self.t_offset, self.on_sample = opts, rec, t_offset, on_sample
-        self.pacing = _RigPacing(rig, timer, reference.dt) if opts.sync_to_rig else _TimerPacing(rig, timer)
-        self.thr, self.span = stimulation.I_thr_mA, stimulation.I_sat_mA - stimulation.I_thr_mA
+        self.pacing: Pacing = RigPacing(rig, timer, reference.dt) if opts.sync_to_rig else TimerPacing(rig, timer)
         self.u_prev = 0.0
         self.using_fallback = False
+
+    def t_now(self) -> float:
+        """The time of the next unrecorded sample [s] (where a stop is logged)."""
+        return self.t_offset + self.rec.n * self.reference.dt
 
     def run(self, n_steps: int) -> None:
         """Run samples until ``n_steps`` (the rig's sample numbers past it end the session too)."""
@@ -369,12 +257,12 @@ class _Session:
         """Raise :class:`EmergencyStop` if the stop file exists or a stop source asks to stop (its incidents,
         such as who pressed STOP, logged first)."""
         if self.opts.stop_file is not None and self.opts.stop_file.exists():
-            raise EmergencyStop(f"stop file {self.opts.stop_file} found")
+            raise EmergencyStop(f"stop file {self.opts.stop_file} found", StopCause.STOP_FILE)
         for src in self.opts.stop_sources:
             reason = src.stop_requested()
             if reason is not None:
-                self.source_events(self.rec.n, self.t_offset + self.rec.n * self.reference.dt)
-                raise EmergencyStop(reason)
+                self.source_events(self.rec.n, self.t_now())
+                raise EmergencyStop(reason, StopCause.STOP_SOURCE)
 
     def source_events(self, k: int, t: float) -> None:
         """Copy the stop sources' incidents to the supervisor's events (and so to the log)."""
@@ -382,7 +270,12 @@ class _Session:
             for kind, detail in src.drain_events():
                 self.sup.event(k, t, kind, detail)
 
-    def sample(self, s: _Sample) -> int:
+    def rig_events(self, k: int, t: float) -> None:
+        """Copy the rig's incidents (e.g. malformed datagrams, a sensor's port) to the supervisor's events."""
+        for e in self.rig.drain_events():
+            self.sup.event(k, t, f"rig_{e.get('kind', 'event')}", str(e.get("detail", "")))
+
+    def sample(self, s: Sample) -> int:
         """Check the reading, estimate, control (supervised), write the rig, record; the next sample index."""
         sup, k, r = self.sup, s.k, s.reading
         t = self.t_offset + k * self.reference.dt
@@ -397,32 +290,17 @@ class _Session:
         assert active is not None
         u_cmd, u, step_time = _supervised_step(sup, active, x, k, t, ok, self.fallback is not None)
         u = sup.applied(u)
-        self.rig.write(u)
+        requested_mA = float(self.stimulation.current_mA(u))  # the one conversion of u to mA (0 for u = 0)
+        self.rig.write(u, requested_mA)
         written = self.timer.clock.now()
-        row = _row(
-            t,
-            r,
-            x,
-            u_cmd,
-            u,
-            self.thr + u * self.span if u > 0.0 else 0.0,
-            step_time,
-            active.info(),
-            s.late,
-            written - s.started,
-            self.reference,
-            k,
-            self.rig.true_state(),
-            getattr(est, "disturbance_Nm", math.nan),
-            getattr(est, "fitness", math.nan),
-        )
+        row = self.row(s, t, x, u_cmd, u, requested_mA, step_time, active, written - s.started)
         self.rec.add(row)
         if self.rec.failed_taps:
             for reason in self.rec.failed_taps:
                 sup.event(k, t, "tap_failed", f"{reason}; the tap is dropped, the session goes on")
             self.rec.failed_taps.clear()
         self.u_prev = u
-        _collect_rig_events(self.rig, sup, k, t)
+        self.rig_events(k, t)
         if self.opts.stop_sources:
             self.source_events(k, t)
         self.rec.events(sup.events)
@@ -436,10 +314,94 @@ class _Session:
             )
         return nxt
 
+    def row(
+        self,
+        s: Sample,
+        t: float,
+        x: np.ndarray,
+        u_cmd: float,
+        u: float,
+        requested_mA: float,
+        step_time: float,
+        active: Controller,
+        latency: float,
+    ) -> dict[str, float]:
+        """One sample's values by :class:`TimeSeries` field name."""
+        nan, r, k, ref, info = math.nan, s.reading, s.k, self.reference, active.info()
+        truth = self.rig.true_state()
+        return {
+            "t": t,
+            "theta": r.angle_rad,
+            "theta_true": truth[0] if truth is not None else nan,
+            "theta_ref": ref.theta[k] if ref.active[k] else nan,
+            "omega_est": x[1],
+            "a_est": x[2],
+            "a_true": truth[2] if truth is not None else nan,
+            "mu_true": truth[3] if truth is not None else nan,
+            "u_cmd": u_cmd,
+            "u": u,
+            "current_mA": self.rig.delivered_mA(),
+            "torque": r.torque_Nm,
+            "step_time": step_time,
+            "cost": info.J,
+            "iterations": float(info.iterations),
+            "lateness": s.late,
+            "latency": latency,
+            "d_est": self.estimator.disturbance_Nm,
+            "mu_est": self.estimator.fitness,
+            "current_req_mA": requested_mA,
+        }
+
+
+def _stopped(err: BaseException, sup: Supervisor, k: int, t: float) -> tuple[str, bool]:
+    """Why a session that raised ``err`` stopped, logged as an event where the supervisor has not logged it
+    yet; and whether ``err`` ends the session quietly (a supervisor abort or a rig fault: the session's
+    record says why) rather than propagating (an emergency stop, Ctrl-C, a bug)."""
+    if isinstance(err, RigFault):  # the rig's own fault (a stimulator error): logged as what it is
+        sup.event(k, t, err.kind, err.detail + "; stimulation off, session stopped")
+        return f"stopped: rig fault: {err.detail}", True
+    if isinstance(err, SessionAbort):
+        return f"stopped by the supervisor: {err}", True
+    if isinstance(err, EmergencyStop):
+        sup.event(k, t, "emergency_stop", str(err))
+        return f"emergency stop: {err}", False
+    if isinstance(err, KeyboardInterrupt):
+        sup.event(k, t, "emergency_stop", "keyboard interrupt (Ctrl-C)")
+        return "emergency stop: keyboard interrupt", False
+    reason = f"error: {type(err).__name__}: {err}"
+    sup.event(k, t, "error", reason)
+    return reason, False
+
+
+class _ProcessState:
+    """What a session changes in the process while it runs, undone by :meth:`restore`: SIGTERM as an
+    emergency stop (main thread only), and in a paced loop the cyclic garbage collector paused (a full
+    collection of this process's objects takes tens of milliseconds, several missed deadlines; reference
+    counting still frees everything the loop allocates)."""
+
+    def __init__(self, opts: SessionOptions) -> None:
+        self.handle_signals = opts.handle_signals and threading.current_thread() is threading.main_thread()
+        self.gc_paused = (opts.realtime or opts.sync_to_rig) and gc.isenabled()
+        self.old_handler: signal.Handlers | Callable[[int, FrameType | None], object] | int | None = None
+
+    def change(self) -> None:
+        """Install the SIGTERM handler and pause the collector."""
+        if self.handle_signals:
+            self.old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
+        if self.gc_paused:
+            gc.disable()
+
+    def restore(self) -> None:
+        """Undo :meth:`change` (whatever part of it was done)."""
+        if self.gc_paused:
+            gc.enable()
+        if self.old_handler is not None:
+            signal.signal(signal.SIGTERM, self.old_handler)
+
 
 def run_session(
     rig: Rig,
-    estimator: StateEstimator,
+    estimator: Estimator,
     controller: Controller,
     reference: ReferenceTrajectory,
     n_steps: int,
@@ -458,12 +420,14 @@ def run_session(
     Parameters
     ----------
     rig : Rig
-        Sensors and stimulator (simulated, or a real rig over the network). Events the rig reports in an
-        ``events`` list (e.g. malformed datagrams) are copied into the supervisor's events and the log.
-    estimator : StateEstimator
-        Velocity and activation estimation from the measured angle and the stimulation sent (or an observer
-        with the same interface, :class:`~fesmpc.estimation.DisturbanceEKF`, which also gets the reading's
-        torque; its ``disturbance_Nm`` and ``fitness`` are recorded as ``d_est`` and ``mu_est``).
+        Sensors and stimulator (simulated, over the network, or hardware). The incidents it reports
+        (:meth:`~fesmpc.runtime.rig.Rig.drain_events`, e.g. malformed datagrams) are copied into the
+        supervisor's events and the log; the current it reports delivered is recorded as ``current_mA``.
+    estimator : Estimator
+        Velocity and activation estimation from the measured angle and the stimulation sent (the chapter's
+        :class:`~fesmpc.estimation.StateEstimator`, or an observer, :class:`~fesmpc.estimation.DisturbanceEKF`,
+        which also gets the reading's torque; its ``disturbance_Nm`` and ``fitness`` are recorded as ``d_est``
+        and ``mu_est``).
     controller : Controller
         The feedback law; its reference is set to ``reference``.
     reference : ReferenceTrajectory
@@ -471,7 +435,8 @@ def run_session(
     n_steps : int
         Number of samples.
     stimulation : Stimulation
-        The participant's stimulator settings (current conversion, hard limit).
+        The participant's stimulator settings: the conversion of the normalised stimulation to the current
+        requested (``current_req_mA``) and written to the rig, and the hard limit.
     supervisor : Supervisor, optional
         Safety checks (default: the default limits with the participant's current limit).
     fallback : Controller, optional
@@ -494,108 +459,34 @@ def run_session(
         After stimulation was set to zero and the log closed.
     """
     opts = options or SessionOptions()
-    dt = reference.dt
-    sup = supervisor or Supervisor(SupervisorConfig(u_max=min(1.0, stimulation.u_max)), dt=dt)
+    sup = supervisor or Supervisor(SupervisorConfig(u_max=min(1.0, stimulation.u_max)), dt=reference.dt)
     sup.reset()
-    timer = LoopTimer(dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
+    timer = LoopTimer(reference.dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
     _prepare(controller, fallback, rig, estimator, reference)
     rec = _Recorder(n_steps, log, taps)
     session = _Session(
-        rig, estimator, controller, fallback, reference, stimulation, sup, timer, opts, rec, t_offset, on_sample
+        rig, estimator, (controller, fallback), reference, stimulation, sup, timer, opts, rec, t_offset, on_sample
     )
     stop_reason, completed = "completed", False
-    old_handler = None
-    # a paced loop runs with the cyclic garbage collector off: a full collection of this process's objects
-    # takes tens of milliseconds, several missed deadlines (so no collection here either: a network rig is
-    # already streaming); reference counting still frees everything the loop allocates
-    gc_paused = (opts.realtime or opts.sync_to_rig) and gc.isenabled()
+    state = _ProcessState(opts)
     try:  # everything that changes process state is undone in the finally, even a SIGTERM right here
-        if opts.handle_signals and threading.current_thread() is threading.main_thread():
-            old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
-        if gc_paused:
-            gc.disable()
+        state.change()
         session.run(n_steps)
         completed = True
-    except RigFault as err:  # the rig's own fault (a stimulator error): logged as what it is
-        stop_reason = f"stopped: rig fault: {err.detail}"
-        sup.event(rec.n, t_offset + rec.n * dt, err.kind, err.detail + "; stimulation off, session stopped")
-    except SessionAbort as err:
-        stop_reason = f"stopped by the supervisor: {err}"
-    except EmergencyStop as err:
-        stop_reason = f"emergency stop: {err}"
-        sup.event(rec.n, t_offset + rec.n * dt, "emergency_stop", str(err))
-        raise
-    except KeyboardInterrupt:
-        stop_reason = "emergency stop: keyboard interrupt"
-        sup.event(rec.n, t_offset + rec.n * dt, "emergency_stop", "keyboard interrupt (Ctrl-C)")
-        raise
     except BaseException as err:
-        stop_reason = f"error: {type(err).__name__}: {err}"
-        sup.event(rec.n, t_offset + rec.n * dt, "error", stop_reason)
-        raise
+        stop_reason, quiet = _stopped(err, sup, rec.n, session.t_now())
+        if not quiet:
+            raise
     finally:
         try:
             rig.stop_stimulation()
-            _collect_rig_events(rig, sup, rec.n, t_offset + rec.n * dt)  # e.g. whether the stop was acknowledged
-            session.source_events(rec.n, t_offset + rec.n * dt)
+            session.rig_events(rec.n, session.t_now())  # e.g. whether the stop was acknowledged
+            session.source_events(rec.n, session.t_now())
         finally:
-            if gc_paused:
-                gc.enable()
-            if old_handler is not None:
-                signal.signal(signal.SIGTERM, old_handler)
+            state.restore()
             timing = timer.summary()
             rec.events(sup.events)
             rec.close_taps()
             if log is not None:
                 log.close({"stop_reason": stop_reason, "completed": completed, "samples": rec.n, "timing": timing})
     return SessionRecord(rec.series(), list(sup.events), completed, stop_reason, timing)
-
-
-def _row(
-    t: float,
-    r: Reading,
-    x: np.ndarray,
-    u_cmd: float,
-    u: float,
-    current_mA: float,
-    step_time: float,
-    info: StepInfo,
-    late: float,
-    latency: float,
-    reference: ReferenceTrajectory,
-    k: int,
-    truth: np.ndarray | None,
-    d_est: float,
-    mu_est: float,
-) -> dict[str, float]:
-    """One sample's values by :class:`TimeSeries` field name."""
-    nan = math.nan
-    return {
-        "t": t,
-        "theta": r.angle_rad,
-        "theta_true": truth[0] if truth is not None else nan,
-        "theta_ref": reference.theta[k] if reference.active[k] else nan,
-        "omega_est": x[1],
-        "a_est": x[2],
-        "a_true": truth[2] if truth is not None else nan,
-        "mu_true": truth[3] if truth is not None else nan,
-        "u_cmd": u_cmd,
-        "u": u,
-        "current_mA": current_mA,
-        "torque": r.torque_Nm,
-        "step_time": step_time,
-        "cost": info.J,
-        "iterations": float(info.iterations),
-        "lateness": late,
-        "latency": latency,
-        "d_est": d_est,
-        "mu_est": mu_est,
-    }
-
-
-def _collect_rig_events(rig: Rig, sup: Supervisor, k: int, t: float) -> None:
-    """Copy the events a rig reports in its ``events`` list (e.g. malformed datagrams) to the supervisor."""
-    rig_events = getattr(rig, "events", None)
-    while rig_events:
-        e = rig_events.pop(0)
-        sup.event(k, t, f"rig_{e.get('kind', 'event')}", str(e.get("detail", "")))

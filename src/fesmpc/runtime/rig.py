@@ -1,38 +1,111 @@
-"""Rigs: what the session loop reads sensors from and sends stimulation to."""
+"""Rigs: what the session loop reads sensors from and sends stimulation to.
+
+:class:`Rig` is the whole role, every method the loop calls; :class:`RigBase` supplies what a rig without
+the optional parts does (no compiled code to load, no simulated state, no hard limit of its own, incidents
+kept in :attr:`RigBase.events`). The rigs: the in-process simulated leg (:class:`SimulatedRig`), a network rig
+(:class:`~fesmpc.runtime.udp.UdpRig`) and hardware (:class:`~fesmpc.runtime.hardware.HardwareRig`).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..plant import Reading, SimulatedLeg
 
-__all__ = ["Rig", "SimulatedRig"]
+__all__ = ["Rig", "RigBase", "SimulatedRig"]
 
 
 @runtime_checkable
 class Rig(Protocol):
     """A leg-extension rig: sensors in, stimulation out.
 
-    ``read()`` returns the sample of the current period, ``write(u)`` sends normalised stimulation for the
-    next one, ``stop_stimulation()`` sets the stimulation to zero at once, ``close()`` releases the rig
-    (stimulation off). ``true_state()`` returns ``[theta, omega, a, mu]`` for a simulation, None for hardware.
+    Attributes
+    ----------
+    u_max : float
+        Largest normalised stimulation the rig itself accepts [-] (its own hard limit, 1 where it has none);
+        the session's supervisor limits the command to the stricter of this and the participant's limit.
     """
 
-    def read(self) -> Reading: ...
+    u_max: float
 
-    def write(self, u: float) -> None: ...
+    def read(self) -> Reading:
+        """The sample of the current period."""
+        ...
 
-    def stop_stimulation(self) -> None: ...
+    def write(self, u: float, current_mA: float) -> None:
+        """Send the stimulation for the next period: normalised ``u`` [-] and the current it stands for
+        through the participant's conversion [mA] (0 when ``u`` is 0)."""
+        ...
 
-    def close(self) -> None: ...
+    def delivered_mA(self) -> float:
+        """The stimulation current in force as the rig last confirmed it [mA]: what the stimulator
+        acknowledged (quantised by the device), what a network rig reported applying, or, for a simulation
+        with no device between the command and the muscle, the current last written."""
+        ...
 
-    def true_state(self) -> np.ndarray | None: ...
+    def stop_stimulation(self) -> None:
+        """Stimulation to zero at once (on hardware: the stop command; the session is over)."""
+        ...
+
+    def pause(self) -> None:
+        """Stimulation to zero between two phases of a sequence, the rig kept ready for the next one (on
+        hardware: zero current, acknowledged; if it is not, the rig is stopped)."""
+        ...
+
+    def close(self) -> None:
+        """Release the rig (stimulation off)."""
+        ...
+
+    def true_state(self) -> np.ndarray | None:
+        """``[theta, omega, a, mu]`` of a simulation, None for a person."""
+        ...
+
+    def warmup(self) -> None:
+        """Load compiled code before a real-time run (a no-op where there is none)."""
+        ...
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        """The incidents since the last call (``kind``, ``detail``), for the session's log."""
+        ...
 
 
-class SimulatedRig:
+class RigBase:
+    """What a :class:`Rig` without the optional parts does; a rig subclasses it and writes the rest.
+
+    Attributes
+    ----------
+    u_max : float
+        No hard limit of the rig's own (1).
+    events : list of dict
+        Incidents not drained yet (``kind``, ``detail``, more keys allowed).
+    """
+
+    u_max: float = 1.0
+
+    def __init__(self) -> None:
+        self.events: list[dict[str, Any]] = []
+
+    def true_state(self) -> np.ndarray | None:
+        """None: a person has no simulated state."""
+        return None
+
+    def warmup(self) -> None:
+        """Nothing to load."""
+
+    def pause(self) -> None:
+        """Between phases, a rig whose stop does not end it just stops (see :meth:`Rig.pause`)."""
+        self.stop_stimulation()
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        """The incidents in :attr:`events`, which is emptied."""
+        out, self.events[:] = list(self.events), []
+        return out
+
+
+class SimulatedRig(RigBase):
     """The in-process simulated leg as a rig (each ``write`` advances the simulation by one period).
 
     Parameters
@@ -46,22 +119,38 @@ class SimulatedRig:
     """
 
     def __init__(self, leg: SimulatedLeg, stimulus: Callable[[float], float] | None = None) -> None:
+        super().__init__()
         self.leg = leg
         self.stimulus = stimulus
         self.stimulating = False
+        self._current_mA = 0.0
 
     def read(self) -> Reading:
         """Sensor reading now."""
         return self.leg.read()
 
-    def write(self, u: float) -> None:
-        """Apply ``u`` for one control period."""
+    def write(self, u: float, current_mA: float) -> None:
+        """Apply ``u`` for one control period.
+
+        Parameters
+        ----------
+        u : float
+            Normalised stimulation [-].
+        current_mA : float
+            The current it stands for [mA] (what the simulated muscle is delivered: no device in between).
+        """
         self.stimulating = u > 0.0
+        self._current_mA = current_mA
         self.leg.write(u if self.stimulus is None else self.stimulus(u))
+
+    def delivered_mA(self) -> float:
+        """The current last written [mA]: a simulation delivers what it was sent."""
+        return self._current_mA
 
     def stop_stimulation(self) -> None:
         """Stimulation off (the simulation does not advance)."""
         self.stimulating = False
+        self._current_mA = 0.0
 
     def close(self) -> None:
         """Stimulation off."""

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..control.defaults import DT_S
 from ..errors import InputError
 from ..priority import request_realtime
 from .clock import sleep_until_ns
@@ -179,7 +180,7 @@ class RigSimServer:
         host: str = "127.0.0.1",
         port: int = 0,
         plant_kind: str = "exact",
-        dt: float = 0.01,
+        dt: float = DT_S,
         watchdog_s: float = 0.1,
         seed: int = 0,
         m_load: float = 0.0,
@@ -555,7 +556,7 @@ def _argument_parser() -> argparse.ArgumentParser:
     ap.add_argument("--participant", default="P1", help="built-in participant or a participant file")
     ap.add_argument("--plant", choices=("exact", "virtual"), default="exact")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--dt", type=float, default=0.01, help="tick period [s] (default %(default)s)")
+    ap.add_argument("--dt", type=float, default=DT_S, help="tick period [s] (default %(default)s)")
     ap.add_argument(
         "--watchdog-s",
         type=float,

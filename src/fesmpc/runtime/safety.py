@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..control.defaults import DT_S
 from ..errors import InputError
 from ..plant import Reading
 
@@ -122,7 +123,7 @@ class Supervisor:
     """
 
     config: SupervisorConfig = field(default_factory=SupervisorConfig)
-    dt: float = 0.01
+    dt: float = DT_S
     events: list[Event] = field(default_factory=list)
 
     def __post_init__(self) -> None:

@@ -16,12 +16,13 @@ import select
 import socket
 import time
 from collections import deque
-from typing import Any
 
 import numpy as np
 
+from ..control.defaults import DT_S
 from ..errors import FesmpcError, InputError
 from ..plant import Reading
+from .rig import RigBase
 from .wire import (
     _U32,
     CommandFlag,
@@ -51,7 +52,7 @@ class RigConnectionError(FesmpcError, ConnectionError):
 _SPIN_LEAD_S = 1e-4  # UdpRig.read starts spinning this long before a sample's earliest expected arrival [s]
 
 
-class UdpRig:
+class UdpRig(RigBase):
     """The rig at ``udp://HOST:PORT`` as a :class:`~fesmpc.runtime.rig.Rig` of the session loop.
 
     Parameters
@@ -91,7 +92,7 @@ class UdpRig:
         *,
         timeout_s: float = 0.05,
         read_timeout_s: float = 0.005,
-        dt: float = 0.01,
+        dt: float = DT_S,
         watchdog_s: float = 0.0,
         attempts: int = 3,
         connect: bool = True,
@@ -99,6 +100,7 @@ class UdpRig:
         max_events: int = 1000,
         spin_s: float = 0.0008,
     ) -> None:
+        super().__init__()
         self.host, self.port = _rig_address(address)
         for name, v in (
             ("timeout_s", timeout_s),
@@ -111,7 +113,7 @@ class UdpRig:
                 raise InputError(f"`{name}` must be finite and >= 0, got {v!r}")
         if timeout_s <= 0 or attempts < 1:
             raise InputError("`timeout_s` must be > 0 and `attempts` >= 1")
-        half = 0.5 * (dt if dt > 0 else 0.01)
+        half = 0.5 * (dt if dt > 0 else DT_S)
         if not spin_s < half:
             raise InputError(f"`spin_s` must be in [0, dt/2) = [0, {half:g}) s, got {spin_s!r}")
         self.timeout_s = float(timeout_s)
@@ -121,9 +123,8 @@ class UdpRig:
         self.attempts = int(attempts)
         self.max_events = int(max_events)
         self.spin_s = float(spin_s)
-        #: Incidents for the controller's log: dicts with ``kind``, ``detail``, ``t`` (``time.monotonic()``
-        #: [s]) and ``sample`` (the newest sample index, -1 before any).
-        self.events: list[dict[str, Any]] = []
+        # self.events (RigBase): incidents for the controller's log, dicts with ``kind``, ``detail``, ``t``
+        # (``time.monotonic()`` [s]) and ``sample`` (the newest sample index, -1 before any)
         #: The last SENSOR messages received (when ``keep_sensors`` > 0), oldest first.
         self.sensors: deque[Sensor] = deque(maxlen=max(0, int(keep_sensors)))
         self.dt = math.nan
@@ -147,6 +148,7 @@ class UdpRig:
         self._ring_cmd_seq = np.zeros(256, dtype=np.int64)  # seq -> sample it answered
         self._ring_cmd_sample = np.full(256, -1, dtype=np.int64)
         self._ring_answered = np.full(256, -1, dtype=np.int64)  # sample -> answered at all
+        self._ring_cmd_mA = np.zeros(256)  # seq -> the current the command stands for [mA]
         self._c: dict[str, int] = dict.fromkeys(
             (
                 "received",
@@ -345,7 +347,7 @@ class UdpRig:
                 )
         return Reading(s.t_s, s.angle_rad, s.torque_Nm, self._newest_index, fresh)
 
-    def write(self, u: float) -> None:
+    def write(self, u: float, current_mA: float = math.nan) -> None:
         """Send stimulation ``u`` (normalised, finite, in [0, min(1, u_max)]) answering the last sample read.
         ValueError for an invalid ``u``; network trouble is counted, not raised (the rig's watchdog acts).
 
@@ -353,6 +355,9 @@ class UdpRig:
         ----------
         u : float
             Stimulation [normalised, in [0, min(1, u_max)]].
+        current_mA : float
+            The current ``u`` stands for [mA] (kept to report what the rig applied: :meth:`delivered_mA`; NaN
+            where the caller does not say).
         """
         u = float(u)
         if not (math.isfinite(u) and 0.0 <= u <= 1.0):
@@ -368,10 +373,21 @@ class UdpRig:
         i = seq & 255
         self._ring_cmd_seq[i] = seq
         self._ring_cmd_sample[i] = sample
+        self._ring_cmd_mA[i] = current_mA
         self._ring_answered[sample & 255] = sample
         self.last_command_seq = seq
         self._c["commands_sent"] += 1
         self._send(encode_command(seq, sample & _U32, u))
+
+    def delivered_mA(self) -> float:
+        """The current of the command the rig reported applying over the interval that ended at its newest
+        sample [mA]: 0 where it applied none (its watchdog, a rejected command, no command yet), NaN where
+        that command is too old to be known here."""
+        s = self._newest
+        if s is None or s.cmd_seq == 0 or s.watchdog_tripped or s.rejected:
+            return 0.0
+        i = s.cmd_seq & 255
+        return float(self._ring_cmd_mA[i]) if self._ring_cmd_seq[i] == s.cmd_seq else math.nan
 
     def heartbeat(self) -> None:
         """Keep the session alive without commanding (sent by :meth:`read` when nothing else was sent for
@@ -389,10 +405,6 @@ class UdpRig:
             self._send_stop(release=True)
         self.connected = False
         self._close_socket()
-
-    def true_state(self) -> None:
-        """None: a rig reports measurements only."""
-        return None
 
     # -- state of the rig
     @property

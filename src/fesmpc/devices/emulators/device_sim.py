@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ...control.defaults import DT_S
 from ...errors import InputError
 from ...model import Participant, load_participant
 from ...plant import SimulatedLeg, make_plant
@@ -65,7 +66,7 @@ class DeviceSim:
         stimulator: str = "rehastim2",
         plant: str = "exact",
         seed: int = 0,
-        dt: float = 0.01,
+        dt: float = DT_S,
         counts_per_rev: int = 4000,
         encoder_rate_hz: float = 500.0,
         faults: Sequence[FaultSpec] = (),
