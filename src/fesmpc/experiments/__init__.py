@@ -1,6 +1,5 @@
-"""The chapter's protocols, running them, and reproducing the chapter's experiments."""
+"""The chapter's protocols and running them: one configuration (:mod:`~fesmpc.experiments.config`), the
+protocols as data, one phase runner, and the trials. Import from the submodules (``fesmpc.experiments.run``
+...): importing this package loads none of them."""
 
-from .protocols import Protocol, ProtocolFileError, builtin_protocols, load_protocol
-from .run import RunConfig, run, run_protocol
-
-__all__ = ["Protocol", "ProtocolFileError", "builtin_protocols", "load_protocol", "RunConfig", "run", "run_protocol"]
+__all__: list[str] = []

@@ -38,6 +38,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
+from ..control.defaults import DT_S
 from ..errors import InputError
 from ..model import Participant
 from ..model.validation import StrictModel, validated
@@ -256,7 +257,7 @@ class IdentificationProtocol:
         """
         return [p.currents_mA(participant, dt) for p in self.phases]
 
-    def check_for(self, participant: Participant, dt: float = 0.01) -> None:
+    def check_for(self, participant: Participant, dt: float = DT_S) -> None:
         """Raise :class:`~fesmpc.errors.InputError` naming the phase if a current exceeds the participant's
         limit ``I_max_mA`` (a protocol never sends more; nothing is clipped).
 

@@ -13,11 +13,14 @@ import numpy as np
 
 from .._version import __version__
 from ..model import Participant, load_participant
+from .config import RunConfig
+from .idprotocols import IdentificationProtocol
+from .protocols import Protocol
 
 __all__ = ["leg_participant", "provenance", "common_metadata"]
 
 
-def leg_participant(cfg: Any, part: Participant) -> Participant:
+def leg_participant(cfg: RunConfig, part: Participant) -> Participant:
     """Whose leg the simulation is: ``cfg.plant_participant`` (loaded if a name or file), else ``part``.
 
     Parameters
@@ -33,7 +36,7 @@ def leg_participant(cfg: Any, part: Participant) -> Participant:
     return p if isinstance(p, Participant) else load_participant(p)
 
 
-def common_metadata(cfg: Any, part: Participant, protocol: Any) -> dict[str, Any]:
+def common_metadata(cfg: RunConfig, part: Participant, protocol: Protocol | IdentificationProtocol) -> dict[str, Any]:
     """The metadata every trial has: participant, protocol, plant or rig, whose leg, seed, fatigue in the
     plant, stimulation settings, and :func:`provenance`.
 
@@ -52,10 +55,10 @@ def common_metadata(cfg: Any, part: Participant, protocol: Any) -> dict[str, Any
         "participant_source": part.source,
         "protocol": protocol.name,
         "protocol_source": protocol.source,
-        "plant": cfg.plant if cfg.rig is None else "rig",
+        "plant": "rig" if cfg.on_rig else cfg.plant,
         "plant_participant": (leg.name if isinstance(leg, Participant) else leg) or part.name,
-        "rig": cfg.rig or "in-process simulated leg",
-        "realtime": bool(cfg.realtime or cfg.rig),
+        "rig": str(cfg.rig_choice),
+        "realtime": cfg.realtime or cfg.on_rig,
         "seed": cfg.seed,
         "fatigue_in_plant": protocol.fatigue,
         "stimulation": asdict(part.stimulation),

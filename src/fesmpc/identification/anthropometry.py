@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from ..errors import InputError
 
-__all__ = ["SegmentInputs", "winter_segment", "WINTER_LEG_FOOT"]
+__all__ = ["SegmentInputs", "winter_segment", "segment_inputs", "WINTER_LEG_FOOT"]
 
 #: Winter (2009) Table 4.1, leg and foot: (mass / body mass, centre of mass / length from the knee,
 #: radius of gyration about the knee / length).
@@ -83,3 +83,38 @@ def winter_segment(body_mass_kg: float, shank_length_m: float) -> SegmentInputs:
             f"a segment outside what the fit accepts ({err}); measure the segment and give it directly "
             "(--mass-kg, --com-m, --inertia-kgm2)"
         ) from None
+
+
+def segment_inputs(
+    mass_kg: float | None = None,
+    com_m: float | None = None,
+    inertia_kgm2: float | None = None,
+    body_mass_kg: float | None = None,
+    shank_length_m: float | None = None,
+) -> SegmentInputs | None:
+    """The segment inputs of a fit, given directly (all three) or from Winter's table (both), or None (the
+    template's); either way, not both, and never half of one.
+
+    Parameters
+    ----------
+    mass_kg, com_m, inertia_kgm2 : float, optional
+        Shank-foot mass [kg], knee axis to its centre of mass [m], inertia about the knee [kg m^2].
+    body_mass_kg, shank_length_m : float, optional
+        Body mass [kg] and knee to medial malleolus [m], for Winter's table.
+    """
+    direct = (mass_kg, com_m, inertia_kgm2)
+    table = (body_mass_kg, shank_length_m)
+    if any(v is not None for v in direct) and any(v is not None for v in table):
+        raise InputError(
+            "give the segment either directly (--mass-kg, --com-m, --inertia-kgm2) or from the "
+            "anthropometric table (--body-mass-kg, --shank-length-m), not both"
+        )
+    if any(v is not None for v in direct):
+        if mass_kg is None or com_m is None or inertia_kgm2 is None:
+            raise InputError("--mass-kg, --com-m and --inertia-kgm2 go together (all three are needed)")
+        return SegmentInputs(mass_kg, com_m, inertia_kgm2, source="given on the command line")
+    if any(v is not None for v in table):
+        if body_mass_kg is None or shank_length_m is None:
+            raise InputError("--body-mass-kg and --shank-length-m go together (Winter's table needs both)")
+        return winter_segment(body_mass_kg, shank_length_m)
+    return None

@@ -11,16 +11,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
 from pathlib import Path
 
 from ..errors import InputError
-from ..experiments.idprotocols import TESTS
-from ..experiments.idrun import Operator, check_rig, run_identification
+from ..experiments.config import RunConfig
+from ..experiments.idprotocols import TESTS, IdentificationProtocol
+from ..experiments.idrun import check_identification, run_identification
+from ..experiments.operator import Operator, top_currents
 from ..experiments.protocols import load_protocol
-from ..experiments.run import RunConfig
-from ..model import load_participant
-from ..results import TrialResult, prepare_output_dir
+from ..model import Participant, load_participant
+from ..results import TrialResult, check_output_dir, prepare_output_dir
 
 __all__ = ["BATTERY", "collect"]
 
@@ -58,8 +58,9 @@ def collect(
         Which tests, in the battery's order (default all six).
     rest_s : float
         Rest between tests on a rig [s] (on the simulated leg each test starts rested).
-    operator : callable, optional
-        Asked before each phase on a rig (see :func:`~fesmpc.experiments.idrun.run_identification`).
+    operator : Operator, optional
+        On a rig: confirms the largest current of all the tests once, after every check, then sets the arm up
+        before each phase (see :mod:`~fesmpc.experiments.operator`).
     overwrite : bool
         Allow a non-empty ``out``.
     progress : callable, optional
@@ -72,22 +73,27 @@ def collect(
         raise InputError(f"unknown identification test(s) {', '.join(unknown)} (allowed: {', '.join(TESTS)})")
     if not 0 <= rest_s <= 3600:
         raise InputError(f"`rest_s` must be in [0, 3600] s, got {rest_s!r}")
-    part = load_participant(cfg.participant)
+    part = cfg.participant if isinstance(cfg.participant, Participant) else load_participant(cfg.participant)
     order = [t for t in TESTS if t in tests]
-    protocols = {t: load_protocol(BATTERY[t]) for t in order}
-    for proto in protocols.values():
-        proto.check_for(part)  # every test's currents within the limit before anything is stimulated
-    check_rig(cfg, list(protocols.values()), part)  # and what the rig can do, before the first test
-    if cfg.rig is not None and operator is None:
-        raise InputError(
-            "the battery on a rig needs the experimenter: give an operator (the command line asks before each phase)"
-        )
+    protocols: dict[str, IdentificationProtocol] = {}
+    for t in order:
+        proto = load_protocol(BATTERY[t])
+        assert isinstance(proto, IdentificationProtocol)  # the battery's built-ins are identification tests
+        protocols[t] = proto
+    # every test's currents within the limits and what the rig can do, before the first test
+    check_identification(cfg, list(protocols.values()), part, operator)
+    check_output_dir(out, overwrite=overwrite)
+    if cfg.on_rig:
+        assert operator is not None  # check_identification refuses a rig without an experimenter
+        operator.confirm_currents(part, top_currents(part, list(protocols.values())))  # the person last
     root = prepare_output_dir(out, overwrite=overwrite)
     results: dict[str, TrialResult] = {}
     for k, test in enumerate(order):
-        if k and cfg.rig is not None and rest_s:
+        if k and cfg.on_rig and rest_s:
             sleep(rest_s)
-        result = run_identification(replace(cfg, protocol=BATTERY[test]), part, protocols[test], operator)
+        result = run_identification(
+            cfg.replace(protocol=BATTERY[test]), part, protocols[test], operator, confirmed=True
+        )
         result.save(root / test, overwrite=True)
         results[test] = result
         if progress is not None:
