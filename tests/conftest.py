@@ -1,5 +1,5 @@
 import copy
-import inspect
+import dataclasses
 import signal
 import zlib
 from collections.abc import Callable
@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fesmpc.experiments.run import run_protocol
+from fesmpc.experiments.run import RunConfig, run_protocol
 from fesmpc.model import KneeModel, load_participant
 from fesmpc.results import TrialResult
 
@@ -56,22 +56,21 @@ def shared_run() -> Callable[..., TrialResult]:
     The simulations are deterministic (fixed step, fixed iteration count, seeded virtual participants, no
     wall-clock in the loop), so a second run with the same arguments gives the same bits: tests that only
     assert on a trial's result share one run (each gets its own deep copy, free to modify). The arguments are
-    keyed with run_protocol's defaults filled in, so ``("regulation", "P1")`` and ``("regulation", "P1",
-    plant="exact", seed=0)`` are one trial; protocols and participants are named (built-in names or paths).
-    Not for a test that checks that two runs agree: that one must run twice.
+    keyed by the :class:`~fesmpc.experiments.config.RunConfig` they make (every option, defaults filled in),
+    so ``("regulation", "P1")`` and ``("regulation", "P1", plant="exact", seed=0)`` are one trial; protocols
+    and participants are named (built-in names or paths). Not for a test that checks that two runs agree: that
+    one must run twice.
     """
-    signature = inspect.signature(run_protocol)
     runs: dict[tuple[tuple[str, Any], ...], TrialResult] = {}
 
-    def run(*args: Any, **kwargs: Any) -> TrialResult:
-        bound = signature.bind(*args, **kwargs)
-        bound.apply_defaults()
-        key = tuple(bound.arguments.items())
+    def run(protocol: str, participant: str, **options: Any) -> TrialResult:
+        cfg = RunConfig(protocol=protocol, participant=participant, **options)
+        key = tuple((f.name, getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.init)
         for name, value in key:
             if not isinstance(value, (str, int, float, bool, type(None))):
                 raise TypeError(f"shared_run keys on named arguments only; {name} is a {type(value).__name__}")
         if key not in runs:
-            runs[key] = run_protocol(*bound.args, **bound.kwargs)
+            runs[key] = run_protocol(protocol, participant, **options)
         return copy.deepcopy(runs[key])
 
     return run

@@ -120,3 +120,102 @@ def test_an_internal_error_is_a_crash_not_bad_input(monkeypatch, capsys):
 def test_bad_settings_are_bad_input(capsys):
     assert cli.main(["run", "regulation", "--iterations", "0"]) == 2
     assert "`iterations` must be an integer in [1, 1000], got 0" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------ the person last
+RIG_FILE = (
+    '[stimulator]\ndevice = "rehastim2"\nport = "/dev/fesmpc-never-opened"\nchannel = 1\npulse_width_us = 300\n'
+    'frequency_hz = 33\n[angle]\ndevice = "serial-encoder"\nport = "/dev/fesmpc-never-opened-too"\n'
+    "counts_per_rev = 4000\n[torque]\ndevice = \"serial-encoder\"\nNm_per_count = 0.01\n"
+)
+
+
+class _Terminal:
+    """A terminal at which an experimenter would type ``answer``; remembers every prompt it was shown."""
+
+    def __init__(self, monkeypatch, answer: str) -> None:
+        self.prompts: list[str] = []
+        self.answer = answer
+        monkeypatch.setattr(sys.stdin, "isatty", lambda: True)
+        monkeypatch.setattr("builtins.input", self.ask)
+
+    def ask(self, prompt: str = "") -> str:
+        self.prompts.append(prompt)
+        return self.answer
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["run", "id-pendulum", "--monitor", "0"], "live monitor does not show identification tests"),
+        (["run", "id-pendulum", "--log", "x.jsonl"], "crash-safe session log"),
+        (["collect-id", "--rest-s", "-5", "--out", "battery"], "`rest_s` must be in [0, 3600] s"),
+        (["collect-id", "--out", "busy"], "exists and is not empty"),
+    ],
+)
+def test_the_experimenter_is_asked_only_after_every_check(tmp_path, monkeypatch, capsys, args, message):
+    """Identification tests on a rig have the experimenter confirm the largest current: that comes after
+    every option, file and folder is checked, so nobody confirms a current for a run that is then refused."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "rig.toml").write_text(RIG_FILE)
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "keep").write_text("x")
+    terminal = _Terminal(monkeypatch, answer="0")
+    assert cli.main([*args, "--participant", "P1", "--rig", "rig.toml"]) == 2
+    assert message in capsys.readouterr().err
+    assert terminal.prompts == []  # refused before anyone was asked
+
+
+def test_with_every_check_passed_the_experimenter_confirms_before_anything_opens(tmp_path, monkeypatch, capsys):
+    """The control of the test above: the same command with good options asks for the current, and a wrong
+    answer stops it before the rig (whose ports do not exist) is opened."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "rig.toml").write_text(RIG_FILE)
+    terminal = _Terminal(monkeypatch, answer="0")
+    assert cli.main(["collect-id", "--participant", "P1", "--rig", "rig.toml", "--out", "battery"]) == 2
+    err = capsys.readouterr().err
+    assert "not confirmed (typed '0'); nothing was stimulated" in err and "device error" not in err
+    assert len(terminal.prompts) == 1 and "Type 70 to confirm" in terminal.prompts[0]  # P1's limit
+    assert not (tmp_path / "battery").exists()
+
+
+def test_every_option_of_a_trial_is_on_the_command_line_with_its_one_help_text():
+    """``fesmpc run`` offers each field of RunConfig and SessionJob, with the help text declared there."""
+    import argparse
+    import dataclasses
+
+    from fesmpc.experiments.config import RunConfig
+    from fesmpc.options import options_of
+    from fesmpc.workflows.session import SessionJob
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    run_parser = sub.choices["run"]
+    by_dest = {a.dest: a for a in run_parser._actions}
+    for config in (RunConfig, SessionJob):
+        for f, opt in options_of(config):
+            assert f.name in by_dest, f.name
+            assert by_dest[f.name].help.startswith(opt.help), f.name
+    assert {f.name for f in dataclasses.fields(RunConfig) if f.init} <= set(by_dest)
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("step", "steepest", r"`step` must be one of adaptive, bb, newton, got 'steepest'"),
+        ("terminal", "moving", r"`terminal` must be one of fixed, per_reference, got 'moving'"),
+        ("velocity_filter_s", 0.0, r"`velocity_filter_s` must be None or a time constant in \(0, 1\] s"),
+        ("velocity_filter_s", float("nan"), r"`velocity_filter_s` must be None"),
+    ],
+)
+def test_the_options_that_were_not_checked_are(field, value, message):
+    from fesmpc.experiments.config import RunConfig
+    from fesmpc.experiments.run import run_protocol
+    from fesmpc.errors import InputError
+
+    with pytest.raises(InputError, match=message):
+        RunConfig(**{field: value})
+    with pytest.raises(InputError, match=message):  # run_protocol passes its keywords through
+        run_protocol("regulation", "P1", **{field: value})
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        run_protocol("regulation", "P1", iteration=3)

@@ -103,6 +103,12 @@ def test_regulation_matches_the_in_process_leg(sim, device, tmp_path, shared_run
     log = read_log(tmp_path / "s.jsonl")
     assert log.complete and log.metadata["rig_devices"]["stimulation_period_s"] > 0.02
     assert not sim.stim.stimulating and sim.stim.stop_acked  # the stop was sent and acknowledged
+    # the log holds the current the device acknowledged (whole device steps) beside the one requested
+    step = log.metadata["rig_devices"]["current_step_mA"]
+    delivered, requested = log.series.current_mA, log.series.current_req_mA
+    assert np.all(np.isfinite(delivered)) and np.allclose(delivered / step, np.round(delivered / step))
+    assert np.any(~np.isclose(requested / step, np.round(requested / step)))  # what was asked is not rounded
+    assert 0.0 < delivered.max() <= requested.max()
 
 
 def _fault_session(sim: DeviceSim, tmp_path: Path, kind: str, **kw) -> tuple[dict, float, list]:

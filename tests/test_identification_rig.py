@@ -38,6 +38,20 @@ current_mA = [[0.5, 30.0], [1.5, 0.0]]
 """
 
 
+class Experimenter:
+    """An experimenter who confirms what is shown and sets every phase up at once, noting both."""
+
+    def __init__(self) -> None:
+        self.confirmed: list[dict[str, float]] = []
+        self.asked: list[int] = []
+
+    def confirm_currents(self, participant, tops_mA):
+        self.confirmed.append(dict(tops_mA))
+
+    def set_up(self, index, phase):
+        self.asked.append(index)
+
+
 @pytest.fixture
 def sim(tmp_path):
     with DeviceSim(load_participant("P1"), stimulator="rehastim2") as s:
@@ -55,20 +69,21 @@ def test_a_free_leg_test_runs_on_the_rig_with_currents_below_the_threshold(sim, 
             seen.append(float(sim.stim.current_mA[0]) if sim.stim.stimulating else 0.0)
             time.sleep(0.002)
 
-    asked: list[int] = []
+    experimenter = Experimenter()
     watcher = threading.Thread(target=watch)
     watcher.start()
     try:
         result = run(
             RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "rig.toml")),
-            operator=lambda i, phase: asked.append(i),
+            operator=experimenter,
         )
     finally:
         done.set()
         watcher.join()
     assert result.metadata["stop_reason"] == "completed"
     assert result.metadata["plant"] == "rig" and result.metadata["controller"] == "open-loop"
-    assert asked == [0, 1]  # the experimenter was asked before each phase (each on its own stimulator session)
+    assert experimenter.confirmed == [{"id-short-dynamic": 40.0}]  # the largest current, confirmed first
+    assert experimenter.asked == [0, 1]  # the experimenter was asked before each phase
     phases = result.metadata["identification"]["phases"]
     assert [(p["start_s"], p["end_s"]) for p in phases] == [(0.0, 3.0), (3.0, 4.5)]
     assert np.any(np.isclose(result.series.current_mA[result.series.t >= 3.0], 30.0))
@@ -85,13 +100,14 @@ def test_a_free_leg_test_runs_on_the_rig_with_currents_below_the_threshold(sim, 
 
 def test_a_locked_test_needs_the_rigs_torque_channel(sim, tmp_path):
     (tmp_path / "locked.toml").write_text(LOCKED)
-    asked: list[int] = []
+    experimenter = Experimenter()
     with pytest.raises(InputError, match=r"torque"):
         run(
             RunConfig(protocol=str(tmp_path / "locked.toml"), participant="P1", rig=str(tmp_path / "rig.toml")),
-            operator=lambda i, phase: asked.append(i),
+            operator=experimenter,
         )
-    assert not sim.stim.stimulating and asked == []  # refused before the experimenter was asked anything
+    # refused before the experimenter was asked anything
+    assert not sim.stim.stimulating and experimenter.asked == [] and experimenter.confirmed == []
 
 
 def test_a_rig_without_an_operator_or_above_its_limit_is_refused(sim, tmp_path):
@@ -104,7 +120,7 @@ def test_a_rig_without_an_operator_or_above_its_limit_is_refused(sim, tmp_path):
     with pytest.raises(InputError, match=r"40 mA, above rig file .* limit 30 mA"):
         run(
             RunConfig(protocol=str(tmp_path / "free.toml"), participant="P1", rig=str(tmp_path / "low.toml")),
-            operator=lambda i, phase: None,
+            operator=Experimenter(),
         )
     assert not sim.stim.stimulating
 
@@ -133,3 +149,33 @@ def test_the_command_line_needs_an_experimenter_at_a_terminal(sim, tmp_path, cap
     (tmp_path / "free.toml").write_text(FREE)
     rc = cli.main(["run", str(tmp_path / "free.toml"), "--participant", "P1", "--rig", str(tmp_path / "rig.toml")])
     assert rc == 2 and "run them from a terminal" in capsys.readouterr().err
+
+
+CONSTANT_21 = """
+name = "id-constant-21"
+test = "dynamic"
+[[phase]]
+setup = "free"
+duration_s = 2.5
+current_mA = [[0.5, 21.0], [2.0, 0.0]]
+"""
+
+
+def test_the_series_records_the_current_the_stimulator_acknowledged_beside_the_requested_one(sim, tmp_path):
+    """21 mA requested of the RehaStim 2, whose steps are 2 mA: the device gets 20 mA (rounded down, never
+    up), and that is what the series records as delivered, with the 21 mA requested beside it; the fit of an
+    identification test sees what the muscle was given."""
+    (tmp_path / "c21.toml").write_text(CONSTANT_21)
+    result = run(
+        RunConfig(protocol=str(tmp_path / "c21.toml"), participant="P1", rig=str(tmp_path / "rig.toml")),
+        operator=Experimenter(),
+    )
+    assert result.metadata["stop_reason"] == "completed"
+    s = result.series
+    on = (s.t >= 1.0) & (s.t < 1.9)  # well inside the 21 mA step (the acknowledgement lags a sample or two)
+    assert np.allclose(s.current_req_mA[on], 21.0)
+    assert np.all(s.current_mA[on] == 20.0)
+    assert np.all(s.current_mA <= np.nan_to_num(s.current_req_mA, nan=0.0) + 1e-9)  # never more than asked
+    off = s.t >= 2.2
+    assert np.all(s.current_mA[off] == 0.0) and np.all(s.current_req_mA[off] == 0.0)
+    assert result.metrics.rms_current_mA < 21.0  # the metric is of the delivered current

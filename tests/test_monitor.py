@@ -78,8 +78,8 @@ class RecordingRig(SimulatedRig):
         self.writes: list[tuple[float, float]] = []
         self.stopped_at: float | None = None
 
-    def write(self, u):
-        super().write(u)
+    def write(self, u, current_mA):
+        super().write(u, current_mA)
         self.writes.append((time.time(), u))
 
     def stop_stimulation(self):

@@ -52,9 +52,9 @@ class FaultyRig(SimulatedRig):
         self.k += 1
         return r
 
-    def write(self, u):
+    def write(self, u, current_mA):
         self.sent.append(u)
-        super().write(u)
+        super().write(u, current_mA)
 
 
 class Raising:
@@ -363,8 +363,8 @@ from fesmpc.runtime.log import SessionLog
 from fesmpc.runtime.loop import run_session, SessionOptions
 
 class ReportingRig(SimulatedRig):
-    def write(self, u):
-        super().write(u)
+    def write(self, u, current_mA):
+        super().write(u, current_mA)
         print("u", u, flush=True)
     def stop_stimulation(self):
         super().stop_stimulation()

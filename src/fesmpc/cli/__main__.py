@@ -1,0 +1,5 @@
+"""``python -m fesmpc.cli``: the ``fesmpc`` command."""
+
+from . import main
+
+raise SystemExit(main())
