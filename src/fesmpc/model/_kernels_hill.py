@@ -8,19 +8,20 @@ Regenerate with ``python -m fesmpc.model.codegen``.
 import math
 
 import numba
+import numpy as np
 
 N_PARAMS = 26
 
 
 @numba.njit(cache=True, inline="always")
-def _tanh(x):
+def _tanh(x: float) -> float:
     """tanh(x) from expm1: within about 1 ulp of math.tanh, and faster than libm's tanh in these kernels."""
     e = math.expm1(-2.0 * abs(x))
     return math.copysign(-e / (2.0 + e), x)
 
 
 @numba.njit(cache=True)
-def f3(theta, omega, a, u_in, p):
+def f3(theta: float, omega: float, a: float, u_in: float, p: np.ndarray) -> tuple[float, ...]:
     p_J = p[0]
     p_m = p[1]
     p_l = p[2]
@@ -53,7 +54,7 @@ def f3(theta, omega, a, u_in, p):
 
 
 @numba.njit(cache=True)
-def fjac3(theta, omega, a, u_in, p):
+def fjac3(theta: float, omega: float, a: float, u_in: float, p: np.ndarray) -> tuple[float, ...]:
     p_J = p[0]
     p_m = p[1]
     p_l = p[2]
@@ -100,7 +101,7 @@ def fjac3(theta, omega, a, u_in, p):
 
 
 @numba.njit(cache=True)
-def fjacd3(theta, omega, a, u_in, p):
+def fjacd3(theta: float, omega: float, a: float, u_in: float, p: np.ndarray) -> tuple[float, ...]:
     p_J = p[0]
     p_m = p[1]
     p_l = p[2]
@@ -148,14 +149,14 @@ def fjacd3(theta, omega, a, u_in, p):
 
 
 @numba.njit(cache=True)
-def rhs3(x, u, p, out):
+def rhs3(x: np.ndarray, u: float, p: np.ndarray, out: np.ndarray) -> None:
     r = f3(x[0], x[1], x[2], u, p)
     for i in range(3):
         out[i] = r[i]
 
 
 @numba.njit(cache=True)
-def rhs_jac3(x, u, p, out, A, B):
+def rhs_jac3(x: np.ndarray, u: float, p: np.ndarray, out: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
     r = fjac3(x[0], x[1], x[2], u, p)
     for i in range(3):
         out[i] = r[i]
@@ -165,7 +166,7 @@ def rhs_jac3(x, u, p, out, A, B):
 
 
 @numba.njit(cache=True)
-def f4(theta, omega, a, mu, u_in, p):
+def f4(theta: float, omega: float, a: float, mu: float, u_in: float, p: np.ndarray) -> tuple[float, ...]:
     p_J = p[0]
     p_m = p[1]
     p_l = p[2]
@@ -200,7 +201,7 @@ def f4(theta, omega, a, mu, u_in, p):
 
 
 @numba.njit(cache=True)
-def fjac4(theta, omega, a, mu, u_in, p):
+def fjac4(theta: float, omega: float, a: float, mu: float, u_in: float, p: np.ndarray) -> tuple[float, ...]:
     p_J = p[0]
     p_m = p[1]
     p_l = p[2]
@@ -253,7 +254,7 @@ def fjac4(theta, omega, a, mu, u_in, p):
 
 
 @numba.njit(cache=True)
-def fjacd4(theta, omega, a, mu, u_in, p):
+def fjacd4(theta: float, omega: float, a: float, mu: float, u_in: float, p: np.ndarray) -> tuple[float, ...]:
     p_J = p[0]
     p_m = p[1]
     p_l = p[2]
@@ -306,14 +307,14 @@ def fjacd4(theta, omega, a, mu, u_in, p):
 
 
 @numba.njit(cache=True)
-def rhs4(x, u, p, out):
+def rhs4(x: np.ndarray, u: float, p: np.ndarray, out: np.ndarray) -> None:
     r = f4(x[0], x[1], x[2], x[3], u, p)
     for i in range(4):
         out[i] = r[i]
 
 
 @numba.njit(cache=True)
-def rhs_jac4(x, u, p, out, A, B):
+def rhs_jac4(x: np.ndarray, u: float, p: np.ndarray, out: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
     r = fjac4(x[0], x[1], x[2], x[3], u, p)
     for i in range(4):
         out[i] = r[i]
@@ -323,7 +324,7 @@ def rhs_jac4(x, u, p, out, A, B):
 
 
 @numba.njit(cache=True)
-def muscle_torque(theta, omega, a, p):
+def muscle_torque(theta: float, omega: float, a: float, p: np.ndarray) -> float:
     p_Fmax = p[9]
     p_theta_opt = p[10]
     p_w = p[11]

@@ -7,7 +7,8 @@ decorated with ``numba.njit(cache=True)``. The module for the built-in Hill mode
 ``python -m fesmpc.model.codegen``); user muscle models are generated into a cache folder on first use by
 :func:`fesmpc.model.kernels.load_kernels`.
 
-Every generated module defines:
+Each generated function carries plain annotations (``float`` scalars, ``np.ndarray`` vectors and matrices),
+which numba ignores and mypy checks the printed bodies against. Every generated module defines:
 
 ``f3(theta, omega, a, u, p)`` / ``f4(theta, omega, a, mu, u, p)``
     ``f(x, u)`` as a tuple of scalars (the solver's hot loops use these: no arrays, no views).
@@ -52,12 +53,13 @@ Regenerate with ``python -m fesmpc.model.codegen``.
 import math
 
 import numba
+import numpy as np
 
 N_PARAMS = {n_params}
 
 
 @numba.njit(cache=True, inline="always")
-def _tanh(x):
+def _tanh(x: float) -> float:
     """tanh(x) from expm1: within about 1 ulp of math.tanh, and faster than libm's tanh in these kernels."""
     e = math.expm1(-2.0 * abs(x))
     return math.copysign(-e / (2.0 + e), x)
@@ -107,8 +109,8 @@ def _scalar_function(name: str, model: SymbolicModel, exprs: list[sp.Expr]) -> s
         used |= e.free_symbols
     for e in reduced:
         used |= e.free_symbols
-    args = ", ".join(s.name for s in model.states)
-    body = ["@numba.njit(cache=True)", f"def {name}({args}, u_in, p):"]
+    args = ", ".join(f"{s.name}: float" for s in model.states)
+    body = ["@numba.njit(cache=True)", f"def {name}({args}, u_in: float, p: np.ndarray) -> tuple[float, ...]:"]
     for i, s in enumerate(model.params):
         if s in used:
             body.append(f"    {s.name} = p[{i}]")
@@ -130,14 +132,15 @@ def _state_functions(model: SymbolicModel, suffix: str) -> str:
     states = ", ".join(f"x[{i}]" for i in range(n))
     rhs = [
         "@numba.njit(cache=True)",
-        f"def rhs{suffix}(x, u, p, out):",
+        f"def rhs{suffix}(x: np.ndarray, u: float, p: np.ndarray, out: np.ndarray) -> None:",
         f"    r = f{suffix}({states}, u, p)",
         f"    for i in range({n}):",
         "        out[i] = r[i]",
     ]
     rhs_jac = [
         "@numba.njit(cache=True)",
-        f"def rhs_jac{suffix}(x, u, p, out, A, B):",
+        f"def rhs_jac{suffix}(x: np.ndarray, u: float, p: np.ndarray, out: np.ndarray, A: np.ndarray, B: np.ndarray)"
+        " -> None:",
         f"    r = fjac{suffix}({states}, u, p)",
         f"    for i in range({n}):",
         "        out[i] = r[i]",
@@ -163,7 +166,10 @@ def generate_source(muscle: MuscleModel = HILL) -> str:
     theta, omega, a = m3.states
     torque = m3.muscle_torque
     used = torque.free_symbols
-    lines = ["@numba.njit(cache=True)", "def muscle_torque(theta, omega, a, p):"]
+    lines = [
+        "@numba.njit(cache=True)",
+        "def muscle_torque(theta: float, omega: float, a: float, p: np.ndarray) -> float:",
+    ]
     for i, s in enumerate(m3.params):
         if s in used:
             lines.append(f"    {s.name} = p[{i}]")
