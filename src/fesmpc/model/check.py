@@ -63,14 +63,14 @@ def check_derivative(
         raise InputError(f"`x` must be 1-D, got shape {x.shape}")
     h = np.full(x.shape, 1e-4) * np.maximum(1.0, np.abs(x)) if step is None else np.broadcast_to(step, x.shape)
     f0 = np.atleast_1d(np.asarray(fun(x), dtype=float))
-    numeric = np.empty((f0.size, x.size))
+    numeric: np.ndarray = np.empty((f0.size, x.size))
     for i in range(x.size):
         e = np.zeros_like(x)
         e[i] = h[i]
         fp1, fm1 = np.atleast_1d(fun(x + e)), np.atleast_1d(fun(x - e))
         fp2, fm2 = np.atleast_1d(fun(x + 2 * e)), np.atleast_1d(fun(x - 2 * e))
         numeric[:, i] = (8 * (fp1 - fm1) - (fp2 - fm2)) / (12 * h[i])
-    analytic = np.asarray(deriv(x) if callable(deriv) else deriv, dtype=float).reshape(numeric.shape)
+    analytic: np.ndarray = np.asarray(deriv(x) if callable(deriv) else deriv, dtype=float).reshape(numeric.shape)
     if np.ndim(fun(x)) == 0:
         numeric = numeric.reshape(-1)
         analytic = analytic.reshape(-1)

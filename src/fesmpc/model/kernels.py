@@ -16,7 +16,7 @@ import importlib.util
 import os
 import re
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import ModuleType
 
@@ -44,6 +44,11 @@ def _import_file(name: str, path: Path) -> ModuleType:
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def _from_import(module: str) -> Callable[[re.Match[str]], str]:
+    """A substitution of ``from X import names`` lines that imports the same ``names`` from ``module``."""
+    return lambda m: f"from {module} import {m.group(1)}"
 
 
 def _write_once(path: Path, source: str) -> None:
@@ -87,17 +92,20 @@ def bind(template: str, muscle: MuscleModel = HILL, *, imports: Mapping[str, str
     imports = dict(imports or {})
     if muscle is HILL and not imports:
         return importlib.import_module(template)
-    src_path = Path(importlib.util.find_spec(template).origin)  # type: ignore[union-attr, arg-type]
+    spec = importlib.util.find_spec(template)
+    if spec is None or spec.origin is None:
+        raise RuntimeError(f"kernel module {template} not found; cannot bind it")
+    src_path = Path(spec.origin)
     source = src_path.read_text()
     original = source
     if muscle is not HILL and _MODEL_IMPORT.search(source):
         model_module = load_kernels(muscle)
-        source = _MODEL_IMPORT.sub(lambda m: f"from {model_module.__name__} import {m.group(1)}", source)
+        source = _MODEL_IMPORT.sub(_from_import(model_module.__name__), source)
     for old, new in imports.items():
         pattern = re.compile(rf"^from {re.escape(old)} import (.*)$", re.MULTILINE)
         if not pattern.search(source):
             raise RuntimeError(f"{template} does not import {old}; cannot bind it to {new}")
-        source = pattern.sub(lambda m, new=new: f"from {new} import {m.group(1)}", source)
+        source = pattern.sub(_from_import(new), source)
     if source == original:
         if muscle is not HILL:
             raise RuntimeError(f"{template} does not import fesmpc.model._kernels_hill; cannot bind it")

@@ -82,7 +82,7 @@ class MuscleModel:
         return values
 
 
-def _hill_torque(theta, omega, a, p):
+def _hill_torque(theta: sp.Symbol, omega: sp.Symbol, a: sp.Symbol, p: Mapping[str, sp.Symbol]) -> sp.Expr:
     import sympy as sp
 
     f_length = sp.exp(-(((theta - p["theta_opt"]) / p["w"]) ** 2))
@@ -91,7 +91,7 @@ def _hill_torque(theta, omega, a, p):
     return a * p["Fmax"] * f_length * f_velocity * moment_arm
 
 
-def _sigmoid_torque(theta, omega, a, p):
+def _sigmoid_torque(theta: sp.Symbol, omega: sp.Symbol, a: sp.Symbol, p: Mapping[str, sp.Symbol]) -> sp.Expr:
     # A phenomenological recruitment curve in activation on the Hill force-length/moment-arm geometry:
     # torque saturates smoothly with activation (steepness s_k, midpoint s_a).
     import sympy as sp
