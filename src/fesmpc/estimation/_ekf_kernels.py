@@ -10,12 +10,13 @@ random walk.
 """
 
 import numba
+import numpy as np
 
 from fesmpc.model._kernels_hill import fjacd3, fjacd4
 
 
 @numba.njit(cache=True)
-def _augment(r, n, col, scale, Ab):
+def _augment(r: tuple[float, ...], n: int, col: int, scale: float, Ab: np.ndarray) -> None:
     """The augmented continuous Jacobian ``[[A, scale F_col], [0, 0]]`` from a ``fjacd`` tuple ``r``."""
     nz = n + 1
     off = n + n * n + n + col * n
@@ -29,7 +30,9 @@ def _augment(r, n, col, scale, Ab):
 
 
 @numba.njit(cache=True)
-def _propagate(Pz, A1, A2, dt, Qn, Phi, T):
+def _propagate(
+    Pz: np.ndarray, A1: np.ndarray, A2: np.ndarray, dt: float, Qn: np.ndarray, Phi: np.ndarray, T: np.ndarray
+) -> None:
     """``Pz <- Phi Pz Phi' + Qn`` with ``Phi = I + dt/2 (A1 + A2 (I + dt A1))``, the Jacobian of the Heun step
     (``A1``, ``A2``: the augmented Jacobians at its two evaluation points)."""
     nz = Pz.shape[0]
@@ -56,7 +59,20 @@ def _propagate(Pz, A1, A2, dt, Qn, Phi, T):
 
 
 @numba.njit(cache=True)
-def predict3(z, Pz, u, p, col, scale, dt, Qn, A1, A2, Phi, T):
+def predict3(
+    z: np.ndarray,
+    Pz: np.ndarray,
+    u: float,
+    p: np.ndarray,
+    col: int,
+    scale: float,
+    dt: float,
+    Qn: np.ndarray,
+    A1: np.ndarray,
+    A2: np.ndarray,
+    Phi: np.ndarray,
+    T: np.ndarray,
+) -> None:
     """One Heun step of ``z = [theta, omega, a, d]`` under the held input ``u`` (``p`` already holds the
     disturbance), and the covariance propagated with the step's exact Jacobian."""
     r1 = fjacd3(z[0], z[1], z[2], u, p)
@@ -70,7 +86,20 @@ def predict3(z, Pz, u, p, col, scale, dt, Qn, A1, A2, Phi, T):
 
 
 @numba.njit(cache=True)
-def predict4(z, Pz, u, p, col, scale, dt, Qn, A1, A2, Phi, T):
+def predict4(
+    z: np.ndarray,
+    Pz: np.ndarray,
+    u: float,
+    p: np.ndarray,
+    col: int,
+    scale: float,
+    dt: float,
+    Qn: np.ndarray,
+    A1: np.ndarray,
+    A2: np.ndarray,
+    Phi: np.ndarray,
+    T: np.ndarray,
+) -> None:
     """As :func:`predict3` for ``z = [theta, omega, a, mu, d]`` (the fitness ``mu`` by its fatigue dynamics)."""
     r1 = fjacd4(z[0], z[1], z[2], z[3], u, p)
     r2 = fjacd4(z[0] + dt * r1[0], z[1] + dt * r1[1], z[2] + dt * r1[2], z[3] + dt * r1[3], u, p)
@@ -83,7 +112,7 @@ def predict4(z, Pz, u, p, col, scale, dt, Qn, A1, A2, Phi, T):
 
 
 @numba.njit(cache=True)
-def update_angle(z, Pz, y, Rn, K, T):
+def update_angle(z: np.ndarray, Pz: np.ndarray, y: float, Rn: float, K: np.ndarray, T: np.ndarray) -> float:
     """Measurement update with the angle ``y = z[0] + v``, ``var(v) = Rn``, in Joseph form (the covariance
     stays symmetric and positive definite). Returns the innovation [rad]."""
     nz = z.shape[0]
@@ -103,7 +132,7 @@ def update_angle(z, Pz, y, Rn, K, T):
 
 
 @numba.njit(cache=True)
-def clamp(z, lo, hi):
+def clamp(z: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
     """Keep each entry of ``z`` within ``[lo, hi]`` (the physical range of activation and fitness)."""
     for i in range(z.shape[0]):
         z[i] = min(max(z[i], lo[i]), hi[i])

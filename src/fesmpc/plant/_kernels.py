@@ -7,6 +7,7 @@ Kept small; the Python class :class:`fesmpc.plant.SimulatedLeg` validates, alloc
 import math
 
 import numba
+import numpy as np
 
 from fesmpc.model._kernels_hill import muscle_torque, rhs4 as rhs
 
@@ -14,7 +15,7 @@ I_TAU_D = 21  # index of tau_d in the parameter vector (PARAM_NAMES)
 
 
 @numba.njit(cache=True)
-def disturbance(t, pulses):
+def disturbance(t: float, pulses: np.ndarray) -> float:
     """Sum of half-sine torque pulses ``pulses[i] = (t_start [s], duration [s], peak [N m])`` at ``t``."""
     tau = 0.0
     for i in range(pulses.shape[0]):
@@ -26,7 +27,7 @@ def disturbance(t, pulses):
 
 
 @numba.njit(cache=True)
-def _deriv(x, u, p, t, pulses, locked, out):
+def _deriv(x: np.ndarray, u: float, p: np.ndarray, t: float, pulses: np.ndarray, locked: bool, out: np.ndarray) -> None:
     p[I_TAU_D] = disturbance(t, pulses)
     rhs(x, u, p, out)
     if locked:
@@ -35,7 +36,24 @@ def _deriv(x, u, p, t, pulses, locked, out):
 
 
 @numba.njit(cache=True)
-def advance(x, p, u_cmd, t, h, n, delay_sub, ring, head, pulses, locked, k1, k2, k3, k4, tmp):
+def advance(
+    x: np.ndarray,
+    p: np.ndarray,
+    u_cmd: float,
+    t: float,
+    h: float,
+    n: int,
+    delay_sub: int,
+    ring: np.ndarray,
+    head: int,
+    pulses: np.ndarray,
+    locked: bool,
+    k1: np.ndarray,
+    k2: np.ndarray,
+    k3: np.ndarray,
+    k4: np.ndarray,
+    tmp: np.ndarray,
+) -> int:
     """Advance the leg state ``x`` (4,) by ``n`` RK4 substeps of ``h`` [s] from time ``t``.
 
     The command ``u_cmd`` enters a ring buffer of substep inputs and is applied ``delay_sub`` substeps
@@ -69,13 +87,29 @@ def advance(x, p, u_cmd, t, h, n, delay_sub, ring, head, pulses, locked, k1, k2,
 
 
 @numba.njit(cache=True)
-def isometric_torque(x, p):
+def isometric_torque(x: np.ndarray, p: np.ndarray) -> float:
     """Extension torque on the load cell [N m]: fitness times muscle torque at the locked angle."""
     return x[3] * muscle_torque(x[0], 0.0, x[2], p)
 
 
 @numba.njit(cache=True)
-def simulate(x, p, u, h, n, delay_sub, ring, head, pulses, t0, dt, locked, theta_out, torque_out, work):
+def simulate(
+    x: np.ndarray,
+    p: np.ndarray,
+    u: np.ndarray,
+    h: float,
+    n: int,
+    delay_sub: int,
+    ring: np.ndarray,
+    head: int,
+    pulses: np.ndarray,
+    t0: float,
+    dt: float,
+    locked: bool,
+    theta_out: np.ndarray,
+    torque_out: np.ndarray,
+    work: np.ndarray,
+) -> int:
     """Open-loop record: for each sample ``k`` read the angle and load-cell torque into ``theta_out[k]`` and
     ``torque_out[k]``, then apply ``u[k]`` for one period ``dt`` [s] (``n`` substeps of ``h``), as a session
     does with a rig. ``x``, ``ring`` and ``p`` carry on (the leg's state); returns the new ring head.
