@@ -15,7 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..errors import InputError
-from ..experiments.idprotocols import TESTS
+from ..experiments.idprotocols import TESTS, IdentificationProtocol
 from ..experiments.idrun import Operator, check_rig, run_identification
 from ..experiments.protocols import load_protocol
 from ..experiments.run import RunConfig
@@ -33,6 +33,14 @@ BATTERY: dict[str, str] = {
     "dynamic": "id-dynamic",
     "fatigue": "id-fatigue",
 }
+
+
+def _test_protocol(test: str) -> IdentificationProtocol:
+    """The built-in protocol of identification test ``test`` (a key of :data:`BATTERY`)."""
+    proto = load_protocol(BATTERY[test])
+    if not isinstance(proto, IdentificationProtocol):  # every built-in id-* file names its test
+        raise TypeError(f"built-in protocol {BATTERY[test]!r} is not an identification test")
+    return proto
 
 
 def collect(
@@ -74,7 +82,7 @@ def collect(
         raise InputError(f"`rest_s` must be in [0, 3600] s, got {rest_s!r}")
     part = load_participant(cfg.participant)
     order = [t for t in TESTS if t in tests]
-    protocols = {t: load_protocol(BATTERY[t]) for t in order}
+    protocols = {t: _test_protocol(t) for t in order}
     for proto in protocols.values():
         proto.check_for(part)  # every test's currents within the limit before anything is stimulated
     check_rig(cfg, list(protocols.values()), part)  # and what the rig can do, before the first test

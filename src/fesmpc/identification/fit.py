@@ -124,10 +124,11 @@ class _State:
     sigma: dict[str, float]
     counter: SimulationCounter
     delay_s: float = 0.0
-    fixed: dict[str, str] | None = None  # name -> why it was fixed
-    conditional: dict[str, str] | None = None  # name -> which fixed parameter it depends on
+    fixed: dict[str, str] = field(default_factory=dict)  # name -> why it was fixed
+    conditional: dict[str, str] = field(default_factory=dict)  # name -> which fixed parameter it depends on
     pinned: set[str] = field(default_factory=set)  # fixed by a stage, determined by the joint fit
-    collinear: list = field(default_factory=list)  # (tests, a, b, correlation) of each stage's first fit
+    # (tests, a, b, correlation) of each stage's first fit
+    collinear: list[tuple[str, str, str, float]] = field(default_factory=list)
     undetermined: dict[str, str] = field(default_factory=dict)  # flagged, nothing to fix it at: name -> why
 
     def problem(self, free: list[str], tests: tuple[str, ...]) -> Problem:
@@ -365,7 +366,7 @@ def identify(battery: BatteryData, options: FitOptions | None = None) -> Identif
             scale[n] = {"theta0": 0.1, "omega0": 0.5, "tare": 0.1}[kind]
             bounds[n] = {"theta0": (-0.5, 2.5), "omega0": (-10.0, 10.0), "tare": (-100.0, 100.0)}[kind]
     sigma = {t: (_ANGLE_SIGMA if t in ("pendulum", "dynamic") else _TORQUE_SIGMA) for t in battery.tests}
-    state = _State(battery, opts, template, values, bounds, scale, sigma, SimulationCounter(), fixed={}, conditional={})
+    state = _State(battery, opts, template, values, bounds, scale, sigma, SimulationCounter())
     stages: dict[str, Covariance] = {}
     stages["passive"] = _stage(state, list(PASSIVE), ("pendulum",))
     _current_bounds(state)
@@ -387,7 +388,7 @@ def identify(battery: BatteryData, options: FitOptions | None = None) -> Identif
 def _result(
     state: _State, stages: dict[str, Covariance], segment: SegmentInputs, elapsed: float
 ) -> IdentificationResult:
-    final = [stages.get("joint")] if "joint" in stages else [stages["passive"], stages["active"], stages["dynamic"]]
+    final = [stages["joint"]] if "joint" in stages else [stages["passive"], stages["active"], stages["dynamic"]]
     if "fatigue" in stages:
         final.append(stages["fatigue"])
     se: dict[str, float] = {}
