@@ -130,11 +130,13 @@ class _Dist(StrictModel):
             raise InputError(f"`low` must be below high (got low={self.low}, high={self.high})")
         return self
 
-    def frozen(self):
+    def frozen(self) -> Any:
+        """The frozen scipy distribution (``scipy.stats`` has no type information: ``Any`` here)."""
         if self.dist == "normal":
             return stats.norm(self.mean, self.sd)
         if self.dist == "lognormal":
             return stats.lognorm(self.sigma, scale=self.median)
+        assert self.low is not None and self.high is not None  # _shape requires both for a uniform
         return stats.uniform(self.low, self.high - self.low)
 
 
@@ -334,6 +336,8 @@ class Population:
             return tuple(
                 SampledParticipant(i, {}, name, load_participant(name).name) for i, name in enumerate(self.participants)
             )
+        assert self.base is not None  # a population that is not degenerate has a base
+        base = self.base
         names = sorted(self.distributions)  # the file's order of parameters does not change the members
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x5EED]))
         e = rng.standard_normal((self.size, len(names)))
@@ -345,7 +349,7 @@ class Population:
             values = dict(self.constants)
             for n, column in zip(names, columns):
                 values[n] = float(column[i])
-            out.append(SampledParticipant(i, values, self.base, f"{self.name}-{i:04d}"))  # type: ignore[arg-type]
+            out.append(SampledParticipant(i, values, base, f"{self.name}-{i:04d}"))
         return tuple(out)
 
 
@@ -373,8 +377,9 @@ def population_from_dict(data: dict[str, Any], source: str = "<dict>") -> Popula
         return Population(
             f.name, None, len(f.participants), f.seed, {}, {}, np.eye(0), tuple(f.participants), definition
         )
+    assert f.base is not None and f.size is not None  # _PopulationFile._kind requires both without participants
     table = f.model_dump()
-    table["base"] = named("base", f.base)  # type: ignore[arg-type]
+    table["base"] = named("base", f.base)
     table.pop("description", None)
     definition = hashlib.sha256(json.dumps(table, sort_keys=True).encode()).hexdigest()[:16]
     parsed = {n: _parse(n, v) for n, v in f.parameters.items()}
@@ -408,11 +413,11 @@ def population_from_dict(data: dict[str, Any], source: str = "<dict>") -> Popula
     pop = Population(
         f.name,
         f.base,
-        int(f.size),
+        f.size,
         f.seed,
         dists,
         consts,
-        corr,  # type: ignore[arg-type]
+        corr,
         definition=definition,
     )
     try:

@@ -14,6 +14,7 @@ import os
 import uuid
 from collections.abc import Iterable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 __all__ = ["ResultStore", "TIMING_COLUMNS"]
@@ -22,7 +23,8 @@ __all__ = ["ResultStore", "TIMING_COLUMNS"]
 TIMING_COLUMNS: tuple[str, ...] = ("elapsed_s", "worker", "traceback")
 
 
-def _pa():
+def _pa() -> tuple[ModuleType, ModuleType]:
+    """``pyarrow`` and ``pyarrow.parquet``, imported where a study reads or writes its rows."""
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -155,9 +157,20 @@ class ResultStore:
         return self.trials_path
 
 
-def _typed(table):
+def _typed(table: Any) -> Any:
     """Columns pyarrow could only type as null (every trial failed, or none kept the metric) as float64, or
-    lists of float64: the same schema whatever the trials found."""
+    lists of float64: the same schema whatever the trials found.
+
+    Parameters
+    ----------
+    table : pyarrow.Table
+        The rows as pyarrow typed them (pyarrow has no type information: ``Any`` here).
+
+    Returns
+    -------
+    pyarrow.Table
+        The same rows, the null-typed columns cast.
+    """
     pa, _ = _pa()
     fields = []
     for f in table.schema:

@@ -271,7 +271,11 @@ class Study:
                             "seed": seed,
                         }
                         key = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
-                        keep = series_dir is not None and member.index in self.series_participants
+                        series = (
+                            os.path.join(series_dir, key)
+                            if series_dir is not None and member.index in self.series_participants
+                            else None
+                        )
                         out.append(
                             TrialSpec(
                                 key,
@@ -288,7 +292,7 @@ class Study:
                                     "model": self.model,
                                     "seed": seed,
                                     "metrics": list(self.metrics),
-                                    "series_dir": os.path.join(series_dir, key) if keep else None,
+                                    "series_dir": series,
                                 },
                             )
                         )
