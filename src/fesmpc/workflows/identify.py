@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -27,6 +27,9 @@ from ..model import Participant, load_participant
 from ..results import TrialResult
 
 __all__ = ["IdentifyConfig", "IdentifyOutcome", "run_identify", "truth_of"]
+
+#: The plants of a battery's metadata that simulated a known leg (what :func:`truth_of` names one for).
+_SIMULATED: dict[str, Literal["exact", "virtual"]] = {"exact": "exact", "virtual": "virtual"}
 
 
 @dataclass(frozen=True)
@@ -140,8 +143,9 @@ def _closed_loop(
             "The data came from a rig, whose true leg is unknown: the fitted NMPC regulates the fitted model's "
             f"virtual participant (seed {seed})."
         )
-    a = run_protocol("regulation", fitted, plant=plant, plant_participant=truth_src, seed=seed)
-    b = run_protocol("regulation", truth_src, plant=plant, seed=seed)
+    simulated = _SIMULATED[plant]  # a leg is known (truth_src) only for data from a simulated plant
+    a = run_protocol("regulation", fitted, plant=simulated, plant_participant=truth_src, seed=seed)
+    b = run_protocol("regulation", truth_src, plant=simulated, seed=seed)
     ref = "true parameters" if plant == "exact" else "nominal participant file"
     note = (
         f"Both NMPCs control the leg the data came from ({plant} plant of {Path(truth_src).stem}, seed {seed}): "
