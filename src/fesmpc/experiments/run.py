@@ -69,9 +69,9 @@ def run_protocol(protocol: str | Protocol, participant: str | Participant, **opt
     participant : str or Participant
         Built-in name, path to a participant file, or a :class:`Participant`.
     **options : Any
-        (``options``: name = value) any other field of :class:`~fesmpc.experiments.config.RunConfig` (``plant``, ``controller``,
-        ``iterations``, ``seed``, ``observer``, ...); an unknown one is a ``TypeError``, a bad value an
-        :class:`~fesmpc.errors.InputError` naming the field.
+        (``options``: name = value) any other field of :class:`~fesmpc.experiments.config.RunConfig`
+        (``plant``, ``controller``, ``iterations``, ``seed``, ``observer``, ...); an unknown one is a
+        ``TypeError``, a bad value an :class:`~fesmpc.errors.InputError` naming the field.
     """
     return run(RunConfig(protocol=protocol, participant=participant, **options))
 

@@ -35,6 +35,14 @@ BATTERY: dict[str, str] = {
 }
 
 
+def _test_protocol(test: str) -> IdentificationProtocol:
+    """The built-in protocol of identification test ``test`` (a key of :data:`BATTERY`)."""
+    proto = load_protocol(BATTERY[test])
+    if not isinstance(proto, IdentificationProtocol):  # every built-in id-* file names its test
+        raise TypeError(f"built-in protocol {BATTERY[test]!r} is not an identification test")
+    return proto
+
+
 def collect(
     cfg: RunConfig,
     out: str | Path,
@@ -75,11 +83,7 @@ def collect(
         raise InputError(f"`rest_s` must be in [0, 3600] s, got {rest_s!r}")
     part = cfg.participant if isinstance(cfg.participant, Participant) else load_participant(cfg.participant)
     order = [t for t in TESTS if t in tests]
-    protocols: dict[str, IdentificationProtocol] = {}
-    for t in order:
-        proto = load_protocol(BATTERY[t])
-        assert isinstance(proto, IdentificationProtocol)  # the battery's built-ins are identification tests
-        protocols[t] = proto
+    protocols = {t: _test_protocol(t) for t in order}
     # every test's currents within the limits and what the rig can do, before the first test
     check_identification(cfg, list(protocols.values()), part, operator)
     check_output_dir(out, overwrite=overwrite)
