@@ -439,3 +439,24 @@ def test_first_bb_iteration_takes_the_gauss_newton_cauchy_step(p1):
     sol = s.solve(x0, xdes, udes, u)
     assert sol.step == pytest.approx(float(g @ d) / dHd, rel=1e-6)
     assert sol.J < J0
+
+
+def test_solver_modules_name_every_family_module_they_import():
+    """solver_kernels binds each kernel module of the solver to the bound copies of the family modules it
+    imports, as its table says: a module importing one not in its row would call the 3-state stages from the
+    4-state solver."""
+    import ast
+    import importlib.util
+    from pathlib import Path
+
+    from fesmpc.control.gpm import _SOLVER_MODULES
+
+    bound = {"fesmpc.control._gpm_stages3"}
+    for name, imports in _SOLVER_MODULES:
+        tree = ast.parse(Path(importlib.util.find_spec(name).origin).read_text())
+        imported = {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        family = {m for m in imported if m.startswith("fesmpc.control._gpm_")} - {"fesmpc.control._gpm_layout"}
+        assert family == set(imports), name
+        assert set(imports) <= bound, f"{name} is bound before a module it imports"
+        bound.add(name)
+    assert _SOLVER_MODULES[-1][0] == "fesmpc.control._gpm_kernels"

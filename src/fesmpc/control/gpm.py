@@ -32,10 +32,25 @@ __all__ = [
 #: The step rules, in the order of the kernel's method numbers.
 STEP_RULES: tuple[str, ...] = ("adaptive", "bb", "newton")
 
+_STAGES3 = "fesmpc.control._gpm_stages3"
+#: The solver's kernel modules that depend on the stages, each after the ones it imports, with the modules of
+#: this family (the stages first) that it imports: bound in this order, each to the bound copies of those.
+#: ``fesmpc.control._gpm_layout`` (plain indices, the same for every problem) is never bound.
+_SOLVER_MODULES: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("fesmpc.control._gpm_common", (_STAGES3,)),
+    ("fesmpc.control._gpm_first_order", (_STAGES3, "fesmpc.control._gpm_common")),
+    ("fesmpc.control._gpm_newton", (_STAGES3, "fesmpc.control._gpm_common")),
+    (
+        "fesmpc.control._gpm_kernels",
+        (_STAGES3, "fesmpc.control._gpm_common", "fesmpc.control._gpm_first_order", "fesmpc.control._gpm_newton"),
+    ),
+)
+
 
 def solver_kernels(muscle: MuscleModel = HILL, nx: int = 3) -> ModuleType:
-    """The compiled solver for ``muscle``: the iterations (:mod:`fesmpc.control._gpm_kernels`) bound to the
-    stages of the 3-state model (the chapter's) or of the 4-state model with the fitness.
+    """The compiled solver for ``muscle``: the iterations (:mod:`fesmpc.control._gpm_kernels` and the step
+    rules it calls) bound to the stages of the 3-state model (the chapter's) or of the
+    4-state model with the fitness.
 
     Parameters
     ----------
@@ -47,9 +62,13 @@ def solver_kernels(muscle: MuscleModel = HILL, nx: int = 3) -> ModuleType:
     if nx not in (3, 4):
         raise OCPDefinitionError(f"the solver has 3- and 4-state problems, not {nx!r}")
     stages = bind(f"fesmpc.control._gpm_stages{nx}", muscle)
-    if stages.__name__ == "fesmpc.control._gpm_stages3":
-        return bind("fesmpc.control._gpm_kernels")
-    return bind("fesmpc.control._gpm_kernels", imports={"fesmpc.control._gpm_stages3": stages.__name__})
+    bound = {_STAGES3: stages.__name__}  # each module of the family by the name of its copy for this problem
+    module = stages
+    for name, imports in _SOLVER_MODULES:
+        swaps = {old: bound[old] for old in imports if bound[old] != old}
+        module = bind(name, imports=swaps)
+        bound[name] = module.__name__
+    return module
 
 
 @dataclass(frozen=True)
