@@ -10,6 +10,7 @@ swapped by :func:`fesmpc.control.gpm.solver_kernels`).
 import math
 
 import numba
+import numpy as np
 
 from fesmpc.control._gpm_stages3 import NX
 
@@ -17,7 +18,7 @@ __all__ = ["project_step", "projected_gradient_norm", "shift_by_one", "copy_to",
 
 
 @numba.njit(cache=True)
-def project_step(u, d, alpha, umin, umax, out):
+def project_step(u: np.ndarray, d: np.ndarray, alpha: float, umin: float, umax: float, out: np.ndarray) -> None:
     """``out = clip(u - alpha d, umin, umax)``."""
     for k in range(u.shape[0]):
         v = u[k] - alpha * d[k]
@@ -29,7 +30,7 @@ def project_step(u, d, alpha, umin, umax, out):
 
 
 @numba.njit(cache=True)
-def projected_gradient_norm(u, g, umin, umax):
+def projected_gradient_norm(u: np.ndarray, g: np.ndarray, umin: float, umax: float) -> float:
     """Euclidean norm of the gradient components not blocked by an active bound."""
     s = 0.0
     for k in range(u.shape[0]):
@@ -41,26 +42,42 @@ def projected_gradient_norm(u, g, umin, umax):
 
 
 @numba.njit(cache=True)
-def shift_by_one(v):
+def shift_by_one(v: np.ndarray) -> None:
+    """Shift ``v`` one sample towards its start in place, its last value held (the warm start of the next
+    control step)."""
     for k in range(v.shape[0] - 1):
         v[k] = v[k + 1]
 
 
 @numba.njit(cache=True)
-def copy_to(src, dst):
+def copy_to(src: np.ndarray, dst: np.ndarray) -> None:
+    """``dst[:] = src`` for vectors, without a temporary."""
     for k in range(src.shape[0]):
         dst[k] = src[k]
 
 
 @numba.njit(cache=True)
-def copy_states(src, dst):
+def copy_states(src: np.ndarray, dst: np.ndarray) -> None:
+    """``dst[:] = src`` for trajectories ``(N+1, NX)``, without a temporary."""
     for k in range(src.shape[0]):
         for i in range(NX):
             dst[k, i] = src[k, i]
 
 
 @numba.njit(cache=True)
-def cauchy_step(u, d, Q, P, R, dt, umin, umax, J1, J2, SC):
+def cauchy_step(
+    u: np.ndarray,
+    d: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    dt: float,
+    umin: float,
+    umax: float,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    SC: np.ndarray,
+) -> float:
     """The step along ``-d`` that minimises the Gauss-Newton model of the cost, ``g'd_f / (d_f' H d_f)``, with
     ``d_f`` the components of ``d`` not blocked by an active bound and ``g = dt d`` the gradient; ``H d_f``
     from one pass of the linearised Heun map (the model's Jacobians at both Heun points, as ``forward_jac``

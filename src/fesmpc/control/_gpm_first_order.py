@@ -9,6 +9,7 @@ the new cost; :func:`fesmpc.control._gpm_kernels.gpm_solve` calls them. Bound to
 """
 
 import numba
+import numpy as np
 
 from fesmpc.control._gpm_common import cauchy_step, copy_states, copy_to, project_step
 from fesmpc.control._gpm_layout import (
@@ -32,7 +33,7 @@ __all__ = ["fit_quadratic", "adaptive_step", "bb_step", "hand_over"]
 
 
 @numba.njit(cache=True)
-def fit_quadratic(a0, a1, a2, J0, J1, J2):
+def fit_quadratic(a0: float, a1: float, a2: float, J0: float, J1: float, J2: float) -> float:
     """Vertex of the parabola through three (alpha, J) points, clipped to [a0, a2]; the best point if the
     parabola is not convex."""
     d01 = a0 - a1
@@ -55,7 +56,7 @@ def fit_quadratic(a0, a1, a2, J0, J1, J2):
 
 
 @numba.njit(cache=True)
-def _adapt_interval(lss, opt):
+def _adapt_interval(lss: np.ndarray, opt: np.ndarray) -> None:
     """GRAMPC's interval adaptation: move the three trial steps up (down) by ``ls_adapt`` if the last fitted
     step lay at the upper (lower) edge of the interval, within ``[ls_min, ls_max]``."""
     lo = lss[S_LO]
@@ -73,7 +74,30 @@ def _adapt_interval(lss, opt):
 
 
 @numba.njit(cache=True)
-def adaptive_step(x0, u, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, opt, lss):
+def adaptive_step(
+    x0: np.ndarray,
+    u: np.ndarray,
+    d: np.ndarray,
+    ut: np.ndarray,
+    J: float,
+    last: bool,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    umin: float,
+    umax: float,
+    X: np.ndarray,
+    Xt: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    opt: np.ndarray,
+    lss: np.ndarray,
+) -> tuple[float, float, int, bool]:
     """One iteration of the adaptive line search on ``u`` (in place) along ``d``, from cost ``J``.
 
     Three trial steps, a quadratic fit, never a cost increase: the fitted step if it is no worse than the
@@ -119,7 +143,31 @@ def adaptive_step(x0, u, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, u
 
 
 @numba.njit(cache=True)
-def bb_step(x0, u, d, up, dp, first, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, J1, J2, SC, opt, lss):
+def bb_step(
+    x0: np.ndarray,
+    u: np.ndarray,
+    d: np.ndarray,
+    up: np.ndarray,
+    dp: np.ndarray,
+    first: bool,
+    last: bool,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    umin: float,
+    umax: float,
+    X: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    SC: np.ndarray,
+    opt: np.ndarray,
+    lss: np.ndarray,
+) -> tuple[float, float]:
     """One Barzilai-Borwein step (BB2: s'y / y'y, from the previous iterate ``up`` and direction ``dp``) on
     ``u`` in place; without a usable pair the last step ``lss[S_BB]``. With ``first`` (the first iteration
     after a change of the problem) the Gauss-Newton Cauchy step instead
@@ -156,7 +204,7 @@ def bb_step(x0, u, d, up, dp, first, last, xdes, udes, p, Q, P, R, wf, dt, umin,
 
 
 @numba.njit(cache=True)
-def hand_over(u, d, up, dp, lss, opt):
+def hand_over(u: np.ndarray, d: np.ndarray, up: np.ndarray, dp: np.ndarray, lss: np.ndarray, opt: np.ndarray) -> None:
     """Offline mode, the adaptive line search collapsed: go on with Barzilai-Borwein steps, which need no cost
     comparisons (the pair ``up, dp = u, d`` makes the first one ``lss[S_BB]``), and restart the interval for the
     next solve."""

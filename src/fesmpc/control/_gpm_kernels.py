@@ -16,6 +16,7 @@ arrays (no array views are created per stage, so nothing is reference-counted or
 """
 
 import numba
+import numpy as np
 
 from fesmpc.control._gpm_common import project_step, projected_gradient_norm, shift_by_one
 from fesmpc.control._gpm_first_order import adaptive_step, bb_step, hand_over
@@ -131,13 +132,13 @@ NK = NX + 3
 N_SCRATCH = 2 * NX * NX + 3 * NX
 
 
-def workspace_size(N):
+def workspace_size(N: int) -> int:
     """Length of the flat workspace of :func:`gpm_solve` for horizon ``N``."""
     return 2 * (N + 1) * NX + 3 * N * NJ + 7 * N + N * NK + N_SCRATCH
 
 
 @numba.njit(cache=True)
-def workspace_views(ws, N):
+def workspace_views(ws: np.ndarray, N: int) -> tuple[np.ndarray, ...]:
     """Views ``X (N+1, NX), Xt (N+1, NX), J1 (N, NJ), J2 (N, NJ), V (7, N), GM (N, NJ), KG (N, NK), SC
     (N_SCRATCH,)`` of the flat workspace (``GM``: the Heun map's Jacobians per stage, ``KG`` the gains and
     ``SC`` the scratch of the Newton rule)."""
@@ -162,8 +163,32 @@ def workspace_views(ws, N):
 
 @numba.njit(cache=True)
 def _iteration(
-    method, first, last, x0, u, g, d, ut, up, dp, J, xdes, udes, p, Q, P, X, Xt, J1, J2, GM, KG, SC, opt, lss
-):
+    method: int,
+    first: bool,
+    last: bool,
+    x0: np.ndarray,
+    u: np.ndarray,
+    g: np.ndarray,
+    d: np.ndarray,
+    ut: np.ndarray,
+    up: np.ndarray,
+    dp: np.ndarray,
+    J: float,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    X: np.ndarray,
+    Xt: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    GM: np.ndarray,
+    KG: np.ndarray,
+    SC: np.ndarray,
+    opt: np.ndarray,
+    lss: np.ndarray,
+) -> tuple[float, float, int, int, int]:
     """One iteration of step rule ``method`` on ``u`` in place, from cost ``J``, the gradient ``g`` and the
     direction ``d`` (the gradient per unit time) at ``u``; ``first``: the first iteration of a solve whose
     problem changed beyond the shift, ``last``: the last one of a real-time solve (the Jacobians at the new
@@ -210,7 +235,18 @@ def _iteration(
 
 
 @numba.njit(cache=True)
-def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
+def gpm_solve(
+    S: np.ndarray,
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    ws: np.ndarray,
+    shift: bool,
+    fresh: bool,
+) -> None:
     """Run the gradient iterations on ``u`` in place (``u`` is the warm start).
 
     ``S`` packs (few arguments keep the call cheap) the initial state ``x0`` (NX), the settings ``opt``
@@ -230,25 +266,14 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
     rule then starts with the Cauchy step, where ``opt[O_BB_CAUCHY]`` says so).
     """
     N = u.shape[0]
-    x0 = S[S_X0:S_OPT]
-    opt = S[S_OPT:S_LSS]
-    lss = S[S_LSS:S_DIAG]
-    diag = S[S_DIAG:N_S]
+    x0, opt, lss, diag = S[S_X0:S_OPT], S[S_OPT:S_LSS], S[S_LSS:S_DIAG], S[S_DIAG:N_S]
     X, Xt, J1, J2, V, GM, KG, SC = workspace_views(ws, N)
-    dt = opt[O_DT]
-    umin = opt[O_UMIN]
-    umax = opt[O_UMAX]
-    R = opt[O_R]
-    wf = opt[O_WFAT]
+    dt, umin, umax, R, wf = opt[O_DT], opt[O_UMIN], opt[O_UMAX], opt[O_R], opt[O_WFAT]
     max_iter = int(opt[O_MAXIT])
     tol = opt[O_TOL]
     method = int(opt[O_METHOD])
     inv_dt = 1.0 / dt
-    g = V[0]
-    d = V[1]
-    ut = V[2]
-    up = V[3]
-    dp = V[4]
+    g, d, ut, up, dp = V[0], V[1], V[2], V[3], V[4]  # gradient, direction, trial, the BB pair
     if shift:
         shift_by_one(u)
         shift_by_one(up)
@@ -272,32 +297,9 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
             converged = 1.0
             break
         last = it == max_iter - 1 and tol <= 0.0
+        first = it == 0 and fresh
         J, alpha, n, method, stopped = _iteration(
-            method,
-            it == 0 and fresh,
-            last,
-            x0,
-            u,
-            g,
-            d,
-            ut,
-            up,
-            dp,
-            J,
-            xdes,
-            udes,
-            p,
-            Q,
-            P,
-            X,
-            Xt,
-            J1,
-            J2,
-            GM,
-            KG,
-            SC,
-            opt,
-            lss,
+            method, first, last, x0, u, g, d, ut, up, dp, J, xdes, udes, p, Q, P, X, Xt, J1, J2, GM, KG, SC, opt, lss
         )
         nfwd += n
         it += 1
@@ -313,7 +315,22 @@ def gpm_solve(S, u, xdes, udes, p, Q, P, ws, shift, fresh):
 
 
 @numba.njit(cache=True)
-def gradient(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2, g_out):
+def gradient(
+    x0: np.ndarray,
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    X: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    g_out: np.ndarray,
+) -> float:
     """J and its exact gradient dJ/du (not scaled) at ``u``; for checks and offline use."""
     J = forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2)
     backward_gradient(u, xdes, udes, Q, P, R, wf, dt, X, J1, J2, g_out)

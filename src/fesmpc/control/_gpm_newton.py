@@ -11,6 +11,7 @@ views of its workspace. Bound to the stages of either problem (the imports below
 """
 
 import numba
+import numpy as np
 
 from fesmpc.control._gpm_common import cauchy_step, copy_states, copy_to, project_step
 from fesmpc.control._gpm_layout import NT_NO_DECREASE, NT_SMALL, O_NT_DUTOL, O_NT_SIGMA, O_NT_TRIALS, O_TOL
@@ -23,7 +24,7 @@ N_PASSES = 6
 
 
 @numba.njit(cache=True)
-def _heun_jacobians(J1, J2, dt, GM):
+def _heun_jacobians(J1: np.ndarray, J2: np.ndarray, dt: float, GM: np.ndarray) -> None:
     """The Jacobians of the Heun map per stage, ``A_k = I + dt/2 (A1 + A2 (I + dt A1))`` and
     ``B_k = dt/2 (B1 + B2 + dt A2 B1)``, from the model's Jacobians at its two evaluation points (stored by
     ``forward_jac``), into ``GM`` (A row-major, then B)."""
@@ -46,7 +47,24 @@ def _heun_jacobians(J1, J2, dt, GM):
 
 
 @numba.njit(cache=True)
-def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG, SC, d):
+def _riccati_direction(
+    u: np.ndarray,
+    g: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    umin: float,
+    umax: float,
+    X: np.ndarray,
+    GM: np.ndarray,
+    KG: np.ndarray,
+    SC: np.ndarray,
+    d: np.ndarray,
+) -> tuple[float, float, bool]:
     """The Gauss-Newton step of the OCP within the input box: the box-constrained quadratic model solved by a
     primal-dual active set, each guess of the active set by a Riccati sweep.
 
@@ -87,7 +105,20 @@ def _riccati_direction(u, g, xdes, udes, Q, P, R, wf, dt, umin, umax, X, GM, KG,
 
 
 @numba.njit(cache=True)
-def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
+def _riccati_backward(
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    X: np.ndarray,
+    GM: np.ndarray,
+    KG: np.ndarray,
+    SC: np.ndarray,
+) -> None:
     """The backward sweep of :func:`_riccati_direction`: every stage's feedback law ``K_k``, ``kappa_k`` into
     ``KG``; a fixed stage (``KG[k, NX + 1]`` nonzero) enters the value function with its step ``KG[k, NX + 2]``."""
     N = u.shape[0]
@@ -98,20 +129,7 @@ def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
     s = SC[2 * nn : 2 * nn + NX]
     SB = SC[2 * nn + NX : 2 * nn + 2 * NX]
     ASB = SC[2 * nn + 2 * NX : 2 * nn + 3 * NX]
-    # V_N(dx) = dx' S dx + 2 s' dx: the terminal weight h2 Q + P on the tracked states, -wf/2 on the fitness
-    for i in range(nn):
-        S[i] = 0.0
-    for i in range(NX):
-        s[i] = 0.0
-    for i in range(3):
-        e = 0.0
-        for j in range(3):
-            w = h2 * Q[i, j] + P[i, j]
-            S[NX * i + j] = w
-            e += w * (X[N, j] - xdes[N, j])
-        s[i] = e
-    if NX > 3:
-        s[3] = -0.5 * wf
+    _terminal_value(S, s, Q, P, X, xdes, h2, wf)
     q = dt * R  # the input's weight: r(u + du) = r(u) + 2 rho du + q du^2
     for k in range(N - 1, -1, -1):
         free = KG[k, NX + 1] == 0.0
@@ -169,7 +187,39 @@ def _riccati_backward(u, xdes, udes, Q, P, R, wf, dt, X, GM, KG, SC):
 
 
 @numba.njit(cache=True)
-def _riccati_forward(u, g, umin, umax, GM, KG, SC, d):
+def _terminal_value(
+    S: np.ndarray, s: np.ndarray, Q: np.ndarray, P: np.ndarray, X: np.ndarray, xdes: np.ndarray, h2: float, wf: float
+) -> None:
+    """The value function at the end of the horizon, ``V_N(dx) = dx' S dx + 2 s' dx`` (``S`` row-major): the
+    terminal weight ``h2 Q + P`` on the tracked states, ``-wf/2`` on the fitness (the linear term of its loss)."""
+    N = X.shape[0] - 1
+    nn = NX * NX
+    for i in range(nn):
+        S[i] = 0.0
+    for i in range(NX):
+        s[i] = 0.0
+    for i in range(3):
+        e = 0.0
+        for j in range(3):
+            w = h2 * Q[i, j] + P[i, j]
+            S[NX * i + j] = w
+            e += w * (X[N, j] - xdes[N, j])
+        s[i] = e
+    if NX > 3:
+        s[3] = -0.5 * wf
+
+
+@numba.njit(cache=True)
+def _riccati_forward(
+    u: np.ndarray,
+    g: np.ndarray,
+    umin: float,
+    umax: float,
+    GM: np.ndarray,
+    KG: np.ndarray,
+    SC: np.ndarray,
+    d: np.ndarray,
+) -> tuple[float, float, int]:
     """The forward pass of :func:`_riccati_direction`: ``dx_0 = 0``; at each stage its law ``kappa_k + K_k dx_k``
     clipped to the box (the stage's new status: free inside, fixed at the bound it crosses, with that step);
     ``dx_{k+1} = A dx + B du``. Writes ``d`` (minus the law's step at a clamped stage, minus the step
@@ -214,8 +264,31 @@ def _riccati_forward(u, g, umin, umax, GM, KG, SC, d):
 
 @numba.njit(cache=True)
 def _armijo_search(
-    x0, u, g, d, ut, J, last, trials, rounding, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, opt
-):
+    x0: np.ndarray,
+    u: np.ndarray,
+    g: np.ndarray,
+    d: np.ndarray,
+    ut: np.ndarray,
+    J: float,
+    last: bool,
+    trials: int,
+    rounding: bool,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    umin: float,
+    umax: float,
+    X: np.ndarray,
+    Xt: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    opt: np.ndarray,
+) -> tuple[float, float, int]:
     """Backtracking (steps 1, 1/2, 1/4, ..., at most ``trials``) along the projection arc ``clip(u - alpha d)``
     with Armijo's condition on the projected change; with ``rounding`` (the predicted decrease is below the
     rounding of J, where comparing costs tells nothing) the full step is also taken unless J rose beyond
@@ -245,7 +318,33 @@ def _armijo_search(
 
 
 @numba.njit(cache=True)
-def newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, GM, KG, SC, opt):
+def newton_step(
+    x0: np.ndarray,
+    u: np.ndarray,
+    g: np.ndarray,
+    d: np.ndarray,
+    ut: np.ndarray,
+    J: float,
+    last: bool,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    umin: float,
+    umax: float,
+    X: np.ndarray,
+    Xt: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    GM: np.ndarray,
+    KG: np.ndarray,
+    SC: np.ndarray,
+    opt: np.ndarray,
+) -> tuple[float, float, int, int]:
     """One projected Gauss-Newton iteration on ``u`` in place (``X``, ``J1``, ``J2``: the model at ``u``;
     ``g``: the gradient there): the box-constrained Gauss-Newton step (:func:`_riccati_direction`), then a
     backtracking line search on the true cost along its projection arc (:func:`_armijo_search`): the cost never
@@ -265,31 +364,9 @@ def newton_step(x0, u, g, d, ut, J, last, xdes, udes, p, Q, P, R, wf, dt, umin, 
     if descent:
         # near the optimum the predicted decrease falls below the rounding of J: the full step of the
         # (accurate) quadratic model is then taken unless J rose beyond rounding
+        rounding = gd > -1e-10 * abs(J)
         Jn, alpha, nfwd = _armijo_search(
-            x0,
-            u,
-            g,
-            d,
-            ut,
-            J,
-            last,
-            trials,
-            gd > -1e-10 * abs(J),
-            xdes,
-            udes,
-            p,
-            Q,
-            P,
-            R,
-            wf,
-            dt,
-            umin,
-            umax,
-            X,
-            Xt,
-            J1,
-            J2,
-            opt,
+            x0, u, g, d, ut, J, last, trials, rounding, xdes, udes, p, Q, P, R, wf, dt, umin, umax, X, Xt, J1, J2, opt
         )
         if alpha > 0.0:
             return Jn, alpha, nfwd, 0

@@ -14,6 +14,7 @@ Discrete problem (stage k = 0..N-1, input held over a stage, Heun step, trapezoi
 """
 
 import numba
+import numpy as np
 
 from fesmpc.model._kernels_hill import f3 as f, fjac3 as fjac
 
@@ -24,7 +25,7 @@ NJ = NX * NX + NX
 
 
 @numba.njit(cache=True)
-def _quad(e0, e1, e2, W):
+def _quad(e0: float, e1: float, e2: float, W: np.ndarray) -> float:
     return (
         W[0, 0] * e0 * e0
         + W[1, 1] * e1 * e1
@@ -58,19 +59,21 @@ def _quad(e0, e1, e2, W):
 
 
 @numba.njit(cache=True, inline="always")
-def _heun_predict(th, om, a, r1, dt):
+def _heun_predict(th: float, om: float, a: float, r1: tuple[float, ...], dt: float) -> tuple[float, float, float]:
     """Euler predictor of the Heun step: the point ``x + dt r1`` at which ``r2`` is evaluated."""
     return th + dt * r1[0], om + dt * r1[1], a + dt * r1[2]
 
 
 @numba.njit(cache=True, inline="always")
-def _heun_correct(th, om, a, r1, r2, h2):
+def _heun_correct(
+    th: float, om: float, a: float, r1: tuple[float, ...], r2: tuple[float, ...], h2: float
+) -> tuple[float, float, float]:
     """Trapezoidal corrector of the Heun step: the next state ``x + h2 (r1 + r2)``, ``h2 = dt/2``."""
     return th + h2 * (r1[0] + r2[0]), om + h2 * (r1[1] + r2[1]), a + h2 * (r1[2] + r2[2])
 
 
 @numba.njit(cache=True)
-def _clip(v, lo, hi):
+def _clip(v: float, lo: float, hi: float) -> float:
     if v < lo:
         return lo
     if v > hi:
@@ -79,7 +82,19 @@ def _clip(v, lo, hi):
 
 
 @numba.njit(cache=True)
-def forward_cost(x0, u, xdes, udes, p, Q, P, R, wf, dt, X):
+def forward_cost(
+    x0: np.ndarray,
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    X: np.ndarray,
+) -> float:
     """Simulate the Heun map from ``x0`` under ``u`` into ``X`` (N+1, 3) and return J (``wf`` unused: the
     3-state model has no fitness to weigh)."""
     N = u.shape[0]
@@ -104,7 +119,24 @@ def forward_cost(x0, u, xdes, udes, p, Q, P, R, wf, dt, X):
 
 
 @numba.njit(cache=True)
-def forward_cost3(x0, u, d, a0, a1, a2, umin, umax, xdes, udes, p, Q, P, R, wf, dt):
+def forward_cost3(
+    x0: np.ndarray,
+    u: np.ndarray,
+    d: np.ndarray,
+    a0: float,
+    a1: float,
+    a2: float,
+    umin: float,
+    umax: float,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+) -> tuple[float, float, float]:
     """J at the three trial inputs ``clip(u - a_i d)``, simulated side by side in one loop (the three
     trajectories are independent, so the processor overlaps their transcendental-function latencies)."""
     N = u.shape[0]
@@ -150,7 +182,21 @@ def forward_cost3(x0, u, d, a0, a1, a2, umin, umax, xdes, udes, p, Q, P, R, wf, 
 
 
 @numba.njit(cache=True)
-def forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2):
+def forward_jac(
+    x0: np.ndarray,
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    X: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+) -> float:
     """As :func:`forward_cost`, also storing the Jacobians at both Heun stages in ``J1``, ``J2`` (N, 12)."""
     N = u.shape[0]
     th, om, a = x0[0], x0[1], x0[2]
@@ -177,7 +223,20 @@ def forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2):
 
 
 @numba.njit(cache=True)
-def backward_gradient(u, xdes, udes, Q, P, R, wf, dt, X, J1, J2, g):
+def backward_gradient(
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    X: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    g: np.ndarray,
+) -> None:
     """Adjoint recursion of the Heun map: writes dJ/du_k into ``g`` (uses the Jacobians of forward_jac)."""
     N = u.shape[0]
     h2 = 0.5 * dt
@@ -224,7 +283,7 @@ def backward_gradient(u, xdes, udes, Q, P, R, wf, dt, X, J1, J2, g):
 
 
 @numba.njit(cache=True)
-def simulate(x0, u, p, dt, X):
+def simulate(x0: np.ndarray, u: np.ndarray, p: np.ndarray, dt: float, X: np.ndarray) -> None:
     """Heun simulation of the controller's model (input held) into ``X`` (N+1, 3)."""
     N = u.shape[0]
     th, om, a = x0[0], x0[1], x0[2]

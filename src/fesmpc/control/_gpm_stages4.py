@@ -14,6 +14,7 @@ with ``e = x[:3] - xd`` and ``l`` the stage cost of the 3-state problem.
 """
 
 import numba
+import numpy as np
 
 from fesmpc.control._gpm_stages3 import _clip, _quad  # model-free: the tracking cost and the bound are the same
 from fesmpc.model._kernels_hill import f4 as f, fjac4 as fjac
@@ -25,7 +26,9 @@ NJ = NX * NX + NX
 
 
 @numba.njit(cache=True, inline="always")
-def _heun(th, om, a, mu, u, p, dt, h2):
+def _heun(
+    th: float, om: float, a: float, mu: float, u: float, p: np.ndarray, dt: float, h2: float
+) -> tuple[float, float, float, float]:
     """One Heun step of the model (input held): the next state."""
     r1 = f(th, om, a, mu, u, p)
     r2 = f(th + dt * r1[0], om + dt * r1[1], a + dt * r1[2], mu + dt * r1[3], u, p)
@@ -33,7 +36,19 @@ def _heun(th, om, a, mu, u, p, dt, h2):
 
 
 @numba.njit(cache=True)
-def forward_cost(x0, u, xdes, udes, p, Q, P, R, wf, dt, X):
+def forward_cost(
+    x0: np.ndarray,
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    X: np.ndarray,
+) -> float:
     """Simulate the Heun map from ``x0`` (4,) under ``u`` into ``X`` (N+1, 4) and return J."""
     N = u.shape[0]
     th, om, a, mu = x0[0], x0[1], x0[2], x0[3]
@@ -54,7 +69,22 @@ def forward_cost(x0, u, xdes, udes, p, Q, P, R, wf, dt, X):
 
 
 @numba.njit(cache=True)
-def _trial_cost(x0, u, d, alpha, umin, umax, xdes, udes, p, Q, P, R, wf, dt):
+def _trial_cost(
+    x0: np.ndarray,
+    u: np.ndarray,
+    d: np.ndarray,
+    alpha: float,
+    umin: float,
+    umax: float,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+) -> float:
     """J at the trial input ``clip(u - alpha d)`` (no states stored)."""
     N = u.shape[0]
     h2 = 0.5 * dt
@@ -71,7 +101,24 @@ def _trial_cost(x0, u, d, alpha, umin, umax, xdes, udes, p, Q, P, R, wf, dt):
 
 
 @numba.njit(cache=True)
-def forward_cost3(x0, u, d, a0, a1, a2, umin, umax, xdes, udes, p, Q, P, R, wf, dt):
+def forward_cost3(
+    x0: np.ndarray,
+    u: np.ndarray,
+    d: np.ndarray,
+    a0: float,
+    a1: float,
+    a2: float,
+    umin: float,
+    umax: float,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+) -> tuple[float, float, float]:
     """J at the three trial inputs ``clip(u - a_i d)``."""
     return (
         _trial_cost(x0, u, d, a0, umin, umax, xdes, udes, p, Q, P, R, wf, dt),
@@ -81,7 +128,21 @@ def forward_cost3(x0, u, d, a0, a1, a2, umin, umax, xdes, udes, p, Q, P, R, wf, 
 
 
 @numba.njit(cache=True)
-def forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2):
+def forward_jac(
+    x0: np.ndarray,
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    p: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    X: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+) -> float:
     """As :func:`forward_cost`, also storing the Jacobians at both Heun stages in ``J1``, ``J2`` (N, 20)."""
     N = u.shape[0]
     th, om, a, mu = x0[0], x0[1], x0[2], x0[3]
@@ -108,7 +169,7 @@ def forward_jac(x0, u, xdes, udes, p, Q, P, R, wf, dt, X, J1, J2):
 
 
 @numba.njit(cache=True, inline="always")
-def _at(Jk, k, m0, m1, m2, m3):
+def _at(Jk: np.ndarray, k: int, m0: float, m1: float, m2: float, m3: float) -> tuple[float, float, float, float]:
     """``A' m`` for the Jacobian row ``Jk[k]`` (A row-major: ``A[i, j] = Jk[k, 4 i + j]``)."""
     return (
         Jk[k, 0] * m0 + Jk[k, 4] * m1 + Jk[k, 8] * m2 + Jk[k, 12] * m3,
@@ -119,7 +180,7 @@ def _at(Jk, k, m0, m1, m2, m3):
 
 
 @numba.njit(cache=True, inline="always")
-def _qe(W, e0, e1, e2):
+def _qe(W: np.ndarray, e0: float, e1: float, e2: float) -> tuple[float, float, float]:
     """``W e`` for the 3x3 weight ``W``."""
     return (
         W[0, 0] * e0 + W[0, 1] * e1 + W[0, 2] * e2,
@@ -129,7 +190,20 @@ def _qe(W, e0, e1, e2):
 
 
 @numba.njit(cache=True)
-def backward_gradient(u, xdes, udes, Q, P, R, wf, dt, X, J1, J2, g):
+def backward_gradient(
+    u: np.ndarray,
+    xdes: np.ndarray,
+    udes: np.ndarray,
+    Q: np.ndarray,
+    P: np.ndarray,
+    R: float,
+    wf: float,
+    dt: float,
+    X: np.ndarray,
+    J1: np.ndarray,
+    J2: np.ndarray,
+    g: np.ndarray,
+) -> None:
     """Adjoint recursion of the Heun map: writes dJ/du_k into ``g`` (uses the Jacobians of forward_jac)."""
     N = u.shape[0]
     h2 = 0.5 * dt
@@ -165,7 +239,7 @@ def backward_gradient(u, xdes, udes, Q, P, R, wf, dt, X, J1, J2, g):
 
 
 @numba.njit(cache=True)
-def simulate(x0, u, p, dt, X):
+def simulate(x0: np.ndarray, u: np.ndarray, p: np.ndarray, dt: float, X: np.ndarray) -> None:
     """Heun simulation of the 4-state model (input held) into ``X`` (N+1, 4)."""
     N = u.shape[0]
     th, om, a, mu = x0[0], x0[1], x0[2], x0[3]

@@ -5,12 +5,13 @@ method on ``omega_dot(theta, 0, a) = 0`` with the derived ``d omega_dot / d a`` 
 Hill model, whose torque is linear in the activation)."""
 
 import numba
+import numpy as np
 
 from fesmpc.model._kernels_hill import fjac3
 
 
 @numba.njit(cache=True)
-def equilibrium_activation(theta, p, a, a_max):
+def equilibrium_activation(theta: float, p: np.ndarray, a: float, a_max: float) -> float:
     """The activation in ``[0, a_max]`` that holds ``theta`` still under ``p``, by Newton's method from ``a``;
     a bound where the angle needs more (or less) than the muscle can give."""
     for _ in range(20):
@@ -28,7 +29,7 @@ def equilibrium_activation(theta, p, a, a_max):
 
 
 @numba.njit(cache=True)
-def targets(xdes, udes, p, a_max):
+def targets(xdes: np.ndarray, udes: np.ndarray, p: np.ndarray, a_max: float) -> None:
     """Fill ``xdes[:, 2]`` and ``udes`` with the equilibrium of each angle in ``xdes[:, 0]`` (velocity 0),
     solving once per run of equal angles."""
     a = 0.5 * a_max

@@ -39,7 +39,9 @@ from ..model.symbolic import knee_dynamics
 try:  # optional dependency
     import casadi as ca
 except ImportError:  # pragma: no cover - exercised only without casadi
-    ca = None
+    _HAVE_CASADI = False
+else:
+    _HAVE_CASADI = True
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..model.knee import KneeModel
@@ -50,7 +52,7 @@ _CASADI_MISSING = "the IPOPT reference solver needs CasADi: pip install 'fesmpc[
 
 
 def _require_casadi() -> None:
-    if ca is None:
+    if not _HAVE_CASADI:
         raise ImportError(_CASADI_MISSING)
 
 
@@ -285,7 +287,7 @@ class IpoptOCP:
         # J and the states as functions of the inputs (single shooting): the exact definition, used for the
         # reported cost and trajectory whatever the formulation.
         X = [x0]
-        J = 0
+        J: Any = 0  # a CasADi expression from the first stage on
         for k in range(N):
             X.append(heun(X[k], U[k]))
             J = J + dt / 2 * (stage(X[k], U[k], k) + stage(X[k + 1], U[k], k + 1))
@@ -305,7 +307,7 @@ class IpoptOCP:
         else:
             # Variables w = [u_0, x_1, u_1, x_2, ..., u_{N-1}, x_N]; constraints heun(x_k, u_k) - x_{k+1} = 0.
             Xv = ca.SX.sym("X", 3, N)  # column k = x_{k+1}
-            Jm = 0
+            Jm: Any = 0
             g = []
             xp = x0
             for k in range(N):
