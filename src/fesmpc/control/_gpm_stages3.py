@@ -46,18 +46,6 @@ def _quad(e0: float, e1: float, e2: float, W: np.ndarray) -> float:
 # stage, +5 % per forward simulation) or an ordinary call (+5 to +15 %, the Jacobian tuples go through memory).
 
 
-# The Heun step x+ = x + dt/2 (r1 + r2), r1 = rhs(x), r2 = rhs(x + dt r1), input held, is written once, in
-# these two helpers; every kernel runs it as (unpacked: a ``*`` call would build a tuple holding ``p``)
-#     r1 = rhs(th, om, a, u, p)
-#     tp, op, cp = _heun_predict(th, om, a, r1, dt)
-#     r2 = rhs(tp, op, cp, u, p)
-#     th, om, a = _heun_correct(th, om, a, r1, r2, h2)          # h2 = dt/2
-# so the arithmetic (and its order: results are bit-for-bit the same in all kernels) is defined here only. The
-# model calls stay in the kernels on purpose: a helper that also called ``rhs`` would need either a
-# dispatcher argument (callers no longer cacheable), numba-IR inlining (a reference-count pair on ``p`` per
-# stage, +5 % per forward simulation) or an ordinary call (+5 to +15 %, the Jacobian tuples go through memory).
-
-
 @numba.njit(cache=True, inline="always")
 def _heun_predict(th: float, om: float, a: float, r1: tuple[float, ...], dt: float) -> tuple[float, float, float]:
     """Euler predictor of the Heun step: the point ``x + dt r1`` at which ``r2`` is evaluated."""
