@@ -5,7 +5,7 @@ from them, the fatigue trade-off). Fed plain rows (:mod:`fesmpc.workflows.compar
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -129,94 +129,73 @@ def comparison_summary(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Map
     }
 
 
-def comparison_blocks(
+def _cell_rows(
     rows: Sequence[Mapping[str, Any]],
-    tradeoff: Sequence[Mapping[str, Any]],
     labels: Sequence[str],
-    seeds: Sequence[int],
-    *,
-    figures: Mapping[str, Sequence[str | Path]] | None = None,
-    out_dir: Path | None = None,
-) -> list[Block]:
-    """The section's blocks: what was run, the tables, the findings, the figures.
-
-    Parameters
-    ----------
-    rows : sequence of mapping
-        The contenders' trials (``protocol_name``, ``participant_name``, ``seed``, ``label``, ``ssrms_deg``,
-        ``transient_rms_deg``, ``rms_current_mA``, ``ntt_s``).
-    tradeoff : sequence of mapping
-        The fatigue protocol's trade-off trials (see :func:`tradeoff_points`).
-    labels : sequence of str
-        The controllers in column order.
-    seeds : sequence of int
-        The virtual participant's seeds the rows cover.
-    figures : mapping of str to sequence of path, optional
-        Caption to a saved figure's files.
-    out_dir : Path, optional
-        The report's folder (figure paths are made relative to it).
-    """
+    metric: str,
+    reduce: Callable[[Any], float],
+) -> tuple[tuple[str, ...], ...]:
+    """One table row per protocol and participant (in the rows' order): ``"protocol participant"``, then per
+    controller in ``labels`` the median (worst) over its trials of ``reduce(row[metric])`` (trials without the
+    metric left out)."""
     protos = list(dict.fromkeys(r["protocol_name"] for r in rows))
     parts = list(dict.fromkeys(r["participant_name"] for r in rows))
-    seed_text = f"{min(seeds)}–{max(seeds)}" if len(seeds) > 1 else str(seeds[0])
+    out = []
+    for proto in protos:
+        for part in parts:
+            cells = []
+            for label in labels:
+                vals = [
+                    reduce(r[metric])
+                    for r in rows
+                    if r["protocol_name"] == proto
+                    and r["participant_name"] == part
+                    and r["label"] == label
+                    and r[metric] not in (None, [])
+                ]
+                cells.append(_median_worst(vals))
+            out.append((f"{proto} {part}", *cells))
+    return tuple(out)
+
+
+def _metric_tables(rows: Sequence[Mapping[str, Any]], labels: Sequence[str]) -> list[Block]:
+    """The tables of the steady-state error [deg], the transient error [deg] (protocols with transient windows)
+    and the RMS current [mA], one column per controller."""
+    protos = list(dict.fromkeys(r["protocol_name"] for r in rows))
+    head = ("protocol, participant", *labels)
     blocks: list[Block] = [
-        Heading(2, "Beyond the chapter: offset-free and fatigue-aware NMPC"),
-        Paragraph(
-            f"Every protocol, every participant, on the virtual participant (its mismatch and 30 ms delay) over "
-            f"seeds {seed_text}: the chapter's NMPC, the offset-free NMPC (an EKF of a torque offset, the "
-            "target recomputed every sample), the fatigue-aware NMPC (an EKF of the fitness and a torque offset, "
-            "the fitness a state of the controller's model; fatigue weight 0 here) and the PID. Cells: median "
-            "(worst) over participants' seeds; a trial's steady-state value is its worst window."
-        ),
-    ]
-
-    def cell_rows(metric: str, reduce) -> tuple[tuple[str, ...], ...]:
-        out = []
-        for proto in protos:
-            for part in parts:
-                cells = []
-                for label in labels:
-                    vals = [
-                        reduce(r[metric])
-                        for r in rows
-                        if r["protocol_name"] == proto
-                        and r["participant_name"] == part
-                        and r["label"] == label
-                        and r[metric] not in (None, [])
-                    ]
-                    cells.append(_median_worst(vals))
-                out.append((f"{proto} {part}", *cells))
-        return tuple(out)
-
-    blocks.append(
         DocTable(
             "Steady-state RMS error [deg], worst window of each trial: median (worst)",
-            ("protocol, participant", *labels),
-            cell_rows("ssrms_deg", max),
+            head,
+            _cell_rows(rows, labels, "ssrms_deg", max),
         )
-    )
+    ]
     with_transients = [p for p in protos if any(r["transient_rms_deg"] for r in rows if r["protocol_name"] == p)]
     if with_transients:
         t_rows = tuple(
             row
-            for row in cell_rows("transient_rms_deg", lambda v: float(np.mean(v)))
+            for row in _cell_rows(rows, labels, "transient_rms_deg", lambda v: float(np.mean(v)))
             if row[0].split(" ")[0] in with_transients
         )
         blocks.append(
             DocTable(
                 "Transient RMS error [deg], mean over the protocol's transient windows: median (worst)",
-                ("protocol, participant", *labels),
+                head,
                 t_rows,
             )
         )
     blocks.append(
         DocTable(
-            "RMS stimulation current [mA]: median (worst)",
-            ("protocol, participant", *labels),
-            cell_rows("rms_current_mA", float),
+            "RMS stimulation current [mA]: median (worst)", head, _cell_rows(rows, labels, "rms_current_mA", float)
         )
     )
-    s = comparison_summary(rows, tradeoff)
+    return blocks
+
+
+def _findings(s: Mapping[str, Any]) -> list[str]:
+    """The section's findings, from :func:`comparison_summary`'s numbers ``s``: the offset-free NMPC against
+    the target, its transients against the chapter's NMPC, where each other controller lies against the
+    fatigue trade-off curve."""
     findings = []
     if s["offset_worst_ssrms_deg"] is not None:
         ok = s["offset_worst_ssrms_deg"] < _TARGET_DEG
@@ -253,32 +232,78 @@ def comparison_blocks(
                 f"{fmt(pos['ntt_s'], 4)} s against the curve's {fmt(pos['curve_ssrms_deg'], 3)} deg there: "
                 f"{verdict}."
             )
-    blocks.append(Heading(3, "Findings"))
-    blocks.append(Bullets(tuple(findings)))
-    points = tradeoff_points(tradeoff)
-    if points:
-        t_rows = []
-        for p in sorted(
-            points,
-            key=lambda p: (p["participant_name"], p["fatigue_weight"] is None, p["fatigue_weight"] or 0.0, p["label"]),
-        ):
-            name = p["label"] if p["fatigue_weight"] is None else f"{p['label']}, weight {p['fatigue_weight']:g}"
-            t_rows.append(
-                (
-                    f"{p['participant_name']} {name}",
-                    fmt(p["ssrms_deg"], 3),
-                    fmt(p["ntt_s"], 4),
-                    fmt(p["rms_current_mA"], 3),
-                    str(p["n"]),
-                )
-            )
-        blocks.append(
-            DocTable(
-                "Fatigue protocol trade-off (medians over seeds)",
-                ("controller", "SSRMS [deg]", "NT-T [s]", "RMS current [mA]", "seeds"),
-                tuple(t_rows),
+    return findings
+
+
+def _tradeoff_table(points: Sequence[Mapping[str, Any]]) -> DocTable:
+    """The fatigue protocol's trade-off points (:func:`tradeoff_points`), per participant the fatigue-aware
+    NMPC by weight, then the others."""
+    t_rows = []
+    for p in sorted(
+        points,
+        key=lambda p: (p["participant_name"], p["fatigue_weight"] is None, p["fatigue_weight"] or 0.0, p["label"]),
+    ):
+        name = p["label"] if p["fatigue_weight"] is None else f"{p['label']}, weight {p['fatigue_weight']:g}"
+        t_rows.append(
+            (
+                f"{p['participant_name']} {name}",
+                fmt(p["ssrms_deg"], 3),
+                fmt(p["ntt_s"], 4),
+                fmt(p["rms_current_mA"], 3),
+                str(p["n"]),
             )
         )
+    return DocTable(
+        "Fatigue protocol trade-off (medians over seeds)",
+        ("controller", "SSRMS [deg]", "NT-T [s]", "RMS current [mA]", "seeds"),
+        tuple(t_rows),
+    )
+
+
+def comparison_blocks(
+    rows: Sequence[Mapping[str, Any]],
+    tradeoff: Sequence[Mapping[str, Any]],
+    labels: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    figures: Mapping[str, Sequence[str | Path]] | None = None,
+    out_dir: Path | None = None,
+) -> list[Block]:
+    """The section's blocks: what was run, the tables, the findings, the figures.
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        The contenders' trials (``protocol_name``, ``participant_name``, ``seed``, ``label``, ``ssrms_deg``,
+        ``transient_rms_deg``, ``rms_current_mA``, ``ntt_s``).
+    tradeoff : sequence of mapping
+        The fatigue protocol's trade-off trials (see :func:`tradeoff_points`).
+    labels : sequence of str
+        The controllers in column order.
+    seeds : sequence of int
+        The virtual participant's seeds the rows cover.
+    figures : mapping of str to sequence of path, optional
+        Caption to a saved figure's files.
+    out_dir : Path, optional
+        The report's folder (figure paths are made relative to it).
+    """
+    seed_text = f"{min(seeds)}–{max(seeds)}" if len(seeds) > 1 else str(seeds[0])
+    blocks: list[Block] = [
+        Heading(2, "Beyond the chapter: offset-free and fatigue-aware NMPC"),
+        Paragraph(
+            f"Every protocol, every participant, on the virtual participant (its mismatch and 30 ms delay) over "
+            f"seeds {seed_text}: the chapter's NMPC, the offset-free NMPC (an EKF of a torque offset, the "
+            "target recomputed every sample), the fatigue-aware NMPC (an EKF of the fitness and a torque offset, "
+            "the fitness a state of the controller's model; fatigue weight 0 here) and the PID. Cells: median "
+            "(worst) over participants' seeds; a trial's steady-state value is its worst window."
+        ),
+        *_metric_tables(rows, labels),
+        Heading(3, "Findings"),
+        Bullets(tuple(_findings(comparison_summary(rows, tradeoff)))),
+    ]
+    points = tradeoff_points(tradeoff)
+    if points:
+        blocks.append(_tradeoff_table(points))
     if figures:
         blocks.append(Heading(3, "Figures"))
         blocks.extend(figure_blocks(figures, out_dir or Path("."))[1:])  # its images, under this section
