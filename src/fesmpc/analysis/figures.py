@@ -37,10 +37,11 @@ __all__ = [
 PLANT_LABELS: dict[str, str] = {"exact": "exact model", "virtual": "virtual participant"}
 
 _DEG_PER_RAD = 180.0 / math.pi
-_REFERENCE_STYLE = {"color": "black", "linestyle": "--", "linewidth": 1.0}
-_TRUE_ACTIVATION_STYLE = {"linestyle": ":", "linewidth": 1.5}
-#: Settings that make the SVG output byte-for-byte reproducible (element ids are hashed with this salt).
-_SAVE_RC = {"svg.hashsalt": "fesmpc", "svg.fonttype": "path"}
+_REFERENCE_STYLE: dict[str, Any] = {"color": "black", "linestyle": "--", "linewidth": 1.0}
+_TRUE_ACTIVATION_STYLE: dict[str, Any] = {"linestyle": ":", "linewidth": 1.5}
+#: Settings that make the SVG output byte-for-byte reproducible (element ids are hashed with this salt); keyed
+#: by Any because matplotlib's stubs type rc keys as a Literal of every rc name.
+_SAVE_RC: dict[Any, Any] = {"svg.hashsalt": "fesmpc", "svg.fonttype": "path"}
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -126,12 +127,12 @@ def _draw_trial(
     s = result.series
     a_angle, a_current, a_act = axes
     (angle_line,) = a_angle.plot(s.t, s.theta * _DEG_PER_RAD, color=color, label=label or "measured")
-    color = angle_line.get_color()
+    line_color = angle_line.get_color()
     _draw_reference(a_angle, s.t, s.theta_ref, reference_label)
-    a_current.plot(s.t, s.current_mA, color=color, label=label or "current")
-    a_act.plot(s.t, s.a_est, color=color, label=_with(label, "estimated"))
+    a_current.plot(s.t, s.current_mA, color=line_color, label=label or "current")
+    a_act.plot(s.t, s.a_est, color=line_color, label=_with(label, "estimated"))
     if np.isfinite(s.a_true).any():
-        a_act.plot(s.t, s.a_true, color=color, label=_with(label, "true"), **_TRUE_ACTIVATION_STYLE)
+        a_act.plot(s.t, s.a_true, color=line_color, label=_with(label, "true"), **_TRUE_ACTIVATION_STYLE)
 
 
 def _legends(axes: Sequence[Axes]) -> None:

@@ -151,9 +151,10 @@ def _mean_lists(lists: list[list[float]], what: str) -> list[float]:
 
 
 def _mean_optional(values: list[float | None]) -> float | None:
-    if any(v is None for v in values):
+    present = [v for v in values if v is not None]
+    if len(present) < len(values):
         return None
-    return float(np.mean(values))
+    return float(np.mean(present))
 
 
 def _ours_windows(runs: list[TrialResult]) -> dict[str, Any] | None:
