@@ -49,7 +49,7 @@ __all__ = [
 
 ITERATIONS = (1, 2, 5, 10)
 #: The gradient-projection settings benchmarked, by name: the step rule and its options.
-RULES: dict[str, dict[str, str]] = {
+RULES: dict[str, dict[str, Any]] = {
     "adaptive": {"step": "adaptive"},
     "bb": {"step": "bb"},
     "newton": {"step": "newton"},
@@ -233,7 +233,7 @@ def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTra
     u_max = min(1.0, part.stimulation.u_max)  # the bounds of NMPC.for_participant: the same OCP
     nlp = IpoptOCP(model, N=cfg.horizon, dt=0.01, Q=part.Q, R=part.R, P=P, u_min=0.0, u_max=u_max, tol=1e-10)
     N = cfg.horizon
-    state = {"u": None}
+    state: dict[str, np.ndarray | None] = {"u": None}
 
     def step(x: np.ndarray, k: int) -> float:
         xd, ud = ref.window(k)
@@ -247,6 +247,99 @@ def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTra
     nlp.solve(np.array([model.rest_angle, 0.0, 0.0]), *ref.window(0))
     out = closed_loop(step, part, ref, cfg.steps)
     out["N"] = N
+    return out
+
+
+def _gpm_loop(
+    cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTrajectory, options: dict[str, Any], iterations: int
+) -> dict[str, Any]:
+    """The NMPC's closed loop with one gradient-projection setting, ``cfg.repeats + 1`` times: the first (which
+    may compile) calibrates the fixed-work peer timed beside the steps of the others, whose times [ns] are
+    pooled (``t_ns``, ``peer_ns``; the rest of the result is the last loop's)."""
+    times, peers = [], []
+    peer_n = 0
+    for rep in range(cfg.repeats + 1):
+        ctrl = NMPC.for_participant(
+            part, model=model, iterations=iterations, step=options["step"], horizon=cfg.horizon, preview=True
+        )
+        ctrl.set_method(replace(ctrl.solver.method, **options))
+        ctrl.set_reference(ref)
+        run = closed_loop(ctrl.step, part, ref, cfg.steps, peer_n)
+        if rep > 0:
+            times.append(run["t_ns"])
+            peers.append(run["peer_ns"])
+        else:
+            peer_n = fixed_work_iterations(float(np.median(run["t_ns"]) / 1e3))
+    run["t_ns"] = np.concatenate(times)
+    run["peer_ns"] = np.concatenate(peers)
+    return run
+
+
+def _converged(
+    cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTrajectory, say: Callable[[str], None]
+) -> tuple[dict[str, Any] | None, float]:
+    """IPOPT's figures (None: not asked for; ``skipped`` where CasADi is missing) and the cost of the converged
+    closed loop: IPOPT's, warm started, or without it the gradient projection's to tol 1e-8."""
+    ipopt = None
+    if cfg.ipopt:
+        try:
+            say("CasADi + IPOPT, warm started")
+            ip = _ipopt_loop(cfg, part, model, ref)
+            return {**step_time_stats(ip["t_ns"], cfg.steps), "cost": ip["cost"]}, ip["cost"]
+        except ImportError as err:
+            ipopt = {"skipped": str(err)}
+    say("converged closed loop (gradient projection to tol 1e-8)")
+    ctrl = NMPC.for_participant(part, model=model, horizon=cfg.horizon, preview=True)
+    ctrl.set_method(GradientProjection(max_iter=5000, tol=1e-8, step="bb"))
+    ctrl.set_reference(ref)
+    return ipopt, closed_loop(ctrl.step, part, ref, cfg.steps)["cost"]
+
+
+def _gpm_figures(run: dict[str, Any], steps: int, converged_cost: float) -> dict[str, Any]:
+    """One gradient-projection setting's figures: its step times [us] and their spread, the fixed-work peer's,
+    its closed-loop cost (absolute and relative to the converged one) and how often a bound was active."""
+    return {
+        **step_time_stats(run["t_ns"], steps),
+        **_peer_stats(run["peer_ns"], steps),
+        "cost": run["cost"],
+        "cost_rel": run["cost"] / converged_cost - 1.0,
+        "upper_bound_active_frac": float(np.mean(run["u"] >= 1.0 - 1e-9)),
+        "lower_bound_active_frac": float(np.mean(run["u"] <= 1e-9)),
+    }
+
+
+def _acados_figures(
+    cfg: BenchConfig,
+    part: Any,
+    model: KneeModel,
+    ref: ReferenceTrajectory,
+    say: Callable[[str], None],
+    converged_cost: float,
+) -> dict[str, dict[str, Any]]:
+    """acados SQP-RTI's and 2-iteration SQP's figures, as the gradient projection's (``skipped`` with the
+    reason where acados is not installed)."""
+    try:
+        from .bench_acados import acados_loop, acados_status
+
+        reason = acados_status()
+    except ImportError as err:  # pragma: no cover - the module ships with fesmpc
+        reason = str(err)
+    out: dict[str, dict[str, Any]] = {}
+    for mode in ("rti", "sqp2"):
+        if reason is not None:
+            out[mode] = {"skipped": reason}
+            continue
+        say(f"acados {mode}")
+        # one loop calibrates the fixed-work peer timed beside the steps of the measured ones
+        first = acados_loop(replace(cfg, repeats=1), part, model, ref, mode, closed_loop)
+        peer_n = fixed_work_iterations(float(np.median(first["t_ns"]) / 1e3))
+        ac = acados_loop(cfg, part, model, ref, mode, partial(closed_loop, peer_n=peer_n))
+        out[mode] = {
+            **step_time_stats(ac["t_ns"], cfg.steps),
+            **_peer_stats(ac["peer_ns"], cfg.steps),
+            "cost": ac["cost"],
+            "cost_rel": ac["cost"] / converged_cost - 1.0,
+        }
     return out
 
 
@@ -276,73 +369,15 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
         loops[rule] = {}
         for it in ITERATIONS:
             say(f"gradient projection, {rule} step, {it} iteration(s)")
-            times, peers = [], []
-            peer_n = 0  # the first loop (which may compile) calibrates the fixed-work peer of the others
-            for rep in range(cfg.repeats + 1):
-                ctrl = NMPC.for_participant(
-                    part, model=model, iterations=it, step=options["step"], horizon=cfg.horizon, preview=True
-                )
-                ctrl.set_method(replace(ctrl.solver.method, **options))
-                ctrl.set_reference(ref)
-                run = closed_loop(ctrl.step, part, ref, cfg.steps, peer_n)
-                if rep > 0:
-                    times.append(run["t_ns"])
-                    peers.append(run["peer_ns"])
-                else:
-                    peer_n = fixed_work_iterations(float(np.median(run["t_ns"]) / 1e3))
-            run["t_ns"] = np.concatenate(times)
-            run["peer_ns"] = np.concatenate(peers)
-            loops[rule][it] = run
-    converged_cost = None
-    if cfg.ipopt:
-        try:
-            say("CasADi + IPOPT, warm started")
-            ip = _ipopt_loop(cfg, part, model, ref)
-            result["ipopt"] = {**step_time_stats(ip["t_ns"], cfg.steps), "cost": ip["cost"]}
-            converged_cost = ip["cost"]
-        except ImportError as err:
-            result["ipopt"] = {"skipped": str(err)}
-    if converged_cost is None:
-        say("converged closed loop (gradient projection to tol 1e-8)")
-        ctrl = NMPC.for_participant(part, model=model, horizon=cfg.horizon, preview=True)
-        ctrl.set_method(GradientProjection(max_iter=5000, tol=1e-8, step="bb"))
-        ctrl.set_reference(ref)
-        converged_cost = closed_loop(ctrl.step, part, ref, cfg.steps)["cost"]
+            loops[rule][it] = _gpm_loop(cfg, part, model, ref, options, it)
+    ipopt, converged_cost = _converged(cfg, part, model, ref, say)
+    if ipopt is not None:
+        result["ipopt"] = ipopt
     result["converged_cost"] = converged_cost
     for rule, runs in loops.items():
-        result[rule] = {}
-        for it, run in runs.items():
-            result[rule][str(it)] = {
-                **step_time_stats(run["t_ns"], cfg.steps),
-                **_peer_stats(run["peer_ns"], cfg.steps),
-                "cost": run["cost"],
-                "cost_rel": run["cost"] / converged_cost - 1.0,
-                "upper_bound_active_frac": float(np.mean(run["u"] >= 1.0 - 1e-9)),
-                "lower_bound_active_frac": float(np.mean(run["u"] <= 1e-9)),
-            }
+        result[rule] = {str(it): _gpm_figures(run, cfg.steps, converged_cost) for it, run in runs.items()}
     if cfg.acados:
-        try:
-            from .bench_acados import acados_loop, acados_status
-
-            reason = acados_status()
-        except ImportError as err:  # pragma: no cover - the module ships with fesmpc
-            reason = str(err)
-        result["acados"] = {}
-        for mode in ("rti", "sqp2"):
-            if reason is not None:
-                result["acados"][mode] = {"skipped": reason}
-                continue
-            say(f"acados {mode}")
-            # one loop calibrates the fixed-work peer timed beside the steps of the measured ones
-            first = acados_loop(replace(cfg, repeats=1), part, model, ref, mode, closed_loop)
-            peer_n = fixed_work_iterations(float(np.median(first["t_ns"]) / 1e3))
-            ac = acados_loop(cfg, part, model, ref, mode, partial(closed_loop, peer_n=peer_n))
-            result["acados"][mode] = {
-                **step_time_stats(ac["t_ns"], cfg.steps),
-                **_peer_stats(ac["peer_ns"], cfg.steps),
-                "cost": ac["cost"],
-                "cost_rel": ac["cost"] / converged_cost - 1.0,
-            }
+        result["acados"] = _acados_figures(cfg, part, model, ref, say, converged_cost)
     result["time_to_accuracy"] = time_to_accuracy(result)
     if "median_us" in result.get("ipopt", {}):
         result["speedup_vs_ipopt"] = {
