@@ -50,10 +50,13 @@ from typing import Any
 from ..errors import FesmpcError, InputError
 from ..results.series import FIELDS
 from . import monitor_server
-from .monitor_server import STOP_REASON, is_loopback, pack_close, pack_event, pack_sample, sample_struct
+from .monitor_frames import pack_close, pack_event, pack_sample, sample_struct
+from .monitor_http import is_loopback
 
 __all__ = ["MonitorConfig", "MonitorFeed", "MonitorServer", "parse_address", "STOP_REASON", "SERVER_GONE", "COLUMNS"]
 
+#: The reason a STOP from a page gives the session (its ``stop_reason``: ``emergency stop: ...``).
+STOP_REASON = "stopped from the monitor"
 #: The reason a session stops when the monitor's server process dies under it.
 SERVER_GONE = "the monitor's server process ended unexpectedly (its STOP button no longer works)"
 #: The columns of the rows sent to the page: the sample index, then every TimeSeries field (SI units).

@@ -1,35 +1,34 @@
 """The live monitor's server process: the page and its websocket, apart from the session's process.
 
 :class:`~fesmpc.runtime.monitor.MonitorServer` starts this file as a script of its own (``python
-monitor_server.py --fds DATA,CONTROL,BACK``): it imports only the standard library and ``websockets``,
-never the session's code, and shares no interpreter lock with the 100 Hz loop. Three pipes join them:
+monitor_server.py --fds DATA,CONTROL,BACK``): it imports only the standard library, ``websockets`` and three
+sibling modules that import nothing else either, :mod:`~fesmpc.runtime.monitor_frames` (the data pipe's
+frames), :mod:`~fesmpc.runtime.monitor_http` (the page's files and the checks every request passes) and
+:mod:`~fesmpc.runtime.monitor_pages` (the connected pages and what they may send), which a script finds in its
+own folder, not through the package; never the session's code. It shares no interpreter lock with the 100 Hz
+loop. Three pipes join them:
 
-- **data** (the session loop writes, never waiting): one frame per sample (``S``: the sample index and the
-  row's values, as doubles), per event (``E``: JSON) and at the session's end (``C``);
+- **data** (the session loop writes, never waiting): one frame per sample, per event and at the session's end
+  (:mod:`~fesmpc.runtime.monitor_frames`);
 - **control** (the session's main thread): JSON lines ``config`` (the limits and the token, first),
   ``begin``, ``end`` and ``shutdown``; each is acknowledged on the back pipe;
-- **back** (this process writes): JSON lines ``ready`` (the port), ``error``, ``ack``, ``incident`` (for the
-  session's log) and ``stop`` (a page pressed STOP).
+- **back** (this process writes): JSON lines ``ready`` (the port), ``error``, ``ack``, ``page`` (a page
+  connected), ``incident`` (for the session's log) and ``stop`` (a page pressed STOP).
 
-Frames on the data pipe are at most :data:`MAX_FRAME` bytes, below ``PIPE_BUF``, so that a write from the
-loop is whole or not at all. The session's process gone (its pipes closed) ends this one. See
-:mod:`fesmpc.runtime.monitor` for what the page may do and the security rules enforced here.
+The session's process gone (its pipes closed) ends this one. See :mod:`fesmpc.runtime.monitor` for what the
+page may do and the security rules enforced here.
 """
 
 from __future__ import annotations
 
 import asyncio
-import hmac
-import http
 import io
-import ipaddress
 import json
 import logging
 import math
 import os
 import re
 import signal
-import struct
 import sys
 import time
 import zipfile
@@ -37,179 +36,27 @@ from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import urlsplit
 
-__all__ = [
-    "MonitorProcess",
-    "sample_struct",
-    "pack_sample",
-    "pack_event",
-    "pack_close",
-    "FrameReader",
-    "is_loopback",
-    "MAX_FRAME",
-    "STOP_REASON",
-    "main",
-]
+if __package__:  # imported as fesmpc.runtime.monitor_server
+    from .monitor_frames import FrameReader, sample_struct
+    from .monitor_http import is_loopback, load_assets, page_headers, peer_name, refusal, refuse, response
+    from .monitor_pages import FLOOD_LIMIT, Page, screen
+else:  # started as a script (MonitorServer.start): its siblings from its own folder, never through the package
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # (sys.path[0] already, unless PYTHONSAFEPATH)
+    from monitor_frames import FrameReader, sample_struct  # type: ignore[no-redef]
+    from monitor_http import (  # type: ignore[no-redef]
+        is_loopback,
+        load_assets,
+        page_headers,
+        peer_name,
+        refusal,
+        refuse,
+        response,
+    )
+    from monitor_pages import FLOOD_LIMIT, Page, screen  # type: ignore[no-redef]
 
-#: The reason a STOP from a page gives the session (its ``stop_reason``: ``emergency stop: ...``).
-STOP_REASON = "stopped from the monitor"
-#: Largest frame on the data pipe [bytes] (below PIPE_BUF, 4096 on Linux: a pipe write that size is atomic).
-MAX_FRAME = 4000
-_HEAD = struct.Struct("<cH")
-_PAGE_DIR = Path(__file__).resolve().with_name("monitor_page")
-_PAGE = {  # URL path -> (file in monitor_page/, content type); nothing else is served
-    "/": ("index.html", "text/html; charset=utf-8"),
-    "/monitor.js": ("monitor.js", "text/javascript; charset=utf-8"),
-    "/monitor.css": ("monitor.css", "text/css; charset=utf-8"),
-    "/vendor/uPlot.iife.min.js": ("vendor/uPlot.iife.min.js", "text/javascript; charset=utf-8"),
-    "/vendor/uPlot.min.css": ("vendor/uPlot.min.css", "text/css; charset=utf-8"),
-    "/vendor/LICENSE": ("vendor/LICENSE", "text/plain; charset=utf-8"),
-}
-
-
-# ---------------------------------------------------------------------------------------- data frames
-def sample_struct(n: int) -> struct.Struct:
-    """The layout of a sample frame's payload for rows of ``n`` values: index, drops so far, the values.
-
-    Parameters
-    ----------
-    n : int
-        Values per row (the columns after ``k``).
-    """
-    return struct.Struct(f"<qq{n}d")
-
-
-def pack_sample(fmt: struct.Struct, k: int, dropped: int, values: Sequence[float]) -> bytes:
-    """One sample as a data frame.
-
-    Parameters
-    ----------
-    fmt : struct.Struct
-        ``struct.Struct(f"<qq{n}d")`` for rows of ``n`` values.
-    k : int
-        Sample index [-].
-    dropped : int
-        Samples the session could not hand over so far (the pipe was full) [-].
-    values : sequence of float
-        The row's values, in the columns' order (SI units; NaN where unknown).
-    """
-    payload = fmt.pack(k, dropped, *values)
-    return _HEAD.pack(b"S", len(payload)) + payload
-
-
-def pack_event(event: dict[str, Any]) -> bytes:
-    """One event (``k``, ``t``, ``kind``, ``detail``) as a data frame, its detail shortened to fit.
-
-    Parameters
-    ----------
-    event : dict
-        The event.
-    """
-    e = {
-        "k": int(event.get("k", -1)),
-        "t": _finite(event.get("t")),
-        "kind": str(event.get("kind", "?"))[:60],
-        "detail": str(event.get("detail", ""))[:1000],
-    }
-    payload = json.dumps(e).encode()
-    while len(payload) > MAX_FRAME - _HEAD.size:  # non-ASCII details escape to 6 bytes a character
-        e["detail"] = e["detail"][: len(e["detail"]) // 2]
-        payload = json.dumps(e).encode()
-    return _HEAD.pack(b"E", len(payload)) + payload
-
-
-def pack_close() -> bytes:
-    """The frame saying that the session ended."""
-    return _HEAD.pack(b"C", 0)
-
-
-class FrameReader:
-    """Splits the bytes read from the data pipe into frames ``(kind, payload)``."""
-
-    def __init__(self) -> None:
-        self.buf = bytearray()
-
-    def feed(self, chunk: bytes) -> list[tuple[bytes, bytes]]:
-        """The complete frames so far (a partial one waits for the next chunk).
-
-        Parameters
-        ----------
-        chunk : bytes
-            Bytes read from the pipe.
-        """
-        self.buf += chunk
-        out, pos, n = [], 0, len(self.buf)
-        while n - pos >= _HEAD.size:
-            kind, size = _HEAD.unpack_from(self.buf, pos)
-            if n - pos - _HEAD.size < size:
-                break
-            out.append((kind, bytes(self.buf[pos + _HEAD.size : pos + _HEAD.size + size])))
-            pos += _HEAD.size + size
-        del self.buf[:pos]
-        return out
-
-
-def _finite(v: Any) -> float | None:
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` (an address, or ``localhost``) is on the loopback.
-
-    Parameters
-    ----------
-    host : str
-        Address or host name (brackets of an IPv6 address removed).
-    """
-    if host.lower() == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def _peer(connection: Any) -> str:
-    addr = getattr(connection, "remote_address", None)
-    if isinstance(addr, tuple) and len(addr) >= 2:
-        return f"[{addr[0]}]:{addr[1]}" if ":" in str(addr[0]) else f"{addr[0]}:{addr[1]}"
-    return "?"
-
-
-class _Client:
-    """One connected page: its outgoing queue, its message allowance (a token bucket), how long it lags."""
-
-    def __init__(self, ws: Any, peer: str, queue_size: int, burst: int) -> None:
-        self.ws, self.peer = ws, peer
-        self.queue: asyncio.Queue[str] = asyncio.Queue(queue_size)
-        self.full_since: float | None = None
-        self.tokens, self.burst, self.refilled = float(burst), float(burst), time.monotonic()
-        self.dropped_in_a_row = 0
-
-    def push(self, msg: str) -> bool:
-        """Queue ``msg``; False (and the lag measured) when the page has not read the earlier ones."""
-        try:
-            self.queue.put_nowait(msg)
-        except asyncio.QueueFull:
-            if self.full_since is None:
-                self.full_since = time.monotonic()
-            return False
-        self.full_since = None
-        return True
-
-    def allow(self, now: float, rate: float) -> bool:
-        """Whether one more message from the page is within its rate."""
-        self.tokens = min(self.burst, self.tokens + (now - self.refilled) * rate)
-        self.refilled = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            return True
-        return False
+__all__ = ["MonitorProcess", "main"]
 
 
 class _IncidentLog(logging.Handler):
@@ -251,7 +98,7 @@ class MonitorProcess:
         self.event_history: deque[dict[str, Any]] = deque(maxlen=200)
         self.missed = 0
         self.stop_sent = False
-        self.clients: set[_Client] = set()
+        self.clients: set[Page] = set()
         self.end_msg: str | None = None
         self.zip_data: bytes | None = None
         self.zip_name = "fesmpc-result.zip"
@@ -463,97 +310,45 @@ class MonitorProcess:
             client.push(msg)
 
     # ------------------------------------------------------------------ HTTP and the websocket
-    def _response(self, status: int, body: bytes, ctype: str, extra: Sequence[tuple[str, str]] = ()) -> Any:
-        from websockets.datastructures import Headers
-        from websockets.http11 import Response
-
-        headers = Headers(
-            [
-                ("Connection", "close"),
-                ("Content-Length", str(len(body))),
-                ("Content-Type", ctype),
-                ("Cache-Control", "no-store"),
-                ("X-Content-Type-Options", "nosniff"),
-                ("Referrer-Policy", "no-referrer"),
-                *extra,
-            ]
-        )
-        return Response(status, http.HTTPStatus(status).phrase, headers, body)
-
-    def _refuse(self, status: int, text: str) -> Any:
-        return self._response(status, (text + "\n").encode(), "text/plain; charset=utf-8")
-
     def _http(self, connection: Any, request: Any) -> Any:
         """Every request: the checks, then the page's files, the download, or None (open the websocket)."""
-        peer = _peer(connection)
-        url = urlsplit(request.path)
-        host = request.headers.get("Host", "")
+        denied = refusal(
+            request,
+            peer_name(connection),
+            loopback=self.loopback,
+            token=self.token,
+            pages=len(self.clients),
+            max_pages=self.cfg["max_clients"],
+        )
+        if denied is not None:
+            if denied.key:
+                self.incident("monitor_refused", denied.detail, key=denied.key)
+            return refuse(denied.status, denied.text)
+        path = urlsplit(request.path).path
         upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
-        what = "websocket" if upgrade else f"request for {url.path[:60]!r}"
-        if self.loopback and not is_loopback(urlsplit("//" + host).hostname or ""):
-            self.incident(
-                "monitor_refused",
-                f"{what} from {peer} for host {host[:80]!r} refused (the monitor answers to loopback names only)",
-                key="host",
-            )
-            return self._refuse(403, "forbidden: this monitor answers to 127.0.0.1 and localhost only")
-        if self.token is not None:
-            given = parse_qs(url.query).get("token", [""])[0]
-            if not hmac.compare_digest(given.encode(), self.token.encode()):
-                self.incident("monitor_refused", f"{what} from {peer} without a valid token refused", key="token")
-                return self._refuse(
-                    403, "forbidden: open the address printed when the monitor started (it has the token)"
-                )
-        if url.path == "/ws":
-            if not upgrade:
-                return self._refuse(400, "bad request: /ws is the websocket")
-            origin = request.headers.get("Origin")
-            if origin is not None and urlsplit(origin).netloc != host:
-                self.incident(
-                    "monitor_refused",
-                    f"websocket from {peer} with origin {origin[:80]!r} refused (another site's page)",
-                    key="origin",
-                )
-                return self._refuse(403, "forbidden: another site's page")
-            if len(self.clients) >= self.cfg["max_clients"]:
-                self.incident(
-                    "monitor_refused",
-                    f"websocket from {peer} refused: {self.cfg['max_clients']} pages are connected already",
-                    key="clients",
-                )
-                return self._refuse(503, "too many pages connected")
+        if path == "/ws":
             return None
-        if url.path == "/result.zip" and not upgrade:
+        if path == "/result.zip" and not upgrade:
             if self.zip_data is None:
-                return self._refuse(404, "not found: the result folder is offered once the session has ended")
-            return self._response(
+                return refuse(404, "not found: the result folder is offered once the session has ended")
+            return response(
                 200,
                 self.zip_data,
                 "application/zip",
                 [("Content-Disposition", f'attachment; filename="{self.zip_name}"')],
             )
-        asset = self.assets.get(url.path)
+        asset = self.assets.get(path)
         if asset is None or upgrade:
-            return self._refuse(404, "not found")
-        extra = []
-        if url.path == "/":
-            ws_self = f" ws://{host}" if re.fullmatch(r"[A-Za-z0-9.:\[\]-]{1,300}", host) else ""
-            extra = [
-                (
-                    "Content-Security-Policy",
-                    "default-src 'none'; script-src 'self'; style-src 'self'; "
-                    f"img-src 'self' data:; connect-src 'self'{ws_self}; frame-ancestors 'none'; "
-                    "base-uri 'none'; form-action 'none'",
-                )
-            ]
-        return self._response(200, asset[0], asset[1], extra)
+            return refuse(404, "not found")
+        extra = page_headers(request.headers.get("Host", "")) if path == "/" else []
+        return response(200, asset[0], asset[1], extra)
 
     async def _handler(self, ws: Any) -> None:
         """One page: hello and the history first, then its updates; its messages are checked one by one."""
         from websockets.exceptions import ConnectionClosed
 
-        peer, c = _peer(ws), self.cfg
-        client = _Client(ws, peer, max(2, int(c["client_backlog_s"] * c["update_hz"])), c["message_burst"])
+        peer, c = peer_name(ws), self.cfg
+        client = Page(ws, peer, max(2, int(c["client_backlog_s"] * c["update_hz"])), c["message_burst"])
         client.push(self._hello())
         client.push(self._history_message())
         if self.end_msg is not None:
@@ -580,7 +375,7 @@ class MonitorProcess:
                 )
             self.incident("monitor_page_disconnected", f"page at {peer} disconnected (code {code})")
 
-    async def _send(self, client: _Client) -> None:
+    async def _send(self, client: Page) -> None:
         from websockets.exceptions import ConnectionClosed
 
         try:
@@ -589,51 +384,16 @@ class MonitorProcess:
         except ConnectionClosed:
             pass
 
-    def _on_message(self, client: _Client, message: str | bytes) -> None:
+    def _on_message(self, client: Page, message: str | bytes) -> None:
         """A page's message: a STOP, or dropped (and logged)."""
-        c, peer = self.cfg, client.peer
-        if not client.allow(time.monotonic(), c["messages_per_s"]):
-            client.dropped_in_a_row += 1
-            self.incident(
-                "monitor_message_dropped",
-                f"page at {peer} sends more than {c['messages_per_s']:g} messages/s: message dropped",
-                key="rate",
-            )
-            if client.dropped_in_a_row >= 100:
+        peer = client.peer
+        drop = screen(client, message, self.cfg, time.monotonic())
+        if drop is not None:
+            key, detail = drop
+            self.incident("monitor_message_dropped", detail, key=key)
+            if key == "rate" and client.dropped_in_a_row >= FLOOD_LIMIT:
                 self.incident("monitor_page_disconnected", f"page at {peer} kept flooding; disconnected")
                 client.ws.transport.abort()
-            return
-        client.dropped_in_a_row = 0
-        if not isinstance(message, str):
-            self.incident(
-                "monitor_message_dropped",
-                f"binary message of {len(message)} bytes from page at {peer} dropped (a page only sends STOP)",
-                key="binary",
-            )
-            return
-        size = len(message.encode("utf-8", "replace"))
-        if size > c["max_message_bytes"]:
-            self.incident(
-                "monitor_message_dropped",
-                f"message of {size} bytes from page at {peer} dropped (limit {c['max_message_bytes']} bytes)",
-                key="size",
-            )
-            return
-        try:
-            obj = json.loads(message)
-        except ValueError:
-            self.incident(
-                "monitor_message_dropped",
-                f"malformed message (not JSON) from page at {peer} dropped: {message[:60]!r}",
-                key="json",
-            )
-            return
-        if obj != {"type": "stop"}:
-            self.incident(
-                "monitor_message_dropped",
-                f"message {message[:60]!r} from page at {peer} dropped: a page can only stop the session",
-                key="type",
-            )
             return
         if self.mode == "replay" or self.state == "ended":
             self.incident(
@@ -649,14 +409,6 @@ class MonitorProcess:
         self._broadcast('{"type":"stop_ack","accepted":true}')
 
     # ------------------------------------------------------------------ running
-    def _load_assets(self) -> None:
-        q = f"?token={self.token}" if self.token else ""
-        for path, (name, ctype) in _PAGE.items():
-            body = (_PAGE_DIR / name).read_bytes()
-            if name == "index.html":
-                body = body.replace(b"__QUERY__", q.encode())
-            self.assets[path] = (body, ctype)
-
     def _configure(self) -> None:
         """The first control line: the limits and the token (never on the command line, which others see)."""
         buf = b""
@@ -670,7 +422,7 @@ class MonitorProcess:
         msg = json.loads(line)
         self.cfg, self.token = msg["config"], msg.get("token")
         self.loopback = is_loopback(self.cfg["host"])
-        self._load_assets()
+        self.assets = load_assets(self.token)
 
     async def run(self) -> None:
         """Listen, tell the session the port, serve until told to stop (or the session's process is gone)."""
