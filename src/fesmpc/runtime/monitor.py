@@ -25,6 +25,10 @@ is refused; messages are limited in size (``max_message_bytes``: dropped; ``max_
 connection is closed) and rate (``messages_per_s``), and at most ``max_clients`` pages are connected. Every
 refusal and dropped message is an event in the session's log (at most one per kind and cause a second, with a
 count of the rest).
+
+This module is the session's side and its public face: :class:`MonitorServer` here, :class:`MonitorConfig`
+and :func:`parse_address` from :mod:`fesmpc.runtime.monitor_config`, :class:`MonitorFeed` and
+:data:`STOP_REASON` from :mod:`fesmpc.runtime.monitor_feed` (imported from here as before).
 """
 
 from __future__ import annotations
@@ -35,7 +39,6 @@ import os
 import queue
 import re
 import secrets
-import select
 import socket
 import subprocess
 import sys
@@ -43,292 +46,22 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from ..errors import FesmpcError, InputError
 from ..results.series import FIELDS
 from . import monitor_server
-from .monitor_frames import pack_close, pack_event, pack_sample, sample_struct
-from .monitor_http import is_loopback
+from .monitor_config import MonitorConfig, parse_address
+from .monitor_feed import STOP_REASON, MonitorFeed
 
 __all__ = ["MonitorConfig", "MonitorFeed", "MonitorServer", "parse_address", "STOP_REASON", "SERVER_GONE", "COLUMNS"]
 
-#: The reason a STOP from a page gives the session (its ``stop_reason``: ``emergency stop: ...``).
-STOP_REASON = "stopped from the monitor"
 #: The reason a session stops when the monitor's server process dies under it.
 SERVER_GONE = "the monitor's server process ended unexpectedly (its STOP button no longer works)"
 #: The columns of the rows sent to the page: the sample index, then every TimeSeries field (SI units).
 COLUMNS: tuple[str, ...] = ("k", *FIELDS)
-
-
-def parse_address(text: str) -> tuple[str, int]:
-    """``[HOST:]PORT`` as ``(host, port)``; the host defaults to 127.0.0.1, an IPv6 host is in brackets.
-
-    Parameters
-    ----------
-    text : str
-        ``PORT``, ``HOST:PORT`` or ``[IPV6]:PORT`` (port 0: any free port).
-
-    Raises
-    ------
-    InputError
-        For anything else, naming the expected form.
-    """
-    t = str(text).strip()
-    bad = InputError(
-        f"the monitor's address must be [HOST:]PORT with PORT in 0..65535 (e.g. 8765, "
-        f"127.0.0.1:8765, 0.0.0.0:8765 or [::1]:8765), got {text!r}"
-    )
-    if t.startswith("["):
-        host, sep, rest = t[1:].partition("]")
-        if not sep or not rest.startswith(":"):
-            raise bad
-        port = rest[1:]
-    elif ":" not in t:
-        host, port = "127.0.0.1", t
-    elif t.count(":") == 1:
-        host, port = t.split(":")
-    else:
-        raise bad
-    if not host or not port.isdigit() or not 0 <= int(port) <= 65535 or re.search(r"[\s/?#@]", host):
-        raise bad
-    return host, int(port)
-
-
-@dataclass(frozen=True)
-class MonitorConfig:
-    """Where the monitor listens and its limits.
-
-    Attributes
-    ----------
-    host : str
-        Address to listen on (127.0.0.1: this machine only, no token; any other address needs the token).
-    port : int
-        TCP port (0: any free port; :attr:`MonitorServer.port` tells which).
-    history_s : float
-        Seconds of samples shown, and sent to a page that connects mid-session [s].
-    update_hz : float
-        Updates sent to every page per second [Hz] (each carries the samples since the last one).
-    stale_after_s : float
-        A page that received nothing for this long shows DISCONNECTED [s] (the server sends an update,
-        possibly empty, every ``1 / update_hz``).
-    max_message_bytes : int
-        Larger messages from a page are dropped (and logged) [bytes]; the connection stays.
-    max_frame_bytes : int
-        Larger messages close the connection (code 1009, logged) [bytes].
-    messages_per_s : float
-        Messages a page may send per second, on average [1/s]; more are dropped (and logged).
-    message_burst : int
-        Messages a page may send at once, before the rate applies [-].
-    max_clients : int
-        Pages connected at once; more are refused (503).
-    feed_samples : int
-        Samples the feed holds between the loop and the server's thread; when the server falls this far
-        behind, the oldest are dropped (counted) [samples].
-    client_backlog_s : float
-        A page whose updates have been piling up unread for this long is disconnected [s].
-    ping_interval_s : float
-        Keep-alive ping interval [s]; a page that does not answer within the same time is disconnected.
-    """
-
-    host: str = "127.0.0.1"
-    port: int = 8765
-    history_s: float = 30.0
-    update_hz: float = 30.0
-    stale_after_s: float = 0.5
-    max_message_bytes: int = 512
-    max_frame_bytes: int = 65536
-    messages_per_s: float = 5.0
-    message_burst: int = 10
-    max_clients: int = 8
-    feed_samples: int = 1000
-    client_backlog_s: float = 3.0
-    ping_interval_s: float = 5.0
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.host, str) or not self.host or re.search(r"[\s/?#@]", self.host):
-            raise InputError(f"the monitor's `host` must be an address or host name, got {self.host!r}")
-        if isinstance(self.port, bool) or not isinstance(self.port, int) or not 0 <= self.port <= 65535:
-            raise InputError(f"the monitor's `port` must be an integer in 0..65535, got {self.port!r}")
-        for name, lo, hi in (
-            ("history_s", 1.0, 600.0),
-            ("update_hz", 1.0, 100.0),
-            ("stale_after_s", 0.05, 10.0),
-            ("messages_per_s", 0.1, 100.0),
-            ("client_backlog_s", 0.1, 60.0),
-            ("ping_interval_s", 0.1, 60.0),
-        ):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and lo <= v <= hi):
-                raise InputError(f"the monitor's `{name}` must be in [{lo:g}, {hi:g}], got {v!r}")
-        for name, lo in (
-            ("max_message_bytes", 16),
-            ("max_frame_bytes", 16),
-            ("message_burst", 1),
-            ("max_clients", 1),
-            ("feed_samples", 16),
-        ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise InputError(f"the monitor's `{name}` must be an integer >= {lo}, got {v!r}")
-        if self.max_frame_bytes < self.max_message_bytes:
-            raise InputError("the monitor's `max_frame_bytes` must be at least `max_message_bytes`")
-        if 1.0 / self.update_hz >= self.stale_after_s:
-            raise InputError("the monitor's `stale_after_s` must be longer than one update period (1 / update_hz)")
-
-    @classmethod
-    def from_address(cls, address: str, **limits: Any) -> MonitorConfig:
-        """The configuration for ``[HOST:]PORT`` (see :func:`parse_address`).
-
-        Parameters
-        ----------
-        address : str
-            ``PORT``, ``HOST:PORT`` or ``[IPV6]:PORT``.
-        **limits
-            Any other field of :class:`MonitorConfig`.
-        """
-        host, port = parse_address(address)
-        return cls(host=host, port=port, **limits)
-
-    @property
-    def loopback(self) -> bool:
-        """Whether the server is reachable from this machine only (then no token is needed)."""
-        return is_loopback(self.host)
-
-
-class MonitorFeed:
-    """What the session loop sees of the monitor: a :class:`~fesmpc.runtime.taps.Tap` and a
-    :class:`~fesmpc.runtime.loop.StopSource` (made by :meth:`MonitorServer.begin`, one per session).
-
-    Every method the loop calls returns at once: a sample is one ``write`` of a small frame to a
-    non-blocking pipe (dropped and counted in :attr:`dropped_samples` when the pipe is full), the stop
-    request and the incidents are set by another thread and only read here.
-
-    Parameters
-    ----------
-    fd : int
-        The write end of the data pipe to the server's process (non-blocking).
-    columns : sequence of str
-        ``"k"`` and the row fields sent, in order (:data:`COLUMNS`).
-    incidents : deque
-        The server's incidents for the session's log, ``(kind, detail)`` pairs.
-    blocking : bool
-        Wait for room in the pipe instead of dropping (a replay, which paces itself; never the live loop).
-    stop_reason : str, optional
-        A stop requested already (STOP pressed before the session began).
-    """
-
-    def __init__(
-        self,
-        fd: int,
-        columns: Sequence[str],
-        incidents: deque[tuple[str, str]],
-        *,
-        blocking: bool = False,
-        stop_reason: str | None = None,
-    ) -> None:
-        self._fd = fd
-        self._fields = tuple(columns[1:])
-        self._fmt = sample_struct(len(self._fields))
-        self.incidents = incidents
-        self.blocking = bool(blocking)
-        self.dropped_samples = 0
-        self.dropped_events = 0
-        self.closed = False
-        self.broken = False  # the server's process is gone: nothing more is written
-        self._stop_reason = stop_reason
-        self._reported_drops = 0
-        self._drops_reported_at = -1e9
-
-    def _write(self, frame: bytes) -> bool:
-        """Whether ``frame`` went into the pipe (whole: it is below PIPE_BUF)."""
-        if self.broken:
-            return True
-        while True:
-            try:
-                os.write(self._fd, frame)
-                return True
-            except BlockingIOError:
-                if not self.blocking:
-                    return False
-                select.select([], [self._fd], [], 1.0)
-            except OSError:  # the server's process is gone (EPIPE); its reader stops the session
-                self.broken = True
-                return True
-
-    # ------------------------------------------------------------------ Tap (the loop's thread)
-    def sample(self, k: int, row: Mapping[str, float]) -> None:
-        """Hand over one recorded sample (dropped and counted if the server's process is behind).
-
-        Parameters
-        ----------
-        k : int
-            Sample index [-].
-        row : mapping of str to float
-            The sample's TimeSeries fields (SI units).
-        """
-        if not self._write(pack_sample(self._fmt, k, self.dropped_samples, [row[f] for f in self._fields])):
-            self.dropped_samples += 1
-
-    def event(self, event: Mapping[str, Any]) -> None:
-        """Hand over one event (dropped and counted if the server's process is behind).
-
-        Parameters
-        ----------
-        event : mapping
-            The event (``k``, ``t``, ``kind``, ``detail``).
-        """
-        if not self._write(pack_event(dict(event))):
-            self.dropped_events += 1
-
-    def close(self) -> None:
-        """The session ended (nothing more will be fed)."""
-        self.closed = True
-        self._write(pack_close())
-
-    # ------------------------------------------------------------------ StopSource (the loop's thread)
-    def stop_requested(self) -> str | None:
-        """``"stopped from the monitor"`` once a page pressed STOP (or the reason the monitor failed), else
-        None."""
-        return self._stop_reason
-
-    def drain_events(self) -> Sequence[tuple[str, str]]:
-        """The monitor's incidents since the last call (refused connections, dropped messages, STOP, and at
-        most once a second how many samples the monitor missed)."""
-        if self.dropped_samples != self._reported_drops:
-            now = time.monotonic()
-            if now - self._drops_reported_at >= 1.0:
-                self.incidents.append(
-                    (
-                        "monitor_behind",
-                        f"{self.dropped_samples - self._reported_drops} "
-                        "sample(s) not handed to the monitor (its process was behind); the "
-                        "session is unaffected",
-                    )
-                )
-                self._reported_drops, self._drops_reported_at = self.dropped_samples, now
-        q = self.incidents
-        if not q:
-            return ()
-        out = []
-        while True:
-            try:
-                out.append(q.popleft())
-            except IndexError:
-                return out
-
-    def request_stop(self, reason: str = STOP_REASON) -> None:
-        """Ask the loop to stop (from the monitor's reader thread; the first reason is kept).
-
-        Parameters
-        ----------
-        reason : str
-            What the log will say.
-        """
-        if self._stop_reason is None:
-            self._stop_reason = reason
 
 
 def _page_meta(metadata: Mapping[str, Any]) -> dict[str, str]:
