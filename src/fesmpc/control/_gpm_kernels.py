@@ -161,7 +161,9 @@ def workspace_views(ws: np.ndarray, N: int) -> tuple[np.ndarray, ...]:
     return X, Xt, J1, J2, V, GM, KG, SC
 
 
-@numba.njit(cache=True)
+# inlined into gpm_solve (numba IR): as an ordinary call, passing its 20 arrays cost about 2 us a solve (+4 % at
+# 5 BB iterations, P1, N = 50)
+@numba.njit(cache=True, inline="always")
 def _iteration(
     method: int,
     first: bool,
