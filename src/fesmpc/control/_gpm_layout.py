@@ -4,7 +4,8 @@
 control steps and the diagnostics it writes packed in one vector (few arguments keep the call cheap); these
 are the positions within each part. Plain integers, the same for the 3- and 4-state problems (numba reads
 them as compile-time constants), so this module is never bound to a model; the layout of the packed vector
-itself, which starts with the initial state, is :mod:`fesmpc.control._gpm_kernels`'s (``S_*``).
+itself, which starts with the initial state, is :mod:`fesmpc.control._gpm_kernels`'s (``S_X0``, ``S_OPT``,
+``S_LSS``, ``S_DIAG``, ``N_S``).
 """
 
 __all__ = [
