@@ -1,13 +1,14 @@
 """Tests of the acados peer of the benchmark (fesmpc.bench_acados).
 
-Without acados (CI does not install it; ``python -m fesmpc.bench_acados --install`` does) only the status
-test runs; the others are skipped with acados_status()'s reason.
+Without acados (CI does not install it; ``python tools/install_acados.py`` does) only the status test runs;
+the others are skipped with acados_status()'s reason.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 
 import numpy as np
@@ -33,7 +34,7 @@ def test_status_names_the_install_command_when_acados_is_missing(monkeypatch):
     reason = acados_status()
     assert reason is not None and "not installed" in reason and INSTALL_COMMAND in reason
     part = load_participant("P1")
-    with pytest.raises(ImportError, match="fesmpc.bench_acados --install"):
+    with pytest.raises(ImportError, match=re.escape("python tools/install_acados.py")):
         AcadosNMPC(part, mode="rti")
 
 
