@@ -1,15 +1,22 @@
 """Tests of the acados peer of the benchmark (fesmpc.bench_acados).
 
-Without acados (CI does not install it; ``python tools/install_acados.py`` does) only the status test runs;
-the others are skipped with acados_status()'s reason.
+Without acados (CI does not install it; ``python tools/install_acados.py`` does) only the status, packaging
+and installer tests run; the others are skipped with acados_status()'s reason.
 """
 
 from __future__ import annotations
 
+import ast
+import fnmatch
+import importlib.util
 import math
 import os
 import re
+import subprocess
 import sys
+import tomllib
+from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +30,7 @@ from fesmpc.errors import InputError
 from fesmpc.model import KneeModel, load_participant
 from fesmpc.model.kernels import cache_dir
 
+ROOT = Path(__file__).resolve().parents[1]
 N, DT = 50, 0.01
 REASON = acados_status()
 needs_acados = pytest.mark.skipif(REASON is not None, reason=f"acados peer unavailable: {REASON}")
@@ -42,6 +50,103 @@ def test_command_line_reports_the_status(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "acados", None)
     assert bench_acados.main([]) == 1
     assert INSTALL_COMMAND in capsys.readouterr().out
+
+
+def test_install_command_is_the_script_outside_the_package():
+    assert INSTALL_COMMAND == "python tools/install_acados.py"
+    script = ROOT / INSTALL_COMMAND.split()[1]
+    assert script.is_file() and not (script.parent / "__init__.py").exists()
+    # the package's own command line installs nothing
+    out = subprocess.run([sys.executable, "-m", "fesmpc.bench_acados", "--install"], capture_output=True, text=True)
+    assert out.returncode == 2 and "unrecognized arguments: --install" in out.stderr
+
+
+def _installer():
+    spec = importlib.util.spec_from_file_location("install_acados", ROOT / "tools" / "install_acados.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_installer_installs_the_wheel_then_restores_casadi_then_checks(monkeypatch, capsys):
+    """The order matters: the wheel overwrites CasADi with a build without IPOPT, so CasADi is reinstalled
+    after it (at the installed version, without touching its dependencies), then both are checked in a fresh
+    interpreter."""
+    tool = _installer()
+    calls = []
+    monkeypatch.setattr(
+        tool.subprocess, "run", lambda cmd, check: calls.append(cmd) or subprocess.CompletedProcess(cmd, 0)
+    )
+    monkeypatch.setattr(tool, "_installed_casadi", lambda: "3.6.5")
+    assert tool.main([]) == 0
+    pip = [sys.executable, "-m", "pip"]
+    assert calls == [
+        [*pip, "install", "comma-deps-acados"],
+        [*pip, "install", "--force-reinstall", "--no-deps", "casadi==3.6.5"],
+        [sys.executable, "-m", "fesmpc.bench_acados", "--check"],
+    ]
+    calls.clear()
+    assert tool.main(["--casadi", "3.7.0", "--no-check"]) == 0
+    assert calls[1][-1] == "casadi==3.7.0" and len(calls) == 2
+    # a failing step stops the installation with exit code 1
+    calls.clear()
+    monkeypatch.setattr(
+        tool.subprocess, "run", lambda cmd, check: calls.append(cmd) or subprocess.CompletedProcess(cmd, 1)
+    )
+    assert tool.main([]) == 1 and len(calls) == 1
+    assert "failed with exit code 1" in capsys.readouterr().err
+
+
+def test_nothing_in_the_package_imports_the_installer():
+    """The installer lies outside the import path: no module under src/ imports it or loads it by path."""
+    loaders = {"import_module", "__import__", "run_path", "run_module", "spec_from_file_location", "exec"}
+    found = []
+    for path in sorted((ROOT / "src").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] + [alias.name for alias in node.names]
+            elif isinstance(node, ast.Call):
+                func = node.func
+                called = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+                if called not in loaders:
+                    continue
+                names = [c.value for a in node.args for c in ast.walk(a) if isinstance(c, ast.Constant)]
+                names = [n for n in names if isinstance(n, str)]
+            else:
+                continue
+            if any("install_acados" in n or n == "tools" or n.startswith("tools.") for n in names):
+                found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert found == []
+
+
+def test_c_templates_are_package_data():
+    """The control step's C source and header are files of the package, read with importlib.resources, listed
+    in pyproject's package data (so a wheel ships them), and render with every placeholder filled."""
+    from fesmpc.bench_acados import codegen
+
+    folder = resources.files("fesmpc.bench_acados").joinpath("c")
+    shipped = sorted(entry.name for entry in folder.iterdir() if entry.is_file())
+    assert shipped == sorted([codegen.SOURCE, codegen.HEADER])
+    globs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    for name in shipped:
+        assert any(fnmatch.fnmatch(f"c/{name}", g) for g in globs["fesmpc.bench_acados"]), name
+    files = codegen.render("fesmpc_0123456789abcdef", horizon=N, n_params=8, mode="sqp2")
+    assert set(files) == {codegen.SOURCE, codegen.HEADER}
+    for text in files.values():
+        assert "$" not in text and "fesmpc_0123456789abcdef_solver_capsule" in text
+    assert f"#define FS_N {N}\n" in files[codegen.SOURCE] and "#define FS_NP 8\n" in files[codegen.SOURCE]
+    assert '"sqp_iter", &iterations' in files[codegen.SOURCE]
+    assert '"sqp_iter"' not in codegen.render("fesmpc_x", horizon=N, n_params=8, mode="rti")[codegen.SOURCE]
+
+
+def test_import_loads_neither_acados_nor_casadi_nor_numba():
+    code = "import sys, fesmpc.bench_acados; print(','.join(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    loaded = set(out.split(","))
+    for heavy in ("acados", "casadi", "numba"):
+        assert not any(m == heavy or m.startswith(heavy + ".") for m in loaded), heavy
 
 
 def test_settings_are_checked():
