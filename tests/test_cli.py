@@ -126,7 +126,7 @@ def test_bad_settings_are_bad_input(capsys):
 RIG_FILE = (
     '[stimulator]\ndevice = "rehastim2"\nport = "/dev/fesmpc-never-opened"\nchannel = 1\npulse_width_us = 300\n'
     'frequency_hz = 33\n[angle]\ndevice = "serial-encoder"\nport = "/dev/fesmpc-never-opened-too"\n'
-    "counts_per_rev = 4000\n[torque]\ndevice = \"serial-encoder\"\nNm_per_count = 0.01\n"
+    'counts_per_rev = 4000\n[torque]\ndevice = "serial-encoder"\nNm_per_count = 0.01\n'
 )
 
 
@@ -209,9 +209,9 @@ def test_every_option_of_a_trial_is_on_the_command_line_with_its_one_help_text()
     ],
 )
 def test_the_options_that_were_not_checked_are(field, value, message):
+    from fesmpc.errors import InputError
     from fesmpc.experiments.config import RunConfig
     from fesmpc.experiments.run import run_protocol
-    from fesmpc.errors import InputError
 
     with pytest.raises(InputError, match=message):
         RunConfig(**{field: value})

@@ -99,7 +99,10 @@ class DisturbanceSource(Protocol):
         ``"offset"`` or ``"fatigue"``.
     """
 
-    kind: str
+    @property
+    def kind(self) -> str:
+        """``"offset"`` or ``"fatigue"``."""
+        ...
 
     def model_disturbance(self) -> tuple[float, float, float]:
         """``(tau_d [N m], mu parameter [-], fitness [-])`` for the controller's model now."""

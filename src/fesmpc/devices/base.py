@@ -269,12 +269,15 @@ class StimulatorProtocol(Protocol):
     current_step_mA: float
     #: Longest gap the device's watchdog tolerates between packets [s] (RehaStim 2: 1.2; P24: 2).
     watchdog_s: float
-    #: When the last frame's last byte was handed to the port (monotonic clock) [s]; NaN before any.
-    last_write_s: float
     #: Deadline for each acknowledgement [s].
     ack_timeout_s: float
     #: What the device can do (checked by the rig file and by :meth:`initialise`).
     limits: DeviceLimits
+
+    @property
+    def last_write_s(self) -> float:
+        """When the last frame's last byte was handed to the port (monotonic clock) [s]; NaN before any."""
+        ...
 
     def initialise(self, settings: StimulationSettings) -> float:
         """Bring the device from power-on (or after a stop) to ready, configured with ``settings``, current

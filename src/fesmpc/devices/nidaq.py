@@ -364,7 +364,7 @@ class NidaqAnalog(_NidaqSensor):
                 f"(a torque cell), got {volts_per_deg!r} and {Nm_per_volt!r}"
             )
         gain = volts_per_deg if volts_per_deg is not None else Nm_per_volt
-        if not (math.isfinite(gain) and gain != 0):
+        if gain is None or not (math.isfinite(gain) and gain != 0):
             raise InputError(f"the gain must be finite and non-zero, got {gain!r}")
         if not (math.isfinite(offset_v) and math.isfinite(min_v) and math.isfinite(max_v) and min_v < max_v):
             raise InputError(f"need finite `offset_v` and `min_v` < `max_v`, got {offset_v!r}, {min_v!r}, {max_v!r}")

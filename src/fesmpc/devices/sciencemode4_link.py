@@ -83,6 +83,7 @@ class _StrictPacketBuffer(PacketBuffer):
     """
 
     rejected = 0
+    _buffer: bytes  # the library's (its __init__ sets it; the library ships no type information)
 
     def get_packet_from_buffer(self, do_update_buffer: bool = True) -> Packet | None:
         """The next valid frame's packet (None if the buffer holds none); see the class docstring.

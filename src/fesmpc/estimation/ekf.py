@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -289,7 +289,12 @@ class DisturbanceEKF(EstimatorBase):
 
     @classmethod
     def for_participant(
-        cls, participant: Participant, model: KneeModel, dt: float, kind: Literal["offset", "fatigue"] = "offset", **kw
+        cls,
+        participant: Participant,
+        model: KneeModel,
+        dt: float,
+        kind: Literal["offset", "fatigue"] = "offset",
+        **kw: Any,
     ) -> DisturbanceEKF:
         """The observer for ``participant``; the fatigue observer needs the participant's ``[fatigue]`` table.
 

@@ -89,11 +89,11 @@ def noise_seed(seed: int, test: str) -> int:
 
 
 def _setup_leg(leg: SimulatedLeg, phase: Phase) -> None:
-    if phase.setup == "locked":
+    if phase.setup in ("locked", "release"):
+        assert phase.angle is not None  # a locked or released phase has its angle (the protocol file's checks)
         leg.lock(phase.angle)
-    elif phase.setup == "release":  # lifted to the angle, then let go at rest
-        leg.lock(phase.angle)
-        leg.unlock(to_rest=False)
+        if phase.setup == "release":  # lifted to the angle, then let go at rest
+            leg.unlock(to_rest=False)
     elif leg.locked_angle is not None:  # free after a locked phase: the experimenter lowers the leg
         leg.unlock(to_rest=True)
 

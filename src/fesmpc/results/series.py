@@ -84,11 +84,11 @@ class TimeSeries:
     step_time: np.ndarray
     cost: np.ndarray
     iterations: np.ndarray
-    lateness: np.ndarray | None = None
-    latency: np.ndarray | None = None
-    d_est: np.ndarray | None = None
-    mu_est: np.ndarray | None = None
-    current_req_mA: np.ndarray | None = None
+    lateness: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
+    latency: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
+    d_est: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
+    mu_est: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
+    current_req_mA: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
 
     def __post_init__(self) -> None:
         n = len(self.t)

@@ -210,7 +210,7 @@ def log_to_result(path: str | Path, out_dir: str | Path | None = None, *, overwr
     transient = [tuple(w) for w in windows.get("transient", [])]
     steady = [tuple(w) for w in windows.get("steady", [])]
     current = tuple(windows.get("current", (series.t[0] if len(series) else 0.0, math.inf)))
-    metrics: Metrics = compute_metrics(series, transient, steady, current)  # type: ignore[arg-type]
+    metrics: Metrics = compute_metrics(series, transient, steady, current)
     meta["log"] = {"path": str(path), "complete": log.complete, "summary": log.summary}
     result = TrialResult(series, metrics, meta, events=log.events)
     if out_dir is not None:

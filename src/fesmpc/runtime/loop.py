@@ -21,6 +21,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 import numpy as np
 
@@ -142,8 +143,11 @@ class _Recorder:
             if self.log is not None:
                 self.log.event(e)
             if self.taps:
-                self._to_taps(lambda tap, e=e: tap.event(e))
+                self._event_to_taps(e)
             self.logged_events += 1
+
+    def _event_to_taps(self, e: dict[str, Any]) -> None:
+        self._to_taps(lambda tap: tap.event(e))
 
     def _to_taps(self, feed: Callable[[Tap], None]) -> None:
         for tap in list(self.taps):

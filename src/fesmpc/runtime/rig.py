@@ -8,6 +8,7 @@ kept in :attr:`RigBase.events`). The rigs: the in-process simulated leg (:class:
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
@@ -72,7 +73,7 @@ class Rig(Protocol):
         ...
 
 
-class RigBase:
+class RigBase(ABC):
     """What a :class:`Rig` without the optional parts does; a rig subclasses it and writes the rest.
 
     Attributes
@@ -92,8 +93,12 @@ class RigBase:
         """None: a person has no simulated state."""
         return None
 
-    def warmup(self) -> None:
+    def warmup(self) -> None:  # noqa: B027 - a default: most rigs have nothing to load
         """Nothing to load."""
+
+    @abstractmethod
+    def stop_stimulation(self) -> None:
+        """Stimulation to zero at once (each rig's own)."""
 
     def pause(self) -> None:
         """Between phases, a rig whose stop does not end it just stops (see :meth:`Rig.pause`)."""

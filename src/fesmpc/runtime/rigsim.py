@@ -26,7 +26,7 @@ import sys
 import time
 from array import array
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -179,7 +179,7 @@ class RigSimServer:
         *,
         host: str = "127.0.0.1",
         port: int = 0,
-        plant_kind: str = "exact",
+        plant_kind: Literal["exact", "virtual"] = "exact",
         dt: float = DT_S,
         watchdog_s: float = 0.1,
         seed: int = 0,
@@ -207,7 +207,7 @@ class RigSimServer:
             plant_kind,
             dt=self.dt,
             seed=seed,
-            m_load=m_load,  # type: ignore[arg-type]
+            m_load=m_load,
             fatigue=fatigue,
             disturbances=disturbances,
             locked_angle=locked_angle,

@@ -136,7 +136,7 @@ class Supervisor:
         self.bad_in_a_row = 0
         self.good_in_a_row = self.config.recovery_samples
         self.last_angle = math.nan
-        self.last_seq = None
+        self.last_seq: int | None = None
         self.failed = False
         self.using_fallback = False
         self._out_of_range = False

@@ -165,7 +165,7 @@ def run_job(
                 save_result(outcome.result, folder)
             present(outcome)
             if outcome.stop_cause is StopCause.SIGTERM:
-                monitor.end(outcome.stop_reason, folder, [cfg.log])  # told to end: the monitor goes too
+                monitor.end(outcome.stop_reason, folder, [cfg.log] if cfg.log else [])  # told to end: it goes too
             else:
                 _offer(monitor, job, outcome.stop_reason, folder, cfg.log, report)
             return outcome

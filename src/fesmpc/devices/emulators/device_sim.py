@@ -19,7 +19,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ...control.defaults import DT_S
 from ...errors import InputError
@@ -64,7 +64,7 @@ class DeviceSim:
         participant: Participant,
         *,
         stimulator: str = "rehastim2",
-        plant: str = "exact",
+        plant: Literal["exact", "virtual"] = "exact",
         seed: int = 0,
         dt: float = DT_S,
         counts_per_rev: int = 4000,

@@ -172,7 +172,7 @@ class _Channel:
     next_s: float
 
 
-class P24Emulator(PtyDevice):
+class P24Emulator(PtyDevice[Sm4Packet]):
     """An emulated P24 (ScienceMode4, mid level) on a pseudo-terminal; see the module docstring for what it
     does and for the fault kinds.
 

@@ -24,7 +24,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import Generic, Self, TypeVar
 
 from ._framing import FrameSplitter
 from .faults import FaultBook, FaultSpec
@@ -82,7 +82,11 @@ class SentFrame:
     data: bytes
 
 
-class PtyDevice(ABC):
+#: A device's parsed packet.
+PacketT = TypeVar("PacketT")
+
+
+class PtyDevice(ABC, Generic[PacketT]):
     """Base of a device emulator on a pseudo-terminal.
 
     Subclasses implement :meth:`_parse` (check one frame), :meth:`_handle_packet` (act on a valid one),
@@ -481,14 +485,14 @@ class PtyDevice(ABC):
         """Called once under the lock when the device powers on."""
 
     @abstractmethod
-    def _parse(self, raw: bytes) -> tuple[object | None, str]:
+    def _parse(self, raw: bytes) -> tuple[PacketT | None, str]:
         """Check one frame: (the protocol's packet, "") if valid, else (None or a partial packet, the error)."""
 
     @abstractmethod
-    def _handle_packet(self, packet: object, t_s: float) -> None:
+    def _handle_packet(self, packet: PacketT, t_s: float) -> None:
         """Act on a valid packet received at ``t_s`` (lock held)."""
 
-    def _handle_invalid(self, packet: object | None, error: str, t_s: float) -> None:  # noqa: B027 - a hook whose default is to do nothing
+    def _handle_invalid(self, packet: PacketT | None, error: str, t_s: float) -> None:  # noqa: B027 - a hook whose default is to do nothing
         """Act on an invalid frame (lock held); by default nothing."""
 
     def _tick(self, now_s: float) -> None:  # noqa: B027 - a hook whose default is to do nothing
@@ -556,7 +560,7 @@ class PtyDevice(ABC):
             self._count_rx_error(error)
         if ignored:
             return
-        if error:
+        if error or packet is None:
             self._handle_invalid(packet, error, t_s)
         else:
             self._handle_packet(packet, t_s)

@@ -153,7 +153,7 @@ def _s8(value: int) -> int:
     return value & 0xFF
 
 
-class RehaStim2Emulator(PtyDevice):
+class RehaStim2Emulator(PtyDevice[Sm2Packet]):
     """An emulated RehaStim 2 (ScienceMode2) on a pseudo-terminal; see the module docstring for what it does
     and for the fault kinds.
 
