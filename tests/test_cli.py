@@ -92,6 +92,12 @@ def test_log_convert_gives_the_runs_result(session_log, tmp_path):
     assert conv.metrics.transient_rms_deg == pytest.approx(metrics["transient_rms_deg"], rel=1e-9)
     assert np.allclose(conv.series.u, direct.series.u, rtol=0, atol=1e-9)
     assert len(read_log(log).series) == len(conv.series) == 400
+    # the delivered and the requested current both reach the converted folder (the simulated leg gets what
+    # was requested: no device in between)
+    header = (tmp_path / "conv" / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert "current_mA" in header and "current_req_mA" in header
+    assert np.allclose(conv.series.current_mA, direct.series.current_req_mA, rtol=0, atol=1e-6)
+    assert conv.series.current_mA.max() > 0
     # refuses to overwrite
     again = _cli("log", "convert", str(log), "--out", str(tmp_path / "conv"))
     assert again.returncode == 2 and "exists and is not empty" in again.stderr

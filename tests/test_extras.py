@@ -57,3 +57,8 @@ def test_a_simulation_needs_no_extra(tmp_path):
     r = _without(blocked, ["run", "regulation", "--controller", "pid", "--json"])
     assert r.returncode == 0, r.stderr
     assert '"ssrms_deg"' in r.stdout
+
+
+def test_the_live_monitor_without_its_extra_names_it():
+    r = _without(["websockets"], ["run", "regulation", "--controller", "pid", "--monitor", "0"])
+    assert r.returncode == 2 and 'pip install "fesmpc[monitor]"' in r.stderr, r.stderr

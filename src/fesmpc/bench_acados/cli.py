@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import subprocess
 import sys
 from collections.abc import Sequence
 
@@ -57,7 +58,7 @@ def check(horizon: int = 10) -> list[str]:
             problems.append(f"IPOPT did not converge: {sol.status}")
         J_ipopt = sol.J
         print(f"IPOPT: {sol.status}, J = {sol.J:.10g}")
-    except Exception as err:  # noqa: BLE001 - report every failure
+    except (ImportError, OSError, RuntimeError) as err:  # CasADi missing, its IPOPT plugin missing or failing
         problems.append(
             f"IPOPT does not run ({type(err).__name__}: {err}); restore CasADi with "
             "`pip install --force-reinstall --no-deps casadi`"
@@ -74,7 +75,7 @@ def check(horizon: int = 10) -> list[str]:
                 problems.append(f"acados' SQP did not converge (status {sol_a.status})")
             if math.isfinite(J_ipopt) and abs(sol_a.J - J_ipopt) > 1e-6 * max(1.0, abs(J_ipopt)):
                 problems.append(f"acados' optimum J = {sol_a.J} differs from IPOPT's {J_ipopt}")
-        except Exception as err:  # noqa: BLE001
+        except (ImportError, OSError, RuntimeError, subprocess.SubprocessError) as err:  # building or loading it
             problems.append(f"acados does not run ({type(err).__name__}: {err})")
     return problems
 

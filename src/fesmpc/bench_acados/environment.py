@@ -82,7 +82,7 @@ def acados_status() -> str | None:
         setup_environment()
         with contextlib.redirect_stdout(io.StringIO()):
             importlib.import_module("acados.acados_template")
-    except Exception as err:  # noqa: BLE001 - any failure to import is a reason not to run
+    except (ImportError, OSError, AttributeError) as err:  # a missing module or shared library, a broken install
         return f"acados.acados_template does not import ({type(err).__name__}: {err}): {INSTALL_COMMAND}"
     cc = os.environ.get("CC", "cc")
     if shutil.which(cc) is None:

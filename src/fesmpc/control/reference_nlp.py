@@ -36,12 +36,11 @@ import sympy as sp
 from ..errors import InputError
 from ..model.symbolic import knee_dynamics
 
+ca: Any
 try:  # optional dependency
     import casadi as ca
 except ImportError:  # pragma: no cover - exercised only without casadi
-    _HAVE_CASADI = False
-else:
-    _HAVE_CASADI = True
+    ca = None
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..model.knee import KneeModel
@@ -52,7 +51,7 @@ _CASADI_MISSING = "the IPOPT reference solver needs CasADi: pip install 'fesmpc[
 
 
 def _require_casadi() -> None:
-    if not _HAVE_CASADI:
+    if ca is None:
         raise ImportError(_CASADI_MISSING)
 
 

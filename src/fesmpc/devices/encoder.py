@@ -301,7 +301,7 @@ class SerialEncoder(_ReaderSensor):
         while not self._stop.is_set():
             try:
                 chunk = ser.read(max(1, ser.in_waiting))
-            except Exception as e:  # noqa: BLE001 - SerialException, OSError, termios.error: any failure of the port ends the samples, reported as an event (the supervisor stops stimulation on the stale angle)
+            except Exception as e:  # noqa: BLE001 - safety: any failure of the port (SerialException, OSError, termios.error) ends the samples, an event; the supervisor stops stimulation on the stale angle
                 with self._lock:
                     self._event(
                         "sensor_port", f"encoder port {self.port!r} failed: {e}; no more samples", time.monotonic()

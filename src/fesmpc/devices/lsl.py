@@ -258,7 +258,7 @@ class LslSensor(_ReaderSensor):
                     next_correction = time.monotonic() + 1.0
             except TimeoutError:
                 continue
-            except Exception as e:  # noqa: BLE001 - pylsl.LostError or any liblsl failure: the stream is gone (no recovery, see the module doc), reported as an event; the supervisor stops stimulation on the stale sample
+            except Exception as e:  # noqa: BLE001 - safety: pylsl.LostError or any liblsl failure ends the stream (see the module doc), an event; the supervisor stops stimulation on the stale sample
                 with self._lock:
                     self._events.append(
                         {

@@ -19,7 +19,7 @@ from abc import abstractmethod
 from typing import Any
 
 from ..errors import InputError
-from ..extras import require
+from ..extras import MissingExtraError, require
 from ._reader import _ReaderSensor
 from .base import DeviceError, SensorSample
 
@@ -46,9 +46,12 @@ _TERMINALS = ("default", "rse", "nrse", "diff", "pseudo_diff")
 
 
 def _import_nidaqmx() -> Any:
-    nidaqmx = require("nidaqmx", "hardware", f"NI-DAQmx sensors (with {DRIVER_HINT})")
-    require("nidaqmx.constants", "hardware", "NI-DAQmx sensors")
-    require("nidaqmx.errors", "hardware", "NI-DAQmx sensors")
+    try:
+        nidaqmx = require("nidaqmx", "hardware", "NI-DAQmx sensors")
+        require("nidaqmx.constants", "hardware", "NI-DAQmx sensors")
+        require("nidaqmx.errors", "hardware", "NI-DAQmx sensors")
+    except MissingExtraError as e:  # the package and NI's driver: both are the sensor's set-up
+        raise DeviceError(f"NI-DAQmx sensors need {INSTALL_HINT}; {e}") from e
     return nidaqmx
 
 

@@ -268,7 +268,7 @@ class StimulatorIO:
             if self._on_thread_start is not None:
                 self._on_thread_start()
             self.period_s = float(self.protocol.initialise(self.settings))
-        except BaseException as err:  # noqa: BLE001 - reported to start(), never lost
+        except BaseException as err:  # noqa: BLE001 - safety: any failure to initialise is reported to start() and the stop is sent, never lost
             self._start_error = err
             self._safe_stop()
             self._safe_close()
@@ -315,7 +315,7 @@ class StimulatorIO:
                     last_packet = self._clock()
         except DeviceFaultError as err:
             self.fault = err.fault
-        except BaseException as err:  # noqa: BLE001 - any failure of the I/O thread is a device fault
+        except BaseException as err:  # noqa: BLE001 - safety: any failure of the I/O thread is a device fault, the stop follows
             kind = "port" if isinstance(err, OSError) else "protocol"  # unplugged, or the driver refused / broke
             self.fault = DeviceFault(
                 kind, f"{self.protocol.name}: I/O thread failed: {type(err).__name__}: {err}", t_s=self._clock()
@@ -328,7 +328,7 @@ class StimulatorIO:
     def _safe_stop(self) -> bool:
         try:
             self.protocol.stop()
-        except BaseException as err:  # noqa: BLE001 - the stop is tried on every way out; its failure is reported
+        except BaseException as err:  # noqa: BLE001 - safety: the stop is tried on every way out; its failure is reported
             if self.fault is None and not self._closing:
                 self.fault = DeviceFault(
                     "no_ack", f"{self.protocol.name}: stop not acknowledged: {err}", t_s=self._clock()
@@ -343,5 +343,5 @@ class StimulatorIO:
     def _safe_close(self) -> None:
         try:
             self.protocol.close()
-        except Exception:  # noqa: BLE001 - closing a port that failed already
+        except Exception:  # noqa: BLE001 - safety: after the stop, closing a port that failed already must not hide the fault
             pass

@@ -115,7 +115,7 @@ class HardwareRig(RigBase):
                 if sensor is not None:
                     try:
                         sensor.close()
-                    except Exception as err:  # noqa: BLE001 - closing the rest matters more
+                    except Exception as err:  # noqa: BLE001 - safety: the stimulator was stopped first; a sensor that fails to close must not keep the others open (logged)
                         self.events.append({"kind": "sensor_close", "detail": f"{type(err).__name__}: {err}"})
 
     # ------------------------------------------------------------------ the Rig interface

@@ -153,7 +153,7 @@ class _Recorder:
         for tap in list(self.taps):
             try:
                 feed(tap)
-            except Exception as err:  # noqa: BLE001 - a tap never stops a session: it is dropped
+            except Exception as err:  # noqa: BLE001 - not a safety guard: an output (LSL, the monitor) never stops a session; the failing tap is dropped and the drop logged
                 self.taps.remove(tap)
                 self.failed_taps.append(f"{type(tap).__name__}: {type(err).__name__}: {err}")
 
@@ -162,7 +162,7 @@ class _Recorder:
         for tap in self.taps:
             try:
                 tap.close()
-            except Exception:  # noqa: BLE001 - the session is over; a tap's close cannot change it
+            except Exception:  # noqa: BLE001 - not a safety guard: the session is over (stimulation off); a tap's close cannot change it
                 pass
 
     def series(self) -> TimeSeries:
@@ -185,7 +185,7 @@ def _supervised_step(
     t0 = time.perf_counter()
     try:
         u_cmd = active.step(x, k)
-    except Exception as err:  # noqa: BLE001 - any controller failure: stimulation off
+    except Exception as err:  # noqa: BLE001 - safety: whatever a controller raises, this sample gets no stimulation and the fallback takes over or the session stops
         step_time = time.perf_counter() - t0
         sup.controller_failed(k, t, f"controller raised {type(err).__name__}: {err}", have_fallback)
         return math.nan, 0.0, step_time

@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import FesmpcError, InputError
+from ..extras import require
 from ..results.series import FIELDS
 from . import monitor_server
 from .monitor_config import MonitorConfig, parse_address
@@ -126,6 +127,7 @@ class MonitorServer:
         """
         if self._proc is not None:
             return self
+        require("websockets", "monitor", "the live monitor")  # its server process imports it: say so here
         data_r, data_w = os.pipe()
         ctrl_r, ctrl_w = os.pipe()
         back_r, back_w = os.pipe()

@@ -464,7 +464,7 @@ class UdpRig(RigBase):
         for _ in range(3):
             try:
                 self._send(encode_command(self._tx.next(), self._answer_sample() & _U32, 0.0, int(flags)))
-            except Exception:  # noqa: BLE001 - stopping must never raise
+            except Exception:  # noqa: BLE001 - safety: the stop is sent three times on every way out, whatever one attempt raised (the rig's watchdog is the last resort)
                 pass
 
     def _close_socket(self) -> None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import BrokenExecutor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -119,7 +119,7 @@ def _local(todo: list[TrialSpec], workers: int) -> Iterator[dict[str, Any]]:
             for f in as_completed(futures):
                 try:
                     yield f.result()
-                except Exception as err:  # noqa: BLE001 - a dead worker (run_trial itself never raises)
+                except BrokenExecutor as err:  # a dead worker process (run_trial itself never raises)
                     yield _lost(futures[f], err)
         finally:
             for f in futures:
@@ -149,7 +149,7 @@ def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
             spec = futures.pop(f)
             try:
                 yield f.result()
-            except Exception as err:  # noqa: BLE001 - a killed worker (run_trial itself never raises)
+            except Exception as err:  # noqa: BLE001 - not a safety guard (a simulation): a killed Dask worker, which distributed reports with several types (KilledWorker, CommClosedError...); run_trial itself never raises
                 yield _lost(spec, err)
             finally:
                 f.release()  # the driver holds no finished results: memory stays flat

@@ -101,7 +101,7 @@ def run_trial(fields: dict[str, Any]) -> dict[str, Any]:
             result.save(fields["series_dir"], overwrite=True)
         row.update(row_of(fields, result.metrics, str(result.metadata.get("stop_reason", "completed"))))
         row["status"], row["error"] = "ok", ""
-    except Exception as err:  # noqa: BLE001 - a trial that raises is one failed row
+    except Exception as err:  # noqa: BLE001 - not a safety guard (a simulation): a trial that raises is one failed row with its traceback, and the study goes on
         row.update(
             {
                 m: ([] if m in ("ssrms_deg", "transient_rms_deg") else "" if m == "stop_reason" else math.nan)

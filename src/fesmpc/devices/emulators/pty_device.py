@@ -513,7 +513,7 @@ class PtyDevice(ABC, Generic[PacketT]):
     def _run(self) -> None:
         try:
             self._loop()
-        except Exception as exc:  # noqa: BLE001 - a bug in the emulator must not pass for a silent device
+        except Exception as exc:  # noqa: BLE001 - not a safety guard (an emulator): a bug in it is kept for the test to see, not passed for a silent device
             with self._lock:
                 self._thread_error = exc
 
@@ -594,6 +594,6 @@ class PtyDevice(ABC, Generic[PacketT]):
         for t, cur in callbacks:
             try:
                 cb(t, cur)
-            except Exception as exc:  # noqa: BLE001 - the device goes on; the test sees the error
+            except Exception as exc:  # noqa: BLE001 - not a safety guard (an emulator): a failing callback is kept for the test to see; the device goes on
                 with self._lock:
                     self._callback_errors.append(exc)

@@ -30,7 +30,8 @@
       { col: "theta_true", label: "true (simulated leg)", scale: DEG, stroke: "#9aa5b1", width: 1 },
     ] },
     { id: "plot-current", title: "Stimulation current [mA]", series: [
-      { col: "current_mA", label: "current", scale: 1, stroke: "#d35400", width: 2 },
+      { col: "current_mA", label: "delivered (acknowledged)", scale: 1, stroke: "#d35400", width: 2 },
+      { col: "current_req_mA", label: "requested", scale: 1, stroke: "#e59866", width: 1, dash: [6, 4] },
     ] },
     { id: "plot-states", title: "Estimated states", series: [
       { col: "a_est", label: "activation (estimated)", scale: 1, stroke: "#27ae60", width: 2 },
@@ -46,7 +47,8 @@
   // the table of current values: [column, label, scale, digits]; columns not named here are listed too
   const VALUES = [
     ["theta", "angle [deg]", DEG, 1], ["theta_ref", "reference [deg]", DEG, 1],
-    ["current_mA", "current [mA]", 1, 1], ["u", "stimulation [-]", 1, 3], ["a_est", "activation est. [-]", 1, 3],
+    ["current_mA", "current delivered [mA]", 1, 1], ["current_req_mA", "current requested [mA]", 1, 1],
+    ["u", "stimulation [-]", 1, 3], ["a_est", "activation est. [-]", 1, 3],
     ["omega_est", "velocity est. [deg/s]", DEG, 1], ["torque", "torque [N m]", 1, 2],
     ["iterations", "solver iterations", 1, 0], ["step_time", "step time [ms]", 1e3, 3],
     ["lateness", "lateness [ms]", 1e3, 3], ["t", "session time [s]", 1, 2], ["k", "sample", 1, 0],
