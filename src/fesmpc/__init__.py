@@ -35,6 +35,7 @@ _EXPORTS = {
     "ReferenceTrajectory": "fesmpc.control.reference",
     # experiments
     "run_protocol": "fesmpc.experiments.run",
+    "run": "fesmpc.experiments.run",
     "RunConfig": "fesmpc.experiments.run",
     "load_protocol": "fesmpc.experiments.protocols",
     "TrialResult": "fesmpc.results",
