@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from fesmpc.control.defaults import DT_S, HORIZON
 from fesmpc.control.nmpc import NMPC
 from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
+from fesmpc.defaults import DT_S, HORIZON
 from fesmpc.estimation import DisturbanceEKF, StateEstimator
 from fesmpc.experiments.protocols import load_protocol
 from fesmpc.model import KneeModel, load_participant

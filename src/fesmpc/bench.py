@@ -33,6 +33,7 @@ import numpy as np
 from .control.gpm import GradientProjection
 from .control.nmpc import NMPC
 from .control.reference import ReferenceSchedule, ReferenceTrajectory
+from .defaults import DT_S, HORIZON
 from .model import KneeModel, load_participant
 from .plant import SimulatedLeg
 
@@ -82,7 +83,7 @@ class BenchConfig:
 
     participant: str = "P1"
     steps: int = 1200
-    horizon: int = 50
+    horizon: int = HORIZON
     ipopt: bool = True
     repeats: int = 3
     acados: bool = True
@@ -91,9 +92,9 @@ class BenchConfig:
 def _problem(cfg: BenchConfig) -> tuple[Any, KneeModel, ReferenceTrajectory]:
     part = load_participant(cfg.participant)
     model = KneeModel(part.params)
-    seg = cfg.steps * 0.01 / 4
+    seg = cfg.steps * DT_S / 4
     sched = ReferenceSchedule.from_degrees([(0.0, 40), (seg, 20), (2 * seg, 60), (3 * seg, 40)])
-    return part, model, ReferenceTrajectory(model, sched, 0.01, cfg.steps, cfg.horizon)
+    return part, model, ReferenceTrajectory(model, sched, DT_S, cfg.steps, cfg.horizon)
 
 
 def closed_loop(
@@ -146,7 +147,7 @@ def closed_loop(
         if gc_was:
             gc.enable()
     e = xs - ref.xdes[:steps]
-    cost = 0.01 * float(np.sum(np.einsum("ki,ij,kj->k", e, part.Q, e) + part.R * (us - ref.udes[:steps]) ** 2))
+    cost = DT_S * float(np.sum(np.einsum("ki,ij,kj->k", e, part.Q, e) + part.R * (us - ref.udes[:steps]) ** 2))
     return {"t_ns": ts, "u": us, "x": xs, "cost": cost, "peer_ns": ps}
 
 
@@ -231,7 +232,7 @@ def _ipopt_loop(cfg: BenchConfig, part: Any, model: KneeModel, ref: ReferenceTra
 
     P = model.terminal_weight(math.radians(40), part.Q, part.R)
     u_max = min(1.0, part.stimulation.u_max)  # the bounds of NMPC.for_participant: the same OCP
-    nlp = IpoptOCP(model, N=cfg.horizon, dt=0.01, Q=part.Q, R=part.R, P=P, u_min=0.0, u_max=u_max, tol=1e-10)
+    nlp = IpoptOCP(model, N=cfg.horizon, dt=DT_S, Q=part.Q, R=part.R, P=P, u_min=0.0, u_max=u_max, tol=1e-10)
     N = cfg.horizon
     state: dict[str, np.ndarray | None] = {"u": None}
 
@@ -359,7 +360,7 @@ def run_benchmark(cfg: BenchConfig = BenchConfig(), progress: Callable[[str], No
         "problem": {
             "participant": cfg.participant,
             "N": cfg.horizon,
-            "dt_s": 0.01,
+            "dt_s": DT_S,
             "steps": cfg.steps,
             "references_deg": [40, 20, 60, 40],
         }

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..control.reference import ReferenceTrajectory
+from ..defaults import DT_S, HORIZON
 from ..errors import FesmpcError, InputError
 from ..model import KneeModel
 from ..model.kernels import cache_dir
@@ -122,8 +123,8 @@ class AcadosNMPC:
         participant: Any,
         model: KneeModel | None = None,
         *,
-        horizon: int = 50,
-        dt: float = 0.01,
+        horizon: int = HORIZON,
+        dt: float = DT_S,
         P: Any = None,
         u_max: float | None = None,
         mode: str | AcadosSettings = "rti",

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from ..control.defaults import DT_S, HORIZON
+from ..defaults import DT_S, HORIZON
 from .common import dump, report_compilation
 
 __all__ = ["add_commands"]

@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
+from ..defaults import DT_S
 from ..errors import InputError
 from ..model import KneeModel, Participant
 from .base import StepInfo, check_estimate
-from .defaults import DT_S
 from .ocp import InputBox
 from .reference import ReferenceTrajectory
 

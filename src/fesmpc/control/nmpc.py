@@ -9,11 +9,11 @@ from typing import Literal
 
 import numpy as np
 
+from ..defaults import DT_S, HORIZON
 from ..model import KneeModel, Participant
 from ..model.kernels import bind
 from ..model.params import PARAM_INDEX
 from .base import DisturbanceSource, StepInfo, check_estimate
-from .defaults import DT_S, HORIZON
 from .gpm import GPMSolver, GradientProjection
 from .ocp import OCP, InputBox, OCPDefinitionError, QuadraticCost
 from .reference import ReferenceTrajectory

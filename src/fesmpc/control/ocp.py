@@ -6,9 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..defaults import DT_S, HORIZON
 from ..errors import InputError
 from ..model import KneeModel
-from .defaults import DT_S, HORIZON
 
 __all__ = ["HORIZON", "DT_S", "QuadraticCost", "InputBox", "OCP", "OCPDefinitionError"]
 

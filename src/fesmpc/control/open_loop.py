@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..defaults import DT_S
 from ..errors import InputError
 from .base import StepInfo
-from .defaults import DT_S
 from .reference import ReferenceTrajectory
 
 __all__ = ["OpenLoopStimulation"]

@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 
+from ..defaults import DT_S
 from ..errors import InputError
 from ..model import Participant, PIDGains
 from .base import StepInfo, check_estimate
-from .defaults import DT_S
 from .ocp import InputBox
 from .reference import ReferenceTrajectory
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..defaults import HORIZON
 from ..errors import InputError
 from ..model import KneeModel
-from .defaults import HORIZON
 
 __all__ = ["ReferenceSchedule", "ReferenceTrajectory"]
 

@@ -14,7 +14,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
-from ..control.defaults import DT_S
+from ..defaults import DT_S
 from ..errors import InputError
 from ..model.participants import Participant
 from ..options import check_options, choice, documented, flag, integer, number, option, optional, text

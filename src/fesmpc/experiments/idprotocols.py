@@ -38,7 +38,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ..control.defaults import DT_S
+from ..defaults import DT_S
 from ..errors import InputError
 from ..model import Participant
 from ..model.validation import StrictModel, validated

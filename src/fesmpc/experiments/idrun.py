@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from ..control.defaults import DT_S
 from ..control.open_loop import OpenLoopStimulation
 from ..control.reference import ReferenceSchedule, ReferenceTrajectory
+from ..defaults import DT_S
 from ..errors import InputError
 from ..estimation import StateEstimator
 from ..model import KneeModel, Participant, Stimulation

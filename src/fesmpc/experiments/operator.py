@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Protocol, runtime_checkable
 
-from ..control.defaults import DT_S
+from ..defaults import DT_S
 from ..model import Participant
 from .idprotocols import IdentificationProtocol, Phase
 

@@ -15,11 +15,11 @@ from typing import TYPE_CHECKING, Any
 
 from ..control.base import Controller
 from ..control.constant import ConstantStimulation
-from ..control.defaults import DT_S
 from ..control.lqr import LQR
 from ..control.nmpc import NMPC
 from ..control.pid import PID
 from ..control.reference import ReferenceSchedule, ReferenceTrajectory
+from ..defaults import DT_S
 from ..errors import InputError
 from ..estimation import DisturbanceEKF, StateEstimator
 from ..model import KneeModel, Participant, load_participant

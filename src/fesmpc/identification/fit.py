@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..defaults import DT_S
 from ..errors import InputError
 from ..model import KneeParams, Participant, load_participant
 from .anthropometry import SegmentInputs
@@ -318,7 +319,7 @@ def _fit_delay(state: _State) -> None:
     """Electromechanical delay by a grid search of the activation test's cost, with the activation time
     constant and the strength refitted at each delay: every 10 ms up to ``max_delay_s``, then every model
     substep (2 ms) within 10 ms of the best."""
-    h = 0.01 / state.opts.substeps
+    h = DT_S / state.opts.substeps
     start = dict(state.values)
     costs: dict[float, tuple[float, dict[str, float]]] = {}
 
@@ -331,9 +332,9 @@ def _fit_delay(state: _State) -> None:
             costs[d] = (state.problem(["Ta", "Fmax"], ("activation",)).solve(max_nfev=20), dict(state.values))
         return costs[d][0]
 
-    coarse = np.arange(0.0, state.opts.max_delay_s + 1e-12, 0.01)
+    coarse = np.arange(0.0, state.opts.max_delay_s + 1e-12, DT_S)
     best = min(coarse, key=cost)
-    for d in np.arange(max(0.0, best - 0.01), min(state.opts.max_delay_s, best + 0.01) + 1e-12, h):
+    for d in np.arange(max(0.0, best - DT_S), min(state.opts.max_delay_s, best + DT_S) + 1e-12, h):
         cost(float(d))
     d_best = min(costs, key=lambda d: costs[d][0])
     state.values.clear()
@@ -449,7 +450,7 @@ def _result(
         estimates=estimates,
         values=dict(state.values),
         delay_s=state.delay_s,
-        delay_resolution_s=0.01 / state.opts.substeps,
+        delay_resolution_s=DT_S / state.opts.substeps,
         correlation_names=names,
         correlation=main.correlation(names) if names else np.zeros((0, 0)),
         residual_rms={t: c.sigma[t] for c in final for t in c.sigma},

@@ -18,6 +18,7 @@ from typing import Literal
 
 import numpy as np
 
+from ..defaults import DT_S
 from ..errors import InputError
 from ..model import KneeModel, KneeParams, Participant
 from ..model.kernels import bind
@@ -188,7 +189,7 @@ class SimulatedLeg:
     def __init__(
         self,
         params: KneeParams,
-        dt: float = 0.01,
+        dt: float = DT_S,
         config: PlantConfig | None = None,
         disturbances: Sequence[Disturbance] = (),
         x0: Sequence[float] | None = None,
@@ -381,7 +382,7 @@ def make_plant(
     participant: Participant,
     kind: Literal["exact", "virtual"],
     *,
-    dt: float = 0.01,
+    dt: float = DT_S,
     seed: int = 0,
     m_load: float = 0.0,
     fatigue: bool = False,

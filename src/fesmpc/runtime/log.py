@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..control.defaults import DT_S
+from ..defaults import DT_S
 from ..errors import InputError, PathExistsError, PathNotFoundError
 from ..results import Metrics, TimeSeries, TrialResult
 from ..results.metrics import compute_metrics

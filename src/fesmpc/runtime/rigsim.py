@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from ..control.defaults import DT_S
+from ..defaults import DT_S
 from ..errors import InputError
 from ..priority import request_realtime
 from .clock import sleep_until_ns

@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..control.defaults import DT_S
+from ..defaults import DT_S
 from ..errors import InputError
 from ..plant import Reading
 

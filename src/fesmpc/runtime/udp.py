@@ -19,7 +19,7 @@ from collections import deque
 
 import numpy as np
 
-from ..control.defaults import DT_S
+from ..defaults import DT_S
 from ..errors import FesmpcError, InputError
 from ..plant import Reading
 from .rig import RigBase

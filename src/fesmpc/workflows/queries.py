@@ -8,7 +8,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..control.defaults import DT_S, HORIZON
+from ..defaults import DT_S, HORIZON
 from ..model import LB_TO_KG, KneeModel, load_participant
 
 __all__ = ["linearization", "solve_from_rest"]

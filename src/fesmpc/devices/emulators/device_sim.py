@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from ...control.defaults import DT_S
+from ...defaults import DT_S
 from ...errors import InputError
 from ...model import Participant, load_participant
 from ...plant import SimulatedLeg, make_plant
