@@ -95,9 +95,9 @@ def collect(
     for k, test in enumerate(order):
         if k and cfg.on_rig and rest_s:
             sleep(rest_s)
-        result = run_identification(
-            cfg.replace(protocol=BATTERY[test]), part, protocols[test], operator, confirmed=True
-        )
+        # the test's protocol given as loaded (its name is what the metadata records); the rig, parsed once with
+        # the configuration, is the same for every test
+        result = run_identification(cfg, part, protocols[test], operator, confirmed=True)
         result.save(root / test, overwrite=True)
         results[test] = result
         if progress is not None:
