@@ -1,4 +1,4 @@
-"""The wire format of the UDP rig protocol (``docs/rig-protocol.md``): messages, encoding, addresses.
+"""The wire format of the UDP rig protocol (``docs/rig-protocol.md``): messages and their encoding.
 
 Every datagram is a fixed-size, little-endian header (magic, version, type, seq, sender's monotonic time
 stamp [ns]) followed by the fixed-size payload of its type.
@@ -8,7 +8,7 @@ stamp [ns]) followed by the fixed-size payload of its type.
 * :func:`encode` / :func:`decode` (:class:`ProtocolError` for a datagram that is not a message) and the
   ``encode_*`` helpers that stamp a datagram with the current monotonic time;
 * the header sequence numbers (wrap-around comparison, one counter per sender);
-* :func:`parse_rig_url` and the ``HOST:PORT`` address helpers.
+* :func:`parse_rig_url`, re-exported from :mod:`fesmpc.runtime.addresses` (with the ``HOST:PORT`` helpers).
 
 Both sides of the link use it: the rig simulator (:mod:`fesmpc.runtime.rigsim`) and the controller's
 client (:mod:`fesmpc.runtime.udp`). Only the standard library is used; there is no global mutable state.
@@ -18,12 +18,19 @@ from __future__ import annotations
 
 import struct
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import Any
 
 from ..errors import InputError
+
+# re-exported: the rig side and the controller-side client import the address helpers from here
+from .addresses import (
+    _format_addr as _format_addr,
+    _rig_address as _rig_address,
+    _split_host_port as _split_host_port,
+    parse_rig_url,
+)
 
 __all__ = [
     "MAGIC",
@@ -564,63 +571,3 @@ class _SeqCounter:
         """The seq of the next datagram."""
         self.value = self.value % _U32 + 1
         return self.value
-
-
-# ------------------------------------------------------------------------------------------ addresses
-_URL_FORM = "udp://HOST:PORT (e.g. udp://192.168.0.20:5005, udp://[::1]:5005)"
-
-
-def _split_host_port(text: str, *, allow_port_zero: bool, form: str) -> tuple[str, int]:
-    """``(host, port)`` of ``HOST:PORT`` or ``[IPV6]:PORT``; ValueError naming ``form`` otherwise."""
-
-    def bad() -> ValueError:
-        return ValueError(f"expected {form}, got {text!r}")
-
-    if text.startswith("["):
-        end = text.find("]")
-        if end < 0 or not text[end + 1 :].startswith(":"):
-            raise bad()
-        host, port_s = text[1:end], text[end + 2 :]
-    else:
-        host, sep, port_s = text.rpartition(":")
-        if not sep or ":" in host:
-            raise bad()
-    if not host or not port_s.isdigit() or not port_s.isascii():
-        raise bad()
-    port = int(port_s)
-    if not (0 if allow_port_zero else 1) <= port <= 65535:
-        raise InputError(f"port must be in [{0 if allow_port_zero else 1}, 65535], got {port} in {text!r}")
-    return host, port
-
-
-def parse_rig_url(url: str) -> tuple[str, int]:
-    """``(host, port)`` of a rig URL ``udp://HOST:PORT``; ValueError naming the allowed form otherwise.
-
-    Parameters
-    ----------
-    url : str
-        The rig's address [URL ``udp://HOST:PORT``, port in [1, 65535]; an IPv6 host in brackets].
-    """
-    if not isinstance(url, str) or not url.startswith("udp://"):
-        raise InputError(f"rig URL must be {_URL_FORM}, got {url!r}")
-    return _split_host_port(url[len("udp://") :], allow_port_zero=False, form=f"rig URL {_URL_FORM}")
-
-
-def _rig_address(address: str | tuple[str, int]) -> tuple[str, int]:
-    """``(host, port)`` of a rig given as ``udp://HOST:PORT``, ``HOST:PORT`` or ``(host, port)``."""
-    if isinstance(address, tuple):
-        if len(address) != 2 or not isinstance(address[0], str) or not isinstance(address[1], int):
-            raise InputError(f"rig address must be (host, port), got {address!r}")
-        host, port = address
-        if not 1 <= port <= 65535:
-            raise InputError(f"port must be in [1, 65535], got {port}")
-        return host, port
-    if isinstance(address, str) and address.startswith("udp://"):
-        return parse_rig_url(address)
-    return _split_host_port(str(address), allow_port_zero=False, form=f"HOST:PORT or {_URL_FORM}")
-
-
-def _format_addr(addr: Sequence[Any]) -> str:
-    """``HOST:PORT`` of a socket address (``[HOST]:PORT`` for IPv6)."""
-    host, port = addr[0], addr[1]
-    return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
