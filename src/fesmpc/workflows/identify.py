@@ -20,7 +20,7 @@ import numpy as np
 from ..analysis.idreport import BalanceRow, IdReportData, ParameterRow, TestTrace, write_identification_report
 from ..errors import InputError, PathExistsError
 from ..experiments.run import run_protocol
-from ..identification import FitOptions, IdentificationResult, SegmentInputs, identify, load_battery
+from ..identification import BatteryData, FitOptions, IdentificationResult, SegmentInputs, identify, load_battery
 from ..identification.predict import release_window
 from ..identification.result import UNITS, static_balance
 from ..model import Participant, load_participant
@@ -154,6 +154,74 @@ def _closed_loop(
     return [("NMPC on the fitted model", a), (f"NMPC on the {ref}", b)], note
 
 
+def _output_paths(cfg: IdentifyConfig) -> tuple[Path, Path]:
+    """The participant file and the report folder of ``cfg``; refused where they would replace something
+    without ``overwrite``."""
+    out = Path(cfg.out)
+    if out.suffix != ".toml":
+        raise InputError(f"--out must be a .toml participant file, got {out}")
+    report_dir = Path(cfg.report) if cfg.report else out.with_name(f"{out.stem}_report")
+    if not cfg.overwrite:
+        if out.exists():
+            raise PathExistsError(f"{out} exists; choose another path or pass --overwrite")
+        if report_dir.exists() and any(report_dir.iterdir()):
+            raise PathExistsError(f"report folder {report_dir} is not empty; choose another or pass --overwrite")
+    return out, report_dir
+
+
+def _parameter_rows(
+    result: IdentificationResult, truth: Participant | None, plant: str, seed: int
+) -> list[ParameterRow]:
+    """The report's row of each estimate, with the reference value where the leg is known."""
+    return [
+        ParameterRow(
+            n,
+            UNITS.get(n, ""),
+            e.value,
+            e.se,
+            e.status,
+            e.note,
+            None if truth is None else _reference_value(truth, plant, seed, n),
+        )
+        for n, e in result.estimates.items()
+    ]
+
+
+def _balance_rows(fitted: Participant, truth: Participant | None) -> list[BalanceRow]:
+    """The report's static balance at each angle: the fitted participant's, beside the known leg's."""
+    balance = []
+    fb = static_balance(fitted)
+    tb = static_balance(truth) if truth is not None else {}
+    for a, v in fb.items():
+        r = tb.get(a)
+        balance.append(
+            BalanceRow(
+                a,
+                v["torque_Nm"],
+                None if r is None else r["torque_Nm"],
+                v["current_mA"],
+                None if r is None else r["current_mA"],
+            )
+        )
+    return balance
+
+
+def _summary(
+    battery: BatteryData, result: IdentificationResult, plant: str, seed: int, truth_src: str | None, out: Path
+) -> list[str]:
+    """The report's summary lines: the data, the template, the delay, the fit's cost and the file written."""
+    return [
+        f"data: {battery.folder} ({', '.join(battery.tests)}), plant {plant}"
+        + (f", seed {seed}" if plant == "virtual" else "")
+        + (f", leg of {truth_src}" if truth_src else ""),
+        f"template: {result.template.name}; segment inputs: {result.estimates['m'].note}",
+        f"electromechanical delay: {1e3 * result.delay_s:.0f} ms "
+        f"(grid resolution {1e3 * result.delay_resolution_s:.0f} ms)",
+        f"fit: {result.simulations} model simulations ({result.samples_simulated} samples) in {result.elapsed_s:.1f} s",
+        f"participant file: {out}",
+    ]
+
+
 def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutcome:
     """Fit, write the participant file, run the closed-loop check and write the report.
 
@@ -164,15 +232,7 @@ def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutc
     progress : bool
         Print what is being done.
     """
-    out = Path(cfg.out)
-    if out.suffix != ".toml":
-        raise InputError(f"--out must be a .toml participant file, got {out}")
-    report_dir = Path(cfg.report) if cfg.report else out.with_name(f"{out.stem}_report")
-    if not cfg.overwrite:
-        if out.exists():
-            raise PathExistsError(f"{out} exists; choose another path or pass --overwrite")
-        if report_dir.exists() and any(report_dir.iterdir()):
-            raise PathExistsError(f"report folder {report_dir} is not empty; choose another or pass --overwrite")
+    out, report_dir = _output_paths(cfg)
     battery = load_battery(cfg.data)
     meta = battery.metadata
     name = cfg.name or out.stem
@@ -188,51 +248,17 @@ def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutc
     out.parent.mkdir(parents=True, exist_ok=True)
     result.write(out)
     fitted = load_participant(out)
-    rows = [
-        ParameterRow(
-            n,
-            UNITS.get(n, ""),
-            e.value,
-            e.se,
-            e.status,
-            e.note,
-            None if truth is None else _reference_value(truth, plant, seed, n),
-        )
-        for n, e in result.estimates.items()
-    ]
-    balance = []
-    fb = static_balance(fitted)
-    tb = static_balance(truth) if truth is not None else {}
-    for a, v in fb.items():
-        r = tb.get(a)
-        balance.append(
-            BalanceRow(
-                a,
-                v["torque_Nm"],
-                None if r is None else r["torque_Nm"],
-                v["current_mA"],
-                None if r is None else r["current_mA"],
-            )
-        )
+    rows = _parameter_rows(result, truth, plant, seed)
+    balance = _balance_rows(fitted, truth)
     closed: list[tuple[str, TrialResult]] = []
     note = ""
     if cfg.closed_loop:
         if progress:
             print("closed-loop check (regulation) ...", flush=True)
         closed, note = _closed_loop(fitted, truth_src, plant, seed)
-    summary = [
-        f"data: {battery.folder} ({', '.join(battery.tests)}), plant {plant}"
-        + (f", seed {seed}" if plant == "virtual" else "")
-        + (f", leg of {truth_src}" if truth_src else ""),
-        f"template: {result.template.name}; segment inputs: {result.estimates['m'].note}",
-        f"electromechanical delay: {1e3 * result.delay_s:.0f} ms "
-        f"(grid resolution {1e3 * result.delay_resolution_s:.0f} ms)",
-        f"fit: {result.simulations} model simulations ({result.samples_simulated} samples) in {result.elapsed_s:.1f} s",
-        f"participant file: {out}",
-    ]
     data = IdReportData(
         title=f"Identification of {name}",
-        summary=summary,
+        summary=_summary(battery, result, plant, seed, truth_src, out),
         reference_label="" if truth is None else ("true value" if plant == "exact" else "virtual participant's value"),
         parameters=rows,
         correlation_names=result.correlation_names,
