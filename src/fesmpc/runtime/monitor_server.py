@@ -44,8 +44,8 @@ if __package__:  # imported as fesmpc.runtime.monitor_server
     from .monitor_pages import FLOOD_LIMIT, Page, screen
 else:  # started as a script (MonitorServer.start): its siblings from its own folder, never through the package
     sys.path.insert(0, str(Path(__file__).resolve().parent))  # (sys.path[0] already, unless PYTHONSAFEPATH)
-    from monitor_frames import FrameReader, sample_struct  # type: ignore[no-redef]
-    from monitor_http import (  # type: ignore[no-redef]
+    from monitor_frames import FrameReader, sample_struct  # type: ignore[no-redef,import-not-found]
+    from monitor_http import (  # type: ignore[no-redef,import-not-found]
         is_loopback,
         load_assets,
         page_headers,
@@ -54,7 +54,7 @@ else:  # started as a script (MonitorServer.start): its siblings from its own fo
         refuse,
         response,
     )
-    from monitor_pages import FLOOD_LIMIT, Page, screen  # type: ignore[no-redef]
+    from monitor_pages import FLOOD_LIMIT, Page, screen  # type: ignore[no-redef,import-not-found]
 
 __all__ = ["MonitorProcess", "main"]
 

@@ -15,7 +15,7 @@ import math
 import signal
 import sys
 
-from ..control.defaults import DT_S
+from ..defaults import DT_S
 from ..priority import request_realtime
 from .addresses import _format_addr, _split_host_port
 
