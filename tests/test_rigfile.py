@@ -143,3 +143,26 @@ def test_what_the_driver_refuses_the_rig_file_refuses_before_any_port_is_opened(
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_a_trial_parses_its_rig_once_into_a_typed_choice(tmp_path, monkeypatch):
+    """The rig option is parsed once when the configuration is built (a rig file read and validated then),
+    into the typed choice every layer uses; a copy of the configuration keeps it unless the rig changes."""
+    import fesmpc.runtime.rig_choice as rig_choice
+    from fesmpc.experiments.config import RunConfig
+
+    path = tmp_path / "rig.toml"
+    path.write_text(
+        '[stimulator]\ndevice = "rehastim2"\nport = "/dev/fesmpc-never-opened"\nchannel = 1\npulse_width_us = 300\n'
+        'frequency_hz = 33\n[angle]\ndevice = "serial-encoder"\nport = "/dev/x"\ncounts_per_rev = 4000\n'
+    )
+    reads = []
+    real = rig_choice.load_rig_file
+    monkeypatch.setattr(rig_choice, "load_rig_file", lambda p: (reads.append(p), real(p))[1])
+    cfg = RunConfig(rig=str(path))
+    assert isinstance(cfg.rig_choice, rig_choice.RigFileChoice) and cfg.rig_choice.file.stimulator.channel == 1
+    copy = cfg.replace(log=str(tmp_path / "s.jsonl"), stop_file=str(tmp_path / "stop"))
+    assert copy.rig_choice is cfg.rig_choice and len(reads) == 1
+    assert isinstance(RunConfig(rig="udp://127.0.0.1:5005").rig_choice, rig_choice.UdpRigChoice)
+    assert isinstance(cfg.replace(rig=None).rig_choice, rig_choice.SimulatedLegChoice)
+    assert cfg.on_rig and not cfg.replace(rig=None).on_rig

@@ -51,8 +51,9 @@ class RunConfig:
     """Settings of one trial (what ``fesmpc run`` parses into, and what ``run_protocol`` passes on).
 
     Each option's meaning, unit and rule are declared once, with its field; the attributes below are made from
-    those declarations (and ``fesmpc run --help`` shows the same texts). ``rig_choice`` is the ``rig`` parsed
-    once (:data:`~fesmpc.runtime.rig_choice.RigChoice`); :meth:`replace` makes a checked copy.
+    those declarations (and ``fesmpc run --help`` shows the same texts). :attr:`rig_choice` is the ``rig``
+    parsed once (kept in ``parsed_rig``: None when built, or a choice parsed before, which must be the rig's);
+    :meth:`replace` makes a checked copy.
     """
 
     protocol: str | Protocol | IdentificationProtocol = option(
@@ -161,8 +162,9 @@ class RunConfig:
         optional(number(0.0, must="must be a finite number >= 0")),
         metavar="W",
     )
-    #: The rig, parsed once from ``rig`` (not an option: derived).
-    rig_choice: RigChoice = field(init=False, repr=False, compare=False, default=SimulatedLegChoice())
+    #: The rig, parsed once from ``rig`` (not an option: None when built, then derived; a copy made by
+    #: :meth:`replace` keeps it, so that a rig file is read once).
+    parsed_rig: RigChoice | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         check_options(self)
@@ -180,17 +182,28 @@ class RunConfig:
                 raise InputError(
                     "`encoder_counts` and `torque_noise_Nm` set the simulated leg's sensors; a rig has real ones"
                 )
-        object.__setattr__(self, "rig_choice", parse_rig(self.rig))
+        if self.parsed_rig is None:
+            object.__setattr__(self, "parsed_rig", parse_rig(self.rig))
+        elif (None if isinstance(self.parsed_rig, SimulatedLegChoice) else str(self.parsed_rig)) != self.rig:
+            raise InputError(f"`parsed_rig` {self.parsed_rig} is not the rig {self.rig!r}")
 
     def replace(self, **changes: Any) -> RunConfig:
-        """A copy with ``changes``, checked like a new one.
+        """A copy with ``changes``, checked like a new one; the rig is parsed again only if it changes.
 
         Parameters
         ----------
         **changes : Any
             New values of fields (``changes``: name = value).
         """
+        if "rig" in changes:
+            changes.setdefault("parsed_rig", None)
         return dataclasses.replace(self, **changes)
+
+    @property
+    def rig_choice(self) -> RigChoice:
+        """The rig, parsed once (:data:`~fesmpc.runtime.rig_choice.RigChoice`)."""
+        assert self.parsed_rig is not None  # set by __post_init__
+        return self.parsed_rig
 
     @property
     def on_rig(self) -> bool:
