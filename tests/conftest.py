@@ -1,5 +1,4 @@
 import copy
-import dataclasses
 import signal
 import zlib
 from collections.abc import Callable
@@ -10,6 +9,7 @@ import pytest
 
 from fesmpc.experiments.run import RunConfig, run_protocol
 from fesmpc.model import KneeModel, load_participant
+from fesmpc.options import options_of
 from fesmpc.results import TrialResult
 
 PARTICIPANTS = ("P1", "P2", "P3")
@@ -65,7 +65,7 @@ def shared_run() -> Callable[..., TrialResult]:
 
     def run(protocol: str, participant: str, **options: Any) -> TrialResult:
         cfg = RunConfig(protocol=protocol, participant=participant, **options)
-        key = tuple((f.name, getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.init)
+        key = tuple((f.name, getattr(cfg, f.name)) for f, _ in options_of(cfg))
         for name, value in key:
             if not isinstance(value, (str, int, float, bool, type(None))):
                 raise TypeError(f"shared_run keys on named arguments only; {name} is a {type(value).__name__}")

@@ -202,7 +202,10 @@ def test_every_option_of_a_trial_is_on_the_command_line_with_its_one_help_text()
         for f, opt in options_of(config):
             assert f.name in by_dest, f.name
             assert by_dest[f.name].help.startswith(opt.help), f.name
-    assert {f.name for f in dataclasses.fields(RunConfig) if f.init} <= set(by_dest)
+    # and no field of a trial escapes the declarations (the parsed rig is derived from `rig`)
+    assert {f.name for f in dataclasses.fields(RunConfig) if f.init} - {"parsed_rig"} == {
+        f.name for f, _ in options_of(RunConfig)
+    }
 
 
 @pytest.mark.parametrize(
