@@ -157,9 +157,11 @@ def plot_test(trace: TestTrace) -> Figure:
     unit = "deg" if trace.channel == "angle" else "N m"
     for i, (label, t, meas, pred) in enumerate(trace.phases):
         c = f"C{i % 10}"
-        ax.plot(t, meas, ".", ms=1.5, color=c, alpha=0.5, label=f"{label} data" if i < 6 else None)
+        # the samples (thousands of markers) as an image inside the SVG: the same picture, a fraction of the
+        # file and of the time to write it; the model's curves stay vectors
+        ax.plot(t, meas, ".", ms=1.5, color=c, alpha=0.5, label=f"{label} data" if i < 6 else None, rasterized=True)
         ax.plot(t, pred, "-", lw=1.0, color=c, label=f"{label} model" if i < 6 else None)
-        res.plot(t, meas - pred, ".", ms=1.0, color=c)
+        res.plot(t, meas - pred, ".", ms=1.0, color=c, rasterized=True)
     ax.set_ylabel(f"{trace.channel} [{unit}]")
     ax.set_title(f"{trace.test}: data and fitted model (RMS residual {trace.rms:.3g} {unit})")
     ax.legend(fontsize=7, ncols=2)
