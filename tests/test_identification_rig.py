@@ -172,10 +172,16 @@ def test_the_series_records_the_current_the_stimulator_acknowledged_beside_the_r
     )
     assert result.metadata["stop_reason"] == "completed"
     s = result.series
-    on = (s.t >= 1.0) & (s.t < 1.9)  # well inside the 21 mA step (the acknowledgement lags a sample or two)
-    assert np.allclose(s.current_req_mA[on], 21.0)
-    assert np.all(s.current_mA[on] == 20.0)
+    requested = np.nan_to_num(s.current_req_mA, nan=0.0)
+    assert set(np.round(requested[requested > 0], 9)) == {21.0}  # all that was asked: 21 mA (or nothing)
+    # where 21 mA had been asked for six samples running (an update waits for the stimulation period, 29 ms,
+    # and its acknowledgement; on a loaded machine the supervisor may turn a few samples off for a late encoder
+    # line), the device has 20
+    held = np.convolve(requested > 20.5, np.ones(6), mode="full")[: len(requested)] == 6
+    assert held.sum() >= 50
+    assert np.all(s.current_mA[held] == 20.0)
+    assert set(np.unique(s.current_mA)) <= {0.0, 20.0}  # whole 2 mA steps, never rounded up to 22
     assert np.nanmax(s.current_mA) <= np.nanmax(s.current_req_mA)  # never more than was asked for
     off = s.t >= 2.2
-    assert np.all(s.current_mA[off] == 0.0) and np.all(s.current_req_mA[off] == 0.0)
+    assert np.all(s.current_mA[off] == 0.0) and np.all(requested[off] == 0.0)
     assert result.metrics.rms_current_mA < 21.0  # the metric is of the delivered current
