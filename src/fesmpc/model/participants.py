@@ -14,7 +14,7 @@ import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -211,10 +211,25 @@ class Stimulation:
         """Largest normalised stimulation the current limit allows [-]."""
         return (self.I_max_mA - self.I_thr_mA) / (self.I_sat_mA - self.I_thr_mA)
 
-    def current_mA(self, u: np.ndarray | float) -> np.ndarray:
-        """Current [mA] for normalised stimulation ``u`` (0 for ``u <= 0``)."""
-        u = np.asarray(u, dtype=float)
-        return np.where(u > 0.0, self.I_thr_mA + u * (self.I_sat_mA - self.I_thr_mA), 0.0)
+    @overload
+    def current_mA(self, u: float) -> float: ...
+
+    @overload
+    def current_mA(self, u: np.ndarray) -> np.ndarray: ...
+
+    def current_mA(self, u: np.ndarray | float) -> np.ndarray | float:
+        """Current [mA] for normalised stimulation ``u`` (0 for ``u <= 0``): a float for a float (the session
+        loop's one conversion, every sample, without NumPy's cost on a scalar), an array for an array.
+
+        Parameters
+        ----------
+        u : float or ndarray
+            Normalised stimulation [-].
+        """
+        if isinstance(u, float | int):
+            return self.I_thr_mA + u * (self.I_sat_mA - self.I_thr_mA) if u > 0.0 else 0.0
+        a = np.asarray(u, dtype=float)
+        return np.where(a > 0.0, self.I_thr_mA + a * (self.I_sat_mA - self.I_thr_mA), 0.0)
 
     def u_for_current(self, current_mA: float) -> float:
         """Normalised stimulation this participant's muscle receives from ``current_mA`` [mA]: 0 up to the
@@ -326,8 +341,14 @@ class Participant:
     identification: dict[str, Any] | None = None
     has_fatigue_table: bool = True
 
-    def current_mA(self, u: np.ndarray | float) -> np.ndarray:
-        """Stimulation current [mA] for normalised stimulation ``u``."""
+    def current_mA(self, u: np.ndarray | float) -> np.ndarray | float:
+        """Stimulation current [mA] for normalised stimulation ``u`` (:meth:`Stimulation.current_mA`).
+
+        Parameters
+        ----------
+        u : float or ndarray
+            Normalised stimulation [-].
+        """
         return self.stimulation.current_mA(u)
 
 

@@ -294,7 +294,7 @@ class _Session:
         assert active is not None
         u_cmd, u, step_time = _supervised_step(sup, active, x, k, t, ok, self.fallback is not None)
         u = sup.applied(u)
-        requested_mA = float(self.stimulation.current_mA(u))  # the one conversion of u to mA (0 for u = 0)
+        requested_mA = self.stimulation.current_mA(u)  # the one conversion of u to mA (0 for u = 0)
         self.rig.write(u, requested_mA)
         written = self.timer.clock.now()
         row = self.row(s, t, x, u_cmd, u, requested_mA, step_time, active, written - s.started)
