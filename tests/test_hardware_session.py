@@ -91,8 +91,20 @@ def test_regulation_matches_the_in_process_leg(sim, device, tmp_path, shared_run
     ref = shared_run(str(DATA / "regulation_hw.toml"), "P1").metrics
     bound = _steady_offset_bound_deg(device)
     assert hw["ssrms_deg"][0] <= ref.ssrms_deg[0] + bound, (hw["ssrms_deg"], ref.ssrms_deg, bound)
-    # the transient and the current are the same movement, sampled at the pulse rate, within 10 %
-    assert hw["transient_rms_deg"][0] == pytest.approx(ref.transient_rms_deg[0], rel=0.10)
+    log = read_log(tmp_path / "s.jsonl")
+    # the transient and the current are the same movement, sampled at the pulse rate, within 10 %; plus, for
+    # the transient, what the samples the supervisor withheld explain (a stale angle on a loaded machine: no
+    # stimulation for that sample). Each withheld sample of the rise delays it by up to one period, which
+    # adds at most (40 deg)^2 dt / T to the square of the RMS error over the window's T = 4 s.
+    t, u = log.series.t, log.series.u
+    started = t[np.argmax(u > 0)]
+    withheld = int(np.count_nonzero((t >= started) & (t < 5.0) & (u == 0.0)))
+    assert withheld <= 25, f"{withheld} samples of the rise without stimulation: the machine did not keep time"
+    low, high = (
+        0.9 * ref.transient_rms_deg[0],
+        math.hypot(1.1 * ref.transient_rms_deg[0], 40.0 * math.sqrt(withheld * 0.01 / 4.0)),
+    )
+    assert low <= hw["transient_rms_deg"][0] <= high, (hw["transient_rms_deg"], ref.transient_rms_deg, withheld)
     assert hw["rms_current_mA"] == pytest.approx(ref.rms_current_mA, rel=0.10)
     # every frame the driver sent passes the independent framing check; no gap near the device's watchdog
     frames = sim.stim.frames
@@ -100,7 +112,6 @@ def test_regulation_matches_the_in_process_leg(sim, device, tmp_path, shared_run
     for f in frames:
         CHECK[device](f.raw)
     assert sim.stim.max_gap_s < 0.6
-    log = read_log(tmp_path / "s.jsonl")
     assert log.complete and log.metadata["rig_devices"]["stimulation_period_s"] > 0.02
     assert not sim.stim.stimulating and sim.stim.stop_acked  # the stop was sent and acknowledged
     # the log holds the current the device acknowledged (whole device steps) beside the one requested

@@ -34,7 +34,7 @@ def test_samples_and_events_reach_an_inlet_and_a_broken_tap_changes_nothing():
     name = f"fesmpc-test-{uuid.uuid4().hex[:8]}"
     tap = LslTap(name)
     got: dict[str, list] = {"samples": [], "markers": []}
-    ready = threading.Event()
+    ready, done = threading.Event(), threading.Event()
 
     def consume():
         data = pylsl.StreamInlet(pylsl.resolve_byprop("name", name, timeout=5)[0], max_buflen=10)
@@ -42,12 +42,16 @@ def test_samples_and_events_reach_an_inlet_and_a_broken_tap_changes_nothing():
         data.open_stream(timeout=5)
         marks.open_stream(timeout=5)
         ready.set()
-        end = time.monotonic() + 8
-        while time.monotonic() < end and len(got["samples"]) < 300:
+        # pull until the session has ended and nothing more arrives (not until a fixed deadline: on a loaded
+        # machine the session's set-up alone can take seconds, and a deadline then cut off the last chunk)
+        hard_end = time.monotonic() + 60
+        while time.monotonic() < hard_end and len(got["samples"]) < 300:
             chunk, _ = data.pull_chunk(timeout=0.2)
             got["samples"] += chunk
             m, _ = marks.pull_chunk(timeout=0.0)
             got["markers"] += [x[0] for x in m]
+            if done.is_set() and not chunk:
+                break
         m, _ = marks.pull_chunk(timeout=0.5)
         got["markers"] += [x[0] for x in m]
 
@@ -66,7 +70,8 @@ def test_samples_and_events_reach_an_inlet_and_a_broken_tap_changes_nothing():
         taps=[tap, _Broken()],
         options=SessionOptions(realtime=True),
     )
-    th.join(12)
+    done.set()
+    th.join(30)
     assert rec.completed
     samples = np.array(got["samples"])
     assert samples.shape == (300, len(LSL_CHANNELS))

@@ -23,6 +23,7 @@ from fesmpc.runtime.log import SessionLog, log_to_result, read_log
 from fesmpc.runtime.loop import EmergencyStop, SessionOptions, run_session
 from fesmpc.runtime.rig import SimulatedRig
 from fesmpc.runtime.safety import Supervisor, SupervisorConfig
+from fesmpc.runtime.stops import StopCause
 
 DEG = math.pi / 180
 
@@ -144,6 +145,28 @@ def test_controller_failure_stops_or_falls_back(p1, value, reason):
     rec = run_session(rig, est, Raising(at=50, value=value), ref, 200, p1.stimulation, fallback=PID.for_participant(p1))
     assert rec.completed and rig.sent[50] == 0.0 and max(rig.sent[60:]) > 0.0
     assert any("switching to the fallback" in e.detail for e in rec.events)
+
+
+class SignalledDuringStep(Raising):
+    """The SIGTERM lands while the controller computes sample ``at`` (the likeliest place on a busy loop: the
+    step is most of a sample's time)."""
+
+    def step(self, x, k):
+        if k == self.at:
+            signal.raise_signal(signal.SIGTERM)  # the handler runs at once, inside this step
+            sum(range(1000))
+        return 0.3
+
+
+def test_a_sigterm_during_the_controllers_step_is_an_emergency_stop_not_a_controller_failure(p1):
+    model, ref, est = _setup(p1)
+    rig = FaultyRig(SimulatedLeg(p1.params))
+    with pytest.raises(EmergencyStop) as info:
+        run_session(rig, est, SignalledDuringStep(at=50), ref, 200, p1.stimulation, fallback=PID.for_participant(p1))
+    assert info.value.cause is StopCause.SIGTERM
+    # the sample in progress is the last one: its command went out, then the stop; no fallback took over
+    assert len(rig.sent) == 51 and rig.stimulating is False
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the session's handler is gone again
 
 
 def test_current_limit_and_slew(p1):

@@ -106,10 +106,6 @@ class SessionRecord:
     timing: dict[str, float] = field(default_factory=dict)
 
 
-def _on_sigterm(signum: int, frame: FrameType | None) -> None:
-    raise EmergencyStop("SIGTERM received", StopCause.SIGTERM)
-
-
 class _Recorder:
     """The session's time series, recorded by field name, and the log it streams to."""
 
@@ -240,6 +236,7 @@ class _Session:
         self.pacing: Pacing = RigPacing(rig, timer, reference.dt) if opts.sync_to_rig else TimerPacing(rig, timer)
         self.u_prev = 0.0
         self.using_fallback = False
+        self.signals: _ProcessState | None = None  # where a SIGTERM is noted (set by run_session)
 
     def t_now(self) -> float:
         """The time of the next unrecorded sample [s] (where a stop is logged)."""
@@ -258,8 +255,10 @@ class _Session:
             k = self.sample(s)
 
     def check_stop(self) -> None:
-        """Raise :class:`EmergencyStop` if the stop file exists or a stop source asks to stop (its incidents,
-        such as who pressed STOP, logged first)."""
+        """Raise :class:`EmergencyStop` if a SIGTERM came, the stop file exists or a stop source asks to stop
+        (its incidents, such as who pressed STOP, logged first)."""
+        if self.signals is not None and self.signals.sigterm_received:
+            raise EmergencyStop("SIGTERM received", StopCause.SIGTERM)
         if self.opts.stop_file is not None and self.opts.stop_file.exists():
             raise EmergencyStop(f"stop file {self.opts.stop_file} found", StopCause.STOP_FILE)
         for src in self.opts.stop_sources:
@@ -381,17 +380,29 @@ class _ProcessState:
     """What a session changes in the process while it runs, undone by :meth:`restore`: SIGTERM as an
     emergency stop (main thread only), and in a paced loop the cyclic garbage collector paused (a full
     collection of this process's objects takes tens of milliseconds, several missed deadlines; reference
-    counting still frees everything the loop allocates)."""
+    counting still frees everything the loop allocates).
+
+    The SIGTERM handler only notes the signal (:attr:`sigterm_received`); the loop raises the emergency stop
+    at its next check, before the next sample or when that sample's deadline has come, so within one
+    control period. An exception raised from the handler itself would surface wherever the main thread
+    happened to be, inside the controller's step (where the supervisor takes any exception for a controller
+    failure, and the SIGTERM was then logged as a session the supervisor stopped), a rig's write or the
+    log's.
+    """
 
     def __init__(self, opts: SessionOptions) -> None:
         self.handle_signals = opts.handle_signals and threading.current_thread() is threading.main_thread()
         self.gc_paused = (opts.realtime or opts.sync_to_rig) and gc.isenabled()
         self.old_handler: signal.Handlers | Callable[[int, FrameType | None], object] | int | None = None
+        self.sigterm_received = False
+
+    def _on_sigterm(self, signum: int, frame: FrameType | None) -> None:
+        self.sigterm_received = True
 
     def change(self) -> None:
         """Install the SIGTERM handler and pause the collector."""
         if self.handle_signals:
-            self.old_handler = signal.signal(signal.SIGTERM, _on_sigterm)
+            self.old_handler = signal.signal(signal.SIGTERM, self._on_sigterm)
         if self.gc_paused:
             gc.disable()
 
@@ -473,6 +484,7 @@ def run_session(
     )
     stop_reason, completed = "completed", False
     state = _ProcessState(opts)
+    session.signals = state
     try:  # everything that changes process state is undone in the finally, even a SIGTERM right here
         state.change()
         session.run(n_steps)
