@@ -30,7 +30,39 @@ def model_p1(p1):
     return KneeModel(p1.params)
 
 
+# Modules whose tests keep real time (a 100 Hz session, an emulated device's watchdog, a deadline): with
+# pytest-xdist they run one after another on one worker (xdist_group "realtime"), beside the other worker's
+# computations, never two of them at once. A test elsewhere that keeps real time says so: @pytest.mark.realtime.
+REALTIME_MODULES = frozenset(
+    {
+        "test_emulators",
+        "test_encoder",
+        "test_hardware_session",
+        "test_identification_rig",
+        "test_lsl",
+        "test_lsl_outlet",
+        "test_monitor",
+        "test_nidaq",
+        "test_priority",
+        "test_rig_faults",
+        "test_runtime",
+        "test_sciencemode2",
+        "test_sciencemode4",
+        "test_stim_check",
+        "test_stimulator_io",
+        "test_udp",
+    }
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__ in REALTIME_MODULES or item.get_closest_marker("realtime") is not None:
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+
+
 def pytest_configure(config):
+    config.addinivalue_line("markers", "realtime: the test keeps real time (run on the real-time worker)")
     # A process started in the background by a non-interactive shell inherits SIGINT ignored, and so would every
     # child a test starts: a session told Ctrl-C by a test would never see it. Python's own handler here makes
     # the children start with the default disposition (a handler is reset at exec, an ignored signal is not).

@@ -25,6 +25,7 @@ def test_first_run_on_an_empty_cache_times_no_compilation(tmp_path):
     res = json.loads(out.stdout.strip().splitlines()[-1])
     # the run really compiled (the cache was empty): the NMPC's and the leg's kernels among them
     assert any("_gpm_kernels" in n for n in res["compiled"]) and any("plant" in n for n in res["compiled"])
-    # compiling takes seconds; a control step takes about 0.1 ms. 20 ms leaves room for a stall of this
-    # shared 2-core machine and still fails by two orders of magnitude if a step pays for the compilation.
-    assert res["max_us"] < 20_000, res
+    # compiling the NMPC's kernels takes seconds (this whole first run's compilation about 20 s on 2 cores);
+    # a control step takes about 0.1 ms. 250 ms leaves room for a stall of a shared machine whose other core
+    # runs the rest of the suite, and still fails by an order of magnitude if a step pays for a compilation.
+    assert res["max_us"] < 250_000, res

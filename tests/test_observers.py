@@ -239,6 +239,7 @@ def test_cli_run_records_the_observer_state(tmp_path, capsys):
     assert "feeds the NMPC" in capsys.readouterr().err
 
 
+@pytest.mark.realtime
 def test_offset_free_nmpc_over_the_udp_rig(tmp_path):
     from test_udp import rig_sim
 

@@ -48,8 +48,19 @@ def _updates(emu, after=0.0):
     return [f.t_s for f in emu.frames if f.valid and f.t_s >= after and check_sm2_frame(f.raw)[1] == 32]
 
 
-def test_latest_wins_changes_only_and_one_update_per_period(io):
-    stim, emu, period = io
+@pytest.fixture
+def slow_io():
+    """The I/O thread on a device that takes 20 ms to answer every command (a fifth of a slow USB adapter's
+    worst latency, still inside one stimulation period)."""
+    with RehaStim2Emulator(ack_delay_s=0.02) as emu:
+        stim = StimulatorIO(RehaStim2(emu.port), SETTINGS)
+        period = stim.start()
+        yield stim, emu, period
+        stim.close()
+
+
+def test_latest_wins_changes_only_and_one_update_per_period(slow_io):
+    stim, emu, period = slow_io
     assert period == pytest.approx(0.025)
     t0 = time.monotonic()
     calls = []
@@ -58,8 +69,9 @@ def test_latest_wins_changes_only_and_one_update_per_period(io):
         stim.set_currents(20.0 + (k % 5) * 2.0)
         calls.append(time.monotonic() - t_call)
         time.sleep(0.01)
-    # never waits for the device (an update and its acknowledgement take milliseconds; a call, microseconds)
-    assert sorted(calls)[50] < 0.0005 and sorted(calls)[95] < 0.002
+    # never waits for the device: a call that waited for an answer would take its 20 ms; a hand-over takes
+    # microseconds (bounds far from both, so that a loaded machine's scheduling delays do not decide it)
+    assert sorted(calls)[50] < 0.001 and sorted(calls)[90] < 0.01, sorted(calls)[::10]
     stim.set_currents(30.0)
     time.sleep(0.1)
     ups = _updates(emu, t0)
