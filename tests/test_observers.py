@@ -4,6 +4,7 @@ and the estimates recorded by the session (in process and over the UDP rig)."""
 
 import dataclasses
 import math
+import time
 import tomllib
 from importlib import resources
 
@@ -237,6 +238,31 @@ def test_cli_run_records_the_observer_state(tmp_path, capsys):
     assert max(np.abs(np.degrees(series.theta[late] - series.theta_ref[late]))) < 0.5
     assert cli.main(["run", "regulation", "--controller", "pid", "--observer", "offset"]) == 2
     assert "feeds the NMPC" in capsys.readouterr().err
+
+
+@pytest.mark.realtime
+def test_an_observer_slow_to_load_costs_no_sample_of_a_udp_session(tmp_path, monkeypatch):
+    # the observer's compiled code takes long to load (a first run on an empty numba cache, a loaded machine):
+    # it must be loaded before the rig is connected, which streams from the connection on
+    from fesmpc.estimation import DisturbanceEKF
+    from test_udp import rig_sim
+
+    loaded, first = DisturbanceEKF.warmup, []
+
+    def slow_warmup(self):  # slow the first time only, as a load from the cache is
+        if not first:
+            first.append(time.sleep(0.5))
+        loaded(self)
+
+    monkeypatch.setattr(DisturbanceEKF, "warmup", slow_warmup)
+    proto = tmp_path / "short.toml"
+    proto.write_text('name = "short"\nduration_s = 1.0\nreference = [[0.2, 30.0]]\n[windows]\nsteady = [[0.5, 1.0]]\n')
+    with rig_sim("--participant", "P1") as sim:
+        res = run(RunConfig(protocol=str(proto), participant="P1", rig=sim.url, observer="offset"))
+        sim.terminate()
+    assert res.metadata["stop_reason"] == "completed"
+    assert len(res.series.t) == 100 and res.series.t[0] == 0.0  # every sample, from the first
+    assert not [e for e in res.events if e["kind"] == "rig_rig_watchdog"], [e["kind"] for e in res.events]
 
 
 @pytest.mark.realtime

@@ -238,7 +238,11 @@ def _run_trial(cfg: RunConfig, part: Participant, proto: Protocol, monitor: Moni
     n = int(round(proto.duration_s / dt))
     ctrl, observer = _controller(cfg, part, model, proto, dt)
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, ctrl.horizon)
-    ctrl.warmup()  # compiled code loaded before a rig is connected (a network rig streams, and watches, at once)
+    # compiled code loaded before a rig is connected (a network rig streams, and watches, at once: a second of
+    # loading after the connection was a second of samples lost at the session's start)
+    ctrl.warmup()
+    if observer is not None:
+        observer.warmup()
     with open_rig(
         cfg.rig_choice,
         part,
