@@ -238,8 +238,10 @@ def _run_trial(cfg: RunConfig, part: Participant, proto: Protocol, monitor: Moni
     n = int(round(proto.duration_s / dt))
     ctrl, observer = _controller(cfg, part, model, proto, dt)
     ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees(proto.schedule_degrees()), dt, n, ctrl.horizon)
-    # compiled code loaded before a rig is connected (a network rig streams, and watches, at once: a second of
-    # loading after the connection was a second of samples lost at the session's start)
+    # the reference checked and every compiled kernel loaded before a rig is connected (a network rig streams,
+    # and watches, at once: a second of loading after the connection was a second of samples lost at the
+    # session's start, and an unreachable reference is an error before anything opens)
+    ctrl.set_reference(ref)  # (an offset-free NMPC checks its observer's augmented model at each angle)
     ctrl.warmup()
     if observer is not None:
         observer.warmup()
