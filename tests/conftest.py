@@ -63,6 +63,8 @@ def pytest_collection_modifyitems(config, items):
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "realtime: the test keeps real time (run on the real-time worker)")
+    if not config.pluginmanager.hasplugin("xdist"):  # -p no:xdist: the group marks are only labels then
+        config.addinivalue_line("markers", "xdist_group(name): tests that pytest-xdist runs on one worker")
     # A process started in the background by a non-interactive shell inherits SIGINT ignored, and so would every
     # child a test starts: a session told Ctrl-C by a test would never see it. Python's own handler here makes
     # the children start with the default disposition (a handler is reset at exec, an ignored signal is not).

@@ -325,9 +325,13 @@ def test_death_of_the_rig_sim(rigsim, tmp_path):
     kinds = [e["kind"] for e in back.events]
     assert "sensor_stale" in kinds and "abort" in kinds
     s = back.series
-    first_stale = next(e["k"] for e in back.events if e["kind"] == "sensor_stale")
+    # the run of stale readings that ended in the abort (the supervisor logs the first of each run; a loaded
+    # machine may have had an isolated stale sample before, which got no stimulation either)
+    abort = next(e["k"] for e in back.events if e["kind"] == "abort")
+    first_stale = max(e["k"] for e in back.events if e["kind"] == "sensor_stale" and e["k"] <= abort)
     k = np.round(s.t / DT).astype(int)
     assert np.all(s.u[k >= first_stale] == 0.0)
+    assert np.all(s.u[np.isin(k, [e["k"] for e in back.events if e["kind"] == "sensor_stale"])] == 0.0)
 
 
 def test_rig_that_does_not_answer(tmp_path):
