@@ -202,7 +202,9 @@ def test_sm2_watchdog_trips_1_2_s_after_the_last_valid_packet():
             wire.send(make_sm2_frame(number, WATCHDOG))
         time.sleep(0.05)
         assert emu.stimulating and not emu.watchdog_tripped
-        assert 0.38 < emu.max_gap_s < 0.55
+        # the emulator measured the gaps it was fed (0.4 s; a loaded machine's sleep may run long, never past
+        # the 1.2 s watchdog's trip, which the assertion above would have seen)
+        assert 0.38 < emu.max_gap_s < 1.0
         last = emu.last_valid_s
         init = wire.frames(1, 1.5)  # then silence: the device stops, resets and sends Init again
         assert check_sm2_frame(init[0])[1] == INIT

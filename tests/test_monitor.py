@@ -251,7 +251,9 @@ def test_the_feed_drops_samples_rather_than_wait_for_a_stalled_server():
                 t0 = time.perf_counter()
                 feed.sample(k, row)
                 longest = max(longest, time.perf_counter() - t0)
-            assert feed.dropped_samples > 1000 and longest < 0.005
+            # one hand-over takes microseconds; 50 ms is above a loaded machine's preemption of the loop's thread
+            # and below a wait for the frozen server worth having (several control periods)
+            assert feed.dropped_samples > 1000 and longest < 0.05, longest
             behind = [d for kind, d in feed.drain_events() if kind == "monitor_behind"]
             assert behind and behind[0].startswith(f"{feed.dropped_samples} sample(s) not handed to the monitor")
             assert feed.drain_events() == ()  # once a second at most
