@@ -352,9 +352,12 @@ class FakeRig:
         except OSError:
             return
         self.hello = decode(data)
-        self.sock.sendto(self._ack, self.peer)
-        if self._first:
-            self.sock.sendto(self._first, self.peer)
+        try:
+            self.sock.sendto(self._ack, self.peer)
+            if self._first:
+                self.sock.sendto(self._first, self.peer)
+        except OSError:  # a test that expects the client to give up may close the socket first
+            return
 
     def send(self, data: bytes) -> None:
         self._thread.join(2.0)
