@@ -210,6 +210,7 @@ class IdentificationResult:
             "fatigue": {"mu_min": v["mu_min"], "T_fat_s": v["T_fat"], "T_rec_s": v["T_rec"]},
             "pid": asdict(t.pid),
             "virtual": virtual,
+            "motor": asdict(t.motor),  # the machine's motor, not the person's: the template's, as it was
             "identification": ident,
         }
 

@@ -60,17 +60,26 @@ def _write_once(path: Path, source: str) -> None:
     os.replace(tmp, path)
 
 
-def load_kernels(muscle: MuscleModel = HILL) -> ModuleType:
-    """Return the compiled kernel module (``rhs3``, ``rhs_jac3``, ``rhs4``, ...) of ``muscle``."""
+def load_kernels(muscle: MuscleModel = HILL, *, hybrid: bool = False) -> ModuleType:
+    """Return the compiled kernel module (``rhs3``, ``rhs_jac3``, ``rhs4``, ...) of ``muscle``.
+
+    Parameters
+    ----------
+    muscle : MuscleModel
+        The muscle model.
+    hybrid : bool
+        The hybrid (FES + motor) module instead (``rhs4m``, ``rhs4ml``, ...; see
+        :func:`fesmpc.model.codegen.generate_hybrid_source`).
+    """
     if muscle is HILL:
-        return importlib.import_module("fesmpc.model._kernels_hill")
+        return importlib.import_module("fesmpc.model._kernels_hill" + ("_hybrid" if hybrid else ""))
     if not _NAME.match(muscle.name):
         raise InputError(f"MuscleModel.name must match [a-z_][a-z0-9_]*, got {muscle.name!r}")
-    from .codegen import generate_source
+    from .codegen import generate_hybrid_source, generate_source
 
-    source = generate_source(muscle)
+    source = generate_hybrid_source(muscle) if hybrid else generate_source(muscle)
     digest = hashlib.sha256(source.encode()).hexdigest()[:12]
-    name = f"fesmpc_kernels_{muscle.name}_{digest}"
+    name = f"fesmpc_kernels_{muscle.name}{'_hybrid' if hybrid else ''}_{digest}"
     path = cache_dir() / f"{name}.py"
     _write_once(path, source)
     return _import_file(name, path)

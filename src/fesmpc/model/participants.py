@@ -2,7 +2,8 @@
 
 A participant file has the sections ``[model]`` (every parameter of ``spec/model.md``, SI units, with
 ``theta_opt_deg`` in degrees), ``[stimulation]`` (current range in mA), ``[weights]`` (Q, R of the NMPC),
-and optionally ``[fatigue]``, ``[pid]`` and ``[virtual]`` (the mismatch profile of the virtual participant).
+and optionally ``[fatigue]``, ``[pid]``, ``[virtual]`` (the mismatch profile of the virtual participant) and
+``[motor]`` (the knee motor of a hybrid machine, :mod:`fesmpc.model.motor`).
 Unknown keys are errors. Built-in participants ship in ``fesmpc/model/data``; user participants are read
 from ``$FESMPC_PARTICIPANTS`` (a folder, ``os.pathsep``-separated list allowed) or given as a path.
 """
@@ -20,6 +21,7 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from ..errors import InputError
+from .motor import MotorParams, MotorSection
 from .params import KneeParams
 from .validation import StrictModel, read_toml, validated
 
@@ -165,6 +167,7 @@ class _ParticipantFile(StrictModel):
     fatigue: _FatigueSection = Field(default_factory=_FatigueSection)
     pid: _PIDSection = Field(default_factory=_PIDSection)
     virtual: _VirtualSection = Field(default_factory=_VirtualSection)
+    motor: MotorSection = Field(default_factory=MotorSection)
     identification: dict[str, Any] | None = None
 
 
@@ -327,6 +330,8 @@ class Participant:
         Whether the file gave a ``[fatigue]`` table; without one the fatigue parameters in ``params``
         (``mu_min``, ``T_fat``, ``T_rec``) are defaults, not this person's (a fatigue-aware controller refuses
         them).
+    motor : MotorParams
+        The knee motor of a hybrid machine (the ``[motor]`` table, or the documented defaults).
     """
 
     name: str
@@ -340,6 +345,7 @@ class Participant:
     source: str = "built-in"
     identification: dict[str, Any] | None = None
     has_fatigue_table: bool = True
+    motor: MotorParams = field(default_factory=MotorParams)
 
     def current_mA(self, u: np.ndarray | float) -> np.ndarray | float:
         """Stimulation current [mA] for normalised stimulation ``u`` (:meth:`Stimulation.current_mA`).
@@ -389,6 +395,7 @@ def participant_from_dict(data: dict[str, Any], source: str = "<dict>") -> Parti
         source=source,
         identification=f.identification,
         has_fatigue_table="fatigue" in data,
+        motor=f.motor.params(),
     )
 
 

@@ -6,6 +6,9 @@ derive from it, so a new muscle model is added by writing its torque once (see :
 
 State ``x = [theta, omega, a]`` (knee flexion angle [rad], angular velocity [rad/s], activation [-]) or,
 with the fatigue state, ``[theta, omega, a, mu]`` (fitness [-]). Input ``u``: normalised stimulation [-].
+The hybrid model (``motor=True``) has a second input, the knee motor's torque command ``u_m`` [N m, positive
+extends the knee], and with a torque lag (``motor_lag=True``) a last state, the applied motor torque
+``tau_mot`` [N m].
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from typing import TYPE_CHECKING, TypeAlias
 import numpy as np
 
 from ..errors import InputError
+from .motor import MOTOR_PARAM_NAMES
 from .params import PARAM_NAMES
 
 if TYPE_CHECKING:
@@ -123,9 +127,11 @@ class SymbolicModel:
     f : Matrix
         Right-hand side.
     A, B : Matrix
-        ``df/dx`` and ``df/du``.
+        ``df/dx`` and ``df/du`` (``B`` has a column per input, in the order of ``inputs``).
     muscle_torque : Expr
         The muscle model's torque.
+    inputs : tuple of Symbol
+        The inputs: ``(u,)``, or ``(u, u_m)`` for the hybrid model (``u_m`` the motor torque command [N m]).
     """
 
     states: tuple[sp.Symbol, ...]
@@ -135,9 +141,12 @@ class SymbolicModel:
     A: sp.Matrix  # df/dx
     B: sp.Matrix  # df/du
     muscle_torque: sp.Expr
+    inputs: tuple[sp.Symbol, ...] = ()
 
 
-def knee_dynamics(muscle: MuscleModel = HILL, *, fatigue_state: bool = False) -> SymbolicModel:
+def knee_dynamics(
+    muscle: MuscleModel = HILL, *, fatigue_state: bool = False, motor: bool = False, motor_lag: bool = False
+) -> SymbolicModel:
     """Build the symbolic knee dynamics for ``muscle``.
 
     Parameters
@@ -147,10 +156,20 @@ def knee_dynamics(muscle: MuscleModel = HILL, *, fatigue_state: bool = False) ->
     fatigue_state : bool
         If True the state has a fourth entry, the fitness ``mu`` with Riener-type dynamics
         ``mu_dot = (mu_min - mu) a fat_rate + (1 - mu) (1 - a) rec_rate``; otherwise ``mu`` is a parameter.
+    motor : bool
+        The hybrid knee: a second input ``u_m``, the motor's torque command [N m] (positive extends the knee,
+        as the muscle does), with the parameters of :data:`~fesmpc.model.motor.MOTOR_PARAM_NAMES` appended
+        after the muscle's: the reflected rotor inertia ``J_mot`` adds to the shank's, the friction ``B_mot``
+        to its viscous moment.
+    motor_lag : bool
+        With ``motor``: the applied torque ``tau_mot`` is a last state following the command with a first-order
+        lag, ``tau_mot_dot = (u_m - tau_mot) mot_rate``; without, the command is applied as it is.
     """
     import sympy as sp
 
-    names = PARAM_NAMES + tuple(muscle.extra_params)
+    if motor_lag and not motor:
+        raise InputError("motor_lag needs motor=True")
+    names = PARAM_NAMES + tuple(muscle.extra_params) + (MOTOR_PARAM_NAMES if motor else ())
     psyms = tuple(sp.Symbol(f"p_{n}", real=True) for n in names)
     p = dict(zip(names, psyms))
     theta, omega, a, mu_s = sp.symbols("theta omega a mu", real=True)
@@ -163,13 +182,25 @@ def knee_dynamics(muscle: MuscleModel = HILL, *, fatigue_state: bool = False) ->
     tau_load = p["m_load"] * p["g"] * p["L_load"] * sp.cos(theta)
     tau_m = muscle.torque(theta, omega, a, p)
     inertia = p["J"] + p["m_load"] * p["L_load"] ** 2
-    omega_dot = (tau_g + tau_e + tau_v - mu * tau_m + tau_load + p["tau_d"]) / inertia
+    inputs: tuple[sp.Symbol, ...] = (u,)
+    tau_motor: sp.Expr = sp.Integer(0)
+    tau_lag = sp.Symbol("tau_mot", real=True)
+    if motor:
+        u_m = sp.Symbol("u_m", real=True)
+        inputs = (u, u_m)
+        inertia = inertia + p["J_mot"]
+        tau_v = tau_v - p["B_mot"] * omega
+        tau_motor = tau_lag if motor_lag else u_m
+    omega_dot = (tau_g + tau_e + tau_v - mu * tau_m - tau_motor + tau_load + p["tau_d"]) / inertia
     a_dot = (u - a) / p["Ta"]
     exprs = [omega, omega_dot, a_dot]
     states: tuple[sp.Symbol, ...] = (theta, omega, a)
     if fatigue_state:
         exprs.append((p["mu_min"] - mu_s) * a * p["fat_rate"] + (1 - mu_s) * (1 - a) * p["rec_rate"])
         states = states + (mu_s,)
+    if motor_lag:
+        exprs.append((inputs[1] - tau_lag) * p["mot_rate"])
+        states = states + (tau_lag,)
     f = sp.Matrix(exprs)
     return SymbolicModel(
         states=states,
@@ -177,6 +208,7 @@ def knee_dynamics(muscle: MuscleModel = HILL, *, fatigue_state: bool = False) ->
         params=psyms,
         f=f,
         A=f.jacobian(sp.Matrix(states)),
-        B=f.jacobian(sp.Matrix([u])),
+        B=f.jacobian(sp.Matrix(list(inputs))),
         muscle_torque=tau_m,
+        inputs=inputs,
     )

@@ -217,8 +217,9 @@ class SimulatedLeg:
         self._x0_user = None if x0 is None else np.asarray(x0, dtype=float)
         self.reset()
 
-    def reset(self) -> None:
-        """Back to the initial state at t = 0 (noise generator re-seeded)."""
+    def _initial_state(self) -> np.ndarray:
+        """The state at t = 0: ``x0`` as given (checked), or at rest with a fresh muscle; a locked arm at its
+        angle."""
         if self._x0_user is not None:
             x = self._x0_user.copy()
         else:
@@ -228,7 +229,11 @@ class SimulatedLeg:
             x[0], x[1] = self.locked_angle, 0.0
         if x.shape != (4,) or not np.all(np.isfinite(x)):
             raise InputError(f"`x0` must be 4 finite numbers [theta, omega, a, mu], got {x}")
-        self.x = x
+        return x
+
+    def reset(self) -> None:
+        """Back to the initial state at t = 0 (noise generator re-seeded)."""
+        self.x = self._initial_state()
         self._step = 0
         self._head = 0
         self._ring[:] = 0.0
@@ -425,6 +430,26 @@ def make_plant(
         Seed of the measurement noise alone (default ``seed``): the tests of a battery are the same leg (one
         ``seed``) read by a sensor whose noise does not repeat from one test to the next.
     """
+    params, config, slow = plant_setup(
+        participant, kind, seed=seed, m_load=m_load, fatigue=fatigue, encoder_counts=encoder_counts,
+        torque_noise_Nm=torque_noise_Nm, noise_seed=noise_seed,
+    )  # fmt: skip
+    return SimulatedLeg(params, dt, config, disturbances, x0=x0, locked_angle=locked_angle, fatigue_slow=slow)
+
+
+def plant_setup(
+    participant: Participant,
+    kind: Literal["exact", "virtual"],
+    *,
+    seed: int,
+    m_load: float,
+    fatigue: bool,
+    encoder_counts: int | None,
+    torque_noise_Nm: float,
+    noise_seed: int | None,
+) -> tuple[KneeParams, PlantConfig, float]:
+    """The true leg, its sensors and its fatigue-rate factor for a plant of ``kind`` (the arguments as for
+    :func:`make_plant`, which documents them)."""
     if kind == "exact":
         params = participant.params.with_load(m_load)
         config = PlantConfig(fatigue=fatigue, seed=seed)
@@ -450,4 +475,4 @@ def make_plant(
         seed=seed if noise_seed is None else int(noise_seed),
         encoder_counts=config.encoder_counts if encoder_counts is None else int(encoder_counts),
     )
-    return SimulatedLeg(params, dt, config, disturbances, x0=x0, locked_angle=locked_angle, fatigue_slow=slow)
+    return params, config, slow
