@@ -180,8 +180,23 @@ def test_udp_session_gives_the_in_process_metrics(rigsim):
     stats = json.loads(rigsim.stop().strip().splitlines()[-1].split(" ", 2)[2])
     if stats["commands_late"] == 0:  # every command in time: the same trajectory
         assert np.allclose(over_udp.series.theta, in_process.series.theta, atol=1e-9)
-    assert over_udp.metrics.ssrms_deg[0] == pytest.approx(in_process.metrics.ssrms_deg[0], abs=0.05)
-    assert over_udp.metrics.transient_rms_deg[0] == pytest.approx(in_process.metrics.transient_rms_deg[0], abs=0.05)
+    # a loaded machine delays samples: a command the rig applied a tick late, or a sample the supervisor
+    # withheld (a stale angle: no stimulation for it). Each shifts the movement by at most one period, which
+    # moves the angle by at most its fastest rate in the window times the period, and the RMS error over the
+    # window no further than that (triangle inequality). Not more than 2 % of the samples may be delayed so.
+    s_udp, s_ref = over_udp.series, in_process.series
+    n = min(len(s_udp.t), len(s_ref.t))
+    withheld = int(np.count_nonzero((s_udp.u[:n] == 0.0) & (s_ref.u[:n] > 0.0)))
+    delayed = stats["commands_late"] + withheld
+    assert delayed <= 0.02 * n, (stats, withheld)
+    rate = np.abs(np.diff(np.degrees(s_ref.theta), prepend=np.degrees(s_ref.theta[0])))  # deg per period
+
+    def bound(t0: float, t1: float) -> float:
+        return 0.05 + delayed * float(np.max(rate[(s_ref.t >= t0 - 0.1) & (s_ref.t <= t1)]))
+
+    for metric, (t0, t1) in (("ssrms_deg", (2.0, 4.0)), ("transient_rms_deg", (0.5, 2.0))):  # short.toml's windows
+        got, want = getattr(over_udp.metrics, metric)[0], getattr(in_process.metrics, metric)[0]
+        assert got == pytest.approx(want, abs=bound(t0, t1)), (metric, stats, withheld)
     # a loaded machine misses a deadline now and then (timing belongs to the benchmarks): each one is an
     # event of the log, and they are rare enough that the metrics above hold
     missed = [e for e in over_udp.events if e["kind"] == "deadline_missed"]
