@@ -3,17 +3,26 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from ..defaults import DT_S
 from ..errors import InputError
-from ..model import Participant, PIDGains
+from ..model import KneeModel, Participant, PIDGains
+from ..model.actuators import Actuator, motor_actuator
+from ..model.motor import MotorParams
 from .base import StepInfo, check_estimate
 from .ocp import InputBox
 from .reference import ReferenceTrajectory
 
-__all__ = ["PID"]
+__all__ = ["PID", "MOTOR_GAINS"]
+
+#: Gains of the knee motor's PID, in N m: ``kp`` [N m/rad], ``ki`` [N m/(rad s)], ``kd`` [N m s/rad]. For P1
+#: with the 15 lb load (1.2 kg m^2 about the knee with the rotor) they place the closed loop's natural
+#: frequency near 11 rad/s with a damping ratio near 0.7 (with the leg's own damping), and the integral
+#: (time constant kp/ki = 0.5 s) builds the holding torque.
+MOTOR_GAINS = PIDGains(kp=150.0, ki=300.0, kd=15.0)
 
 
 class PID:
@@ -27,18 +36,28 @@ class PID:
     ----------
     gains : PIDGains
         ``kp`` [1/rad], ``ki`` [1/(rad s)], ``kd`` [s/rad].
-    bounds : InputBox
-        Output limits (the participant's current limit).
+    bounds : InputBox or Actuator
+        Output limits: the participant's current limit, or an actuator's bounds (the motor's, in N m).
     dt : float
         Control period [s].
+    feedforward : callable, optional
+        ``feedforward(theta_ref) -> output``: added to the PID's output (the motor's holding torque at the
+        reference angle, :meth:`for_motor`); none for the chapter's PID.
     """
 
     name = "pid"
     #: Stages of the reference read beyond the current sample: none.
     horizon = 0
 
-    def __init__(self, gains: PIDGains, bounds: InputBox | None = None, dt: float = DT_S) -> None:
+    def __init__(
+        self,
+        gains: PIDGains,
+        bounds: InputBox | Actuator | None = None,
+        dt: float = DT_S,
+        feedforward: Callable[[float], float] | None = None,
+    ) -> None:
         self.gains = gains
+        self.feedforward = feedforward
         self.bounds = bounds or InputBox()
         self.dt = float(dt)
         self._reference: ReferenceTrajectory | None = None
@@ -46,9 +65,37 @@ class PID:
         self._t = 0.0
 
     @classmethod
-    def for_participant(cls, participant: Participant, *, dt: float = DT_S) -> PID:
-        """PID with the participant's gains and current limit."""
-        return cls(participant.pid, InputBox(0.0, min(1.0, participant.stimulation.u_max)), dt)
+    def for_participant(
+        cls, participant: Participant, *, dt: float = DT_S, feedforward: Callable[[float], float] | None = None
+    ) -> PID:
+        """PID with the participant's gains and current limit (and a feedforward, if given: the chapter's PID
+        has none)."""
+        return cls(participant.pid, InputBox(0.0, min(1.0, participant.stimulation.u_max)), dt, feedforward)
+
+    @classmethod
+    def for_motor(cls, motor: MotorParams, model: KneeModel, gains: PIDGains = MOTOR_GAINS, *, dt: float = DT_S) -> PID:
+        """PID of the knee motor's torque [N m] within its bounds around the torque that holds the resting leg
+        at the reference angle (gravity, load and elasticity, from ``model``): the motor holds the leg from its
+        first sample, without waiting for an integral to build (the hybrid machine's motor controller).
+
+        Parameters
+        ----------
+        motor : MotorParams
+            The motor (its torque bound).
+        model : KneeModel
+            The controller's model of the leg (with its load), for the holding torque.
+        gains : PIDGains
+            Gains in N m (default :data:`MOTOR_GAINS`).
+        dt : float
+            Control period [s].
+        """
+        inertia = model.params.inertia_total
+
+        def holding(theta: float) -> float:
+            # the muscle off, at rest: the torque the model's acceleration there calls for
+            return float(inertia * model.rhs(np.array([theta, 0.0, 0.0]), 0.0)[1])
+
+        return cls(gains, motor_actuator(motor), dt, feedforward=holding)
 
     def reset(self) -> None:
         """Clear the integral."""
@@ -77,11 +124,12 @@ class PID:
         g = self.gains
         e = float(x_est[0]) - float(ref.theta[k])
         lo, hi = self.bounds.lower, self.bounds.upper
+        ff = 0.0 if self.feedforward is None else self.feedforward(float(ref.theta[k]))
         integral = self._integral + e * self.dt
-        u = g.kp * e + g.ki * integral + g.kd * float(x_est[1])
+        u = ff + g.kp * e + g.ki * integral + g.kd * float(x_est[1])
         if (u > hi and e > 0) or (u < lo and e < 0):
             integral = self._integral  # anti-windup: do not integrate further into saturation
-            u = g.kp * e + g.ki * integral + g.kd * float(x_est[1])
+            u = ff + g.kp * e + g.ki * integral + g.kd * float(x_est[1])
         self._integral = integral
         u = min(max(u, lo), hi)
         self._t = time.perf_counter() - t0
