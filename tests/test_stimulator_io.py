@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from fesmpc.devices.base import StimulationSettings, quantise_current
+from fesmpc.devices.emulators.faults import FaultSpec
 from fesmpc.devices.emulators.rehastim2 import RehaStim2Emulator
 from fesmpc.devices.sciencemode2 import RehaStim2
 from fesmpc.devices.stimulator_io import StimulatorIO
@@ -122,8 +123,9 @@ def test_a_fault_stops_at_once_and_is_reported(io):
 
 
 def test_a_silent_device_fails_to_start_within_two_seconds():
-    with RehaStim2Emulator() as emu:
-        emu.inject("silent")
+    # silent from its start (injected after the start, the device may have sent its first Init already, and the
+    # driver then fails on the next step: a race of the test, seen on a loaded machine)
+    with RehaStim2Emulator(faults=[FaultSpec("silent")]) as emu:
         stim = StimulatorIO(RehaStim2(emu.port), SETTINGS, start_timeout_s=1.9)
         t0 = time.monotonic()
         from fesmpc.devices.base import DeviceFaultError
