@@ -178,17 +178,20 @@ def test_udp_session_gives_the_in_process_metrics(rigsim):
     over_udp = run(RunConfig(protocol=SHORT, participant="P1", rig=rigsim.url))
     in_process = run(RunConfig(protocol=SHORT, participant="P1"))
     stats = json.loads(rigsim.stop().strip().splitlines()[-1].split(" ", 2)[2])
-    if stats["commands_late"] == 0:  # every command in time: the same trajectory
-        assert np.allclose(over_udp.series.theta, in_process.series.theta, atol=1e-9)
-    # a loaded machine delays samples: a command the rig applied a tick late, or a sample the supervisor
-    # withheld (a stale angle: no stimulation for it). Each shifts the movement by at most one period, which
+    # a loaded machine delays samples: a command the rig applied a tick late, a sample the supervisor withheld
+    # (a stale angle: no stimulation for it) or one the session never saw (its datagram late past the next:
+    # the rig applied the previous command once more). Each shifts the movement by at most one period, which
     # moves the angle by at most its fastest rate in the window times the period, and the RMS error over the
     # window no further than that (triangle inequality). Not more than 2 % of the samples may be delayed so.
     s_udp, s_ref = over_udp.series, in_process.series
-    n = min(len(s_udp.t), len(s_ref.t))
-    withheld = int(np.count_nonzero((s_udp.u[:n] == 0.0) & (s_ref.u[:n] > 0.0)))
-    delayed = stats["commands_late"] + withheld
-    assert delayed <= 0.02 * n, (stats, withheld)
+    k_udp = np.round(s_udp.t / 0.01).astype(int)  # the samples the session ran, by the rig's sample number
+    assert np.all(np.diff(k_udp) > 0) and k_udp[-1] < len(s_ref.t)
+    missing = len(s_ref.t) - len(k_udp)
+    withheld = int(np.count_nonzero((s_udp.u == 0.0) & (s_ref.u[k_udp] > 0.0)))
+    delayed = stats["commands_late"] + withheld + missing
+    if delayed == 0:  # every sample and command in time: the same trajectory
+        assert np.allclose(s_udp.theta, s_ref.theta, atol=1e-9)
+    assert delayed <= 0.02 * len(s_ref.t), (stats, withheld, missing)
     rate = np.abs(np.diff(np.degrees(s_ref.theta), prepend=np.degrees(s_ref.theta[0])))  # deg per period
 
     def bound(t0: float, t1: float) -> float:
@@ -196,7 +199,7 @@ def test_udp_session_gives_the_in_process_metrics(rigsim):
 
     for metric, (t0, t1) in (("ssrms_deg", (2.0, 4.0)), ("transient_rms_deg", (0.5, 2.0))):  # short.toml's windows
         got, want = getattr(over_udp.metrics, metric)[0], getattr(in_process.metrics, metric)[0]
-        assert got == pytest.approx(want, abs=bound(t0, t1)), (metric, stats, withheld)
+        assert got == pytest.approx(want, abs=bound(t0, t1)), (metric, stats, withheld, missing)
     # a loaded machine misses a deadline now and then (timing belongs to the benchmarks): each one is an
     # event of the log, and they are rare enough that the metrics above hold
     missed = [e for e in over_udp.events if e["kind"] == "deadline_missed"]
