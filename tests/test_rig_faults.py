@@ -252,7 +252,10 @@ def test_controller_that_raises_stops_stimulation(rigsim):
     assert len(on) > 50
     after = tr[tr[:, 0] > on[-1, 0]]
     assert len(after) and np.all(after[:, 2] == 0.0)  # off from the tick after the failure, and stays off
-    assert after[0, 1] - on[-1, 1] < 2.5 * DT
+    # at the rig: off at the next tick, or one tick later per command that reached it after its tick's deadline
+    # (a loaded machine; each is counted by the rig)
+    stats = json.loads(rigsim.stop().strip().splitlines()[-1].split(" ", 2)[2])
+    assert after[0, 1] - on[-1, 1] < (2.5 + stats["commands_late"]) * DT, stats
 
 
 def test_overrunning_controller_falls_back_to_pid(rigsim):

@@ -296,7 +296,7 @@ class FakeRehaStim2:
             try:
                 if select.select([self.master], [], [], 0.005)[0]:
                     buf += os.read(self.master, 4096)
-            except OSError:
+            except (OSError, ValueError):  # the test closed the port (its descriptor is -1 then)
                 return
             while (i := buf.find(0xF0)) >= 0 and len(buf) >= i + 6 and len(buf) >= i + 6 + (buf[i + 4] ^ 0x55):
                 n = buf[i + 4] ^ 0x55
