@@ -95,14 +95,16 @@ def test_regulation_matches_the_in_process_leg(sim, device, tmp_path, shared_run
     # the transient and the current are the same movement, sampled at the pulse rate, within 10 %; plus, for
     # the transient, what the samples the supervisor withheld explain (a stale angle on a loaded machine: no
     # stimulation for that sample). Each withheld sample of the rise delays it by up to one period, which
-    # adds at most (40 deg)^2 dt / T to the square of the RMS error over the window's T = 4 s.
+    # changes the error by at most the 40 deg step for that period: at most (40 deg)^2 dt / T on the square of
+    # the RMS error over the window's T = 4 s, either way (a delayed rise can also overshoot less).
     t, u = log.series.t, log.series.u
     started = t[np.argmax(u > 0)]
     withheld = int(np.count_nonzero((t >= started) & (t < 5.0) & (u == 0.0)))
     assert withheld <= 25, f"{withheld} samples of the rise without stimulation: the machine did not keep time"
+    shift = 40.0 * math.sqrt(withheld * 0.01 / 4.0)
     low, high = (
-        0.9 * ref.transient_rms_deg[0],
-        math.hypot(1.1 * ref.transient_rms_deg[0], 40.0 * math.sqrt(withheld * 0.01 / 4.0)),
+        0.9 * ref.transient_rms_deg[0] - shift,
+        math.hypot(1.1 * ref.transient_rms_deg[0], shift),
     )
     assert low <= hw["transient_rms_deg"][0] <= high, (hw["transient_rms_deg"], ref.transient_rms_deg, withheld)
     assert hw["rms_current_mA"] == pytest.approx(ref.rms_current_mA, rel=0.10)
