@@ -284,9 +284,17 @@ def test_malformed_datagrams_are_events_not_crashes(rigsim):
     malformed = [e for e in rec.events if e.kind == "rig_malformed"]
     assert len(malformed) == 2, [e.kind for e in rec.events]
     assert "unsupported version 2" in malformed[1].detail
-    # the two samples never arrived: stimulation was off for them, then control resumed
+    # the two samples never arrived: stimulation was off for them, then control resumed, off again only where
+    # this shared machine itself stalled a sample past the read timeout (a stale reading: off, then 5 good
+    # readings before stimulating again)
     k = np.round(rec.series.t / DT).astype(int)
-    assert np.all(rec.series.u[(k >= 50) & (k <= 52)] == 0.0) and rec.series.u[-1] > 0
+    u = rec.series.u
+    assert np.all(u[(k >= 50) & (k <= 52)] == 0.0)
+    later = k > 60
+    for e in rec.events:
+        if e.kind == "sensor_stale" and e.k > 55:
+            later &= ~((k >= e.k) & (k <= e.k + 12))
+    assert later.sum() > 60 and np.all(u[later] > 0), [(e.k, e.kind) for e in rec.events]
 
 
 def _controller_process(tmp_path, url):
