@@ -179,16 +179,18 @@ def test_udp_session_gives_the_in_process_metrics(rigsim):
     in_process = run(RunConfig(protocol=SHORT, participant="P1"))
     stats = json.loads(rigsim.stop().strip().splitlines()[-1].split(" ", 2)[2])
     # a loaded machine delays samples: a command the rig applied a tick late, a sample the supervisor withheld
-    # (a stale angle: no stimulation for it) or one the session never saw (its datagram late past the next:
-    # the rig applied the previous command once more). Each shifts the movement by at most one period, which
-    # moves the angle by at most its fastest rate in the window times the period, and the RMS error over the
-    # window no further than that (triangle inequality). Not more than 2 % of the samples may be delayed so.
+    # (a stale angle: no stimulation for it; the row then repeats the last sample number) or one the session
+    # never saw (its datagram late past the next: the rig applied the previous command once more). Each shifts
+    # the movement by at most one period, which moves the angle by at most its fastest rate in the window
+    # times the period, and the RMS error over the window no further than that (triangle inequality). Not
+    # more than 2 % of the samples may be delayed so.
     s_udp, s_ref = over_udp.series, in_process.series
     k_udp = np.round(s_udp.t / 0.01).astype(int)  # the samples the session ran, by the rig's sample number
-    assert np.all(np.diff(k_udp) > 0) and k_udp[-1] < len(s_ref.t)
-    missing = len(s_ref.t) - len(k_udp)
+    assert np.all(np.diff(k_udp) >= 0) and k_udp[-1] < len(s_ref.t)
+    missing = len(s_ref.t) - len(set(k_udp.tolist()))
+    repeated = len(k_udp) - len(set(k_udp.tolist()))
     withheld = int(np.count_nonzero((s_udp.u == 0.0) & (s_ref.u[k_udp] > 0.0)))
-    delayed = stats["commands_late"] + withheld + missing
+    delayed = stats["commands_late"] + withheld + missing + repeated
     if delayed == 0:  # every sample and command in time: the same trajectory
         assert np.allclose(s_udp.theta, s_ref.theta, atol=1e-9)
     assert delayed <= 0.02 * len(s_ref.t), (stats, withheld, missing)
