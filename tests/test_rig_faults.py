@@ -65,6 +65,10 @@ class RigSim:
         rows = [l.split(",") for l in self.trace.read_text().splitlines() if l.count(",") == 3]
         return np.array(rows, dtype=float).reshape(-1, 4)
 
+    def stop_stats(self):
+        """Stop the rig and return the counters it prints last (commands, late commands, ...)."""
+        return json.loads(self.stop().strip().splitlines()[-1].split(" ", 2)[2])
+
     def stop(self):
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
@@ -177,7 +181,7 @@ def _session(url, controller, n=300, fallback=None, log=None):
 def test_udp_session_gives_the_in_process_metrics(rigsim):
     over_udp = run(RunConfig(protocol=SHORT, participant="P1", rig=rigsim.url))
     in_process = run(RunConfig(protocol=SHORT, participant="P1"))
-    stats = json.loads(rigsim.stop().strip().splitlines()[-1].split(" ", 2)[2])
+    stats = rigsim.stop_stats()
     # a loaded machine delays samples: a command the rig applied a tick late, a sample the supervisor withheld
     # (a stale angle: no stimulation for it; the row then repeats the last sample number) or one the session
     # never saw (its datagram late past the next: the rig applied the previous command once more). Each shifts
@@ -256,7 +260,7 @@ def test_controller_that_raises_stops_stimulation(rigsim):
     assert len(after) and np.all(after[:, 2] == 0.0)  # off from the tick after the failure, and stays off
     # at the rig: off at the next tick, or one tick later per command that reached it after its tick's deadline
     # (a loaded machine; each is counted by the rig)
-    stats = json.loads(rigsim.stop().strip().splitlines()[-1].split(" ", 2)[2])
+    stats = rigsim.stop_stats()
     assert after[0, 1] - on[-1, 1] < (2.5 + stats["commands_late"]) * DT, stats
 
 

@@ -90,10 +90,13 @@ class PID:
             Control period [s].
         """
         inertia = model.params.inertia_total
+        cache: dict[float, float] = {}  # per reference angle: the step calls it every sample
 
         def holding(theta: float) -> float:
             # the muscle off, at rest: the torque the model's acceleration there calls for
-            return float(inertia * model.rhs(np.array([theta, 0.0, 0.0]), 0.0)[1])
+            if theta not in cache:
+                cache[theta] = float(inertia * model.rhs(np.array([theta, 0.0, 0.0]), 0.0)[1])
+            return cache[theta]
 
         return cls(gains, motor_actuator(motor), dt, feedforward=holding)
 

@@ -101,25 +101,12 @@ class HybridLeg(SimulatedLeg):
         self._p = np.concatenate([self._p, motor.vector()])  # the motor's parameters after the muscle's
         self._work = np.zeros((5, 5))
 
-    def _initial_state(self) -> np.ndarray:
-        x0 = self._x0_user
-        if x0 is not None and x0.shape == (5,):
-            self._x0_user = x0[:4]
-            try:
-                head = super()._initial_state()
-            finally:
-                self._x0_user = x0
-            tail = float(x0[4])
-            if not np.isfinite(tail):
-                raise InputError(f"`x0` must be finite numbers [theta, omega, a, mu, tau_mot], got {x0}")
-        else:
-            head, tail = super()._initial_state(), 0.0
-        return np.append(head, tail)
-
-    def reset(self) -> None:
-        """Back to the initial state at t = 0 (noise generator re-seeded, motor command 0)."""
-        super().reset()
-        self._last_cmd = np.zeros(2)
+    def _initial_state(self, x0: np.ndarray | None) -> np.ndarray:
+        if x0 is None or x0.shape != (5,):
+            return np.append(super()._initial_state(x0), 0.0)  # the motor off
+        if not np.isfinite(x0[4]):
+            raise InputError(f"`x0` must be finite numbers [theta, omega, a, mu, tau_mot], got {x0}")
+        return np.append(super()._initial_state(x0[:4]), x0[4])
 
     def torque(self) -> float:
         """Load-cell torque [N m] now: on a locked arm the muscle's and the motor's together."""
@@ -145,7 +132,6 @@ class HybridLeg(SimulatedLeg):
         )  # fmt: skip
         self._step += 1
         self._last_u = float(cmd[0])
-        self._last_cmd = cmd
 
     def simulate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Run an open-loop record from the current state (as :meth:`SimulatedLeg.simulate`).
@@ -169,13 +155,11 @@ class HybridLeg(SimulatedLeg):
 
     def warmup(self) -> None:
         """Load the compiled kernels on scratch copies (no effect on the leg), before a real-time run."""
-        super().warmup()
         x, ring = self.x.copy(), np.zeros_like(self._ring)
-        work = np.zeros((5, 5))
-        for lagged in (False, True):
-            self._hk.advance(x, self._p.copy(), 0.0, 0.0, 0.0, self.h, 1, self._delay_sub, ring, 0, self._pulses,
-                             False, lagged, work)  # fmt: skip
+        self._hk.advance(x, self._p.copy(), 0.0, 0.0, 0.0, self.h, 1, self._delay_sub, ring, 0, self._pulses,
+                         False, self.motor.lagged, np.zeros((5, 5)))  # fmt: skip
         self._hk.isometric_torque(x, self._p)
+        self._k.disturbance(0.0, self._pulses)  # the free arm's load cell (the one-input leg's kernel)
 
 
 def make_hybrid_plant(

@@ -217,11 +217,11 @@ class SimulatedLeg:
         self._x0_user = None if x0 is None else np.asarray(x0, dtype=float)
         self.reset()
 
-    def _initial_state(self) -> np.ndarray:
+    def _initial_state(self, x0: np.ndarray | None) -> np.ndarray:
         """The state at t = 0: ``x0`` as given (checked), or at rest with a fresh muscle; a locked arm at its
         angle."""
-        if self._x0_user is not None:
-            x = self._x0_user.copy()
+        if x0 is not None:
+            x = x0.copy()
         else:
             rest = KneeModel(self.params).rest_angle
             x = np.array([rest, 0.0, 0.0, 1.0])
@@ -233,7 +233,7 @@ class SimulatedLeg:
 
     def reset(self) -> None:
         """Back to the initial state at t = 0 (noise generator re-seeded)."""
-        self.x = self._initial_state()
+        self.x = self._initial_state(self._x0_user)
         self._step = 0
         self._head = 0
         self._ring[:] = 0.0
