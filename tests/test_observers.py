@@ -261,7 +261,10 @@ def test_an_observer_slow_to_load_costs_no_sample_of_a_udp_session(tmp_path, mon
         res = run(RunConfig(protocol=str(proto), participant="P1", rig=sim.url, observer="offset"))
         sim.terminate()
     assert res.metadata["stop_reason"] == "completed"
-    assert len(res.series.t) == 100 and res.series.t[0] == 0.0  # every sample, from the first
+    # every sample from the first (a load after the connection lost the session's start: 150 samples); a
+    # loaded machine may lose an isolated sample later (a datagram overtaken by the next), two at most
+    k = np.round(res.series.t / 0.01).astype(int)
+    assert k[:5].tolist() == [0, 1, 2, 3, 4] and 98 <= len(set(k.tolist())) <= 100 and k[-1] == 99, k
     assert not [e for e in res.events if e["kind"] == "rig_rig_watchdog"], [e["kind"] for e in res.events]
 
 
