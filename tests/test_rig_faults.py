@@ -152,6 +152,7 @@ class FaultProxy:
 
     def close(self):
         self.done = True
+        self.thread.join(1.0)  # out of its receive within the socket's 0.05 s timeout, before the socket closes
         self.sock.close()
 
 
