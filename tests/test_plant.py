@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from fesmpc.model import KneeModel
+from fesmpc.errors import InputError
+from fesmpc.model import KneeModel, load_participant
 from fesmpc.plant import Disturbance, PlantConfig, SimulatedLeg, make_plant, virtual_params
 
 DEG = math.pi / 180
@@ -132,3 +133,12 @@ def test_open_loop_simulate_equals_reading_and_writing_sample_by_sample(p1, lock
         assert 0.3 < noisy.std() < 0.7
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         b.simulate(np.array([0.2, 1.5]))
+
+
+@pytest.mark.parametrize("locked", [None, 1.0])
+def test_a_malformed_initial_state_is_refused_naming_x0_locked_arm_or_not(locked):
+    params = load_participant("P1").params
+    with pytest.raises(InputError, match="`x0` must be 4 finite numbers"):
+        SimulatedLeg(params, x0=[0.5], locked_angle=locked)
+    with pytest.raises(InputError, match="`x0` must be 4 finite numbers"):
+        SimulatedLeg(params, x0=[0.5, 0.0, math.nan, 1.0], locked_angle=locked)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import re
 import textwrap
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -135,22 +136,44 @@ def check_options(config: Any) -> None:
 _T = TypeVar("_T")
 
 
+def _rst(help: str) -> str:
+    """A help text as reST prose: its markup characters escaped (``id-*`` is no emphasis) and its
+    command-line options (``--observer``) literals, so that the smart quotes do not make dashes of them."""
+    escaped = re.sub(r"([\\*`|])", r"\\\1", help)
+    escaped = re.sub(r"(?<=\w)_(?=\W|$)", r"\\_", escaped)  # ``name_`` would be a reference
+    return re.sub(r"(?<![\w`-])(--\w[\w-]*)", r"``\1``", escaped)
+
+
 def documented(cls: type[_T]) -> type[_T]:
-    """Append to a configuration class's docstring the numpydoc ``Attributes`` section of its options, from
+    """Append to a configuration class's docstring the numpydoc ``Parameters`` section of its fields, from
     their declarations (so that the help text is written once).
+
+    Each entry is a field's name, its type as written, its default and its help text (a field made with
+    :func:`option`) or, for a field that is not an option, the text in its metadata's ``"doc"``.
 
     Parameters
     ----------
     cls : type
-        A dataclass whose fields are made with :func:`option`.
+        A dataclass whose fields are made with :func:`option` (or carry ``metadata={"doc": ...}``).
+
+    Raises
+    ------
+    TypeError
+        If a field of the constructor has neither.
     """
-    lines = ["", "", "Attributes", "----------"]
-    for f, opt in options_of(cls):
+    lines = ["", "", "Parameters", "----------"]
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if not f.init:
+            continue
+        opt = f.metadata.get("option")
+        doc = opt.help if isinstance(opt, Option) else f.metadata.get("doc")
+        if not isinstance(doc, str):
+            raise TypeError(f"{cls.__name__}.{f.name} has no help text (not an option, no metadata 'doc')")
         kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-        lines.append(f"{f.name} : {kind}")
-        lines.extend(
-            textwrap.wrap(f"{opt.help} (default {f.default!r}).", 100, initial_indent="    ", subsequent_indent="    ")
-        )
+        default = "" if f.default is dataclasses.MISSING else f", default {f.default!r}"
+        lines.append(f"{f.name} : {kind}{default}")
+        body = _rst(doc) if isinstance(opt, Option) else doc  # a help text is plain; a "doc" is reST
+        lines.extend(textwrap.wrap(body, 100, initial_indent="    ", subsequent_indent="    ", break_on_hyphens=False))
     cls.__doc__ = (inspect.cleandoc(cls.__doc__ or "") + "\n".join(lines)).strip() + "\n"
     return cls
 

@@ -194,7 +194,7 @@ def _ntt_s(result: TrialResult, post: TimeSeries, peak: float) -> float:
 
 # ----------------------------------------------------------------------------------------- public
 def plot_trial(result: TrialResult, ax: Sequence[Axes] | None = None, *, label: str | None = None) -> Figure:
-    """Plot one trial as the chapter does (Fig. 4.2-4.4): angle and reference, current, activation.
+    """Plot one trial as the chapter does (its figures 4.2-4.4): angle and reference, current, activation.
 
     Parameters
     ----------

@@ -1,6 +1,6 @@
 """The acados peer of the NMPC benchmark: SQP-RTI and 2-iteration SQP (C, HPIPM, Gauss–Newton) on the same OCP.
 
-fesmpc's OCP (:mod:`fesmpc.control.reference_nlp`, ``spec/nmpc.md``) as an acados OCP (:mod:`.ocp`: the Heun
+fesmpc's OCP (:mod:`fesmpc.control.reference_nlp`, ``docs/nmpc.md``) as an acados OCP (:mod:`.ocp`: the Heun
 map as discrete dynamics, the cost as nonlinear least squares, the references as stage parameters), solved by
 acados at every control step of the benchmark's closed loop (:func:`acados_loop`, called by
 :mod:`fesmpc.bench`).

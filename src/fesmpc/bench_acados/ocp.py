@@ -1,6 +1,6 @@
 """fesmpc's OCP as an acados OCP: the Heun map as discrete dynamics, the cost as nonlinear least squares.
 
-It is exactly the discrete problem of fesmpc's NMPC (:mod:`fesmpc.control.reference_nlp`, ``spec/nmpc.md``)::
+It is exactly the discrete problem of fesmpc's NMPC (:mod:`fesmpc.control.reference_nlp`, ``docs/nmpc.md``)::
 
     min over u_0..u_{N-1} in [0, u_max]:
         J = sum_{k=0}^{N-1} dt/2 * ( l(x_k, u_k, k) + l(x_{k+1}, u_k, k+1) ) + (x_N - xd_N)' P (x_N - xd_N)

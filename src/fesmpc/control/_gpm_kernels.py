@@ -1,4 +1,4 @@
-"""numba kernels of the gradient-projection method (GRAMPC-style) for the discrete OCP of spec/nmpc.md: the solve.
+"""numba kernels of the gradient-projection method (GRAMPC-style) for the discrete OCP of docs/nmpc.md: the solve.
 
 Kept together and small. Each kernel only computes: the Python wrappers in :mod:`fesmpc.control.gpm` validate,
 allocate the workspace once and call :func:`gpm_solve`. This module holds the iterations' loop (warm start,

@@ -474,7 +474,7 @@ class GPMSolver:
         return X
 
 
-#: Solvers by name for :func:`solve_ocp` (any class taking ``(ocp, method)`` with a ``solve`` may be added).
+#: Solvers by name for :func:`solve_ocp` (any class taking ``(ocp, options)`` with a ``solve`` may be added).
 METHODS: dict[str, type] = {"gpm": GPMSolver}
 
 
@@ -502,7 +502,8 @@ def solve_ocp(
     udes : ndarray, shape (N+1,)
         Input reference per stage [-].
     method : str or type
-        A name in :data:`METHODS` or a solver class taking ``(ocp, options)``.
+        A name in ``fesmpc.control.gpm.METHODS`` (``"gpm"``: :class:`~fesmpc.GPMSolver`) or a solver class
+        taking ``(ocp, options)``.
     options : GradientProjection, optional
         Solver options (default: offline mode, tol 1e-8).
     warm_start : ndarray or float, optional

@@ -60,12 +60,29 @@ class LQR:
 
     @classmethod
     def for_participant(cls, participant: Participant, *, model: KneeModel | None = None, dt: float = DT_S) -> LQR:
-        """LQR with the participant's Q, R and current limit."""
+        """LQR with the participant's Q, R and current limit.
+
+        Parameters
+        ----------
+        participant : Participant
+            Gives the weights ``Q``, ``R`` and the upper input bound ``min(1, stimulation.u_max)``.
+        model : KneeModel, optional
+            Model to linearise (default: the participant's parameters with the chapter's muscle model).
+        dt : float
+            Control period [s].
+        """
         model = model or KneeModel(participant.params)
         return cls(model, participant.Q, participant.R, InputBox(0.0, min(1.0, participant.stimulation.u_max)), dt)
 
     def gain(self, theta: float) -> np.ndarray:
-        """State-feedback gain ``K`` (3,) for the linearisation at ``theta`` [rad]."""
+        """State-feedback gain ``K`` (3,) for the linearisation at ``theta`` [rad].
+
+        Parameters
+        ----------
+        theta : float
+            Reference knee flexion angle [rad]; ignored when ``gain_angle`` is set (the gain is that angle's).
+            Gains are cached per angle.
+        """
         key = self.gain_angle if self.gain_angle is not None else theta
         K = self._K.get(key)
         if K is None:
@@ -79,11 +96,25 @@ class LQR:
         """Stateless: nothing to forget."""
 
     def set_reference(self, reference: ReferenceTrajectory) -> None:
-        """Use ``reference`` from now on."""
+        """Use ``reference`` from now on.
+
+        Parameters
+        ----------
+        reference : ReferenceTrajectory
+            The reference sampled on the control grid (its ``xdes``, ``udes`` and ``active`` per sample).
+        """
         self._reference = reference
 
     def step(self, x_est: np.ndarray, k: int) -> float:
-        """Normalised stimulation for ``x_est`` at sample ``k``."""
+        """Normalised stimulation for ``x_est`` at sample ``k`` (0 where the reference is off).
+
+        Parameters
+        ----------
+        x_est : ndarray, shape (3,)
+            Estimated state ``[theta [rad], omega [rad/s], a [-]]``.
+        k : int
+            Sample index on the control grid (the reference's index, time ``k dt``).
+        """
         t0 = time.perf_counter()
         check_estimate(x_est)
         ref = self._reference

@@ -1,4 +1,4 @@
-"""The optimal control problem of the NMPC (spec/nmpc.md): model, weights, bounds, horizon."""
+"""The optimal control problem of the NMPC (docs/nmpc.md): model, weights, bounds, horizon."""
 
 from __future__ import annotations
 
@@ -36,7 +36,22 @@ def _matrix(name: str, value: np.ndarray, nx: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class QuadraticCost:
-    """Stage weight ``Q`` (3x3 or its diagonal), input weight ``R`` > 0, terminal weight ``P`` (3x3)."""
+    """Weights of the NMPC's cost: stage weight ``Q``, input weight ``R`` > 0, terminal weight ``P``.
+
+    The stage cost is ``(x - x_des)' Q (x - x_des) + R (u - u_des)^2`` and the terminal cost
+    ``(x_N - x_des_N)' P (x_N - x_des_N)``, on the state ``x = [theta, omega, a]`` of the controller's model
+    (``docs/nmpc.md``).
+
+    Parameters
+    ----------
+    Q : array_like, shape (3, 3) or (3,)
+        Stage weight on the state error (in rad, rad/s and the activation's unit, -); a vector is its diagonal.
+        Symmetric positive semidefinite; stored as a read-only (3, 3) array.
+    R : float
+        Weight on the error of the normalised stimulation ``u - u_des`` (-); finite and > 0.
+    P : array_like, shape (3, 3) or (3,)
+        Terminal weight on the state error at the end of the horizon, like ``Q``.
+    """
 
     Q: np.ndarray
     R: float
@@ -52,7 +67,16 @@ class QuadraticCost:
 
 @dataclass(frozen=True)
 class InputBox:
-    """Bounds on the normalised stimulation, ``lower <= u <= upper`` with ``0 <= lower < upper <= 1``."""
+    """Bounds on the normalised stimulation, ``lower <= u <= upper`` with ``0 <= lower < upper <= 1``.
+
+    Parameters
+    ----------
+    lower : float, default 0.0
+        Smallest normalised stimulation [-] (0: no stimulation).
+    upper : float, default 1.0
+        Largest normalised stimulation [-] (1: the saturation current; a participant's NMPC uses the bound
+        of its current limit, ``min(1, stimulation.u_max)``).
+    """
 
     lower: float = 0.0
     upper: float = 1.0
@@ -136,7 +160,20 @@ class OCP:
         return self.N * self.dt
 
     def check_references(self, xdes: np.ndarray, udes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Validate per-stage references ``xdes (N+1, 3)`` and ``udes (N+1,)``; return contiguous float arrays."""
+        """Validate per-stage references ``xdes (N+1, 3)`` and ``udes (N+1,)``; return contiguous float arrays.
+
+        Parameters
+        ----------
+        xdes : array_like, shape (N + 1, 3)
+            State reference ``[theta [rad], omega [rad/s], a [-]]`` of each stage.
+        udes : array_like, shape (N + 1,)
+            Reference of the normalised stimulation [-] of each stage.
+
+        Raises
+        ------
+        OCPDefinitionError
+            If a shape is wrong or a value is not finite.
+        """
         xdes = np.ascontiguousarray(xdes, dtype=np.float64)
         udes = np.ascontiguousarray(udes, dtype=np.float64)
         if xdes.shape != (self.N + 1, 3):

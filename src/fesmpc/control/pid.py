@@ -69,7 +69,17 @@ class PID:
         cls, participant: Participant, *, dt: float = DT_S, feedforward: Callable[[float], float] | None = None
     ) -> PID:
         """PID with the participant's gains and current limit (and a feedforward, if given: the chapter's PID
-        has none)."""
+        has none).
+
+        Parameters
+        ----------
+        participant : Participant
+            Gives the gains (its ``pid``) and the upper output bound ``min(1, stimulation.u_max)``.
+        dt : float
+            Control period [s].
+        feedforward : callable, optional
+            ``feedforward(theta_ref [rad]) -> u [-]``, added to the PID's output.
+        """
         return cls(participant.pid, InputBox(0.0, min(1.0, participant.stimulation.u_max)), dt, feedforward)
 
     @classmethod
@@ -85,7 +95,7 @@ class PID:
         model : KneeModel
             The controller's model of the leg (with its load), for the holding torque.
         gains : PIDGains
-            Gains in N m (default :data:`MOTOR_GAINS`).
+            Gains in N m (default ``fesmpc.control.pid.MOTOR_GAINS``).
         dt : float
             Control period [s].
         """
@@ -105,7 +115,13 @@ class PID:
         self._integral = 0.0
 
     def set_reference(self, reference: ReferenceTrajectory) -> None:
-        """Use ``reference`` from now on."""
+        """Use ``reference`` from now on.
+
+        Parameters
+        ----------
+        reference : ReferenceTrajectory
+            The reference sampled on the control grid (its ``theta`` and ``active`` per sample).
+        """
         self._reference = reference
 
     @property
@@ -114,7 +130,16 @@ class PID:
         return self._integral
 
     def step(self, x_est: np.ndarray, k: int) -> float:
-        """Normalised stimulation for ``x_est`` at sample ``k``."""
+        """Normalised stimulation for ``x_est`` at sample ``k`` (the motor's torque [N m] for a PID made by
+        :meth:`for_motor`); 0, and the integral cleared, where the reference is off.
+
+        Parameters
+        ----------
+        x_est : ndarray, shape (3,)
+            Estimated state ``[theta [rad], omega [rad/s], a [-]]`` (the PID reads ``theta`` and ``omega``).
+        k : int
+            Sample index on the control grid (the reference's index, time ``k dt``).
+        """
         t0 = time.perf_counter()
         check_estimate(x_est)
         ref = self._reference

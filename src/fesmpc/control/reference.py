@@ -48,11 +48,24 @@ class ReferenceSchedule:
 
     @classmethod
     def from_degrees(cls, segments: Sequence[tuple[float, float | None]]) -> ReferenceSchedule:
-        """Build from ``(t_start [s], angle [deg] or None)`` pairs."""
+        """Build from ``(t_start [s], angle [deg] or None)`` pairs.
+
+        Parameters
+        ----------
+        segments : sequence of (t_start, angle)
+            Start time [s] and knee flexion angle [deg] (0 = full extension) of each segment, in increasing
+            time from 0; ``angle=None``: no regulation. The angles are stored in rad.
+        """
         return cls(tuple((t, None if a is None else math.radians(a)) for t, a in segments))
 
     def angle(self, t: float) -> float:
-        """Reference angle at time ``t`` [rad], NaN where regulation is off."""
+        """Reference angle at time ``t`` [rad], NaN where regulation is off.
+
+        Parameters
+        ----------
+        t : float
+            Time since the start of the run [s]; the segment that started last at or before it applies.
+        """
         value: float | None = None
         for t0, a in self.segments:
             if t >= t0:
@@ -63,7 +76,7 @@ class ReferenceSchedule:
 
 
 class ReferenceTrajectory:
-    """A reference sampled on the control grid ``t_k = k dt`` for ``k = 0 .. n_steps + horizon``.
+    """A reference sampled on the control grid ``t_k = k dt``, for ``k`` from 0 to ``n_steps + horizon``.
 
     Parameters
     ----------
@@ -122,9 +135,22 @@ class ReferenceTrajectory:
         self.angles = sorted(cache)
 
     def window(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Views ``(xdes (N+1, 3), udes (N+1,))`` for the horizon starting at step ``k``."""
+        """Views ``(xdes (N+1, 3), udes (N+1,))`` for the horizon starting at step ``k``.
+
+        Parameters
+        ----------
+        k : int
+            Control step (sample index, time ``k dt``), from 0 to ``n_steps``; the window has ``horizon + 1``
+            stages.
+        """
         return self.xdes[k : k + self.horizon + 1], self.udes[k : k + self.horizon + 1]
 
     def is_active(self, k: int) -> bool:
-        """Whether regulation is on at step ``k``."""
+        """Whether regulation is on at step ``k``.
+
+        Parameters
+        ----------
+        k : int
+            Control step (sample index, time ``k dt``); False beyond ``n_steps``.
+        """
         return bool(self.active[k])

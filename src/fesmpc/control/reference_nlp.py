@@ -1,6 +1,6 @@
 """An independent reference solver of the discrete NMPC problem: CasADi + IPOPT.
 
-It solves exactly the optimal control problem of ``spec/nmpc.md``::
+It solves exactly the optimal control problem of ``docs/nmpc.md``::
 
     min over u_0..u_{N-1} in [u_min, u_max]:
         J = sum_{k=0}^{N-1} dt/2 * ( l(x_k, u_k, k) + l(x_{k+1}, u_k, k+1) )

@@ -51,7 +51,13 @@ class StateEstimator(EstimatorBase):
         self._theta_prev = math.nan
 
     def reset(self, a0: float = 0.0) -> None:
-        """Start over: no previous angle (velocity 0 at the first sample), activation ``a0``."""
+        """Start over: no previous angle (velocity 0 at the first sample), activation ``a0``.
+
+        Parameters
+        ----------
+        a0 : float, default 0.0
+            Activation estimate to start from [-] (0: the muscle at rest).
+        """
         self.x[:] = (math.nan, 0.0, a0)
         self._theta_prev = math.nan
 
@@ -84,7 +90,18 @@ class StateEstimator(EstimatorBase):
 
     def invalidate(self, u_sent: float) -> np.ndarray:
         """No valid angle this sample: keep integrating the activation, hold the angle, and restart the
-        velocity derivative at the next valid reading (velocity 0 until then)."""
+        velocity derivative at the next valid reading (velocity 0 until then).
+
+        Parameters
+        ----------
+        u_sent : float
+            Normalised stimulation held since the last sample [-].
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            The estimate ``[theta, omega, a]`` (a view, overwritten by the next update).
+        """
         x = self.x
         x[1] = 0.0
         x[2] = u_sent + (x[2] - u_sent) * self._decay

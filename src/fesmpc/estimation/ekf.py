@@ -213,10 +213,14 @@ def check_offset_free(
 
 
 class DisturbanceEKF(EstimatorBase):
-    """Extended Kalman filter on the augmented state (see the module docstring), with the interface of
-    :class:`~fesmpc.estimation.StateEstimator`: :meth:`update` / :meth:`invalidate` per sample return the
-    estimate ``[theta, omega, a]`` for the controller; :attr:`disturbance_Nm`, :attr:`gain_error` and
-    :attr:`fitness` are the rest (the session records ``d_est`` and ``mu_est``).
+    """Extended Kalman filter on the knee's state augmented with a disturbance (and the fitness).
+
+    The observers of offset-free and fatigue-aware NMPC (``kind``; the module ``fesmpc.estimation.ekf``
+    describes their models), with the interface of :class:`~fesmpc.StateEstimator`:
+    :meth:`~fesmpc.DisturbanceEKF.update` / :meth:`~fesmpc.DisturbanceEKF.invalidate` per sample return the
+    estimate ``[theta, omega, a]`` for the controller; :attr:`~fesmpc.DisturbanceEKF.disturbance_Nm`,
+    :attr:`~fesmpc.DisturbanceEKF.gain_error` and :attr:`~fesmpc.DisturbanceEKF.fitness` are the rest (the
+    session records ``d_est`` and ``mu_est``).
 
     Parameters
     ----------
@@ -433,7 +437,8 @@ class DisturbanceEKF(EstimatorBase):
         return float(self.p[_TAU]), float(self.p[_MU]) if self.kind == "offset" else self.fitness, self.fitness
 
     def check_references(self, angles: Iterable[float]) -> None:
-        """Check offset-free tracking is possible at these reference angles [rad] (:func:`check_offset_free`).
+        """Check offset-free tracking is possible at these reference angles [rad]
+        (``fesmpc.estimation.ekf.check_offset_free``).
 
         Parameters
         ----------

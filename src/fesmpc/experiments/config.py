@@ -50,10 +50,10 @@ def _is_participant(value: Any) -> bool:
 class RunConfig:
     """Settings of one trial (what ``fesmpc run`` parses into, and what ``run_protocol`` passes on).
 
-    Each option's meaning, unit and rule are declared once, with its field; the attributes below are made from
-    those declarations (and ``fesmpc run --help`` shows the same texts). :attr:`rig_choice` is the ``rig``
-    parsed once (kept in ``parsed_rig``: None when built, or a choice parsed before, which must be the rig's);
-    :meth:`replace` makes a checked copy.
+    Each option's meaning, unit and rule are declared once, with its field; the parameters below are made from
+    those declarations when the module is imported (and ``fesmpc run --help`` shows the same texts).
+    :attr:`rig_choice` is the ``rig`` parsed once (kept in ``parsed_rig``: None when built, or a choice parsed
+    before, which must be the rig's); :meth:`replace` makes a checked copy.
     """
 
     protocol: str | Protocol | IdentificationProtocol = option(
@@ -164,7 +164,16 @@ class RunConfig:
     )
     #: The rig, parsed once from ``rig`` (not an option: None when built, then derived; a copy made by
     #: :meth:`replace` keeps it, so that a rig file is read once).
-    parsed_rig: RigChoice | None = field(default=None, repr=False, compare=False)
+    parsed_rig: RigChoice | None = field(
+        default=None,
+        repr=False,
+        compare=False,
+        metadata={
+            "doc": "The rig already parsed from ``rig`` (not an option: left None, it is parsed when the "
+            "configuration is built; :meth:`replace` passes it on, so that a rig file is read once). A choice "
+            "given must be the one of ``rig``."
+        },
+    )
 
     def __post_init__(self) -> None:
         check_options(self)
@@ -201,7 +210,7 @@ class RunConfig:
 
     @property
     def rig_choice(self) -> RigChoice:
-        """The rig, parsed once (:data:`~fesmpc.runtime.rig_choice.RigChoice`)."""
+        """The rig, parsed once (a ``fesmpc.runtime.rig_choice.RigChoice``)."""
         assert self.parsed_rig is not None  # set by __post_init__
         return self.parsed_rig
 

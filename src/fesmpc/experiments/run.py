@@ -87,12 +87,12 @@ def run(cfg: RunConfig, *, operator: Operator | None = None, monitor: MonitorSer
         The trial.
     operator : Operator, optional
         For an identification test on a rig: confirms the largest current, then sets the arm up before each
-        phase (see :mod:`~fesmpc.experiments.operator`).
+        phase (see ``fesmpc.experiments.operator``).
     monitor : MonitorServer, optional
         A started live monitor (:class:`~fesmpc.runtime.monitor.MonitorServer`): the session is streamed to
         its page, and its STOP button is one more stop source (an :class:`~fesmpc.runtime.stops.EmergencyStop`
-        with the reason ``"stopped from the monitor"``). Ending it (:meth:`~fesmpc.runtime.monitor.MonitorServer.end`,
-        with the result folder) is the caller's.
+        with the reason ``"stopped from the monitor"``). Ending it (its ``end()``, with the result folder) is the
+        caller's.
     """
     part, proto = resolve(cfg)
     if isinstance(proto, IdentificationProtocol):

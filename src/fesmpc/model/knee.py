@@ -1,6 +1,6 @@
 """The knee–quadriceps model: dynamics, Jacobians, equilibria, linearisation and the CARE terminal weight.
 
-Conventions (see ``spec/model.md``): ``theta`` is the knee flexion angle [rad], 0 at full extension and about
+Conventions (see ``docs/model.md``): ``theta`` is the knee flexion angle [rad], 0 at full extension and about
 pi/2 with the shank hanging; quadriceps torque extends the knee and so enters ``omega_dot`` with a minus sign.
 """
 
@@ -113,36 +113,91 @@ class KneeModel:
         return x
 
     def rhs(self, x: np.ndarray, u: float) -> np.ndarray:
-        """Time derivative ``f(x, u)`` of the state ``x = [theta, omega, a]`` [rad/s, rad/s^2, 1/s]."""
+        """Time derivative ``f(x, u)`` of the state ``x = [theta, omega, a]`` [rad/s, rad/s^2, 1/s].
+
+        Parameters
+        ----------
+        x : array_like, shape (3,)
+            State ``[theta [rad], omega [rad/s], a [-]]``.
+        u : float
+            Normalised stimulation [-].
+        """
         out = np.empty(3)
         self._k.rhs3(self._check_x(x), float(u), self.p, out)
         return out
 
     def jacobians(self, x: np.ndarray, u: float) -> tuple[np.ndarray, np.ndarray]:
-        """Derived Jacobians ``(df/dx (3, 3), df/du (3,))`` at ``(x, u)``."""
+        """Derived Jacobians ``(df/dx (3, 3), df/du (3,))`` at ``(x, u)``.
+
+        Parameters
+        ----------
+        x : array_like, shape (3,)
+            State ``[theta [rad], omega [rad/s], a [-]]``.
+        u : float
+            Normalised stimulation [-].
+        """
         out, A, B = np.empty(3), np.empty((3, 3)), np.empty(3)
         self._k.rhs_jac3(self._check_x(x), float(u), self.p, out, A, B)
         return A, B
 
     def fatigue_p(self, *, fatigue: bool = True) -> np.ndarray:
-        """Parameter vector for the 4-state model (fatigue state evolving if ``fatigue``)."""
+        """Parameter vector for the 4-state model (fatigue state evolving if ``fatigue``).
+
+        Parameters
+        ----------
+        fatigue : bool, default True
+            Whether the fitness evolves (the rates ``1/T_fat``, ``1/T_rec`` of the parameters) or stays put
+            (rates 0).
+        """
         base = self.params.vector(tau_d=self.tau_d, mu=1.0, fatigue=fatigue)
         return np.concatenate([base, self.p[len(base) :]])
 
     def rhs_fatigue(self, x: np.ndarray, u: float, *, fatigue: bool = True) -> np.ndarray:
-        """``f(x, u)`` of the 4-state model ``x = [theta, omega, a, mu]``."""
+        """``f(x, u)`` of the 4-state model ``x = [theta, omega, a, mu]``.
+
+        Parameters
+        ----------
+        x : array_like, shape (4,)
+            State ``[theta [rad], omega [rad/s], a [-], mu [-]]`` (``mu``: the fitness, 1 = fresh).
+        u : float
+            Normalised stimulation [-].
+        fatigue : bool, default True
+            Whether the fitness evolves (at the rates ``1/T_fat`` and ``1/T_rec`` of the parameters) or stays
+            put (rates 0).
+        """
         out = np.empty(4)
         self._k.rhs4(self._check_x(x, 4), float(u), self.fatigue_p(fatigue=fatigue), out)
         return out
 
     def jacobians_fatigue(self, x: np.ndarray, u: float, *, fatigue: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """Derived Jacobians ``(df/dx (4, 4), df/du (4,))`` of the 4-state model."""
+        """Derived Jacobians ``(df/dx (4, 4), df/du (4,))`` of the 4-state model.
+
+        Parameters
+        ----------
+        x : array_like, shape (4,)
+            State ``[theta [rad], omega [rad/s], a [-], mu [-]]`` (``mu``: the fitness, 1 = fresh).
+        u : float
+            Normalised stimulation [-].
+        fatigue : bool, default True
+            Whether the fitness evolves (at the rates ``1/T_fat`` and ``1/T_rec`` of the parameters) or stays
+            put (rates 0).
+        """
         out, A, B = np.empty(4), np.empty((4, 4)), np.empty(4)
         self._k.rhs_jac4(self._check_x(x, 4), float(u), self.fatigue_p(fatigue=fatigue), out, A, B)
         return A, B
 
     def muscle_torque(self, theta: float, omega: float, a: float) -> float:
-        """Quadriceps extension torque at fitness ``mu = 1`` [N m]."""
+        """Quadriceps extension torque at fitness ``mu = 1`` [N m] (the model's ``mu`` is not applied).
+
+        Parameters
+        ----------
+        theta : float
+            Knee flexion angle [rad] (0 = full extension).
+        omega : float
+            Knee angular velocity [rad/s] (positive toward flexion).
+        a : float
+            Muscle activation [-].
+        """
         return float(self._k.muscle_torque(float(theta), float(omega), float(a), self.p))
 
     # ---------------------------------------------------------------- equilibria
@@ -179,6 +234,11 @@ class KneeModel:
     def equilibrium(self, theta: float) -> tuple[float, float]:
         """Equilibrium ``(a_eq, u_eq)`` holding the knee still at ``theta`` [rad].
 
+        Parameters
+        ----------
+        theta : float
+            Knee flexion angle [rad] (0 = full extension).
+
         Raises
         ------
         UnreachableAngleError
@@ -200,7 +260,14 @@ class KneeModel:
         return a, a
 
     def linearize(self, theta: float) -> Linearization:
-        """Linearise about the equilibrium at ``theta`` [rad] (``omega = 0``, ``a = u = a_eq``)."""
+        """Linearise about the equilibrium at ``theta`` [rad] (``omega = 0``, ``a = u = a_eq``).
+
+        Parameters
+        ----------
+        theta : float
+            Knee flexion angle [rad] (0 = full extension); :meth:`equilibrium` raises
+            ``UnreachableAngleError`` if the muscle cannot hold it.
+        """
         a_eq, u_eq = self.equilibrium(theta)
         A, B = self.jacobians(np.array([theta, 0.0, a_eq]), u_eq)
         return Linearization(theta=float(theta), a_eq=a_eq, u_eq=u_eq, A=A, B=B.reshape(3, 1))
@@ -209,6 +276,15 @@ class KneeModel:
         """Solution ``P`` of the continuous algebraic Riccati equation at the equilibrium of ``theta`` [rad].
 
         ``A'P + PA - P B R^-1 B' P + Q = 0`` (scipy.linalg.solve_continuous_are).
+
+        Parameters
+        ----------
+        theta : float
+            Knee flexion angle of the equilibrium [rad] (0 = full extension).
+        Q : array_like, shape (3, 3)
+            State weight (on ``[theta, omega, a]`` in rad, rad/s, -).
+        R : float or array_like, shape (1, 1)
+            Input weight (on the normalised stimulation, -).
         """
         lin = self.linearize(theta)
         Q = np.asarray(Q, dtype=float)

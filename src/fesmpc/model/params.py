@@ -141,7 +141,15 @@ class KneeParams:
         return self.J + self.m_load * self.L_load**2
 
     def with_load(self, m_load: float, L_load: float | None = None) -> KneeParams:
-        """Return a copy with mass ``m_load`` [kg] added at ``L_load`` [m] (default: keep ``L_load``)."""
+        """Return a copy with mass ``m_load`` [kg] added at ``L_load`` [m] (default: keep ``L_load``).
+
+        Parameters
+        ----------
+        m_load : float
+            Mass on the machine arm [kg] (0 = no load); it replaces the current ``m_load``, it is not added to it.
+        L_load : float, optional
+            Distance of the mass from the knee axis [m]; None keeps the current ``L_load``.
+        """
         return replace(self, m_load=float(m_load), L_load=self.L_load if L_load is None else float(L_load))
 
     def vector(self, *, tau_d: float = 0.0, mu: float = 1.0, fatigue: bool = False) -> np.ndarray:

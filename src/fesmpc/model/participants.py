@@ -1,6 +1,6 @@
 """Participants: the parameter files (TOML), their validation, and the lookup of built-in and user files.
 
-A participant file has the sections ``[model]`` (every parameter of ``spec/model.md``, SI units, with
+A participant file has the sections ``[model]`` (every parameter of ``docs/model.md``, SI units, with
 ``theta_opt_deg`` in degrees), ``[stimulation]`` (current range in mA), ``[weights]`` (Q, R of the NMPC),
 and optionally ``[fatigue]``, ``[pid]``, ``[virtual]`` (the mismatch profile of the virtual participant) and
 ``[motor]`` (the knee motor of a hybrid machine, :mod:`fesmpc.model.motor`).
@@ -304,7 +304,9 @@ class VirtualProfile:
 class Participant:
     """One participant: model parameters, stimulator settings, NMPC weights, PID gains, mismatch profile.
 
-    Attributes
+    Usually read from a participant file (:func:`load_participant`); the fields are its attributes.
+
+    Parameters
     ----------
     name : str
         Identifier (``P1``).
@@ -348,7 +350,7 @@ class Participant:
     motor: MotorParams = field(default_factory=MotorParams)
 
     def current_mA(self, u: np.ndarray | float) -> np.ndarray | float:
-        """Stimulation current [mA] for normalised stimulation ``u`` (:meth:`Stimulation.current_mA`).
+        """Stimulation current [mA] for normalised stimulation ``u`` (``stimulation.current_mA(u)``).
 
         Parameters
         ----------
@@ -415,7 +417,14 @@ def _user_dirs() -> list[Path]:
 
 
 def list_participants(extra_dirs: list[Path] | None = None) -> list[Participant]:
-    """All participants: built-in ones, then those in ``$FESMPC_PARTICIPANTS`` and ``extra_dirs``."""
+    """All participants: built-in ones, then those in ``$FESMPC_PARTICIPANTS`` and ``extra_dirs``.
+
+    Parameters
+    ----------
+    extra_dirs : list of Path, optional
+        More places to read participants from, after ``$FESMPC_PARTICIPANTS``: a folder (every ``*.toml`` file
+        in it, in name order) or a participant file. One that does not exist raises ``ParticipantFileError``.
+    """
     out = [load_participant(n) for n in builtin_participants()]
     for d in _user_dirs() + list(extra_dirs or []):
         if d.is_file():

@@ -48,7 +48,7 @@ class MuscleModel:
         Identifier; also the name of the generated kernel module (``[a-z_][a-z0-9_]*``).
     torque : callable
         ``torque(theta, omega, a, p) -> sympy.Expr``: the extension torque [N m] produced at activation ``a``,
-        where ``p`` maps every name in :data:`~fesmpc.model.params.PARAM_NAMES` (and ``extra_params``) to a
+        where ``p`` maps every name in ``fesmpc.model.params.PARAM_NAMES`` (and ``extra_params``) to a
         SymPy symbol. It is multiplied by the fitness ``mu`` and enters ``omega_dot`` with a minus sign
         (quadriceps torque extends the knee).
     extra_params : tuple of str

@@ -225,10 +225,10 @@ class SimulatedLeg:
         else:
             rest = KneeModel(self.params).rest_angle
             x = np.array([rest, 0.0, 0.0, 1.0])
-        if self.locked_angle is not None:
-            x[0], x[1] = self.locked_angle, 0.0
         if x.shape != (4,) or not np.all(np.isfinite(x)):
             raise InputError(f"`x0` must be 4 finite numbers [theta, omega, a, mu], got {x}")
+        if self.locked_angle is not None:
+            x[0], x[1] = self.locked_angle, 0.0
         return x
 
     def reset(self) -> None:
@@ -246,7 +246,13 @@ class SimulatedLeg:
         return self._step * self.dt
 
     def lock(self, angle: float) -> None:
-        """Lock the arm at ``angle`` [rad] (isometric test); activation and fitness carry on."""
+        """Lock the arm at ``angle`` [rad] (isometric test); activation and fitness carry on.
+
+        Parameters
+        ----------
+        angle : float
+            Knee flexion angle [rad] (0 = full extension), in [0, pi]; the velocity is set to 0.
+        """
         if not (math.isfinite(angle) and 0.0 <= angle <= math.pi):
             raise InputError(f"lock angle must be in [0, 180] deg, got {math.degrees(angle)!r} deg")
         self.locked_angle = float(angle)
@@ -254,7 +260,14 @@ class SimulatedLeg:
 
     def unlock(self, *, to_rest: bool = True) -> None:
         """Release the arm. With ``to_rest`` the leg is lowered to its passive rest angle (as the
-        experimenter does between tests); otherwise it starts, at rest, from the locked angle."""
+        experimenter does between tests); otherwise it starts, at rest, from the locked angle.
+
+        Parameters
+        ----------
+        to_rest : bool, default True
+            Move the leg to its passive rest angle (the model's ``rest_angle``) [rad]; otherwise leave it at
+            the locked angle. The velocity is 0 either way.
+        """
         self.locked_angle = None
         self.x[1] = 0.0
         if to_rest:
@@ -288,7 +301,14 @@ class SimulatedLeg:
         return Reading(self.t, float(theta), torque, self._step, True)
 
     def write(self, u: float) -> None:
-        """Apply normalised stimulation ``u`` in [0, 1] for one control period (advances time by ``dt``)."""
+        """Apply normalised stimulation ``u`` in [0, 1] for one control period (advances time by ``dt``).
+
+        Parameters
+        ----------
+        u : float
+            Normalised stimulation [-], in [0, 1] (``InputError`` otherwise); held over the period, reaching
+            the muscle after the configured delay.
+        """
         u = float(u)
         if not (0.0 <= u <= 1.0):  # the supervisor guarantees this; a plant never extrapolates
             raise InputError(f"stimulation must be in [0, 1], got {u!r}")
@@ -406,7 +426,7 @@ def make_plant(
         Whose leg.
     kind : {"exact", "virtual"}
         The controller's own model with an ideal sensor, or the virtual participant (see
-        :func:`virtual_params` and the participant's ``[virtual]`` profile).
+        ``fesmpc.plant.leg.virtual_params`` and the participant's ``[virtual]`` profile).
     dt : float
         Control period [s].
     seed : int

@@ -92,7 +92,7 @@ class Metrics:
 class TrialResult:
     """Everything one trial produced.
 
-    Attributes
+    Parameters
     ----------
     series : TimeSeries
         The regulation phase.
@@ -118,7 +118,21 @@ class TrialResult:
         return self.series.to_dataframe()
 
     def save(self, folder: str | Path, *, overwrite: bool = False) -> Path:
-        """Write ``timeseries.csv`` (and isometric CSVs), ``metadata.json``, ``summary.json``, ``events.json``."""
+        """Write ``timeseries.csv`` (and isometric CSVs), ``metadata.json``, ``summary.json``, ``events.json``.
+
+        Parameters
+        ----------
+        folder : str or Path
+            The result folder; created (with its parents) if missing.
+        overwrite : bool, default False
+            Write into a folder that is not empty (its files of the same names are replaced). Without it, a
+            non-empty folder raises ``OutputFolderError``.
+
+        Returns
+        -------
+        Path
+            The folder.
+        """
         out = prepare_output_dir(folder, overwrite=overwrite)
         self.series.write_csv(out / "timeseries.csv")
         if self.isometric_pre is not None:
@@ -132,7 +146,13 @@ class TrialResult:
 
     @classmethod
     def load(cls, folder: str | Path) -> TrialResult:
-        """Read a folder written by :meth:`save`."""
+        """Read a folder written by :meth:`save`.
+
+        Parameters
+        ----------
+        folder : str or Path
+            The result folder (the isometric tests and the events are optional files in it).
+        """
         p = Path(folder)
         m = json.loads((p / "summary.json").read_text())
         metrics = Metrics(**{k: m.get(k) for k in (f.name for f in fields(Metrics))})

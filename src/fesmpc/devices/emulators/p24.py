@@ -2,7 +2,7 @@
 
 Byte layouts follow what the ``science-mode-4`` package (0.0.23) sends and expects (its packet classes were
 read for the layouts only; the framing and the device's behaviour are written here), and
-``shared/spec/hardware.md``. What the device does, as emulated:
+``docs/rig.md``. What the device does, as emulated:
 
 * **Framing**: ``F0 | 81 lenH^55 | 81 lenL^55 | 81 crcH^55 | 81 crcL^55 | stuffed payload | 0F``. The payload is
   a 16-bit big-endian word ``packet number << 10 | command`` followed by the command data; CRC-16/XMODEM

@@ -1,7 +1,7 @@
 """An emulated Hasomed RehaStim 2 speaking ScienceMode2 on a pseudo-terminal.
 
 Written from the public protocol description (ScienceMode2, Description and Protocol, v1.24, 2012-12-12) and
-``shared/spec/hardware.md``; not from any driver. What the device does, as emulated:
+``docs/rig.md``; not from any driver. What the device does, as emulated:
 
 * **Framing**: ``F0 | 81 crc^55 | 81 len^55 | stuffed (packet number, command, data) | 0F``; CRC-8
   (polynomial 0x07, initial 0) and length over the stuffed payload; a payload byte F0, 0F or 81 is sent as
