@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from browser import CHROMIUM, CHROMIUM_ARGS
 from fesmpc import cli
 from fesmpc.control.pid import PID
 from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
@@ -31,18 +31,6 @@ from fesmpc.runtime.monitor import SERVER_GONE, STOP_REASON, MonitorConfig, Moni
 from fesmpc.runtime.replay import replay_log
 from fesmpc.runtime.rig import SimulatedRig
 
-CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else None)
-# as root in a container, without a GPU; without the background-networking flags, chromium's own calls home
-# are refused by a closed network, many at a time
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 P1 = load_participant("P1")
 STATUS = "window.fesmpcMonitor && window.fesmpcMonitor.status === {!r}"
 
