@@ -14,6 +14,8 @@ from fesmpc.control.pid import PID
 from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
 from fesmpc.control.switching import Switcher, SwitchingController, SwitchingLaw, holding_stimulation
 from fesmpc.errors import InputError
+from fesmpc.estimation import DisturbanceEKF
+from fesmpc.estimation.derivative import InvalidMeasurementError
 from fesmpc.model import KneeModel, load_participant
 from fesmpc.model.actuators import hybrid, stimulation_only
 from fesmpc.model.params import LB_TO_KG
@@ -130,3 +132,69 @@ def test_a_switching_controller_needs_the_hybrid_actuators(p1):
             PID.for_participant(p1), PID.for_motor(p1.motor, KneeModel(p1.params)), _TrueFitness(None),
             stimulation_only(), 0.16,
         )  # fmt: skip
+
+
+def _hold_observed(part, seconds: float, *, motor_known: bool):
+    """Switching on the fatigue observer's fitness (the session's estimate, not the leg's): the EKF measures
+    the angle, with the stimulation and (``motor_known``) the motor torque held as known inputs, on the knee
+    with the motor attached."""
+    leg = make_hybrid_plant(part, "exact", m_load=LOAD, fatigue=True)
+    loaded = part.params.with_load(LOAD)
+    model = KneeModel(loaded)
+    ekf = DisturbanceEKF.for_participant(part, KneeModel(part.motor.attached(loaded)), DT, "fatigue")
+    fes = PID.for_participant(part, feedforward=holding_stimulation(model, ekf, part.stimulation.u_max))
+    ctrl = SwitchingController(fes, PID.for_motor(part.motor, model), ekf, hybrid(part.motor), part.params.Ta)
+    n = int(seconds / DT)
+    ref = ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0.0, None), (1.0, 40.0)]), DT, n, horizon=0)
+    ctrl.set_reference(ref)
+    ctrl.reset()
+    theta, mu_true, mu_est = np.empty(n), np.empty(n), np.empty(n)
+    cmd = np.zeros(2)
+    for k in range(n):
+        r = leg.read()
+        x = ekf.update(r.angle_rad, cmd[0], r.torque_Nm, motor_Nm=cmd[1] if motor_known else 0.0)
+        cmd = np.atleast_1d(ctrl.step(x, k)).astype(float)
+        theta[k], mu_true[k], mu_est[k] = leg.state[0], leg.state[3], ekf.fitness
+        leg.write(cmd)
+    err = np.degrees(theta - ref.theta[:n])
+    return err, mu_true, mu_est, ctrl.switcher.handovers
+
+
+@pytest.mark.parametrize("name", ["P1", "P2", "P3"])
+def test_switching_on_the_fatigue_observer_holds_the_angle_as_on_the_true_fitness(name):
+    part = load_participant(name)
+    seconds = 240.0
+    err, mu_true, mu_est, hand = _hold_observed(part, seconds, motor_known=True)
+    settled = slice(int(10.0 / DT), None)
+    # with the motor's torque a known input, the knee with the motor attached is the hybrid leg: the estimate
+    # is the leg's fitness, within the filter's own error
+    assert np.max(np.abs(mu_est[settled] - mu_true[settled])) < 0.002
+    assert [h.to for h in hand][:3] == ["motor", "fes", "motor"]
+    assert hand[1].t_s - hand[0].t_s == pytest.approx(80.0, rel=0.05)  # T_rec ln 5, as on the true fitness
+    for start in np.arange(5.0, seconds - 10.0, 10.0):
+        w = slice(int(start / DT), int((start + 10.0) / DT))
+        assert np.sqrt(np.mean(err[w] ** 2)) < 1.0, start
+    for h in hand:
+        assert np.max(np.abs(err[h.k : h.k + int(2.0 / DT)])) < 0.5, h
+
+    # the same observer blind to the motor takes its torque for the muscle's (a rested muscle too soon):
+    # the estimate goes wrong and the hand-over back to stimulation comes late
+    _, mu_true_b, mu_est_b, hand_b = _hold_observed(part, seconds, motor_known=False)
+    assert np.max(np.abs(mu_est_b[settled] - mu_true_b[settled])) > 0.05
+    assert hand_b[1].t_s - hand_b[0].t_s > 1.1 * 80.0
+
+
+def test_the_observer_refuses_a_motor_torque_that_is_not_a_number(p1):
+    ekf = DisturbanceEKF.for_participant(p1, KneeModel(p1.motor.attached(p1.params)), DT, "fatigue")
+    ekf.update(1.0, 0.0)
+    with pytest.raises(InvalidMeasurementError, match="motor torque held must be finite, got nan"):
+        ekf.update(1.0, 0.0, motor_Nm=math.nan)
+    with pytest.raises(InvalidMeasurementError, match="motor torque held must be finite, got inf"):
+        ekf.invalidate(0.0, motor_Nm=math.inf)
+
+
+def test_the_motor_attached_adds_its_rotor_and_friction_to_the_shank(p1):
+    attached = p1.motor.attached(p1.params)
+    assert attached.J == pytest.approx(p1.params.J + p1.motor.J_reflected_kgm2)
+    assert attached.B3 == pytest.approx(p1.params.B3 + p1.motor.B_Nms_per_rad)
+    assert attached.Fmax == p1.params.Fmax and attached.m_load == p1.params.m_load

@@ -355,8 +355,10 @@ class DisturbanceEKF(EstimatorBase):
         self._started = False
         self.innovation = math.nan
 
-    def _predict(self, u_sent: float) -> None:
-        self._set_parameters(self._tau_meas)
+    def _predict(self, u_sent: float, motor_Nm: float = 0.0) -> None:
+        if not math.isfinite(motor_Nm):
+            raise InvalidMeasurementError(f"the motor torque held must be finite, got {motor_Nm!r}")
+        self._set_parameters(self._tau_meas - motor_Nm)  # tau_d flexes; the motor's torque extends
         A1, A2, Phi, T = self._work
         pred = self._k.predict3 if self.kind == "offset" else self._k.predict4
         pred(self.z, self.P, float(u_sent), self.p, self._col, self._scale, self.dt, self._Qn, A1, A2, Phi, T)
@@ -369,7 +371,9 @@ class DisturbanceEKF(EstimatorBase):
             self.p[_TAU] = self._tau0 + tau_meas
             self.p[_MU] = self._mu0 * (1.0 + d)
 
-    def update(self, theta_meas: float, u_sent: float, torque_Nm: float = math.nan) -> np.ndarray:
+    def update(
+        self, theta_meas: float, u_sent: float, torque_Nm: float = math.nan, *, motor_Nm: float = 0.0
+    ) -> np.ndarray:
         """Predict over the last period with the stimulation held in it, then correct with the angle.
 
         Parameters
@@ -380,6 +384,10 @@ class DisturbanceEKF(EstimatorBase):
             Normalised stimulation held since the last sample [-].
         torque_Nm : float
             The rig's torque reading [N m] (the external torque on the arm; NaN: not measured).
+        motor_Nm : float
+            On the hybrid knee, the motor torque held since the last sample [N m] (positive extends the knee),
+            a known input of the prediction like the stimulation; the observer's model is then the knee with
+            the motor attached (:meth:`fesmpc.model.motor.MotorParams.attached`). 0 without a motor.
 
         Returns
         -------
@@ -392,7 +400,7 @@ class DisturbanceEKF(EstimatorBase):
             self.z[0] = theta_meas
             self._started = True
         else:
-            self._predict(u_sent)
+            self._predict(u_sent, motor_Nm)
             self.innovation = float(
                 self._k.update_angle(self.z, self.P, float(theta_meas), self._Rn, self._K, self._work[3])
             )
@@ -400,16 +408,18 @@ class DisturbanceEKF(EstimatorBase):
         self._tau_meas = float(torque_Nm) if self.measured_torque and math.isfinite(torque_Nm) else 0.0
         return self.x
 
-    def invalidate(self, u_sent: float) -> np.ndarray:
+    def invalidate(self, u_sent: float, *, motor_Nm: float = 0.0) -> np.ndarray:
         """No valid angle this sample: predict only (the uncertainty grows).
 
         Parameters
         ----------
         u_sent : float
             Normalised stimulation held since the last sample [-].
+        motor_Nm : float
+            The motor torque held since the last sample [N m] (as in :meth:`update`).
         """
         if self._started:
-            self._predict(u_sent)
+            self._predict(u_sent, motor_Nm)
             self._k.clamp(self.z, self._lo, self._hi)
         return self.x
 

@@ -21,13 +21,17 @@ The defaults describe a geared brushless motor sized for the built-in participan
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import InputError
 from .validation import StrictModel
+
+if TYPE_CHECKING:
+    from .params import KneeParams
 
 __all__ = ["MotorParams", "MOTOR_PARAM_NAMES", "MotorSection", "T_LAG_RANGE_S"]
 
@@ -80,6 +84,21 @@ class MotorParams:
     def lagged(self) -> bool:
         """Whether the applied torque lags the command (a fifth state in the hybrid model)."""
         return self.T_lag_s > 0.0
+
+    def attached(self, params: KneeParams) -> KneeParams:
+        """The one-input knee's parameters with this motor attached: the reflected rotor inertia added to the
+        shank's ``J`` and the motor's friction to the viscous ``B3``.
+
+        The hybrid knee with its torque as a known input is this knee driven by the external torque
+        ``-motor_Nm`` (positive flexes), exactly when the motor has no lag. An observer of the one-input
+        model (the fatigue EKF) estimates the hybrid leg with these parameters.
+
+        Parameters
+        ----------
+        params : KneeParams
+            The leg alone (shank, foot, quadriceps, any load on the arm).
+        """
+        return replace(params, J=params.J + self.J_reflected_kgm2, B3=params.B3 + self.B_Nms_per_rad)
 
     def vector(self) -> np.ndarray:
         """The values of :data:`MOTOR_PARAM_NAMES`, in order, to append to the parameter vector."""
