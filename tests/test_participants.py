@@ -1,6 +1,7 @@
 """Participant files: built-ins, user files and the errors for bad ones."""
 
 import json
+import re
 import subprocess
 import sys
 import tomllib
@@ -62,13 +63,13 @@ BAD_CASES = [
     # (edit of P1's text, expected fragments of the message)
     (lambda t: t.replace("J = 0.35", ""), ["field `model.J`", "missing required field"]),
     (lambda t: t.replace("J = 0.35", 'J = "heavy"'), ["field `model.J`", "valid number", "'heavy'"]),
-    (lambda t: t.replace("m = 4.5", "m = -4.5"), ["field `model.m`", "greater than 0", "-4.5"]),
-    (lambda t: t.replace("Ta = 0.16", "Ta = 0.0"), ["field `model.Ta`", "greater than 0"]),
+    (lambda t: t.replace("m = 4.5", "m = -4.5"), ["field `model.m`", "must be in [0.5, 20] kg", "-4.5"]),
+    (lambda t: t.replace("Ta = 0.16", "Ta = 0.0"), ["field `model.Ta`", "must be in [0.005, 2] s"]),
     (
         lambda t: t.replace("Q = [10.0, 5.0, 1.0]", "Q = [10.0, -5.0, 1.0]"),
         ["field `weights.Q`", "positive semidefinite"],
     ),
-    (lambda t: t.replace("R = 1.0", "R = 0.0"), ["field `weights.R`", "R must be > 0"]),
+    (lambda t: t.replace("R = 1.0", "R = 0.0"), ["field `weights.R`", "must be in (0, 1e+06]"]),
     (
         lambda t: t.replace("I_sat_mA = 70.0", "I_sat_mA = 10.0"),
         ["field `stimulation`", "I_sat_mA must be greater than I_thr_mA"],
@@ -154,3 +155,80 @@ def test_builtin_files_are_valid_toml():
     for name in ("P1", "P2", "P3"):
         data = tomllib.loads((resources.files("fesmpc.model") / "data" / f"{name}.toml").read_text())
         assert data["name"] == name
+
+
+def _float_fields():
+    """Every number of a participant file: (section, field) of the schema's float fields."""
+    from fesmpc.model import participants as pf
+
+    sections = {
+        "model": pf._ModelSection,
+        "stimulation": pf._StimulationSection,
+        "weights": pf._WeightsSection,
+        "fatigue": pf._FatigueSection,
+        "pid": pf._PIDSection,
+        "virtual": pf._VirtualSection,
+    }
+    out = []
+    for section, schema in sections.items():
+        for name, info in schema.model_fields.items():
+            if info.annotation in (float, float | None):
+                out.append((section, name))
+    return out
+
+
+@pytest.mark.parametrize(("section", "field"), _float_fields(), ids=lambda v: str(v))
+@pytest.mark.parametrize("value", [1e308, -1e308])
+def test_every_number_out_of_its_plausible_range_is_refused_naming_the_range(tmp_path, section, field, value):
+    import tomli_w
+
+    data = tomllib.loads(resources.files("fesmpc.model").joinpath("data/P1.toml").read_text())
+    data.setdefault(section, {})[field] = value
+    path = tmp_path / "X.toml"
+    path.write_text(tomli_w.dumps(data))
+    with pytest.raises(ParticipantFileError) as err:
+        load_participant(path)
+    msg = str(err.value)
+    assert f"field `{section}.{field}`" in msg
+    # the allowed range, with its ends, is in the message (a bound pydantic states alone, for the angles and
+    # fractions whose range is their definition, is one end of it)
+    assert re.search(r"must be in [\[(]-?[\d.e+-]+, -?[\d.e+-]+[\])]", msg) or re.search(
+        r"greater than|less than", msg
+    ), msg
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "fragment"),
+    [
+        ("I_sat_mA", 1e308, "must be in (0, 150] mA (the currents surface stimulators deliver"),
+        ("I_thr_mA", 500.0, "must be in (0, 150] mA"),
+    ],
+)
+def test_a_current_beyond_what_stimulators_deliver_is_refused(tmp_path, field, value, fragment):
+    import tomli_w
+
+    data = tomllib.loads(resources.files("fesmpc.model").joinpath("data/P1.toml").read_text())
+    data["stimulation"][field] = value
+    path = tmp_path / "X.toml"
+    path.write_text(tomli_w.dumps(data))
+    with pytest.raises(ParticipantFileError, match=re.escape(fragment)):
+        load_participant(path)
+
+
+def test_the_plausible_ranges_hold_every_built_in_participant_and_the_identification_bounds():
+    from fesmpc.identification.fit import BOUNDS
+    from fesmpc.model import participants as pf
+
+    for name in ("P1", "P2", "P3"):
+        load_participant(name)  # inside every range
+    # what `fesmpc identify` can fit, it can write: each fitted parameter's bounds lie within the file's range
+    files = {"theta_opt": None, "mu_min": None, "T_fat": ("fatigue", "T_fat_s"), "T_rec": ("fatigue", "T_rec_s")}
+    for p, (lo, hi) in BOUNDS.items():
+        where = files.get(p, ("model", p))
+        if where is None:
+            continue
+        schema = pf._ModelSection if where[0] == "model" else pf._FatigueSection
+        data = tomllib.loads(resources.files("fesmpc.model").joinpath("data/P1.toml").read_text())
+        for v in (lo, hi):
+            section = dict(data[where[0]], **{where[1]: v})
+            schema.model_validate(section)  # no error

@@ -418,6 +418,11 @@ def test_a_folder_of_another_study_is_refused(tmp_path):
         ({"controller": [{"kind": "pid", "name": "x"}, {"kind": "lqr", "name": "x"}]}, "same label"),
         ({"controller": [{"kind": "pid", "iterations": 3}]}, r"controller.0.iterations`: is an NMPC setting"),
         ({"tolerances": {"ssrms_max_deg": 1.0}, "metrics": ["rms_current_mA"]}, "the metric is not kept"),
+        (
+            {"tolerances": {"ssrms_max_deg": float("nan")}},
+            r"field `tolerances.ssrms_max_deg`: must be a finite number >= 0 \(the metric.s bound\), got nan",
+        ),
+        ({"tolerances": {"rms_current_mA": -1.0}}, r"field `tolerances.rms_current_mA`: must be a finite number >= 0"),
     ],
 )
 def test_duplicate_trials_and_meaningless_settings_are_refused(tmp_path, change, expected):

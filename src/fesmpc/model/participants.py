@@ -15,15 +15,16 @@ import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, overload
+from typing import Annotated, Any, overload
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
+from pydantic_core import PydanticUndefined
 
 from ..errors import InputError
 from .motor import MotorParams, MotorSection
 from .params import KneeParams
-from .validation import StrictModel, read_toml, validated
+from .validation import StrictModel, plausible, read_toml, validated
 
 __all__ = [
     "Participant",
@@ -45,43 +46,52 @@ class ParticipantFileError(InputError):
 # ----------------------------------------------------------------------------------- file schema
 
 
-def _pos() -> Any:
-    return Field(gt=0, allow_inf_nan=False)
+def _num(default: Any = PydanticUndefined) -> Any:
+    """A finite number (NaN and infinities refused), with ``default`` if given."""
+    return Field(default=default, allow_inf_nan=False)
 
 
-def _nonneg() -> Any:
-    return Field(ge=0, allow_inf_nan=False)
+# Physically plausible ranges (a human shank and foot on a leg-extension machine, the quadriceps, surface
+# stimulation): wide enough for any person and for what `fesmpc identify` can fit (its bounds lie within),
+# narrow enough that a typing error (1e308, a value in the wrong unit) is refused, naming the range.
+_LEG = "a person's shank and foot"
+_Q = "a person's quadriceps"
+_I = "the currents surface stimulators deliver: RehaStim 2 up to 126 mA, P24 up to 150 mA"
 
 
 class _ModelSection(StrictModel):
-    J: float = _pos()
-    m: float = _pos()
-    l: float = _pos()
-    k1: float = _nonneg()
-    k2: float = _pos()
-    k3: float = Field(allow_inf_nan=False)
-    B1: float = _nonneg()
-    B2: float = _nonneg()
-    B3: float = _nonneg()
-    Fmax: float = _pos()
+    J: Annotated[float, plausible(0.01, 2.0, "kg m^2", f"the inertia of {_LEG} about the knee")] = _num()
+    m: Annotated[float, plausible(0.5, 20.0, "kg", f"the mass of {_LEG}")] = _num()
+    l: Annotated[float, plausible(0.05, 0.6, "m", f"the knee to the centre of mass of {_LEG}")] = _num()
+    k1: Annotated[float, plausible(0.0, 200.0, "N m", "the passive elastic moment's scale")] = _num()
+    k2: Annotated[float, plausible(0.0, 20.0, "1/rad", "the passive elastic moment's rate", low_open=True)] = _num()
+    k3: Annotated[float, plausible(-1.0, 3.0, "rad", "the passive elastic moment's neutral angle")] = _num()
+    B1: Annotated[float, plausible(0.0, 20.0, "N m", "the passive viscous moment's saturating part")] = _num()
+    B2: Annotated[float, plausible(0.0, 100.0, "s/rad", "the passive viscous moment's saturation rate")] = _num()
+    B3: Annotated[float, plausible(0.0, 50.0, "N m s/rad", "the passive viscous moment's linear part")] = _num()
+    Fmax: Annotated[float, plausible(0.0, 10000.0, "N", f"the largest force of {_Q}", low_open=True)] = _num()
     theta_opt_deg: float = Field(ge=0, le=180, allow_inf_nan=False)
-    w: float = _pos()
-    Ta: float = _pos()
-    r0: float = Field(allow_inf_nan=False)
-    r1: float = Field(allow_inf_nan=False)
-    r2: float = Field(allow_inf_nan=False)
+    w: Annotated[float, plausible(0.0, 5.0, "rad", "the force-length curve's width", low_open=True)] = _num()
+    Ta: Annotated[float, plausible(0.005, 2.0, "s", f"the activation time constant of {_Q}")] = _num()
+    r0: Annotated[float, plausible(0.0, 0.15, "m", f"the moment arm of {_Q} at full extension")] = _num()
+    r1: Annotated[float, plausible(-0.1, 0.1, "m/rad", "the moment arm's slope")] = _num()
+    r2: Annotated[float, plausible(-0.1, 0.1, "m/rad^2", "the moment arm's curvature")] = _num()
     c1: float = Field(ge=0, lt=1, allow_inf_nan=False)
-    c2: float = _nonneg()
-    g: float = Field(default=9.81, gt=0, allow_inf_nan=False)
-    L_load: float = Field(default=0.35, gt=0, allow_inf_nan=False)
+    c2: Annotated[float, plausible(0.0, 50.0, "s/rad", "the force-velocity curve's rate")] = _num()
+    g: Annotated[float, plausible(9.7, 9.9, "m/s^2", "gravity at the Earth's surface")] = _num(9.81)
+    L_load: Annotated[float, plausible(0.0, 1.0, "m", "a weight on the machine's arm", low_open=True)] = _num(0.35)
 
 
 class _StimulationSection(StrictModel):
-    I_thr_mA: float = _pos()
-    I_sat_mA: float = _pos()
-    I_max_mA: float | None = Field(default=None, gt=0, allow_inf_nan=False)
-    frequency_Hz: float = Field(default=35.0, gt=0, allow_inf_nan=False)
-    pulse_width_us: float = Field(default=400.0, gt=0, allow_inf_nan=False)
+    I_thr_mA: Annotated[float, plausible(0.0, 150.0, "mA", _I, low_open=True)] = _num()
+    I_sat_mA: Annotated[float, plausible(0.0, 150.0, "mA", _I, low_open=True)] = _num()
+    I_max_mA: Annotated[float, plausible(0.0, 150.0, "mA", _I, low_open=True)] | None = _num(None)
+    frequency_Hz: Annotated[float, plausible(0.0, 200.0, "Hz", "stimulation frequencies of FES", low_open=True)] = _num(
+        35.0
+    )
+    pulse_width_us: Annotated[
+        float, plausible(0.0, 1000.0, "us", "pulse widths of FES on surface electrodes", low_open=True)
+    ] = _num(400.0)
 
     @model_validator(mode="after")
     def _order(self) -> _StimulationSection:
@@ -96,14 +106,7 @@ class _StimulationSection(StrictModel):
 
 class _WeightsSection(StrictModel):
     Q: list[float] | list[list[float]] = Field(default_factory=lambda: [10.0, 5.0, 1.0])
-    R: float = Field(default=1.0, allow_inf_nan=False)
-
-    @field_validator("R")
-    @classmethod
-    def _r_positive(cls, v: float) -> float:
-        if not v > 0:
-            raise InputError(f"R must be > 0 (got {v})")
-        return v
+    R: Annotated[float, plausible(0.0, 1e6, "", "the input weight", low_open=True)] = _num(1.0)
 
     @field_validator("Q")
     @classmethod
@@ -125,14 +128,14 @@ class _WeightsSection(StrictModel):
 
 class _FatigueSection(StrictModel):
     mu_min: float = Field(default=0.2, gt=0, le=1, allow_inf_nan=False)
-    T_fat_s: float = Field(default=90.0, gt=0, allow_inf_nan=False)
-    T_rec_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
+    T_fat_s: Annotated[float, plausible(0.0, 3600.0, "s", "a muscle's time to tire", low_open=True)] = _num(90.0)
+    T_rec_s: Annotated[float, plausible(0.0, 3600.0, "s", "a muscle's time to recover", low_open=True)] = _num(50.0)
 
 
 class _PIDSection(StrictModel):
-    kp: float = Field(default=2.0, ge=0, allow_inf_nan=False)
-    ki: float = Field(default=4.0, ge=0, allow_inf_nan=False)
-    kd: float = Field(default=0.15, ge=0, allow_inf_nan=False)
+    kp: Annotated[float, plausible(0.0, 1000.0, "1/rad", "a PID gain on the angle in rad")] = _num(2.0)
+    ki: Annotated[float, plausible(0.0, 1000.0, "1/(rad s)", "a PID gain")] = _num(4.0)
+    kd: Annotated[float, plausible(0.0, 1000.0, "s/rad", "a PID gain")] = _num(0.15)
 
 
 class _VirtualSection(StrictModel):
@@ -141,9 +144,9 @@ class _VirtualSection(StrictModel):
     static_spread: float = Field(default=0.03, ge=0, lt=0.5, allow_inf_nan=False)
     delay_s: float = Field(default=0.03, ge=0, le=0.2, allow_inf_nan=False)
     encoder_counts: int = Field(default=4000, ge=16)
-    noise_deg: float = Field(default=0.0, ge=0, allow_inf_nan=False)
-    tremor_deg: float = Field(default=0.0, ge=0, allow_inf_nan=False)
-    tremor_Hz: float = Field(default=6.0, gt=0, allow_inf_nan=False)
+    noise_deg: Annotated[float, plausible(0.0, 10.0, "deg", "an angle sensor's noise")] = _num(0.0)
+    tremor_deg: Annotated[float, plausible(0.0, 10.0, "deg", "a tremor's amplitude")] = _num(0.0)
+    tremor_Hz: Annotated[float, plausible(0.0, 30.0, "Hz", "a tremor's frequency", low_open=True)] = _num(6.0)
     fatigue: bool = True
 
     @field_validator("param_scale")

@@ -9,7 +9,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, ValidationError
 
 __all__ = ["StrictModel", "format_validation_errors", "validated", "read_toml"]
 
@@ -58,6 +58,7 @@ def format_validation_errors(kind: str, source: str, err: ValidationError) -> st
             if field:  # "`name` must ...": the message is about that field of the table
                 loc = f"{loc}.{field.group(1)}" if loc else field.group(1)
                 msg = str(e["ctx"]["error"])[field.end() :]
+        msg = msg.removeprefix("Value error, ")
         lines.append(f"  field `{loc or '(top level)'}`: {msg}{got}")
     return f"invalid {kind} file {source}:\n" + "\n".join(lines)
 
@@ -108,3 +109,33 @@ def read_toml(path: Path, kind: str, error: type[Exception]) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise error(f"{kind} file {path} is not valid TOML: {err}") from None
+
+
+def plausible(lo: float, hi: float, unit: str, why: str, *, low_open: bool = False) -> AfterValidator:
+    """The check of a float field that accepts only a physically plausible value: within ``[lo, hi]`` (``(lo, hi]``
+    with ``low_open``), finite, the range and its reason stated in the error.
+
+    Parameters
+    ----------
+    lo, hi : float
+        The range's ends, in the field's unit.
+    unit : str
+        The unit, for the message ("" for none).
+    why : str
+        What the range stands for ("what surface stimulators deliver"), for the message.
+    low_open : bool
+        Whether ``lo`` itself is excluded.
+
+    Returns
+    -------
+    pydantic.AfterValidator
+        The check, for a field annotated ``Annotated[float, plausible(...)]``.
+    """
+    rng = f"{'(' if low_open else '['}{lo:g}, {hi:g}]" + (f" {unit}" if unit else "")
+
+    def check(v: float) -> float:
+        if not (lo < v if low_open else lo <= v) or not v <= hi:
+            raise ValueError(f"must be in {rng} ({why})")
+        return v
+
+    return AfterValidator(check)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,9 +128,11 @@ class _StudyFile(StrictModel):
         for m in self.metrics or []:
             if m not in METRICS:
                 raise InputError(f"`metrics`: unknown metric {m!r} (allowed: {', '.join(METRICS)})")
-        for m in self.tolerances:
+        for m, tol in self.tolerances.items():
             if m not in METRICS or m in ("ssrms_deg", "transient_rms_deg", "stop_reason"):
                 raise InputError(f"`tolerances.{m}`: not a scalar metric (allowed: ssrms_max_deg, rms_current_mA, ...)")
+            if not (math.isfinite(tol) and tol >= 0):  # a NaN bound: no participant within it, silently
+                raise InputError(f"`tolerances.{m}` must be a finite number >= 0 (the metric's bound), got {tol!r}")
         if any(not 0 <= s <= 2**31 - 1 for s in self.seeds):
             raise InputError("`seeds` must be integers in [0, 2^31 - 1]")
         labels = [_label(c) for c in self.controller]
