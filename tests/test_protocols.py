@@ -37,7 +37,7 @@ def test_builtins():
     [
         (
             lambda t: t.replace("[25.0, 60.0]]", "[25.0, 60.0], [24.0, 30.0]]"),
-            "field `reference`: Value error, entry 3: start times must increase",
+            "field `reference`: entry 3: start times must increase",
         ),
         (lambda t: t.replace("[[5.0, 40.0],", "[[-1.0, 40.0],"), "entry 0: start time must be >= 0 s"),
         (
@@ -46,7 +46,7 @@ def test_builtins():
         ),
         (
             lambda t: t.replace("[[10.0, 15.0],", "[[10.0, 21.0],"),
-            "field `windows.steady`: Value error, windows [10.0, 21.0] and [20.0, 25.0] overlap",
+            "field `windows.steady`: windows [10.0, 21.0] and [20.0, 25.0] overlap",
         ),
         (lambda t: t.replace("[[5.0, 10.0],", "[[10.0, 5.0],"), "window 0 must satisfy 0 <= start < end"),
         (lambda t: "colour = 'red'\n" + t, "field `colour`: unknown key"),
