@@ -24,13 +24,16 @@ class Estimator(Protocol):
         """Start over with activation ``a0`` [-]."""
         ...
 
-    def update(self, theta_meas: float, u_sent: float, torque_Nm: float = math.nan) -> np.ndarray:
+    def update(
+        self, theta_meas: float, u_sent: float, torque_Nm: float = math.nan, *, motor_Nm: float = 0.0
+    ) -> np.ndarray:
         """The estimate ``[theta, omega, a]`` after a valid reading: angle [rad], stimulation held since the
-        last sample [-], the rig's torque [N m] (NaN: not measured)."""
+        last sample [-], the rig's torque [N m] (NaN: not measured), the knee motor's torque held since the
+        last sample [N m] (0 without a motor; the session passes it only on a rig with one)."""
         ...
 
-    def invalidate(self, u_sent: float) -> np.ndarray:
-        """The estimate after a sample without a valid angle (stimulation held [-])."""
+    def invalidate(self, u_sent: float, *, motor_Nm: float = 0.0) -> np.ndarray:
+        """The estimate after a sample without a valid angle (stimulation [-] and motor torque [N m] held)."""
         ...
 
     def warmup(self) -> None:

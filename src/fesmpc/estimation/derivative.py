@@ -61,7 +61,9 @@ class StateEstimator(EstimatorBase):
         self.x[:] = (math.nan, 0.0, a0)
         self._theta_prev = math.nan
 
-    def update(self, theta_meas: float, u_sent: float, torque_Nm: float = math.nan) -> np.ndarray:
+    def update(
+        self, theta_meas: float, u_sent: float, torque_Nm: float = math.nan, *, motor_Nm: float = 0.0
+    ) -> np.ndarray:
         """Estimate at a new sample, given the measured angle [rad] and the stimulation held since the last
         sample [-]. Returns the estimate ``[theta, omega, a]`` (a view, overwritten by the next update).
 
@@ -73,6 +75,9 @@ class StateEstimator(EstimatorBase):
             Normalised stimulation held since the last sample [-].
         torque_Nm : float
             The rig's torque reading [N m]; unused (the chapter's estimator measures only the angle).
+        motor_Nm : float
+            The knee motor's torque held [N m]; unused (the velocity is the angle's, the activation the
+            stimulation's).
         """
         if not math.isfinite(theta_meas):
             raise InvalidMeasurementError(f"measured angle must be finite, got {theta_meas!r}")
@@ -88,7 +93,7 @@ class StateEstimator(EstimatorBase):
         x[2] = u_sent + (x[2] - u_sent) * self._decay
         return x
 
-    def invalidate(self, u_sent: float) -> np.ndarray:
+    def invalidate(self, u_sent: float, *, motor_Nm: float = 0.0) -> np.ndarray:
         """No valid angle this sample: keep integrating the activation, hold the angle, and restart the
         velocity derivative at the next valid reading (velocity 0 until then).
 
@@ -96,6 +101,8 @@ class StateEstimator(EstimatorBase):
         ----------
         u_sent : float
             Normalised stimulation held since the last sample [-].
+        motor_Nm : float
+            The knee motor's torque held [N m]; unused.
 
         Returns
         -------

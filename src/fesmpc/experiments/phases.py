@@ -24,6 +24,7 @@ from ..model import Stimulation
 from ..plant import Reading
 from ..runtime.log import SessionLog
 from ..runtime.loop import SessionOptions, SessionRecord, run_session
+from ..runtime.motor_guard import MotorGuard
 from ..runtime.rig import Rig
 from ..runtime.safety import Event, Supervisor
 from ..runtime.taps import Tap
@@ -55,6 +56,8 @@ class SessionPhase:
         Its safety supervisor (default: the loop's, with the participant's limit).
     fallback : Controller or None
         Takes over if the controller fails.
+    motor_guard : MotorGuard or None
+        On a rig with a knee motor, the supervisor's rules for its torque (required there).
     log : SessionLog or None
         Crash-safe log of the phase.
     taps : sequence of Tap
@@ -74,6 +77,7 @@ class SessionPhase:
     setup: Callable[[], None] | None = None
     supervisor: Supervisor | None = None
     fallback: Controller | None = None
+    motor_guard: MotorGuard | None = None
     log: SessionLog | None = None
     taps: Sequence[Tap] = ()
     options: SessionOptions = field(default_factory=SessionOptions)
@@ -110,12 +114,16 @@ class _Pausing:
     def __init__(self, rig: Rig) -> None:
         self.inner = rig
         self.u_max = rig.u_max
+        self.inputs = rig.inputs
 
     def read(self) -> Reading:
         return self.inner.read()
 
-    def write(self, u: float, current_mA: float) -> None:
-        self.inner.write(u, current_mA)
+    def write(self, u: float, current_mA: float, *, motor_Nm: float = 0.0) -> None:
+        if motor_Nm == 0.0:
+            self.inner.write(u, current_mA)  # what a rig without a motor (or a test's) takes
+        else:
+            self.inner.write(u, current_mA, motor_Nm=motor_Nm)
 
     def delivered_mA(self) -> float:
         return self.inner.delivered_mA()
@@ -168,6 +176,7 @@ def run_phases(rig: Rig, phases: Sequence[SessionPhase]) -> PhasesRecord:
             ph.stimulation,
             supervisor=ph.supervisor,
             fallback=ph.fallback,
+            motor_guard=ph.motor_guard,
             log=ph.log,
             options=ph.options,
             t_offset=ph.t_offset,

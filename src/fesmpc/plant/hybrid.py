@@ -90,6 +90,7 @@ class HybridLeg(SimulatedLeg):
         self.motor = motor
         #: The command vector this leg takes (stimulation, then the motor's torque).
         self.actuators: Actuators = hybrid(motor)
+        self.inputs = self.actuators.names
         super().__init__(params, dt, config, disturbances, x0, locked_angle, muscle, fatigue_slow, extra)
         if muscle is HILL:
             self._hk = bind("fesmpc.plant._kernels_hybrid")

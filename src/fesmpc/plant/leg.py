@@ -186,6 +186,9 @@ class SimulatedLeg:
         Values of the muscle model's ``extra_params`` (as for :class:`~fesmpc.model.KneeModel`).
     """
 
+    #: The inputs it takes, by name (:class:`~fesmpc.model.actuators.Actuators`): the stimulation alone.
+    inputs: tuple[str, ...] = ("stim",)
+
     def __init__(
         self,
         params: KneeParams,

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["TimeSeries", "COLUMNS", "FIELDS"]
+__all__ = ["TimeSeries", "COLUMNS", "FIELDS", "MOTOR_FIELDS"]
 
 #: Time-series fields, their CSV column names (with units) and conversions from SI.
 COLUMNS: tuple[tuple[str, str, float], ...] = (
@@ -38,7 +38,12 @@ COLUMNS: tuple[tuple[str, str, float], ...] = (
     ("d_est", "d_est_Nm", 1.0),
     ("mu_est", "mu_est", 1.0),
     ("current_req_mA", "current_req_mA", 1.0),
+    ("motor_cmd_Nm", "motor_cmd_Nm", 1.0),
+    ("motor_Nm", "motor_Nm", 1.0),
 )
+#: The knee motor's columns: NaN in a session without a motor, and then left out of its CSV and its log, which
+#: stay what they were before the motor existed (a file without them reads back as NaN).
+MOTOR_FIELDS: tuple[str, ...] = ("motor_cmd_Nm", "motor_Nm")
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,9 @@ class TimeSeries:
     latency : time from reading the sensors to sending the stimulation [s]
     d_est : the observer's torque-offset estimate [N m] (NaN without an offset or fatigue observer)
     mu_est : the fatigue observer's fitness estimate [-] (NaN without one)
+    motor_cmd_Nm : the controller's knee-motor torque command [N m], positive extends (NaN without a motor, or
+        where the controller did not run)
+    motor_Nm : the motor torque sent after the supervisor's motor guard [N m] (NaN without a motor)
     """
 
     t: np.ndarray
@@ -89,6 +97,8 @@ class TimeSeries:
     d_est: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
     mu_est: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
     current_req_mA: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
+    motor_cmd_Nm: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
+    motor_Nm: np.ndarray = None  # type: ignore[assignment]  # None: NaN, filled in by __post_init__
 
     def __post_init__(self) -> None:
         n = len(self.t)
@@ -123,9 +133,16 @@ class TimeSeries:
             raise ImportError("to_dataframe() needs pandas: pip install pandas") from err
         return pd.DataFrame(self.to_columns())
 
+    @property
+    def has_motor(self) -> bool:
+        """Whether the session drove a knee motor (its motor columns hold numbers)."""
+        return bool(np.any(np.isfinite(self.motor_Nm)))
+
     def write_csv(self, path: Path) -> None:
-        """Write the columns to ``path`` (CSV, header with units)."""
+        """Write the columns to ``path`` (CSV, header with units; the motor's only where there was one)."""
         cols = self.to_columns()
+        if not self.has_motor:
+            cols = {c: v for c, v in cols.items() if c not in MOTOR_FIELDS}
         with open(path, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(list(cols))

@@ -133,7 +133,7 @@ class HardwareRig(RigBase):
         t = a.t_host_s - self._t0 if math.isfinite(a.t_host_s) else self._clock() - self._t0
         return Reading(t, a.value if a.fresh else math.nan, torque, a.seq, a.fresh)
 
-    def write(self, u: float, current_mA: float) -> None:
+    def write(self, u: float, current_mA: float, *, motor_Nm: float = 0.0) -> None:
         """Hand the stimulation for the next period to the I/O thread (returns at once).
 
         Parameters
@@ -143,7 +143,10 @@ class HardwareRig(RigBase):
         current_mA : float
             The current it stands for [mA] (quantised by the I/O thread as the device does, never above the
             hard limit).
+        motor_Nm : float
+            A knee motor's torque [N m]: this rig has none, so only 0 (anything else is refused).
         """
+        self.no_motor(motor_Nm)
         self._check()
         sent = self.stimulator.set_currents(current_mA if u > 0.0 else 0.0)
         self.stimulating = any(c > 0.0 for c in sent)

@@ -13,7 +13,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,13 +24,15 @@ from ..defaults import DT_S
 from ..errors import InputError, PathExistsError, PathNotFoundError
 from ..results import Metrics, TimeSeries, TrialResult
 from ..results.metrics import compute_metrics
-from ..results.series import FIELDS
+from ..results.series import FIELDS, MOTOR_FIELDS
 
 __all__ = ["SessionLog", "LogContents", "read_log", "log_to_result", "LOG_FORMAT"]
 
 LOG_FORMAT = "fesmpc-log-1"
-#: The sample records' columns: the :class:`~fesmpc.results.TimeSeries` fields, in their order.
+#: The sample records' columns that a log may have: the :class:`~fesmpc.results.TimeSeries` fields, in order.
 COLUMNS: tuple[str, ...] = FIELDS
+#: The columns of a session without a knee motor (its log is what it was before the motor existed).
+STIMULATION_COLUMNS: tuple[str, ...] = tuple(c for c in FIELDS if c not in MOTOR_FIELDS)
 
 
 class SessionLog:
@@ -44,11 +46,26 @@ class SessionLog:
         Written first (participant, protocol, controller settings, versions, seed, ...).
     flush_interval_s : float
         Longest time between flushes [s].
+    overwrite : bool
+        Replace an existing file.
+    columns : sequence of str
+        The fields each sample record holds, in order (default: a session without a knee motor; a hybrid
+        session's log has every field of :data:`COLUMNS`).
     """
 
     def __init__(
-        self, path: str | Path, metadata: dict[str, Any], *, flush_interval_s: float = 0.1, overwrite: bool = False
+        self,
+        path: str | Path,
+        metadata: dict[str, Any],
+        *,
+        flush_interval_s: float = 0.1,
+        overwrite: bool = False,
+        columns: Sequence[str] = STIMULATION_COLUMNS,
     ) -> None:
+        unknown = [c for c in columns if c not in COLUMNS]
+        if unknown:
+            raise InputError(f"log columns {unknown} are not time-series fields ({', '.join(COLUMNS)})")
+        self.columns = tuple(columns)
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             raise PathExistsError(f"log file {self.path} exists; choose another path")
@@ -57,7 +74,7 @@ class SessionLog:
         self._fh = open(self.path, "w", buffering=1 << 16)
         self._last_flush = time.monotonic()
         self.samples = 0
-        head = {"type": "metadata", "format": LOG_FORMAT, "columns": list(COLUMNS), "metadata": metadata}
+        head = {"type": "metadata", "format": LOG_FORMAT, "columns": list(self.columns), "metadata": metadata}
         self._fh.write(json.dumps(head, default=str) + "\n")
         self.flush()
 
@@ -72,9 +89,9 @@ class SessionLog:
         Parameters
         ----------
         row : mapping of str to float
-            The sample's value of every :data:`COLUMNS` field, by name (units of :class:`TimeSeries`).
+            The sample's value of every field of :attr:`columns`, by name (units of :class:`TimeSeries`).
         """
-        self._fh.write('{"type":"sample","v":' + json.dumps([float(row[c]) for c in COLUMNS]) + "}\n")
+        self._fh.write('{"type":"sample","v":' + json.dumps([float(row[c]) for c in self.columns]) + "}\n")
         self.samples += 1
         if time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()

@@ -16,7 +16,6 @@ import gc
 import math
 import signal
 import threading
-import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +31,9 @@ from ..model import Stimulation
 from ..results import TimeSeries
 from ..results.series import FIELDS
 from .clock import Clock, LoopTimer, OverrunPolicy
+from .command import Command, check_inputs, supervised_step
 from .log import SessionLog
+from .motor_guard import MotorGuard
 from .pacing import Pacing, RigPacing, Sample, TimerPacing
 from .rig import Rig
 from .safety import Event, RigFault, SessionAbort, Supervisor, SupervisorConfig
@@ -166,39 +167,13 @@ class _Recorder:
         return TimeSeries(**{name: col[: self.n].copy() for name, col in self.cols.items()})
 
 
-def _supervised_step(
-    sup: Supervisor, active: Controller, x: np.ndarray, k: int, t: float, ok: bool, have_fallback: bool
-) -> tuple[float, float, float]:
-    """Ask the active controller for a command where the supervisor allows it, and check the command.
-
-    Returns ``(u_cmd, u, step_time)``: the controller's output (NaN if it did not run), the stimulation the
-    supervisor allows [-] (0 on any failure), and the controller's time [s] (NaN if it did not run). A
-    controller that raises or returns a value outside [0, 1] is a controller failure (the supervisor switches
-    to the fallback or stops the session).
-    """
-    if not (ok and sup.may_control()):
-        return math.nan, 0.0, math.nan
-    t0 = time.perf_counter()
-    try:
-        u_cmd = active.step(x, k)
-    except Exception as err:  # noqa: BLE001 - safety: whatever a controller raises, this sample gets no stimulation and the fallback takes over or the session stops
-        step_time = time.perf_counter() - t0
-        sup.controller_failed(k, t, f"controller raised {type(err).__name__}: {err}", have_fallback)
-        return math.nan, 0.0, step_time
-    step_time = time.perf_counter() - t0
-    v = sup.command(u_cmd, k, t)
-    if v is None:
-        sup.controller_failed(k, t, f"controller returned {u_cmd!r}, outside [0, 1]", have_fallback)
-        return u_cmd, 0.0, step_time
-    return u_cmd, v, step_time
-
-
 def _prepare(
     controller: Controller,
     fallback: Controller | None,
     rig: Rig,
     estimator: Estimator,
     reference: ReferenceTrajectory,
+    guard: MotorGuard | None,
 ) -> None:
     """Set the reference, load the compiled code before the first sample (so that no control step pays for
     it), and reset every role."""
@@ -210,6 +185,8 @@ def _prepare(
     rig.warmup()
     estimator.warmup()
     estimator.reset()
+    if guard is not None:
+        guard.reset()
 
 
 class _Session:
@@ -235,6 +212,8 @@ class _Session:
         self.opts, self.rec, self.t_offset, self.on_sample = opts, rec, t_offset, on_sample
         self.pacing: Pacing = RigPacing(rig, timer, reference.dt) if opts.sync_to_rig else TimerPacing(rig, timer)
         self.u_prev = 0.0
+        self.guard: MotorGuard | None = None  # a rig with a knee motor: the supervisor's rules for it
+        self.tau_prev = 0.0  # the motor torque held since the last sample [N m]
         self.using_fallback = False
         self.signals: _ProcessState | None = None  # where a SIGTERM is noted (set by run_session)
 
@@ -284,19 +263,28 @@ class _Session:
         t = self.t_offset + k * self.reference.dt
         ok = sup.check_reading(r, k, t)
         est = self.estimator
-        x = est.update(r.angle_rad, self.u_prev, r.torque_Nm) if ok else est.invalidate(self.u_prev)
+        if self.guard is None:
+            x = est.update(r.angle_rad, self.u_prev, r.torque_Nm) if ok else est.invalidate(self.u_prev)
+        elif ok:
+            x = est.update(r.angle_rad, self.u_prev, r.torque_Nm, motor_Nm=self.tau_prev)
+        else:
+            x = est.invalidate(self.u_prev, motor_Nm=self.tau_prev)
         if sup.using_fallback and not self.using_fallback:
             self.using_fallback = True
             assert self.fallback is not None  # the supervisor switches only when a fallback was given
             self.fallback.reset()
         active = self.fallback if self.using_fallback else self.controller
         assert active is not None
-        u_cmd, u, step_time = _supervised_step(sup, active, x, k, t, ok, self.fallback is not None)
-        u = sup.applied(u)
+        cmd = supervised_step(sup, self.guard, active, x, k, t, ok, self.fallback is not None)
+        u = sup.applied(cmd.u)
         requested_mA = self.stimulation.current_mA(u)  # the one conversion of u to mA (0 for u = 0)
-        self.rig.write(u, requested_mA)
+        if self.guard is None:
+            self.rig.write(u, requested_mA)
+        else:
+            self.rig.write(u, requested_mA, motor_Nm=cmd.tau)
+            self.tau_prev = cmd.tau
         written = self.timer.clock.now()
-        row = self.row(s, t, x, u_cmd, u, requested_mA, step_time, active, written - s.started)
+        row = self.row(s, t, x, cmd, u, requested_mA, active, written - s.started)
         self.rec.add(row)
         if self.rec.failed_taps:
             for reason in self.rec.failed_taps:
@@ -322,10 +310,9 @@ class _Session:
         s: Sample,
         t: float,
         x: np.ndarray,
-        u_cmd: float,
+        cmd: Command,
         u: float,
         requested_mA: float,
-        step_time: float,
         active: Controller,
         latency: float,
     ) -> dict[str, float]:
@@ -341,11 +328,11 @@ class _Session:
             "a_est": x[2],
             "a_true": truth[2] if truth is not None else nan,
             "mu_true": truth[3] if truth is not None else nan,
-            "u_cmd": u_cmd,
+            "u_cmd": cmd.u_cmd,
             "u": u,
             "current_mA": self.rig.delivered_mA(),
             "torque": r.torque_Nm,
-            "step_time": step_time,
+            "step_time": cmd.step_time,
             "cost": info.J,
             "iterations": float(info.iterations),
             "lateness": s.late,
@@ -353,6 +340,8 @@ class _Session:
             "d_est": self.estimator.disturbance_Nm,
             "mu_est": self.estimator.fitness,
             "current_req_mA": requested_mA,
+            "motor_cmd_Nm": cmd.tau_cmd,
+            "motor_Nm": nan if self.guard is None else cmd.tau,
         }
 
 
@@ -424,6 +413,7 @@ def run_session(
     *,
     supervisor: Supervisor | None = None,
     fallback: Controller | None = None,
+    motor_guard: MotorGuard | None = None,
     log: SessionLog | None = None,
     options: SessionOptions | None = None,
     t_offset: float = 0.0,
@@ -439,10 +429,9 @@ def run_session(
         (:meth:`~fesmpc.runtime.rig.Rig.drain_events`, e.g. malformed datagrams) are copied into the
         supervisor's events and the log; the current it reports delivered is recorded as ``current_mA``.
     estimator : Estimator
-        Velocity and activation estimation from the measured angle and the stimulation sent (the chapter's
-        :class:`~fesmpc.estimation.StateEstimator`, or an observer, :class:`~fesmpc.estimation.DisturbanceEKF`,
-        which also gets the reading's torque; its ``disturbance_Nm`` and ``fitness`` are recorded as ``d_est``
-        and ``mu_est``).
+        Velocity and activation from the measured angle and the stimulation sent (the chapter's
+        :class:`~fesmpc.estimation.StateEstimator`, or :class:`~fesmpc.estimation.DisturbanceEKF`, which also
+        gets the reading's torque; its ``disturbance_Nm`` and ``fitness`` are recorded: ``d_est``, ``mu_est``).
     controller : Controller
         The feedback law; its reference is set to ``reference``.
     reference : ReferenceTrajectory
@@ -456,6 +445,9 @@ def run_session(
         Safety checks (default: the default limits with the participant's current limit).
     fallback : Controller, optional
         Takes over if the controller fails (otherwise a failure stops the session).
+    motor_guard : MotorGuard, optional
+        The knee motor's rules, on a rig with one (required there, refused elsewhere; see
+        :func:`~fesmpc.runtime.command.supervised_step`): the controller returns ``(stim, motor_Nm)``.
     log : SessionLog, optional
         Crash-safe log receiving every sample and event as it happens.
     options : SessionOptions, optional
@@ -463,7 +455,7 @@ def run_session(
     t_offset : float
         Added to the recorded times [s] (phases of a sequence).
     on_sample : callable, optional
-        Called after every sample with ``(k, row)``, ``row`` a dict of the :class:`TimeSeries` fields.
+        Called after every sample with ``(k, row)``, ``row`` a dict of its :class:`TimeSeries` fields.
     taps : sequence of Tap
         Outputs fed every sample and event without blocking (an LSL outlet, the live monitor); one that raises
         is dropped, with a ``tap_failed`` event, and the session goes on.
@@ -474,14 +466,16 @@ def run_session(
         After stimulation was set to zero and the log closed.
     """
     opts = options or SessionOptions()
+    check_inputs(rig, motor_guard, log)
     sup = supervisor or Supervisor(SupervisorConfig(u_max=min(1.0, stimulation.u_max)), dt=reference.dt)
     sup.reset()
     timer = LoopTimer(reference.dt, opts.clock, realtime=opts.realtime, policy=opts.overrun)
-    _prepare(controller, fallback, rig, estimator, reference)
+    _prepare(controller, fallback, rig, estimator, reference, motor_guard)
     rec = _Recorder(n_steps, log, taps)
     session = _Session(
         rig, estimator, (controller, fallback), reference, stimulation, sup, timer, opts, rec, t_offset, on_sample
     )
+    session.guard = motor_guard
     stop_reason, completed = "completed", False
     state = _ProcessState(opts)
     session.signals = state

@@ -14,7 +14,9 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import InputError
 from ..plant import Reading, SimulatedLeg
+from ..plant.hybrid import HybridLeg
 
 __all__ = ["Rig", "RigBase", "SimulatedRig"]
 
@@ -28,17 +30,24 @@ class Rig(Protocol):
     u_max : float
         Largest normalised stimulation the rig itself accepts [-] (its own hard limit, 1 where it has none);
         the session's supervisor limits the command to the stricter of this and the participant's limit.
+    inputs : tuple of str
+        The actuators it drives, by name (:class:`~fesmpc.model.actuators.Actuators`): ``("stim",)``, or
+        ``("stim", "motor_Nm")`` for a hybrid machine with a knee motor. The session checks that the
+        controller's inputs are the rig's before it starts.
     """
 
     u_max: float
+    inputs: tuple[str, ...]
 
     def read(self) -> Reading:
         """The sample of the current period."""
         ...
 
-    def write(self, u: float, current_mA: float) -> None:
+    def write(self, u: float, current_mA: float, *, motor_Nm: float = 0.0) -> None:
         """Send the stimulation for the next period: normalised ``u`` [-] and the current it stands for
-        through the participant's conversion [mA] (0 when ``u`` is 0)."""
+        through the participant's conversion [mA] (0 when ``u`` is 0); on a rig with a knee motor
+        (``"motor_Nm"`` in :attr:`inputs`) its torque [N m] too (positive extends the knee). A rig without a
+        motor refuses a torque that is not 0."""
         ...
 
     def delivered_mA(self) -> float:
@@ -80,11 +89,14 @@ class RigBase(ABC):
     ----------
     u_max : float
         No hard limit of the rig's own (1).
+    inputs : tuple of str
+        Stimulation only (``("stim",)``).
     events : list of dict
         Incidents not drained yet (``kind``, ``detail``, more keys allowed).
     """
 
     u_max: float = 1.0
+    inputs: tuple[str, ...] = ("stim",)
 
     def __init__(self) -> None:
         self.events: list[dict[str, Any]] = []
@@ -109,6 +121,12 @@ class RigBase(ABC):
         out, self.events[:] = list(self.events), []
         return out
 
+    def no_motor(self, motor_Nm: float) -> None:
+        """Refuse a motor torque on a rig without a motor (the session never sends one; a caller that does has
+        a bug: nothing is sent)."""
+        if motor_Nm != 0.0:
+            raise InputError(f"{type(self).__name__} has no knee motor (inputs {self.inputs}); got {motor_Nm!r} N m")
+
 
 class SimulatedRig(RigBase):
     """The in-process simulated leg as a rig (each ``write`` advances the simulation by one period).
@@ -129,13 +147,16 @@ class SimulatedRig(RigBase):
         self.stimulus = stimulus
         self.stimulating = False
         self._current_mA = 0.0
+        self.inputs = leg.inputs  # a hybrid leg declares the knee motor among them
+        self._hybrid = leg if isinstance(leg, HybridLeg) else None
+        self.motor_Nm = 0.0
 
     def read(self) -> Reading:
         """Sensor reading now."""
         return self.leg.read()
 
-    def write(self, u: float, current_mA: float) -> None:
-        """Apply ``u`` for one control period.
+    def write(self, u: float, current_mA: float, *, motor_Nm: float = 0.0) -> None:
+        """Apply ``u`` (and the motor's torque, on a hybrid leg) for one control period.
 
         Parameters
         ----------
@@ -143,19 +164,28 @@ class SimulatedRig(RigBase):
             Normalised stimulation [-].
         current_mA : float
             The current it stands for [mA] (what the simulated muscle is delivered: no device in between).
+        motor_Nm : float
+            The knee motor's torque [N m], positive extends (a leg without a motor: only 0).
         """
         self.stimulating = u > 0.0
         self._current_mA = current_mA
-        self.leg.write(u if self.stimulus is None else self.stimulus(u))
+        felt = u if self.stimulus is None else self.stimulus(u)
+        if self._hybrid is not None:
+            self.motor_Nm = motor_Nm
+            self._hybrid.write((felt, motor_Nm))
+        else:
+            self.no_motor(motor_Nm)
+            self.leg.write(felt)
 
     def delivered_mA(self) -> float:
         """The current last written [mA]: a simulation delivers what it was sent."""
         return self._current_mA
 
     def stop_stimulation(self) -> None:
-        """Stimulation off (the simulation does not advance)."""
+        """Stimulation off, and the motor's torque (the simulation does not advance)."""
         self.stimulating = False
         self._current_mA = 0.0
+        self.motor_Nm = 0.0
 
     def close(self) -> None:
         """Stimulation off."""

@@ -347,7 +347,7 @@ class UdpRig(RigBase):
                 )
         return Reading(s.t_s, s.angle_rad, s.torque_Nm, self._newest_index, fresh)
 
-    def write(self, u: float, current_mA: float = math.nan) -> None:
+    def write(self, u: float, current_mA: float = math.nan, *, motor_Nm: float = 0.0) -> None:
         """Send stimulation ``u`` (normalised, finite, in [0, min(1, u_max)]) answering the last sample read.
         ValueError for an invalid ``u``; network trouble is counted, not raised (the rig's watchdog acts).
 
@@ -358,7 +358,10 @@ class UdpRig(RigBase):
         current_mA : float
             The current ``u`` stands for [mA] (kept to report what the rig applied: :meth:`delivered_mA`; NaN
             where the caller does not say).
+        motor_Nm : float
+            A knee motor's torque [N m]: this rig has none, so only 0 (anything else is refused).
         """
+        self.no_motor(motor_Nm)
         u = float(u)
         if not (math.isfinite(u) and 0.0 <= u <= 1.0):
             raise InputError(f"stimulation must be finite and in [0, 1], got {u!r}")
