@@ -194,6 +194,14 @@ def test_the_rig_page_states_every_safety_rule_with_the_event_it_logs():
         assert kind.removeprefix("rig_") in (DOCS / "log-format.md").read_text()
 
 
+def test_the_log_format_page_names_every_column_with_its_csv_name():
+    from fesmpc.results.series import COLUMNS
+
+    text = (DOCS / "log-format.md").read_text()
+    for name, col, _ in COLUMNS:
+        assert re.search(rf"^\| `{name}` \| `{col}` \|", text, re.M), name
+
+
 def test_the_benchmarks_page_lists_every_benchmark():
     text = (DOCS / "benchmarks.md").read_text()
     scripts = sorted(p.name for p in (REPO / "benchmarks").glob("bench_*.py"))

@@ -80,8 +80,10 @@ class Controller(Protocol):
     def set_reference(self, reference: ReferenceTrajectory) -> None:
         """Use ``reference`` from now on."""
 
-    def step(self, x_est: np.ndarray, k: int) -> float:
-        """Normalised stimulation for state estimate ``x_est = [theta, omega, a]`` at sample ``k``."""
+    def step(self, x_est: np.ndarray, k: int) -> float | np.ndarray:
+        """Normalised stimulation for state estimate ``x_est = [theta, omega, a]`` at sample ``k``; on the hybrid
+        machine, the command of its inputs ``(stim [-], motor_Nm [N m])`` (a number there is the stimulation
+        alone, the motor at 0 N m)."""
 
     def info(self) -> StepInfo:
         """Diagnostics of the last step (the session loop records ``J`` and ``iterations`` of every

@@ -26,7 +26,7 @@ if TYPE_CHECKING:  # the protocols' module (with the model's SciPy) is loaded wh
 
 __all__ = ["RunConfig", "CONTROLLERS", "PLANTS", "OBSERVERS", "STEP_RULES"]
 
-CONTROLLERS = ("nmpc", "pid", "lqr")
+CONTROLLERS = ("nmpc", "pid", "lqr", "switching-pid")
 PLANTS = ("exact", "virtual")
 OBSERVERS = ("none", "offset", "fatigue")
 STEP_RULES = ("adaptive", "bb", "newton")
@@ -72,8 +72,12 @@ class RunConfig:
         "simulated leg: the controller's own model with an ideal sensor, or the virtual participant",
         choice(*PLANTS),
     )
-    controller: Literal["nmpc", "pid", "lqr"] = option(
-        "nmpc", "feedback law (identification tests, id-*, are open loop and ignore it)", choice(*CONTROLLERS)
+    controller: Literal["nmpc", "pid", "lqr", "switching-pid"] = option(
+        "nmpc",
+        "feedback law (identification tests, id-*, are open loop and ignore it); switching-pid: a protocol with "
+        "the knee motor (hybrid) switches between the muscle and the motor on the fatigue observer's fitness, "
+        "a PID on each",
+        choice(*CONTROLLERS),
     )
     iterations: int = option(5, "NMPC gradient iterations per 10 ms step", integer(1, 1000))
     step: Literal["adaptive", "bb", "newton"] = option(
@@ -177,6 +181,8 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         check_options(self)
+        if self.observer != "none" and self.controller == "switching-pid":
+            raise InputError("`observer`: switching-pid runs on its own fatigue observer; leave out --observer")
         if self.observer != "none" and self.controller != "nmpc":
             raise InputError(
                 f"the {self.observer} observer feeds the NMPC; controller {self.controller!r} uses the chapter's "

@@ -94,6 +94,7 @@ class _ProtocolFile(StrictModel):
     disturbance: list[_Disturbance] = Field(default_factory=list)
     windows: _Windows = Field(default_factory=_Windows)
     isometric: _Isometric | None = None
+    motor: bool = False
 
     @field_validator("reference")
     @classmethod
@@ -113,6 +114,8 @@ class _ProtocolFile(StrictModel):
     @model_validator(mode="after")
     def _inside(self) -> _ProtocolFile:
         T = self.duration_s
+        if self.motor and self.isometric is not None:
+            raise InputError("`motor`: the isometric tests are the muscle's alone; a hybrid protocol has none")
         for i, (t, _) in enumerate(self.reference):
             if t >= T:
                 raise InputError(f"reference entry {i} starts at {t} s, not before duration_s = {T} s")
@@ -180,6 +183,8 @@ class Protocol:
         Isometric tests around the regulation (fatigue sequence).
     source : str
         Where it was read from.
+    motor : bool
+        The machine has a knee motor beside the muscle (the hybrid leg; the file's ``motor = true``).
     """
 
     name: str
@@ -195,6 +200,7 @@ class Protocol:
     current_window: tuple[float, float]
     isometric: IsometricTest | None
     source: str = "built-in"
+    motor: bool = False
 
     @property
     def start_s(self) -> float:
@@ -245,6 +251,7 @@ def protocol_from_dict(data: dict[str, Any], source: str = "<dict>") -> Protocol
         current_window=tuple(current),  # type: ignore[arg-type]
         isometric=iso,
         source=source,
+        motor=f.motor,
     )
 
 

@@ -19,16 +19,20 @@ from ..control.lqr import LQR
 from ..control.nmpc import NMPC
 from ..control.pid import PID
 from ..control.reference import ReferenceSchedule, ReferenceTrajectory
+from ..control.switching import SwitchingController, holding_stimulation
 from ..defaults import DT_S
 from ..errors import InputError
 from ..estimation import DisturbanceEKF, StateEstimator
 from ..model import KneeModel, Participant, load_participant
+from ..model.actuators import hybrid
 from ..plant import make_plant
+from ..plant.hybrid import make_hybrid_plant
 from ..priority import RealtimeGrant
 from ..results import TrialResult
 from ..results.metrics import compute_metrics
-from ..runtime.log import SessionLog
+from ..runtime.log import COLUMNS, STIMULATION_COLUMNS, SessionLog
 from ..runtime.loop import SessionOptions
+from ..runtime.motor_guard import MotorGuard, MotorLimits
 from ..runtime.rig import SimulatedRig
 from ..runtime.rig_choice import OpenRig, open_rig
 from ..runtime.safety import Supervisor, SupervisorConfig
@@ -127,6 +131,16 @@ def check_trial(cfg: RunConfig, proto: Protocol, part: Participant) -> None:
             f"protocol {proto.name!r} has isometric tests, which need the in-process simulated leg (locking the "
             "arm); run its regulation part as a protocol of its own on the rig"
         )
+    if cfg.controller == "switching-pid" and not proto.motor:
+        raise InputError(
+            f"`controller`: switching-pid hands over to the knee motor, and protocol {proto.name!r} has none "
+            "(a protocol with `motor = true`, e.g. hybrid)"
+        )
+    if proto.motor and cfg.on_rig:
+        raise InputError(
+            f"protocol {proto.name!r} drives the knee motor, which runs on the in-process simulated leg only yet "
+            "(the UDP rig protocol and the rig files have no motor)"
+        )
     proto.check_for(part)
 
 
@@ -153,12 +167,24 @@ def _controller(
         return ctrl, observer
     if cfg.controller == "pid":
         return PID.for_participant(part, dt=dt), None
+    if cfg.controller == "switching-pid":
+        return _switching(part, model, dt)
     return LQR.for_participant(part, model=model, dt=dt), None
+
+
+def _switching(part: Participant, model: KneeModel, dt: float) -> tuple[SwitchingController, DisturbanceEKF]:
+    """Fatigue-based switching on the hybrid machine: the fatigue observer (the session's estimator, on the knee
+    with the motor attached, the motor's torque a known input) gives the fitness; a PID on each actuator."""
+    observer = DisturbanceEKF.for_participant(part, KneeModel(part.motor.attached(model.params)), dt, "fatigue")
+    fes = PID.for_participant(part, dt=dt, feedforward=holding_stimulation(model, observer, part.stimulation.u_max))
+    motor = PID.for_motor(part.motor, model, dt=dt)
+    return SwitchingController(fes, motor, observer, hybrid(part.motor), part.params.Ta), observer
 
 
 def _metadata(
     cfg: RunConfig, part: Participant, protocol: Protocol, ctrl: Controller, observer: DisturbanceEKF | None
 ) -> dict[str, Any]:
+    settings: dict[str, Any]
     if isinstance(ctrl, NMPC):  # the settings of the controller actually built
         settings = {
             "iterations": cfg.iterations,
@@ -174,6 +200,8 @@ def _metadata(
         }
     elif isinstance(ctrl, PID):
         settings = asdict(part.pid)
+    elif isinstance(ctrl, SwitchingController):
+        settings = {"law": asdict(ctrl.switcher.law), "fes": asdict(part.pid), "motor": asdict(part.motor)}
     else:
         assert isinstance(ctrl, LQR)
         settings = {"gain_angle_deg": None if ctrl.gain_angle is None else math.degrees(ctrl.gain_angle)}
@@ -209,7 +237,8 @@ def _simulated_rig(cfg: RunConfig, part: Participant, proto: Protocol, dt: float
     """The trial's in-process leg as a rig: the controller's current reaches a leg of another participant (a
     mismatch study) through that leg's own threshold and saturation."""
     truth = leg_participant(cfg, part)
-    leg = make_plant(
+    build = make_hybrid_plant if proto.motor else make_plant  # the hybrid machine: the leg with its knee motor
+    leg = build(
         truth,
         cfg.plant,
         dt=dt,
@@ -261,7 +290,10 @@ def _run_trial(cfg: RunConfig, part: Participant, proto: Protocol, monitor: Moni
         finally:
             if grant is not None:
                 grant.release()
-    return trial.result(rec)
+    handovers: list[tuple[float, str, float]] | None = None
+    if isinstance(ctrl, SwitchingController):  # its hand-overs, for the metrics and the metadata
+        handovers = [(h.t_s + trial.t_reg, h.to, h.fitness) for h in ctrl.switcher.handovers]
+    return trial.result(rec, handovers)
 
 
 class _Trial:
@@ -304,8 +336,8 @@ class _Trial:
             feed = monitor.begin(self.meta)
             taps.append(feed)
             stop_sources = (feed,)
-        if cfg.log:
-            self.log = SessionLog(cfg.log, self.meta)  # its windows let `fesmpc log convert` compute the metrics
+        if cfg.log:  # its windows let `fesmpc log convert` compute the metrics; the motor's columns where it runs
+            self.log = SessionLog(cfg.log, self.meta, columns=COLUMNS if self.proto.motor else STIMULATION_COLUMNS)
         regulation = SessionPhase(
             "regulation",
             ctrl,
@@ -316,6 +348,7 @@ class _Trial:
             setup=self._unlock if self.proto.isometric is not None else None,
             supervisor=Supervisor(SupervisorConfig(u_max=u_limit), dt=dt),
             fallback=PID.for_participant(part, dt=dt) if cfg.fallback == "pid" else None,
+            motor_guard=MotorGuard(MotorLimits.for_motor(part.motor), dt) if self.proto.motor else None,
             log=self.log,
             taps=taps,
             options=SessionOptions(
@@ -371,8 +404,9 @@ class _Trial:
             self.meta["rig_io"] = self.opened.summary()
         return rec
 
-    def result(self, rec: PhasesRecord) -> TrialResult:
-        """The trial's result: the regulation's series, the isometric tests' where they ran."""
+    def result(self, rec: PhasesRecord, handovers: list[tuple[float, str, float]] | None = None) -> TrialResult:
+        """The trial's result: the regulation's series, the isometric tests' where they ran; the switcher's
+        hand-overs ``(t [s], to, fitness)``, if any, in its metrics and metadata."""
         iso = self.proto.isometric
         records = rec.records
         reg_index = 0 if iso is None else 1
@@ -393,7 +427,10 @@ class _Trial:
             pre=pre,
             post=post,
             dt=self.dt,
+            handovers=None if handovers is None else [(t, to) for t, to, _ in handovers],
         )
+        if handovers is not None:
+            self.meta["handovers"] = [{"t_s": t, "to": to, "fitness": f} for t, to, f in handovers]
         if iso is not None:
             self.meta["isometric"] = asdict(iso) | {"angle_deg": math.degrees(iso.angle)}
             self.meta["regulation_starts_after_s"] = self.t_reg

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -17,8 +18,12 @@ __all__ = [
     "ntt_integral_s",
     "peak_torque_Nm",
     "step_time_stats_us",
+    "hybrid_metrics",
     "compute_metrics",
 ]
+
+#: After a hand-over, how long its deviation is watched [s].
+HANDOVER_WINDOW_S = 2.0
 
 
 def rms_error_deg(series: TimeSeries, window: tuple[float, float]) -> float:
@@ -102,6 +107,54 @@ def step_time_stats_us(series: TimeSeries) -> dict[str, float]:
     }
 
 
+def hybrid_metrics(
+    series: TimeSeries,
+    current_window: tuple[float, float],
+    handovers: Sequence[tuple[float, str]] | None,
+    dt: float,
+) -> dict[str, Any]:
+    """The hybrid machine's metrics (the fields of :class:`Metrics` from ``motor_rms_Nm`` on).
+
+    Parameters
+    ----------
+    series : TimeSeries
+        The regulation, with the motor's columns.
+    current_window : (float, float)
+        Window of the RMS torque [s] (the protocol's current window).
+    handovers : sequence of (float, str), optional
+        ``(t [s], to)`` of each hand-over, ``to`` ``"motor"`` or ``"fes"`` (None: no switcher).
+    dt : float
+        Sampling period [s].
+    """
+    w = series.window(*current_window)
+    tau = np.nan_to_num(series.motor_Nm)
+    out: dict[str, Any] = {
+        "motor_rms_Nm": float(np.sqrt(np.mean(tau[w] ** 2))) if w.any() else math.nan,
+        "motor_energy_J": float(np.sum(np.abs(tau * np.nan_to_num(series.omega_est))) * dt),
+    }
+    fit = series.mu_true[np.isfinite(series.mu_true)]
+    fit = fit if len(fit) else series.mu_est[np.isfinite(series.mu_est)]
+    out["final_fitness"] = float(fit[-1]) if len(fit) else math.nan
+    if handovers is None:
+        return out
+    err = np.abs(np.rad2deg(series.theta - series.theta_ref))
+    devs = [np.nanmax(err[series.window(t, t + HANDOVER_WINDOW_S)], initial=0.0) for t, _ in handovers]
+    on = np.isfinite(series.theta_ref)
+    start, end = (float(series.t[on][0]), float(series.t[-1]) + dt) if on.any() else (0.0, 0.0)
+    on_fes, since, active = 0.0, start, "fes"
+    for t, to in handovers:
+        if active == "fes":
+            on_fes += t - since
+        since, active = t, to
+    on_fes += (end - since) if active == "fes" else 0.0
+    out |= {
+        "handovers": len(handovers),
+        "max_handover_dev_deg": float(max(devs)) if devs else math.nan,
+        "time_on_fes_s": on_fes,
+    }
+    return out
+
+
 def compute_metrics(
     series: TimeSeries,
     transient_windows: Sequence[tuple[float, float]],
@@ -111,6 +164,7 @@ def compute_metrics(
     pre: TimeSeries | None = None,
     post: TimeSeries | None = None,
     dt: float = 0.01,
+    handovers: Sequence[tuple[float, str]] | None = None,
 ) -> Metrics:
     """All metrics of a trial.
 
@@ -126,6 +180,8 @@ def compute_metrics(
         Isometric tests before (peak torque) and after (NT-T integral) the regulation.
     dt : float
         Sampling period [s].
+    handovers : sequence of (float, str), optional
+        The switcher's hand-overs, ``(t [s], to)`` (see :func:`hybrid_metrics`).
     """
     peak = peak_torque_Nm(pre) if pre is not None else None
     ntt = ntt_integral_s(post, peak, dt) if (post is not None and peak is not None) else None
@@ -136,4 +192,5 @@ def compute_metrics(
         step_time_us=step_time_stats_us(series),
         ntt_s=ntt,
         peak_torque_Nm=peak,
+        **(hybrid_metrics(series, current_window, handovers, dt) if series.has_motor else {}),
     )

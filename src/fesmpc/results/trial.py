@@ -69,6 +69,17 @@ class Metrics:
         Normalised torque-time integral of the post-regulation isometric test [s] (fatigue protocol).
     peak_torque_Nm : float or None
         Peak torque of the pre-regulation isometric test [N m] (fatigue protocol).
+    motor_rms_Nm, motor_energy_J : float or None
+        The hybrid machine's knee motor: RMS torque over the current window [N m], and the mechanical work it
+        did or absorbed, ``sum |tau omega| dt`` over the regulation [J] (None without a motor).
+    handovers : int or None
+        Hand-overs between the muscle and the motor (fatigue-based switching; None without a switcher).
+    max_handover_dev_deg : float or None
+        Largest angle error within 2 s of any hand-over [deg] (NaN: none happened).
+    time_on_fes_s : float or None
+        Regulation time with the muscle the active actuator [s].
+    final_fitness : float or None
+        The muscle's fitness at the end [-] (the simulated leg's; on a rig, the observer's estimate).
     """
 
     transient_rms_deg: list[float]
@@ -77,15 +88,16 @@ class Metrics:
     step_time_us: dict[str, float]
     ntt_s: float | None = None
     peak_torque_Nm: float | None = None
+    motor_rms_Nm: float | None = None
+    motor_energy_J: float | None = None
+    handovers: int | None = None
+    max_handover_dev_deg: float | None = None
+    time_on_fes_s: float | None = None
+    final_fitness: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (the keys of ``fesmpc run --json``)."""
-        d = asdict(self)
-        if d["ntt_s"] is None:
-            d.pop("ntt_s")
-        if d["peak_torque_Nm"] is None:
-            d.pop("peak_torque_Nm")
-        return d
+        """JSON-ready dict (the keys of ``fesmpc run --json``; a protocol's own metrics only where it has them)."""
+        return {k: v for k, v in asdict(self).items() if v is not None}
 
 
 @dataclass(frozen=True)

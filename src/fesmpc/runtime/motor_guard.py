@@ -1,6 +1,7 @@
-"""The supervisor's rules for the knee motor of a hybrid machine (issue 21; the session loop does not use it
-yet): the PC's limits between the controller's box and the drive's own (``docs/hybrid.md``: limits in three
-places, so that no single fault can exceed them).
+"""The supervisor's rules for the knee motor of a hybrid machine, applied by the session loop to every command
+on a rig with a motor (:func:`fesmpc.runtime.command.supervised_step`): the PC's limits between the
+controller's box and the drive's own (``docs/hybrid.md``: limits in three places, so that no single fault can
+exceed them).
 
 Every sample :meth:`MotorGuard.command` takes the controller's torque command and returns the torque to send:
 
