@@ -14,6 +14,7 @@ def test_builtins():
     assert builtin_protocols() == [
         "disturbance",
         "fatigue",
+        "hybrid",
         "id-activation",
         "id-dynamic",
         "id-fatigue",

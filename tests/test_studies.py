@@ -445,3 +445,32 @@ def test_truncation_far_in_a_tail_stays_inside_its_window():
                 parameters={"Fmax": {"dist": "normal", "mean": 1000.0, "sd": 1.0, "low": 1100.0, "high": 1200.0}}
             )
         )
+
+
+def test_a_study_runs_the_hybrid_machine_with_the_switching_controller_and_keeps_its_metrics(tmp_path):
+    kept = ["ssrms_max_deg", "handovers", "max_handover_dev_deg", "final_fitness", "motor_rms_Nm"]
+    st = _study(
+        tmp_path,
+        population=_population(size=2, parameters={"Fmax": {"dist": "normal", "mean": 1161.4, "sd": 50.0}}),
+        protocols=["hybrid"],
+        plant="exact",
+        model="own",  # each member's controller has its parameters: the exact plant's bounds hold
+        controllers=[{"kind": "switching-pid"}, {"kind": "pid"}],
+        metrics=kept,
+    )
+    run_study(st, tmp_path / "out", workers=1)
+    rows = ResultStore(tmp_path / "out").rows()
+    assert len(rows) == 4 and all(r["status"] == "ok" for r in rows)
+    by = {(r["controller"], r["participant"]): r for r in rows}
+    for member in (0, 1):
+        sw, pid = by[("switching-pid", member)], by[("pid", member)]
+        assert sw["handovers"] >= 2 and sw["ssrms_max_deg"] < 1.0 and sw["max_handover_dev_deg"] < 0.5
+        assert sw["motor_rms_Nm"] > 5.0 and sw["final_fitness"] > pid["final_fitness"]
+        assert math.isnan(pid["handovers"]) and pid["motor_rms_Nm"] == 0.0  # the muscle alone, the motor idle
+        assert pid["ssrms_max_deg"] > 5.0
+
+
+def test_a_hybrid_metric_is_a_metric_a_study_may_keep_and_an_unknown_one_is_not(tmp_path):
+    with pytest.raises(StudyFileError, match="unknown metric 'motor_power'"):
+        _study(tmp_path, metrics=["motor_power"])
+    assert _study(tmp_path, metrics=["handovers"]).trials()

@@ -27,6 +27,11 @@ SCALAR_METRICS: tuple[str, ...] = (
     "transient_rms_max_deg",
     "rms_current_mA",
     "ntt_s",
+    "motor_rms_Nm",
+    "motor_energy_J",
+    "handovers",
+    "max_handover_dev_deg",
+    "final_fitness",
 )
 _WORST = 5
 

@@ -24,7 +24,18 @@ __all__ = ["Command", "supervised_step", "check_inputs"]
 
 
 def check_inputs(rig: Rig, guard: MotorGuard | None, log: SessionLog | None) -> None:
-    """Refuse a session whose rig, motor guard and log do not agree on the inputs, before anything runs."""
+    """Refuse a session whose rig, motor guard and log do not agree on the inputs, before anything runs.
+
+    Parameters
+    ----------
+    rig : Rig
+        Its :attr:`~fesmpc.runtime.rig.Rig.inputs` decide: a knee motor needs ``guard`` and a log with the
+        motor's columns; without one, ``guard`` must be None.
+    guard : MotorGuard or None
+        The motor's rules.
+    log : SessionLog or None
+        The session's log.
+    """
     if rig.inputs not in (("stim",), ("stim", "motor_Nm")):
         raise InputError(f"the session loop drives ('stim',) or ('stim', 'motor_Nm'); the rig takes {rig.inputs}")
     motor = "motor_Nm" in rig.inputs
@@ -88,6 +99,25 @@ def supervised_step(
     returns a value outside [0, 1] or a non-finite torque, or a command that is not one of the rig's inputs,
     is a controller failure (the supervisor switches to the fallback or stops the session); that sample gets
     neither stimulation nor torque.
+
+    Parameters
+    ----------
+    sup : Supervisor
+        The stimulation's rules (and the session's events).
+    guard : MotorGuard or None
+        The motor's rules, on a rig with a knee motor (None: the stimulation alone).
+    active : Controller
+        The controller or, after a failure, the fallback.
+    x : ndarray
+        The state estimate ``[theta, omega, a]`` (rad, rad/s, -).
+    k : int
+        Sample index.
+    t : float
+        Time of the sample [s].
+    ok : bool
+        Whether the sample's reading passed the supervisor's checks.
+    have_fallback : bool
+        Whether a fallback controller can take over from a failing one.
     """
     cmd = Command()
     may = ok and sup.may_control()

@@ -12,7 +12,7 @@ product, each identified by a stable key.
     metrics = ["ssrms_max_deg", "rms_current_mA"]     # optional; default: all of METRICS
     [[controller]]
     name = "nmpc-5"                  # optional label (default: kind and settings)
-    kind = "nmpc"                    # nmpc | pid | lqr
+    kind = "nmpc"                    # nmpc | pid | lqr | switching-pid (a protocol with the knee motor)
     iterations = 5                   # nmpc: iterations, step, terminal, preview, observer, fatigue_weight
     [tolerances]                     # optional: the report's "fraction within"
     ssrms_max_deg = 2.0
@@ -41,6 +41,7 @@ from ..errors import InputError
 from ..experiments.protocols import load_protocol
 from ..model.validation import StrictModel, read_toml, validated
 from .population import Population, population_from_dict
+from .trial import HYBRID_METRICS
 
 __all__ = [
     "Study",
@@ -49,6 +50,7 @@ __all__ = [
     "StudyFileError",
     "load_study",
     "METRICS",
+    "HYBRID_METRICS",
     "EXAMPLE",
     "NMPC_SETTINGS",
 ]
@@ -66,6 +68,7 @@ METRICS: tuple[str, ...] = (
     "peak_torque_Nm",
     "stop_reason",
 )
+_KNOWN_METRICS = METRICS + HYBRID_METRICS
 
 
 class StudyFileError(InputError):
@@ -78,7 +81,7 @@ NMPC_SETTINGS: tuple[str, ...] = ("iterations", "step", "terminal", "preview", "
 
 class _Controller(StrictModel):
     name: str | None = Field(default=None, min_length=1)
-    kind: Literal["nmpc", "pid", "lqr"]
+    kind: Literal["nmpc", "pid", "lqr", "switching-pid"]
     iterations: int = Field(default=5, ge=1, le=1000)
     step: Literal["adaptive", "bb", "newton"] = "adaptive"
     terminal: Literal["fixed", "per_reference"] = "fixed"
@@ -126,10 +129,10 @@ class _StudyFile(StrictModel):
     @model_validator(mode="after")
     def _check(self) -> _StudyFile:
         for m in self.metrics or []:
-            if m not in METRICS:
-                raise InputError(f"`metrics`: unknown metric {m!r} (allowed: {', '.join(METRICS)})")
+            if m not in _KNOWN_METRICS:
+                raise InputError(f"`metrics`: unknown metric {m!r} (allowed: {', '.join(_KNOWN_METRICS)})")
         for m, tol in self.tolerances.items():
-            if m not in METRICS or m in ("ssrms_deg", "transient_rms_deg", "stop_reason"):
+            if m not in _KNOWN_METRICS or m in ("ssrms_deg", "transient_rms_deg", "stop_reason"):
                 raise InputError(f"`tolerances.{m}`: not a scalar metric (allowed: ssrms_max_deg, rms_current_mA, ...)")
             if not (math.isfinite(tol) and tol >= 0):  # a NaN bound: no participant within it, silently
                 raise InputError(f"`tolerances.{m}` must be a finite number >= 0 (the metric's bound), got {tol!r}")

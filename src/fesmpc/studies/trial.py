@@ -11,7 +11,17 @@ import time
 import traceback
 from typing import Any
 
-__all__ = ["run_trial", "row_of"]
+__all__ = ["run_trial", "row_of", "HYBRID_METRICS"]
+
+
+#: The hybrid machine's metrics (a protocol with the knee motor), kept where a study lists them in `metrics`.
+HYBRID_METRICS: tuple[str, ...] = (
+    "motor_rms_Nm",
+    "motor_energy_J",
+    "handovers",
+    "max_handover_dev_deg",
+    "final_fitness",
+)
 
 
 def _finite_or_nan(x: Any) -> float:
@@ -46,6 +56,8 @@ def row_of(fields: dict[str, Any], metrics: Any, stop_reason: str) -> dict[str, 
         "peak_torque_Nm": _finite_or_nan(metrics.peak_torque_Nm),
         "stop_reason": stop_reason,
     }
+    hybrid = metrics.to_dict()  # the hybrid machine's metrics where the trial had the knee motor
+    all_metrics |= {m: _finite_or_nan(hybrid.get(m)) for m in HYBRID_METRICS}
     return {k: all_metrics[k] for k in fields["metrics"]}
 
 
