@@ -387,7 +387,7 @@ class DisturbanceEKF(EstimatorBase):
         motor_Nm : float
             On the hybrid knee, the motor torque held since the last sample [N m] (positive extends the knee),
             a known input of the prediction like the stimulation; the observer's model is then the knee with
-            the motor attached (:meth:`fesmpc.model.motor.MotorParams.attached`). 0 without a motor.
+            the motor attached (``MotorParams.attached``). 0 without a motor.
 
         Returns
         -------
