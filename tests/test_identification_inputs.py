@@ -637,14 +637,28 @@ def test_recruitment_without_torque_channel_is_refused(copy):
     assert "phase 0 is isometric" in msg and "torque channel" in msg and "torque_Nm" in msg
 
 
-def test_one_nan_torque_sample_in_a_locked_phase_is_refused(copy):
+def test_a_short_run_of_nan_torque_in_a_locked_phase_is_interpolated_and_flagged(copy):
     csv_path = copy / "force_angle" / "timeseries.csv"
-    _set_column(csv_path, "torque_Nm", "nan", [700])  # phase 1 (6-12 s), t = 7 s
+    clean = load_battery(copy)["force_angle"].phases[1].torque.copy()
+    _set_column(csv_path, "torque_Nm", "nan", [700, 800, 801, 802])  # phase 1 (6-12 s): t = 7 s, 8-8.02 s
+    b = load_battery(copy)
+    torque = b["force_angle"].phases[1].torque
+    assert np.all(np.isfinite(torque))
+    # linear between the readings either side (the phase starts at sample 600)
+    assert torque[100] == pytest.approx((clean[99] + clean[101]) / 2)
+    assert torque[201] == pytest.approx(clean[199] + (clean[203] - clean[199]) * 2 / 4)
+    assert np.array_equal(np.delete(torque, [100, 200, 201, 202]), np.delete(clean, [100, 200, 201, 202]))
+    assert b.repairs == ["force_angle, phase 1: 4 NaN torque sample(s) interpolated (at 7 s, 8-8.02 s)"]
+
+
+def test_a_long_run_of_nan_torque_refuses_the_test_naming_the_samples(copy):
+    csv_path = copy / "force_angle" / "timeseries.csv"
+    _set_column(csv_path, "torque_Nm", "nan", range(700, 706))  # 6 samples from t = 7 s
     with pytest.raises(BatteryDataError) as err:
         load_battery(copy)
     msg = str(err.value)
-    assert str(csv_path) in msg and "torque_Nm has 1 NaN sample(s) in isometric phase 1" in msg
-    assert "t = 7 s" in msg
+    assert str(csv_path) in msg and "torque_Nm has 6 NaN samples in a row in isometric phase 1" in msg
+    assert "(t = 7 to 7.05 s)" in msg and "more than the 5 the fit interpolates" in msg
 
 
 def test_free_leg_test_needs_no_torque(copy):
@@ -928,3 +942,12 @@ def test_a_recruitment_test_whose_torque_never_rose_is_refused_by_the_fit(copy):
     _set_column(copy / "recruitment" / "timeseries.csv", "torque_Nm", "0.01")
     with pytest.raises(BatteryDataError, match=r"recruitment.*not clearly above the load cell's noise"):
         identify(load_battery(copy))
+
+
+def test_the_fit_report_says_which_torque_samples_were_interpolated(copy, tmp_path):
+    from fesmpc.workflows.identify import IdentifyConfig, run_identify
+
+    _set_column(copy / "recruitment" / "timeseries.csv", "torque_Nm", "nan", [150, 151])
+    out = run_identify(IdentifyConfig(str(copy), str(tmp_path / "fitted.toml"), closed_loop=False))
+    report = out.report[0].read_text()
+    assert "data repaired: recruitment, phase" in report and "2 NaN torque sample(s) interpolated" in report

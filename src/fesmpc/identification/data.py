@@ -28,6 +28,10 @@ REQUIRED_TESTS: tuple[str, ...] = ("pendulum", "recruitment", "force_angle", "ac
 NEEDED_COLUMNS: tuple[str, ...] = ("t_s", "theta_meas_deg", "current_mA", "torque_Nm")
 #: Shortest phase the fit accepts [s].
 MIN_PHASE_S = 1.0
+#: The longest run of NaN torque samples in an isometric phase that loading interpolates [samples] (50 ms at
+#: 100 Hz: a dropped load-cell reading or two, well inside the muscle's activation time constant, about 0.16 s);
+#: a longer run is a channel that stopped, and refuses the test.
+MAX_TORQUE_GAP = 5
 
 
 class BatteryDataError(InputError):
@@ -78,6 +82,8 @@ class TestData:
         Its phases in order.
     metadata : dict
         The trial's metadata.
+    repairs : tuple of str
+        What loading changed in the data, for the fit report (short runs of NaN torque interpolated).
     """
 
     test: str
@@ -85,6 +91,7 @@ class TestData:
     dt: float
     phases: tuple[PhaseData, ...]
     metadata: dict[str, Any] = field(repr=False)
+    repairs: tuple[str, ...] = ()
 
     @property
     def n_samples(self) -> int:
@@ -117,6 +124,11 @@ class BatteryData:
 
     def __contains__(self, test: object) -> bool:
         return test in self.tests
+
+    @property
+    def repairs(self) -> list[str]:
+        """What loading changed in the data of every test (for the fit report)."""
+        return [r for t in self.tests.values() for r in t.repairs]
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -155,6 +167,30 @@ def _phase_bounds(mp: Path, ident: Any) -> list[dict[str, Any]]:
     return bounds
 
 
+def _fill_torque_gaps(torque: np.ndarray, t: np.ndarray, csv: Path, phase: Any) -> tuple[np.ndarray, str]:
+    """An isometric phase's torque with its short runs of NaN (a dropped load-cell reading) interpolated
+    linearly between the samples either side, and the note for the fit report; a run longer than
+    :data:`MAX_TORQUE_GAP` samples refuses the test, naming the samples."""
+    bad = ~np.isfinite(torque)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], bad.astype(np.int8), [0]])))
+    runs = list(zip(edges[::2], edges[1::2]))  # [start, end) of each run of NaN
+    longest = max(runs, key=lambda r: r[1] - r[0])
+    if longest[1] - longest[0] > MAX_TORQUE_GAP:
+        a, b = longest
+        raise BatteryDataError(
+            f"{csv}: column torque_Nm has {b - a} NaN samples in a row in isometric phase {phase} "
+            f"(t = {t[a]:g} to {t[b - 1]:g} s): more than the {MAX_TORQUE_GAP} the fit interpolates "
+            "(a load cell that stopped, not a dropped reading); repeat the test"
+        )
+    good = np.flatnonzero(~bad)
+    filled = torque.copy()
+    filled[bad] = np.interp(np.flatnonzero(bad), good, torque[good])  # at an end: the nearest reading
+    where = ", ".join(f"{t[a]:g} s" if b - a == 1 else f"{t[a]:g}-{t[b - 1]:g} s" for a, b in runs)
+    return filled, (
+        f"{csv.parent.name}, phase {phase}: {int(bad.sum())} NaN torque sample(s) interpolated (at {where})"
+    )
+
+
 def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
     ident = meta["identification"]
     bounds = _phase_bounds(folder / "metadata.json", ident)
@@ -182,6 +218,7 @@ def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
     if not (math.isfinite(dt) and 0 < dt <= 0.1):
         raise BatteryDataError(f"{csv}: column t_s is not a sampling grid (median step {dt!r} s)")
     phases = []
+    repairs: list[str] = []
     for b in bounds:
         i = b.get("index")
         m = series.window(b["start_s"], b["end_s"])
@@ -219,13 +256,11 @@ def _load_test(folder: Path, meta: dict[str, Any]) -> TestData:
                     "samples: the test needs the rig's torque channel"
                 )
             if bad.size:
-                raise BatteryDataError(
-                    f"{csv}: column torque_Nm has {bad.size} NaN sample(s) in isometric phase {i} "
-                    f"(first at t = {series.t[m][bad[0]]:g} s)"
-                )
+                torque, note = _fill_torque_gaps(torque, series.t[m], csv, i)
+                repairs.append(note)
         angle = b.get("angle_deg")
         phases.append(PhaseData(b["setup"], None if angle is None else math.radians(angle), theta, current, torque))
-    return TestData(test, folder, dt, tuple(phases), meta)
+    return TestData(test, folder, dt, tuple(phases), meta, tuple(repairs))
 
 
 def load_battery(folder: str | Path, *, required: tuple[str, ...] = REQUIRED_TESTS) -> BatteryData:

@@ -258,7 +258,8 @@ def run_identify(cfg: IdentifyConfig, *, progress: bool = False) -> IdentifyOutc
         closed, note = _closed_loop(fitted, truth_src, plant, seed)
     data = IdReportData(
         title=f"Identification of {name}",
-        summary=_summary(battery, result, plant, seed, truth_src, out),
+        summary=_summary(battery, result, plant, seed, truth_src, out)
+        + [f"data repaired: {r}" for r in battery.repairs],
         reference_label="" if truth is None else ("true value" if plant == "exact" else "virtual participant's value"),
         parameters=rows,
         correlation_names=result.correlation_names,
