@@ -5,6 +5,7 @@ frame the driver sent and inject faults while the session runs)."""
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -228,3 +229,15 @@ def test_sigterm_and_ctrl_c_send_the_stop_and_get_it_acknowledged(sim, device, t
     log = read_log(tmp_path / "s.jsonl")
     assert log.complete and "emergency stop" in log.summary["stop_reason"]
     assert any(e["kind"] == "rig_stimulator_stopped" for e in log.events)
+
+
+def test_the_emulated_devices_are_not_stalled_by_their_hosts_garbage_collector():
+    # the emulators share the test process: its full collections (60-90 ms with the objects a test run piles
+    # up) would hold the emulated stimulator past its 100 ms acknowledgement deadline, as no real device is
+    assert gc.isenabled()
+    with DeviceSim(load_participant("P1"), stimulator="p24"):
+        assert not gc.isenabled()
+        with DeviceSim(load_participant("P1")):  # one inside another leaves it paused for the outer one
+            assert not gc.isenabled()
+        assert not gc.isenabled()
+    assert gc.isenabled()

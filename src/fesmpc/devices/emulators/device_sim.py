@@ -11,6 +11,7 @@ device's current steps, and the angle is quantised by the encoder.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import signal
@@ -88,6 +89,7 @@ class DeviceSim:
         self.encoder = EncoderEmulator(self._angle_now, counts_per_rev=counts_per_rev, rate_hz=encoder_rate_hz)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._gc_was_enabled = False  # the collector's state before start (restored by stop)
         #: Simulation steps the leg thread ran late (more than one period behind) [-].
         self.late_steps = 0
 
@@ -120,20 +122,35 @@ class DeviceSim:
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> DeviceSim:
-        """Start the emulators and the leg."""
-        self.stim.start()
-        self.encoder.start()
-        self._thread = threading.Thread(target=self._run, name="fesmpc-device-sim-leg", daemon=True)
-        self._thread.start()
+        """Start the emulators and the leg, with the hosting process's cyclic garbage collector paused until
+        :meth:`stop` (a collection holds every thread of the process: in a test process of some 200,000
+        objects a full one takes 60-90 ms, measured, which would stall the emulated devices past their 100 ms
+        acknowledgement deadlines; a real device has a processor of its own). Reference counting still frees
+        what the emulators allocate."""
+        self._gc_was_enabled = gc.isenabled()
+        gc.collect()  # now, before anything is timed, and not in the middle of a session
+        gc.disable()
+        try:
+            self.stim.start()
+            self.encoder.start()
+            self._thread = threading.Thread(target=self._run, name="fesmpc-device-sim-leg", daemon=True)
+            self._thread.start()
+        except BaseException:
+            self.stop()
+            raise
         return self
 
     def stop(self) -> None:
         """Stop the leg and the emulators (their ptys close)."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-        self.encoder.stop()
-        self.stim.stop()
+        try:
+            if self._thread is not None:
+                self._thread.join(2.0)
+            self.encoder.stop()
+            self.stim.stop()
+        finally:
+            if self._gc_was_enabled:  # as it was before start (a DeviceSim inside another leaves it paused)
+                gc.enable()
 
     def __enter__(self) -> DeviceSim:
         return self.start()
