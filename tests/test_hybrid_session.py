@@ -176,3 +176,12 @@ def test_a_one_input_session_keeps_its_log_and_csv_columns(tmp_path):
     assert np.all(np.isnan(back.motor_Nm)) and np.array_equal(back.u, rec.series.u)
     rec.series.write_csv(tmp_path / "one.csv")
     assert "motor" not in (tmp_path / "one.csv").read_text().splitlines()[0]
+
+
+@pytest.mark.parametrize("u", [np.float32(0.25), np.float64(0.25), np.array(0.25)])
+def test_a_numpy_number_is_a_stimulation_command_as_it_was_before_the_motor(u):
+    ref, n = _reference(KneeModel(P1.params), 0.5, start=0.0)
+    rec = run_session(SimulatedRig(make_plant(P1, "exact")), StateEstimator(P1.params.Ta, DT), _Constant(u), ref, n,
+                      P1.stimulation)  # fmt: skip
+    assert rec.completed and not any(e.kind == "controller_failure" for e in rec.events)
+    assert rec.series.u[-1] == pytest.approx(0.25) and np.all(np.isnan(rec.series.motor_Nm))

@@ -73,9 +73,10 @@ class Command:
 
 
 def _split(out: Any, motor: bool) -> tuple[float, float] | None:
-    """A controller's output as ``(stimulation, motor torque)``: a number is the stimulation alone (the motor,
-    if any, at 0 N m); on a rig with a motor, an array of the two; None for anything else."""
-    if isinstance(out, (int, float)) or (isinstance(out, np.ndarray) and out.shape == ()):
+    """A controller's output as ``(stimulation, motor torque)``: a number (Python's or numpy's, as before the
+    motor existed) is the stimulation alone (the motor, if any, at 0 N m); on a rig with a motor, an array of
+    the two; None for anything else."""
+    if isinstance(out, (int, float, np.integer, np.floating)) or (isinstance(out, np.ndarray) and out.shape == ()):
         return float(out), 0.0
     if motor and isinstance(out, np.ndarray) and out.shape == (2,):
         return float(out[0]), float(out[1])
