@@ -5,8 +5,13 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
-__all__ = ["CHROMIUM", "CHROMIUM_ARGS"]
+import pytest
+
+__all__ = ["CHROMIUM", "CHROMIUM_ARGS", "chromium"]
 
 #: The browser's executable, or None where it is not installed (``apt-get install chromium``; .ci/run does).
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else None)
@@ -21,3 +26,19 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
+
+
+@contextmanager
+def chromium() -> Iterator[Any]:
+    """One headless chromium (a Playwright ``Browser``), closed on the way out; the test is skipped where
+    Debian's chromium is not installed."""
+    if CHROMIUM is None:
+        pytest.skip("Debian's chromium is not installed (apt-get install chromium; .ci/run installs it)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from browser import CHROMIUM, CHROMIUM_ARGS
+from browser import chromium
 from fesmpc import cli
 from fesmpc.devices.base import FAULT_KINDS
 
@@ -229,14 +229,8 @@ def site_browser():
         if os.environ.get("FESMPC_REQUIRE_DOCS"):
             pytest.fail(f"the docs site is not built in {SITE} (.ci/run builds it before the tests)")
         pytest.skip("the docs site is not built: python -m sphinx -W --keep-going -b html docs docs/_build/html")
-    if CHROMIUM is None:
-        pytest.skip("Debian's chromium is not installed (apt-get install chromium; .ci/run installs it)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 def _png_pixels(data: bytes) -> np.ndarray:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from browser import CHROMIUM, CHROMIUM_ARGS
+from browser import chromium
 from fesmpc import cli
 from fesmpc.control.pid import PID
 from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
@@ -38,14 +38,8 @@ STATUS = "window.fesmpcMonitor && window.fesmpcMonitor.status === {!r}"
 @pytest.fixture(scope="module")
 def browser():
     """One headless chromium for the module's tests."""
-    if CHROMIUM is None:
-        pytest.skip("Debian's chromium is not installed (apt-get install chromium; .ci/run installs it)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture
