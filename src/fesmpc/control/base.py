@@ -109,5 +109,11 @@ class DisturbanceSource(Protocol):
     def model_disturbance(self) -> tuple[float, float, float]:
         """``(tau_d [N m], mu parameter [-], fitness [-])`` for the controller's model now."""
 
+    @property
+    def motor_held_Nm(self) -> float:
+        """On the hybrid knee, the motor torque held over the last sample [N m] (positive extends; 0 without a
+        motor): an external torque to a controller of the stimulation alone."""
+        ...
+
     def check_references(self, angles: list[float]) -> None:
         """Raise if offset-free tracking is impossible at these reference angles [rad]."""

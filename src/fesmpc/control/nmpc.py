@@ -283,9 +283,11 @@ class NMPC:
     def _observed_targets(self, xdes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Put the observer's estimates into the controller's model and the initial state, and recompute the
         target of each reference angle of ``xdes`` under them."""
-        tau_d, mu, fitness = self.observer.model_disturbance()  # type: ignore[union-attr]
+        obs = self.observer
+        assert obs is not None
+        tau_d, mu, fitness = obs.model_disturbance()
         p = self.solver.p
-        p[_TAU] = tau_d
+        p[_TAU] = tau_d - obs.motor_held_Nm  # on the hybrid knee the motor's torque is external to this model
         p[_MU] = mu  # the 4-state model's dynamics ignore it; its target is the equilibrium at this fitness
         if self.ocp.nx == 4:
             self._x0[3] = fitness

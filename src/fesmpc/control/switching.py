@@ -38,6 +38,7 @@ from ..errors import InputError
 from ..model import KneeModel
 from ..model.actuators import Actuators
 from .base import Controller, InvalidEstimateError, StepInfo
+from .hybrid_nmpc import MotorNMPC
 from .reference import ReferenceTrajectory
 
 __all__ = ["SwitchingLaw", "Switcher", "Handover", "FitnessSource", "SwitchingController", "holding_stimulation"]
@@ -225,6 +226,10 @@ class SwitchingController:
         The muscle's activation time constant ``Ta`` [s] (the participant's).
     law : SwitchingLaw
         When to hand over.
+    motor_predicts_muscle : bool
+        The motor's controller is a :class:`~fesmpc.control.hybrid_nmpc.MotorNMPC`, which predicts the muscle
+        (``switching-nmpc``): it is told the stimulation sent this step, and while the motor takes over its
+        torque is sent whole, not scaled by the motor's share (which would count the muscle's lag twice).
     """
 
     name = "switching"
@@ -237,7 +242,12 @@ class SwitchingController:
         actuators: Actuators,
         muscle_lag_s: float,
         law: SwitchingLaw | None = None,
+        motor_predicts_muscle: bool = False,
     ) -> None:
+        self.motor_predicts_muscle = bool(motor_predicts_muscle)
+        if motor_predicts_muscle and not isinstance(motor, MotorNMPC):
+            raise InputError(f"motor_predicts_muscle needs a MotorNMPC as the motor's controller, got {motor!r}")
+        self._predicting: MotorNMPC | None = motor if isinstance(motor, MotorNMPC) and motor_predicts_muscle else None
         if actuators.names != ("stim", "motor_Nm"):
             raise InputError(f"switching needs the actuators (stim, motor_Nm), got {actuators.names}")
         if not math.isclose(fes.dt, motor.dt):
@@ -283,8 +293,15 @@ class SwitchingController:
         fes_share, motor_share = 1.0 - share, 1.0 - self._muscle_share
         # a controller without a share is not stepped: its integral does not wind on an error it cannot act on
         u = float(self.fes.step(x_est, k)) if fes_share > 0.0 else 0.0
+        if self._predicting is not None and motor_share > 0.0:
+            self._predicting.hold_stimulation(fes_share * u)
         tau = float(self.motor.step(x_est, k)) if motor_share > 0.0 else 0.0
-        cmd = self.actuators.check((fes_share * u, motor_share * tau))
+        # a motor controller that predicts the muscle takes over whole (it knows the muscle lets go); handing
+        # back, its torque fades with the muscle's share as the PID's does
+        predictive = self._predicting is not None
+        motor_gain = 1.0 if predictive and self.switcher.active == "motor" else motor_share
+        fes_gain = 1.0 if predictive and self.switcher.active == "fes" and fes_share > 0.0 else fes_share
+        cmd = self.actuators.check((fes_gain * u, motor_gain * tau))
         self._t = time.perf_counter() - t0
         return cmd
 

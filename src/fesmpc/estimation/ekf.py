@@ -287,6 +287,7 @@ class DisturbanceEKF(EstimatorBase):
         )
         self._hi = np.array([inf, inf, 1.0] + ([1.0] if kind == "fatigue" else []) + [inf])
         self._tau_meas = 0.0
+        self._motor_Nm = 0.0
         self._started = False
         self.innovation = math.nan
         self.reset()
@@ -352,12 +353,14 @@ class DisturbanceEKF(EstimatorBase):
         var += [nz.initial_disturbance**2 if self.disturbance == "torque" else 0.05**2]
         self.P[:] = np.diag(var)
         self._tau_meas = 0.0
+        self._motor_Nm = 0.0
         self._started = False
         self.innovation = math.nan
 
     def _predict(self, u_sent: float, motor_Nm: float = 0.0) -> None:
         if not math.isfinite(motor_Nm):
             raise InvalidMeasurementError(f"the motor torque held must be finite, got {motor_Nm!r}")
+        self._motor_Nm = float(motor_Nm)
         self._set_parameters(self._tau_meas - motor_Nm)  # tau_d flexes; the motor's torque extends
         A1, A2, Phi, T = self._work
         pred = self._k.predict3 if self.kind == "offset" else self._k.predict4
@@ -438,6 +441,11 @@ class DisturbanceEKF(EstimatorBase):
     def fitness(self) -> float:
         """Estimated fitness ``mu`` [-] (NaN for the offset observer)."""
         return float(self.z[3]) if self.kind == "fatigue" else math.nan
+
+    @property
+    def motor_held_Nm(self) -> float:
+        """The motor torque held over the last sample [N m] (positive extends the knee; 0 without a motor)."""
+        return self._motor_Nm
 
     def model_disturbance(self) -> tuple[float, float, float]:
         """What the controller's model needs now: ``(tau_d [N m], mu parameter [-], fitness [-])``: the torque

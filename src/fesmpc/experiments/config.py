@@ -24,9 +24,11 @@ if TYPE_CHECKING:  # the protocols' module (with the model's SciPy) is loaded wh
     from .idprotocols import IdentificationProtocol
     from .protocols import Protocol
 
-__all__ = ["RunConfig", "CONTROLLERS", "PLANTS", "OBSERVERS", "STEP_RULES"]
+__all__ = ["RunConfig", "CONTROLLERS", "MOTOR_CONTROLLERS", "PLANTS", "OBSERVERS", "STEP_RULES"]
 
-CONTROLLERS = ("nmpc", "pid", "lqr", "switching-pid")
+CONTROLLERS = ("nmpc", "pid", "lqr", "switching-pid", "switching-nmpc", "hybrid-nmpc")
+#: The controllers of the hybrid machine (a protocol with the knee motor), each on its own fatigue observer.
+MOTOR_CONTROLLERS = ("switching-pid", "switching-nmpc", "hybrid-nmpc")
 PLANTS = ("exact", "virtual")
 OBSERVERS = ("none", "offset", "fatigue")
 STEP_RULES = ("adaptive", "bb", "newton")
@@ -72,11 +74,11 @@ class RunConfig:
         "simulated leg: the controller's own model with an ideal sensor, or the virtual participant",
         choice(*PLANTS),
     )
-    controller: Literal["nmpc", "pid", "lqr", "switching-pid"] = option(
+    controller: Literal["nmpc", "pid", "lqr", "switching-pid", "switching-nmpc", "hybrid-nmpc"] = option(
         "nmpc",
-        "feedback law (identification tests, id-*, are open loop and ignore it); switching-pid: a protocol with "
-        "the knee motor (hybrid) switches between the muscle and the motor on the fatigue observer's fitness, "
-        "a PID on each",
+        "feedback law (identification tests, id-*, are open loop and ignore it); with the knee motor (protocol "
+        "hybrid): switching-pid and switching-nmpc switch between the muscle and the motor on the fatigue "
+        "observer's fitness, a PID or an NMPC on each; hybrid-nmpc shares the work between them in one NMPC",
         choice(*CONTROLLERS),
     )
     iterations: int = option(5, "NMPC gradient iterations per 10 ms step", integer(1, 1000))
@@ -161,9 +163,16 @@ class RunConfig:
     )
     fatigue_weight: float | None = option(
         None,
-        "with --observer fatigue: weight on the predicted loss of fitness [J per unit of fitness] (default 0: "
-        "track only)",
+        "with --observer fatigue or --controller hybrid-nmpc: weight on the predicted loss of fitness [J per unit "
+        "of fitness] (default 0: track only; hybrid-nmpc 50)",
         optional(number(0.0, must="must be a finite number >= 0")),
+        metavar="W",
+    )
+    motor_weight: float | None = option(
+        None,
+        "with --controller hybrid-nmpc: weight on the motor's torque in units of its bound (default 1; larger: "
+        "the muscle works more)",
+        optional(number(0.0, lo_open=True, must="must be a finite number > 0")),
         metavar="W",
     )
     #: The rig, parsed once from ``rig`` (not an option: None when built, then derived; a copy made by
@@ -181,15 +190,19 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         check_options(self)
-        if self.observer != "none" and self.controller == "switching-pid":
-            raise InputError("`observer`: switching-pid runs on its own fatigue observer; leave out --observer")
+        if self.observer != "none" and self.controller in MOTOR_CONTROLLERS:
+            raise InputError(f"`observer`: {self.controller} runs on its own fatigue observer; leave out --observer")
+        if self.motor_weight is not None and self.controller != "hybrid-nmpc":
+            raise InputError("`motor_weight` weighs the hybrid NMPC's motor torque; it needs --controller hybrid-nmpc")
         if self.observer != "none" and self.controller != "nmpc":
             raise InputError(
                 f"the {self.observer} observer feeds the NMPC; controller {self.controller!r} uses the chapter's "
                 "estimator (drop --observer or use --controller nmpc)"
             )
-        if self.fatigue_weight is not None and self.observer != "fatigue":
-            raise InputError("`fatigue_weight` needs the fatigue observer (--observer fatigue)")
+        if self.fatigue_weight is not None and self.observer != "fatigue" and self.controller != "hybrid-nmpc":
+            raise InputError(
+                "`fatigue_weight` needs the fatigue observer (--observer fatigue) or --controller hybrid-nmpc"
+            )
         if self.rig is not None:
             if self.plant_participant is not None:
                 raise InputError("`plant_participant` sets the simulated leg; a rig has a real one (drop one of them)")

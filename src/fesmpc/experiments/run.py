@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..control.base import Controller
 from ..control.constant import ConstantStimulation
+from ..control.hybrid_nmpc import DEFAULT_HYBRID_FATIGUE_WEIGHT, DEFAULT_MOTOR_WEIGHT, HybridNMPC
 from ..control.lqr import LQR
 from ..control.nmpc import NMPC
 from ..control.pid import PID
@@ -37,7 +38,7 @@ from ..runtime.rig import SimulatedRig
 from ..runtime.rig_choice import OpenRig, open_rig
 from ..runtime.safety import Supervisor, SupervisorConfig
 from ..runtime.taps import Tap
-from .config import CONTROLLERS, PLANTS, RunConfig
+from .config import CONTROLLERS, MOTOR_CONTROLLERS, PLANTS, RunConfig
 from .idprotocols import IdentificationProtocol
 from .operator import Operator
 from .phases import PhasesRecord, SessionPhase, run_phases
@@ -131,9 +132,9 @@ def check_trial(cfg: RunConfig, proto: Protocol, part: Participant) -> None:
             f"protocol {proto.name!r} has isometric tests, which need the in-process simulated leg (locking the "
             "arm); run its regulation part as a protocol of its own on the rig"
         )
-    if cfg.controller == "switching-pid" and not proto.motor:
+    if cfg.controller in MOTOR_CONTROLLERS and not proto.motor:
         raise InputError(
-            f"`controller`: switching-pid hands over to the knee motor, and protocol {proto.name!r} has none "
+            f"`controller`: {cfg.controller} drives the knee motor, and protocol {proto.name!r} has none "
             "(a protocol with `motor = true`, e.g. hybrid)"
         )
     if proto.motor and cfg.on_rig:
@@ -167,18 +168,37 @@ def _controller(
         return ctrl, observer
     if cfg.controller == "pid":
         return PID.for_participant(part, dt=dt), None
-    if cfg.controller == "switching-pid":
-        return _switching(part, model, dt)
+    if cfg.controller in MOTOR_CONTROLLERS:
+        return _hybrid_controller(cfg, part, model, protocol, dt)
     return LQR.for_participant(part, model=model, dt=dt), None
 
 
-def _switching(part: Participant, model: KneeModel, dt: float) -> tuple[SwitchingController, DisturbanceEKF]:
-    """Fatigue-based switching on the hybrid machine: the fatigue observer (the session's estimator, on the knee
-    with the motor attached, the motor's torque a known input) gives the fitness; a PID on each actuator."""
-    observer = DisturbanceEKF.for_participant(part, KneeModel(part.motor.attached(model.params)), dt, "fatigue")
-    fes = PID.for_participant(part, dt=dt, feedforward=holding_stimulation(model, observer, part.stimulation.u_max))
-    motor = PID.for_motor(part.motor, model, dt=dt)
-    return SwitchingController(fes, motor, observer, hybrid(part.motor), part.params.Ta), observer
+def _hybrid_controller(
+    cfg: RunConfig, part: Participant, model: KneeModel, protocol: Protocol, dt: float
+) -> tuple[Controller, DisturbanceEKF]:
+    """A controller of the hybrid machine on the fatigue observer (the session's estimator, on the knee with the
+    motor attached, the motor's torque a known input): fatigue-based switching with a PID or an NMPC on each
+    actuator, or the hybrid NMPC sharing the work."""
+    attached = KneeModel(part.motor.attached(model.params))
+    observer = DisturbanceEKF.for_participant(part, attached, dt, "fatigue")
+    nmpc = {"iterations": cfg.iterations, "step": cfg.step, "terminal_angle": protocol.terminal_angle, "dt": dt}
+    if cfg.controller == "hybrid-nmpc":
+        weights = {
+            "motor_weight": DEFAULT_MOTOR_WEIGHT if cfg.motor_weight is None else cfg.motor_weight,
+            "fatigue_weight": DEFAULT_HYBRID_FATIGUE_WEIGHT if cfg.fatigue_weight is None else cfg.fatigue_weight,
+        }
+        return HybridNMPC.for_participant(part, observer, model=model, **weights, **nmpc), observer  # type: ignore[arg-type]
+    fes: Controller
+    motor: Controller
+    if cfg.controller == "switching-nmpc":
+        fes = NMPC.for_participant(part, model=attached, observer=observer, **nmpc)  # type: ignore[arg-type]
+        motor = HybridNMPC.for_participant(part, observer, model=model, motor_only=True, **nmpc)  # type: ignore[arg-type]
+    else:
+        feedforward = holding_stimulation(model, observer, part.stimulation.u_max)
+        fes = PID.for_participant(part, dt=dt, feedforward=feedforward)
+        motor = PID.for_motor(part.motor, model, dt=dt)
+    predicts = cfg.controller == "switching-nmpc"
+    return SwitchingController(fes, motor, observer, hybrid(part.motor), part.params.Ta, None, predicts), observer
 
 
 def _metadata(
@@ -201,7 +221,20 @@ def _metadata(
     elif isinstance(ctrl, PID):
         settings = asdict(part.pid)
     elif isinstance(ctrl, SwitchingController):
-        settings = {"law": asdict(ctrl.switcher.law), "fes": asdict(part.pid), "motor": asdict(part.motor)}
+        tracking = {"iterations": cfg.iterations, "step": cfg.step} if isinstance(ctrl.fes, NMPC) else asdict(part.pid)
+        settings = {"law": asdict(ctrl.switcher.law), "fes": tracking, "motor": asdict(part.motor)}
+    elif isinstance(ctrl, HybridNMPC):
+        o = ctrl.ocp
+        settings = {
+            "iterations": cfg.iterations,
+            "step": cfg.step,
+            "motor_weight": o.motor_weight,
+            "fatigue_weight": ctrl.fatigue_price,
+            "horizon_fatigue_weight": o.fatigue_weight,
+            "horizon": o.N,
+            "dt_s": o.dt,
+            "motor": asdict(o.motor),
+        }
     else:
         assert isinstance(ctrl, LQR)
         settings = {"gain_angle_deg": None if ctrl.gain_angle is None else math.degrees(ctrl.gain_angle)}
