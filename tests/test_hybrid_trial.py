@@ -86,7 +86,7 @@ def test_fesmpc_run_hybrid_prints_the_hybrid_metrics_and_logs_the_motor(tmp_path
 @pytest.mark.parametrize(
     ("protocol", "options", "message"),
     [
-        ("regulation", {"controller": "switching-pid"}, "switching-pid hands over to the knee motor"),
+        ("regulation", {"controller": "switching-pid"}, "switching-pid drives the knee motor"),
         ("hybrid", {"rig": "udp://127.0.0.1:5005"}, "drives the knee motor, which runs on the in-process"),
         ("hybrid", {"controller": "switching-pid", "observer": "fatigue"}, "runs on its own fatigue observer"),
     ],

@@ -13,6 +13,7 @@ __all__ = ["add_commands"]
 
 def _reproduce(args: argparse.Namespace) -> int:
     from ..workflows.compare import ComparisonConfig
+    from ..workflows.hybrid import HybridConfig
     from ..workflows.reproduce import ReproduceConfig, reproduce
 
     participants = tuple(args.participants.split(","))
@@ -27,12 +28,24 @@ def _reproduce(args: argparse.Namespace) -> int:
             jobs=args.jobs,
             example_participant=participants[min(1, len(participants) - 1)],
         )
+    hybrid = None
+    if args.hybrid:
+        if args.jobs < 1:
+            raise InputError(f"--jobs must be >= 1, got {args.jobs}")
+        hybrid = HybridConfig(
+            participants=participants,
+            iterations=args.iterations,
+            seed=args.seed,
+            jobs=args.jobs,
+            example_participant=participants[0],
+        )
     cfg = ReproduceConfig(
         participants=participants,
         iterations=args.iterations,
         seed=args.seed,
         overwrite=args.overwrite,
         observers=observers,
+        hybrid=hybrid,
     )
     paths = reproduce(args.out, cfg, progress=not args.no_progress)
     print(f"report: {paths['report_md']}\n        {paths['report_html']}")
@@ -101,8 +114,15 @@ def add_commands(sub: Any) -> None:
         "virtual participant over --seeds seeds, with the fatigue trade-off (a section after the "
         "chapter's; several minutes)",
     )
+    p.add_argument(
+        "--hybrid",
+        action="store_true",
+        help="also run the hybrid machine (FES + knee motor) on protocol hybrid: stimulation alone, switching "
+        "with a PID and an NMPC, the hybrid NMPC and its motor-weight trade-off (a section after the chapter's; "
+        "several minutes)",
+    )
     p.add_argument("--seeds", type=int, default=10, help="with --observers: seeds 0..N-1 (default 10)")
-    p.add_argument("--jobs", type=int, default=2, help="with --observers: worker processes (default 2)")
+    p.add_argument("--jobs", type=int, default=2, help="with --observers or --hybrid: worker processes (default 2)")
     p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("study", help="a population study: many virtual participants, local processes or Dask")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,7 +16,7 @@ from tqdm import tqdm
 from ..errors import InputError
 from ..results import TrialResult
 
-__all__ = ["ComparisonConfig", "ComparisonData", "CONTENDERS", "run_comparison"]
+__all__ = ["ComparisonConfig", "ComparisonData", "CONTENDERS", "run_comparison", "pooled"]
 
 #: The controllers compared: (label, controller, observer). The fatigue-aware NMPC runs with weight 0 here
 #: (it tracks, knowing the fitness); its weight is varied in the trade-off.
@@ -173,12 +173,25 @@ def _jobs(cfg: ComparisonConfig) -> list[dict[str, Any]]:
     return jobs
 
 
-def _results(jobs: Sequence[dict[str, Any]], n: int) -> Iterator[tuple[dict[str, Any], TrialResult | None]]:
+def pooled(
+    fn: Callable[[dict[str, Any]], tuple[dict[str, Any], TrialResult | None]], jobs: Sequence[dict[str, Any]], n: int
+) -> Iterator[tuple[dict[str, Any], TrialResult | None]]:
+    """``fn`` of each job, in order: in this process (``n == 1``) or in ``n`` spawned worker processes.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level function (picklable), a job's ``(row, result or None)``.
+    jobs : sequence of dict
+        The jobs.
+    n : int
+        Worker processes.
+    """
     if n == 1:
-        yield from map(_trial, jobs)
+        yield from map(fn, jobs)
         return
     with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as pool:
-        yield from pool.map(_trial, jobs, chunksize=4)
+        yield from pool.map(fn, jobs, chunksize=4)
 
 
 def run_comparison(cfg: ComparisonConfig = ComparisonConfig(), *, progress: bool = True) -> ComparisonData:
@@ -199,7 +212,7 @@ def run_comparison(cfg: ComparisonConfig = ComparisonConfig(), *, progress: bool
     jobs = _jobs(cfg)
     data = ComparisonData(config=cfg)
     for row, res in tqdm(
-        _results(jobs, cfg.jobs), total=len(jobs), desc="observer comparison", unit="trial", disable=not progress
+        pooled(_trial, jobs, cfg.jobs), total=len(jobs), desc="observer comparison", unit="trial", disable=not progress
     ):
         (data.rows if row["kind"] == "contender" else data.tradeoff).append(row)
         if res is not None:

@@ -1,4 +1,5 @@
-"""``fesmpc reproduce``: all four protocols for every participant, exact and virtual, with figures and report."""
+"""``fesmpc reproduce``: all four protocols for every participant, exact and virtual, with figures and report (and,
+asked, the comparison beyond the chapter and the hybrid machine's)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from ..experiments.protocols import load_protocol
 from ..experiments.run import run_protocol
 from ..results import TrialResult, prepare_output_dir
 from .compare import ComparisonConfig
+from .hybrid import HybridConfig
 
 __all__ = ["ReproduceConfig", "reproduce", "jobs"]
 
@@ -41,6 +43,9 @@ class ReproduceConfig:
     observers : ComparisonConfig or None
         Also run the comparison beyond the chapter (chapter NMPC, offset-free and fatigue-aware NMPC, PID;
         :mod:`fesmpc.workflows.compare`) and add its section after the chapter's (None: the chapter only).
+    hybrid : HybridConfig or None
+        Also run the hybrid machine's comparison (stimulation alone, switching, the hybrid NMPC and its
+        motor-weight trade-off; :mod:`fesmpc.workflows.hybrid`) and add its section (None: not).
     """
 
     participants: tuple[str, ...] = ("P1", "P2", "P3")
@@ -50,6 +55,7 @@ class ReproduceConfig:
     seed: int = 0
     overwrite: bool = False
     observers: ComparisonConfig | None = None
+    hybrid: HybridConfig | None = None
 
 
 def jobs(cfg: ReproduceConfig) -> list[dict[str, Any]]:
@@ -128,6 +134,34 @@ def _comparison_section(cfg: ComparisonConfig, out: Path, fig_dir: Path, progres
     return comparison_blocks(data.rows, data.tradeoff, labels, cfg.seeds, figures=figs, out_dir=out)
 
 
+def _hybrid_section(cfg: HybridConfig, out: Path, fig_dir: Path, progress: bool) -> list:
+    """Run the hybrid machine's comparison; its figures go to ``fig_dir``, its rows to ``hybrid/trials.json``;
+    returns the report section."""
+    import json
+
+    from ..analysis.hybridreport import hybrid_blocks, plot_hybrid, plot_hybrid_tradeoff
+    from .hybrid import HYBRID_CONTENDERS, run_hybrid
+
+    data = run_hybrid(cfg, progress=progress)
+    labels = [c[0] for c in HYBRID_CONTENDERS]
+    figs: dict[str, list[Path]] = {}
+    shown = [lab for lab in labels if lab in data.examples]
+    if shown:
+        part = data.examples[shown[0]].metadata["participant"]
+        figs[f"Protocol hybrid, {part}, exact plant: angle, current, motor torque and fitness"] = save_figure(
+            plot_hybrid([data.examples[lab] for lab in shown], shown), fig_dir / "hybrid_trials"
+        )
+    if data.tradeoff:
+        figs["Protocol hybrid: the muscle's fitness at the end against the motor's effort"] = save_figure(
+            plot_hybrid_tradeoff(data.tradeoff), fig_dir / "hybrid_tradeoff"
+        )
+    (out / "hybrid").mkdir(exist_ok=True)
+    (out / "hybrid" / "trials.json").write_text(
+        json.dumps({"rows": data.rows, "tradeoff": data.tradeoff}, indent=1), encoding="utf-8"
+    )
+    return hybrid_blocks(data.rows, data.tradeoff, labels, figures=figs, out_dir=out)
+
+
 def reproduce(
     out_dir: str | Path, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True
 ) -> dict[str, Path]:
@@ -191,6 +225,8 @@ def reproduce(
                         plot_comparison(runs, title=f"{proto}: participant {part}"), fig_dir / f"{proto}_{part}"
                     )
     extra = [] if cfg.observers is None else _comparison_section(cfg.observers, out, fig_dir, progress)
+    if cfg.hybrid is not None:
+        extra += _hybrid_section(cfg.hybrid, out, fig_dir, progress)
     md, html = write_report(out, results, figures=figures, extra=extra)
     elapsed = time.perf_counter() - t0
     (out / "README.txt").write_text(
