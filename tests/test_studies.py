@@ -474,3 +474,46 @@ def test_a_hybrid_metric_is_a_metric_a_study_may_keep_and_an_unknown_one_is_not(
     with pytest.raises(StudyFileError, match="unknown metric 'motor_power'"):
         _study(tmp_path, metrics=["motor_power"])
     assert _study(tmp_path, metrics=["handovers"]).trials()
+
+
+def test_a_study_runs_the_hybrid_nmpc_with_its_motor_weight(tmp_path):
+    st = _study(
+        tmp_path,
+        population=_population(size=1, parameters={"Fmax": {"dist": "normal", "mean": 1161.4, "sd": 50.0}}),
+        protocols=["hybrid"],
+        plant="exact",
+        model="own",
+        controllers=[{"kind": "hybrid-nmpc", "motor_weight": 5.0}, {"kind": "hybrid-nmpc", "iterations": 3}],
+        metrics=["ssrms_max_deg", "motor_rms_Nm", "final_fitness"],
+    )
+    assert [c.label for c in st.controllers] == ["hybrid-nmpc-5-adaptive-m5", "hybrid-nmpc-3-adaptive"]
+    assert st.controllers[0].settings == {
+        "kind": "hybrid-nmpc",
+        "iterations": 5,
+        "step": "adaptive",
+        "motor_weight": 5.0,
+    }
+    run_study(st, tmp_path / "out", workers=1)
+    by = {r["controller"]: r for r in ResultStore(tmp_path / "out").rows()}
+    heavy, default = by["hybrid-nmpc-5-adaptive-m5"], by["hybrid-nmpc-3-adaptive"]
+    assert heavy["ssrms_max_deg"] < 1.0 and default["ssrms_max_deg"] < 1.0
+    # the weight reached the trial: a dearer motor works less and the muscle more
+    assert heavy["motor_rms_Nm"] < default["motor_rms_Nm"] - 5.0 and heavy["final_fitness"] < default["final_fitness"]
+
+
+@pytest.mark.parametrize(
+    ("controller", "expected"),
+    [
+        ({"kind": "nmpc", "motor_weight": 1.0}, r"`controller.0.motor_weight`: is no setting of a 'nmpc' controller"),
+        ({"kind": "hybrid-nmpc", "terminal": "fixed"}, r"`controller.0.terminal`: is no setting of a 'hybrid-nmpc'"),
+        ({"kind": "switching-nmpc", "motor_weight": 1.0}, r"`controller.0.motor_weight`: is no setting of a 'switchi"),
+        ({"kind": "hybrid-nmpc", "motor_weight": 0.0}, r"`controller.0.motor_weight`"),
+        (
+            {"kind": "switching-pid", "iterations": 3},
+            r"`controller.0.iterations`: is an NMPC setting; a 'switching-pid'",
+        ),
+    ],
+)
+def test_a_hybrid_controllers_settings_are_its_own(tmp_path, controller, expected):
+    with pytest.raises(StudyFileError, match=expected):
+        _study(tmp_path, controllers=[controller])

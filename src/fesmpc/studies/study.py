@@ -12,8 +12,9 @@ product, each identified by a stable key.
     metrics = ["ssrms_max_deg", "rms_current_mA"]     # optional; default: all of METRICS
     [[controller]]
     name = "nmpc-5"                  # optional label (default: kind and settings)
-    kind = "nmpc"                    # nmpc | pid | lqr | switching-pid (a protocol with the knee motor)
-    iterations = 5                   # nmpc: iterations, step, terminal, preview, observer, fatigue_weight
+    kind = "nmpc"                    # nmpc | pid | lqr; with the knee motor: switching-pid | switching-nmpc | hybrid-nmpc
+    iterations = 5                   # nmpc: iterations, step, terminal, preview, observer, fatigue_weight;
+                                     # switching-nmpc: iterations, step; hybrid-nmpc: also motor_weight, fatigue_weight
     [tolerances]                     # optional: the report's "fraction within"
     ssrms_max_deg = 2.0
     [output]
@@ -53,6 +54,7 @@ __all__ = [
     "HYBRID_METRICS",
     "EXAMPLE",
     "NMPC_SETTINGS",
+    "KIND_SETTINGS",
 ]
 
 #: Metrics a trial row can keep.
@@ -77,31 +79,45 @@ class StudyFileError(InputError):
 
 #: The NMPC's settings a study's controller may give.
 NMPC_SETTINGS: tuple[str, ...] = ("iterations", "step", "terminal", "preview", "observer", "fatigue_weight")
+#: The settings each kind of controller takes (the others take none).
+KIND_SETTINGS: dict[str, tuple[str, ...]] = {
+    "nmpc": NMPC_SETTINGS,
+    "switching-nmpc": ("iterations", "step"),
+    "hybrid-nmpc": ("iterations", "step", "motor_weight", "fatigue_weight"),
+}
+_ALL_SETTINGS: tuple[str, ...] = NMPC_SETTINGS + ("motor_weight",)
 
 
 class _Controller(StrictModel):
     name: str | None = Field(default=None, min_length=1)
-    kind: Literal["nmpc", "pid", "lqr", "switching-pid"]
+    kind: Literal["nmpc", "pid", "lqr", "switching-pid", "switching-nmpc", "hybrid-nmpc"]
     iterations: int = Field(default=5, ge=1, le=1000)
     step: Literal["adaptive", "bb", "newton"] = "adaptive"
     terminal: Literal["fixed", "per_reference"] = "fixed"
     preview: bool = False
     observer: Literal["none", "offset", "fatigue"] = "none"
     fatigue_weight: float | None = Field(default=None, ge=0, allow_inf_nan=False)
+    motor_weight: float | None = Field(default=None, gt=0, allow_inf_nan=False)
 
     @model_validator(mode="after")
-    def _nmpc_only(self) -> _Controller:
-        extra = sorted(self.model_fields_set & set(NMPC_SETTINGS))
-        if self.kind != "nmpc" and extra:
+    def _settings_of_the_kind(self) -> _Controller:
+        allowed = KIND_SETTINGS.get(self.kind, ())
+        extra = sorted((self.model_fields_set & set(_ALL_SETTINGS)) - set(allowed))
+        if extra and not allowed:
             raise InputError(f"`{extra[0]}` is an NMPC setting; a {self.kind!r} controller has none")
-        if self.fatigue_weight is not None and self.observer != "fatigue":
+        if extra:
+            raise InputError(f"`{extra[0]}` is no setting of a {self.kind!r} controller (it has {', '.join(allowed)})")
+        if self.kind == "nmpc" and self.fatigue_weight is not None and self.observer != "fatigue":
             raise InputError('`fatigue_weight` needs observer = "fatigue"')
         return self
 
     def settings(self) -> dict[str, Any]:
         """The settings a trial runs with (the observer's only where one is set: the keys of studies written
         before observers existed stay the same)."""
-        d = self.model_dump(exclude={"name"})
+        if self.kind != "nmpc":
+            d = {"kind": self.kind} | {k: getattr(self, k) for k in KIND_SETTINGS.get(self.kind, ())}
+            return {k: v for k, v in d.items() if v is not None}
+        d = self.model_dump(exclude={"name", "motor_weight"})
         if d["observer"] == "none":
             del d["observer"]
         if d["fatigue_weight"] is None:
@@ -156,6 +172,12 @@ class _StudyFile(StrictModel):
 def _label(c: _Controller) -> str:
     if c.name:
         return c.name
+    if c.kind in ("switching-nmpc", "hybrid-nmpc"):
+        return (
+            f"{c.kind}-{c.iterations}-{c.step}"
+            + ("" if c.motor_weight is None else f"-m{c.motor_weight:g}")
+            + ("" if c.fatigue_weight is None else f"-w{c.fatigue_weight:g}")
+        )
     if c.kind != "nmpc":
         return c.kind
     return (
@@ -175,7 +197,7 @@ class ControllerSpec:
         Its name in the results.
     settings : dict
         ``kind`` and, for the NMPC, ``iterations``, ``step``, ``terminal``, ``preview`` (and ``observer``,
-        ``fatigue_weight`` where set).
+        ``fatigue_weight`` where set); for the hybrid controllers their settings (:data:`KIND_SETTINGS`).
     """
 
     label: str
@@ -345,7 +367,7 @@ def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | N
                 f"study {source}: field `output.series_participants`: {i} is not a member (0 to {pop.size - 1})"
             )
     controllers = tuple(
-        ControllerSpec(_label(c), c.settings() if c.kind == "nmpc" else {"kind": c.kind}) for c in f.controller
+        ControllerSpec(_label(c), c.settings()) for c in f.controller
     )
     if f.model == "nominal" and pop.base is None:
         raise StudyFileError(

@@ -89,11 +89,11 @@ def run_trial(fields: dict[str, Any]) -> dict[str, Any]:
     try:
         from ..experiments.run import run_protocol
         from .population import build_participant
-        from .study import NMPC_SETTINGS
+        from .study import KIND_SETTINGS
 
         leg = build_participant(fields["base"], fields["values"], fields["member"])
         s = fields["settings"]
-        nmpc = {k: s[k] for k in NMPC_SETTINGS if k in s} if s["kind"] == "nmpc" else {}
+        nmpc = {k: s[k] for k in KIND_SETTINGS.get(s["kind"], ()) if k in s}
         if fields["model"] == "own" or fields["nominal"] is None:
             result = run_protocol(
                 fields["protocol"], leg, plant=fields["plant"], controller=s["kind"], seed=fields["seed"], **nmpc
