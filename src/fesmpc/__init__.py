@@ -31,6 +31,11 @@ _EXPORTS = {
     "GradientProjection": "fesmpc.control.gpm",
     "GPMSolver": "fesmpc.control.gpm",
     "solve_ocp": "fesmpc.control.gpm",
+    "HybridNMPC": "fesmpc.control.hybrid_nmpc",
+    "HybridOCP": "fesmpc.control.hybrid_ocp",
+    "HybridSolver": "fesmpc.control.hybrid_ocp",
+    "SwitchingController": "fesmpc.control.switching",
+    "SwitchingLaw": "fesmpc.control.switching",
     "ReferenceSchedule": "fesmpc.control.reference",
     "ReferenceTrajectory": "fesmpc.control.reference",
     # experiments

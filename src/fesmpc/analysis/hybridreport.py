@@ -25,19 +25,23 @@ __all__ = [
 ]
 
 
-def tradeoff_curve(rows: Sequence[Mapping[str, Any]], participant: str) -> list[tuple[float, float, float]]:
-    """The hybrid NMPC's ``(motor RMS torque [N m], final fitness [-], motor weight)`` of ``participant``,
-    sorted by torque.
+def tradeoff_curve(
+    rows: Sequence[Mapping[str, Any]], participant: str, fitness: str = "final_fitness"
+) -> list[tuple[float, float, float]]:
+    """The hybrid NMPC's ``(motor RMS torque [N m], fitness [-], motor weight)`` of ``participant``, sorted by
+    torque.
 
     Parameters
     ----------
     rows : sequence of dict
-        Trade-off rows (:attr:`HybridData.tradeoff`).
+        Trade-off rows (``fesmpc.workflows.hybrid.HybridData.tradeoff``).
     participant : str
         The participant's name.
+    fitness : {"final_fitness", "mean_fitness", "min_fitness"}
+        Which fitness: at the end, or the mean or the least over the regulation.
     """
     pts = [
-        (float(r["motor_rms_Nm"]), float(r["final_fitness"]), float(r["motor_weight"]))
+        (float(r["motor_rms_Nm"]), float(r[fitness]), float(r["motor_weight"]))
         for r in rows
         if r["participant_name"] == participant and r["controller"] == "hybrid-nmpc" and r["motor_weight"] is not None
     ]
@@ -151,10 +155,13 @@ def hybrid_summary(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Mapping
         if not mine:
             continue
         curve = tradeoff_curve(tradeoff, part)
-        at = {
-            c: (mine[c]["final_fitness"], fitness_on_curve(curve, mine[c]["motor_rms_Nm"]))
-            for c in ("switching-pid", "switching-nmpc")
-            if c in mine
+        switching = [c for c in ("switching-pid", "switching-nmpc") if c in mine]
+        at = {c: (mine[c]["final_fitness"], fitness_on_curve(curve, mine[c]["motor_rms_Nm"])) for c in switching}
+        mean_curve = (
+            tradeoff_curve(tradeoff, part, "mean_fitness") if all("mean_fitness" in r for r in tradeoff) else []
+        )
+        at_mean = {
+            c: (mine[c].get("mean_fitness"), fitness_on_curve(mean_curve, mine[c]["motor_rms_Nm"])) for c in switching
         }
         out[part] = {
             "fes_only_worst_ssrms_deg": mine["nmpc"]["worst_ssrms_deg"] if "nmpc" in mine else math.nan,
@@ -162,6 +169,7 @@ def hybrid_summary(rows: Sequence[Mapping[str, Any]], tradeoff: Sequence[Mapping
             "hybrid_max_dev_deg": mine["hybrid-nmpc"]["max_dev_deg"] if "hybrid-nmpc" in mine else math.nan,
             "handover_dev_deg": {c: mine[c]["max_handover_dev_deg"] for c in at},
             "fitness_switching_vs_curve": at,
+            "mean_fitness_switching_vs_curve": at_mean,
             "curve_ends": (curve[0], curve[-1]) if curve else None,
         }
     return out
@@ -217,7 +225,13 @@ def _findings(s: Mapping[str, Any]) -> list[str]:
         )
         for c, (fit, on_curve) in d["fitness_switching_vs_curve"].items():
             where = "outside the curve's range" if on_curve is None else f"the hybrid NMPC's curve {fmt(on_curve, 3)}"
-            lines.append(f"{part}: at the motor effort of {c}, its final fitness {fmt(fit, 3)}; {where}.")
+            mean, mean_curve = d["mean_fitness_switching_vs_curve"].get(c, (None, None))
+            also = (
+                ""
+                if mean is None or mean_curve is None
+                else (f" (mean fitness over the trial {fmt(mean, 3)}; the curve's {fmt(mean_curve, 3)})")
+            )
+            lines.append(f"{part}: at the motor effort of {c}, its final fitness {fmt(fit, 3)}; {where}{also}.")
         if d["curve_ends"] is not None:
             lo, hi = d["curve_ends"]
             lines.append(

@@ -38,7 +38,7 @@ class HybridNMPC:
     Every step: the fatigue observer's fitness and torque offset go into the model and the initial state; the
     steady-state target of the reference angle is the split of the holding torque between muscle and motor
     that costs least at rest, the fitness lost per second priced at ``fatigue_price``
-    (:func:`fesmpc.control._hybrid_target.static_split`); the OCP
+    (``fesmpc.control._hybrid_target.static_split``); the OCP
     (:class:`~fesmpc.control.hybrid_ocp.HybridOCP`, the fitness a predicted state) is solved with ``method``
     from the shifted warm start, tracking that target.
 
@@ -92,6 +92,8 @@ class HybridNMPC:
 
         self._split = _hybrid_target.static_split
         self._cmd = np.zeros(nu)
+        #: The steady-state target of the last step, ``(stim [-], motor_Nm [N m])`` (NaN before the first).
+        self.target: tuple[float, float] = (math.nan, math.nan)
 
     @classmethod
     def for_participant(
@@ -221,6 +223,7 @@ class HybridNMPC:
         x0[0], x0[1], x0[2], x0[3] = x_est[0], x_est[1], x_est[2], fitness
         theta = float(ref.xdes[k, 0])
         a, tau = self._target(theta, fitness)
+        self.target = (a, tau)
         xdes, udes, scale = self._xdes, self._udes, self.solver.scale
         fresh = theta != self._held
         xdes[:, 0], xdes[:, 1], xdes[:, 2] = theta, 0.0, a
@@ -274,7 +277,20 @@ class HybridNMPC:
 class MotorNMPC(HybridNMPC):
     """The hybrid NMPC with the stimulation held at 0 (its box ``[0, 0]``): the motor's torque [N m] alone
     tracks the angle, the muscle's decaying activation and its fitness in the prediction. The motor's
-    tracking controller of fatigue-based switching (``switching-nmpc``)."""
+    tracking controller of fatigue-based switching (``switching-nmpc``).
+
+    Parameters
+    ----------
+    ocp : HybridOCP
+        The problem, its stimulation's box ``[0, 0]`` (``u_max = 0``) or held at the stimulation sent
+        (:meth:`hold_stimulation`).
+    observer : DisturbanceSource
+        The fatigue observer.
+    method : GradientProjection
+        Solver options.
+    fatigue_price : float
+        As for :class:`HybridNMPC`.
+    """
 
     name = "motor-nmpc"
 

@@ -240,16 +240,16 @@ class HybridSolver:
     ) -> np.ndarray:
         """Fast path: iterate on the normalised inputs ``U_n`` (N, nu) in place from :attr:`x0_buffer`, with the
         normalised input reference ``udes_n`` (N+1, nu); validated contiguous arrays only. Returns the
-        diagnostics (indices ``D_*`` of :mod:`fesmpc.control._gpm_layout`), overwritten by the next call.
+        diagnostics (indices ``D_*`` of ``fesmpc.control._gpm_layout``), overwritten by the next call.
 
         Parameters
         ----------
         xdes : ndarray, shape (N+1, 3)
             State reference per stage [rad, rad/s, -].
         udes_n : ndarray, shape (N+1, nu)
-            Input reference per stage, in units of :attr:`scale`.
+            Input reference per stage, in units of ``scale``.
         U_n : ndarray, shape (N, nu)
-            Warm start, overwritten with the optimised inputs (units of :attr:`scale`).
+            Warm start, overwritten with the optimised inputs (units of ``scale``).
         shift : bool
             First shift the warm start by one stage.
         fresh : bool

@@ -207,8 +207,8 @@ class SwitchingController:
     and the sum stays the torque the leg needs through a hand-over;
     a controller runs while its actuator has a share (its integral does not wind while it cannot act) and is
     reset when it takes over, so that it starts from its feedforward: the motor's PID from the torque that
-    holds the leg (:meth:`~fesmpc.control.pid.PID.for_motor`), the stimulation's PID from the stimulation that
-    holds it at the estimated fitness (:func:`holding_stimulation`); the commands are checked against the
+    holds the leg (``PID.for_motor``), the stimulation's PID from the stimulation that
+    holds it at the estimated fitness (``holding_stimulation``); the commands are checked against the
     actuators' bounds.
 
     Parameters
@@ -275,12 +275,26 @@ class SwitchingController:
         self.motor.warmup()
 
     def set_reference(self, reference: ReferenceTrajectory) -> None:
-        """Give both controllers the reference."""
+        """Give both controllers the reference.
+
+        Parameters
+        ----------
+        reference : ReferenceTrajectory
+            Sampled at the control period.
+        """
         self.fes.set_reference(reference)
         self.motor.set_reference(reference)
 
     def step(self, x_est: np.ndarray, k: int) -> np.ndarray:
-        """The command ``(stim [-], motor_Nm [N m])`` for the estimate ``x_est`` at sample ``k``."""
+        """The command ``(stim [-], motor_Nm [N m])`` for the estimate ``x_est`` at sample ``k``.
+
+        Parameters
+        ----------
+        x_est : ndarray, shape (3,)
+            State estimate ``[theta, omega, a]`` [rad, rad/s, -].
+        k : int
+            Sample index into the reference [-].
+        """
         t0 = time.perf_counter()
         before = len(self.switcher.handovers)
         share = self.switcher.update(self.source.fitness, k)

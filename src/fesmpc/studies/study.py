@@ -12,7 +12,7 @@ product, each identified by a stable key.
     metrics = ["ssrms_max_deg", "rms_current_mA"]     # optional; default: all of METRICS
     [[controller]]
     name = "nmpc-5"                  # optional label (default: kind and settings)
-    kind = "nmpc"                    # nmpc | pid | lqr; with the knee motor: switching-pid | switching-nmpc | hybrid-nmpc
+    kind = "nmpc"                    # nmpc | pid | lqr; knee motor: switching-pid | switching-nmpc | hybrid-nmpc
     iterations = 5                   # nmpc: iterations, step, terminal, preview, observer, fatigue_weight;
                                      # switching-nmpc: iterations, step; hybrid-nmpc: also motor_weight, fatigue_weight
     [tolerances]                     # optional: the report's "fraction within"
@@ -366,9 +366,7 @@ def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | N
             raise StudyFileError(
                 f"study {source}: field `output.series_participants`: {i} is not a member (0 to {pop.size - 1})"
             )
-    controllers = tuple(
-        ControllerSpec(_label(c), c.settings()) for c in f.controller
-    )
+    controllers = tuple(ControllerSpec(_label(c), c.settings()) for c in f.controller)
     if f.model == "nominal" and pop.base is None:
         raise StudyFileError(
             f"study {source}: field `model`: a degenerate population (participants = [...]) has "

@@ -83,7 +83,8 @@ class HybridData:
     ----------
     rows : list of dict
         One per (participant, plant, controller): ``label``, ``controller``, ``participant``, ``plant``,
-        ``worst_ssrms_deg``, ``max_dev_deg`` (the largest error in the steady windows), the hybrid metrics.
+        ``worst_ssrms_deg``, ``max_dev_deg`` (the largest error in the steady windows), the hybrid metrics,
+        ``mean_fitness`` and ``min_fitness`` (the leg's fitness over the regulation).
     tradeoff : list of dict
         The hybrid NMPC per motor weight (exact plant), and the switching controllers, as rows.
     examples : dict
@@ -136,6 +137,8 @@ def _trial(job: Mapping[str, Any]) -> tuple[dict[str, Any], TrialResult | None]:
     row["participant_name"] = res.metadata["participant"]
     row["worst_ssrms_deg"] = float(np.nanmax(m.ssrms_deg))
     row["max_dev_deg"] = max_steady_deviation_deg(res)
+    mu = res.series.mu_true[res.series.t >= res.metadata["windows"]["transient"][0][0]]
+    row["mean_fitness"], row["min_fitness"] = float(np.mean(mu)), float(np.min(mu))  # over the regulation
     for f in _HYBRID_FIELDS + _MORE_FIELDS:
         v = getattr(m, f)
         row[f] = None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v
