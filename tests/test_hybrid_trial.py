@@ -87,10 +87,19 @@ def test_fesmpc_run_hybrid_prints_the_hybrid_metrics_and_logs_the_motor(tmp_path
     ("protocol", "options", "message"),
     [
         ("regulation", {"controller": "switching-pid"}, "switching-pid drives the knee motor"),
-        ("hybrid", {"rig": "udp://127.0.0.1:5005"}, "drives the knee motor, which runs on the in-process"),
         ("hybrid", {"controller": "switching-pid", "observer": "fatigue"}, "runs on its own fatigue observer"),
     ],
 )
 def test_what_the_hybrid_machine_cannot_run_is_refused_before_anything_opens(protocol, options, message):
     with pytest.raises(InputError, match=message):
         fesmpc.run_protocol(protocol, "P1", **options)
+
+
+def test_a_hybrid_protocol_on_a_rig_file_is_refused_before_anything_opens(tmp_path):
+    rig = tmp_path / "rig.toml"  # a stimulator and an encoder: no knee motor (the ports are never opened)
+    rig.write_text(
+        '[stimulator]\ndevice = "rehastim2"\nport = "/dev/ttyUSB0"\nchannel = 1\npulse_width_us = 300\n'
+        'frequency_hz = 33\n[angle]\ndevice = "serial-encoder"\nport = "/dev/ttyACM0"\ncounts_per_rev = 4000\n'
+    )
+    with pytest.raises(InputError, match=r"drives the knee motor, .* a rig file has no motor"):
+        fesmpc.run_protocol("hybrid", "P1", controller="switching-pid", rig=str(rig))

@@ -518,6 +518,7 @@ def test_fesmpc_run_with_monitor_offers_the_result_folder_and_lingers(page, tmp_
         assert "live monitor at http://127.0.0.1:" in line, line
         page.goto(line.split(" at ", 1)[1].split()[0])
         _wait(page, "ENDED", 30)
+        assert page.locator("#plot-motor").is_hidden()  # no knee motor on this machine: no motor panel
         page.locator("#download-box").wait_for(state="visible", timeout=10_000)  # after the folder was written
         assert "Session ended: completed" in page.inner_text("#banner")
         with page.expect_download() as dl:
@@ -535,5 +536,45 @@ def test_fesmpc_run_with_monitor_offers_the_result_folder_and_lingers(page, tmp_
         out, _ = proc.communicate(timeout=10)
         assert proc.returncode == 0 and "ssrms_deg" in json.loads(out)
         _wait(page, "DISCONNECTED", 2)
+    finally:
+        proc.kill()
+
+
+def _values(page) -> dict[str, str]:
+    """The page's table of current values, label -> text."""
+    return dict(
+        page.evaluate(
+            "Array.from(document.querySelectorAll('#values tr'))"
+            ".map(r => [r.cells[0].textContent, r.cells[1].textContent])"
+        )
+    )
+
+
+def test_a_session_with_the_knee_motor_plots_its_torque_and_names_the_active_actuator(page, tmp_path):
+    proto = tmp_path / "short-hybrid.toml"
+    proto.write_text(
+        'name = "short-hybrid"\nduration_s = 6.0\nreference = [[1.0, 40.0]]\nload_lb = 15.0\nfatigue = true\n'
+        "motor = true\n[windows]\ntransient = [[1.0, 3.0]]\nsteady = [[3.0, 6.0]]\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fesmpc.cli", "run", str(proto), "--controller", "hybrid-nmpc", "--realtime",
+         "--monitor", "127.0.0.1:0", "--monitor-linger", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        line = proc.stderr.readline()
+        assert "live monitor at http://127.0.0.1:" in line, line
+        page.goto(line.split(" at ", 1)[1].split()[0])
+        page.locator("#plot-motor canvas").first.wait_for(state="visible", timeout=20_000)
+        # the hybrid NMPC shares the load: both actuators act, the motor with several N m once its slew allows
+        page.wait_for_function(
+            "() => { const v = Object.fromEntries(Array.from(document.querySelectorAll('#values tr'))"
+            ".map(r => [r.cells[0].textContent, r.cells[1].textContent]));"
+            " return v['active actuator'] === 'stimulation + motor' && +v['motor torque applied [N m]'] > 5; }",
+            timeout=20_000,
+        )
+        values = _values(page)
+        assert "motor_Nm" not in values  # not listed twice, raw
+        proc.communicate(timeout=30)
     finally:
         proc.kill()

@@ -140,7 +140,7 @@ class FaultProxy:
                 if kind == "garble":
                     data = data[:30]
                 if kind == "version":
-                    data = data[:4] + bytes([2]) + data[5:]
+                    data = data[:4] + bytes([3]) + data[5:]  # a version neither side speaks
                 self.last_sensor = data
             self.sock.sendto(data, self.client)
 
@@ -290,7 +290,7 @@ def test_malformed_datagrams_are_events_not_crashes(rigsim):
     assert rec.completed, rec.stop_reason
     malformed = [e for e in rec.events if e.kind == "rig_malformed"]
     assert len(malformed) == 2, [e.kind for e in rec.events]
-    assert "unsupported version 2" in malformed[1].detail
+    assert "unsupported version 3" in malformed[1].detail
     # the two samples never arrived: stimulation was off for them, then control resumed, off again only where
     # this shared machine itself stalled a sample past the read timeout (a stale reading: off, then 5 good
     # readings before stimulating again)

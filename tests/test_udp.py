@@ -28,6 +28,8 @@ from fesmpc.runtime.wire import (
     HEADER,
     MAGIC,
     SIZES,
+    SIZES_BY_VERSION,
+    VERSION,
     Command,
     CommandFlag,
     Error,
@@ -153,33 +155,40 @@ MESSAGES = [
     Command(41, 0.0, int(CommandFlag.STOP | CommandFlag.RELEASE), seq=8, stamp_ns=100),
     Heartbeat(seq=9, stamp_ns=5),
     Error(int(ErrorCode.BAD_COMMAND), "u=1.5 outside [0, u_max=1]", seq=3, stamp_ns=4),
+    # version 2's motor fields
+    HelloAck(0.01, 0.85, 0.1, "P1", seq=2, stamp_ns=1, tau_max_Nm=40.0),
+    Sensor(42, 0.42, 1.5, -3.25, 41, 1, seq=3, stamp_ns=2, motor_Nm=-12.5),
+    Command(41, 0.3, 0, seq=7, stamp_ns=99, motor_Nm=26.25),
+    # version 1, as a version-1 peer sends it
+    Hello(0.01, 0.1, seq=1, stamp_ns=123, version=1),
+    HelloAck(0.01, 0.85, 0.1, "P1", seq=2, stamp_ns=2, version=1),
+    Sensor(42, 0.42, 1.5, -3.25, 41, 1, seq=3, stamp_ns=2, version=1),
+    Command(41, 0.3, 0, seq=7, stamp_ns=99, version=1),
+    Error(int(ErrorCode.UNSUPPORTED_VERSION), "unsupported version 2", seq=3, stamp_ns=4, version=1),
 ]
 
 
 @pytest.mark.parametrize("msg", MESSAGES, ids=lambda m: type(m).__name__)
 def test_encode_decode_round_trip(msg):
     data = encode(msg)
-    assert len(data) == SIZES[MsgType(data[5])]
-    assert data[:4] == b"FESM" and data[4] == 1 and data[6:8] == b"\0\0"
+    assert len(data) == SIZES_BY_VERSION[msg.version][MsgType(data[5])]
+    assert data[:4] == b"FESM" and data[4] == msg.version and data[6:8] == b"\0\0"
     assert decode(data) == msg
 
 
 def test_sizes_and_helpers():
-    assert {t.name: n for t, n in SIZES.items()} == {
-        "HELLO": 36,
-        "HELLO_ACK": 76,
-        "SENSOR": 56,
-        "COMMAND": 36,
-        "HEARTBEAT": 20,
-        "ERROR": 86,
-    }
+    v1 = {"HELLO": 36, "HELLO_ACK": 76, "SENSOR": 56, "COMMAND": 36, "HEARTBEAT": 20, "ERROR": 86}
+    assert {t.name: n for t, n in SIZES_BY_VERSION[1].items()} == v1
+    # version 2: a float64 more in HELLO_ACK (tau_max_Nm), SENSOR and COMMAND (motor_Nm)
+    assert {t.name: n for t, n in SIZES.items()} == v1 | {"HELLO_ACK": 84, "SENSOR": 64, "COMMAND": 44}
+    assert VERSION == 2 and SIZES is SIZES_BY_VERSION[2]
     assert decode(encode_hello(5, 0.01, 0.1, stamp_ns=1)) == Hello(0.01, 0.1, 5, 1)
     assert decode(encode_hello_ack(5, 0.01, 1.0, 0.1, "P2", stamp_ns=1)) == HelloAck(0.01, 1.0, 0.1, "P2", 5, 1)
     assert decode(encode_sensor(5, 1, 0.01, 1.0, 2.0, 4, 3, stamp_ns=1)) == Sensor(1, 0.01, 1.0, 2.0, 4, 3, 5, 1)
     assert decode(encode_command(5, 1, 0.5, stamp_ns=1)) == Command(1, 0.5, 0, 5, 1)
     assert decode(encode_error(5, 2, "busy", stamp_ns=1)) == Error(2, "busy", 5, 1)
-    # the documented example
-    assert encode_sensor(7, 42, 0.42, 1.5, 0.0, 41, 1, stamp_ns=10**9).hex() == (
+    # the documented examples: version 1, and version 2 with the motor's torque
+    assert encode_sensor(7, 42, 0.42, 1.5, 0.0, 41, 1, stamp_ns=10**9, version=1).hex() == (
         "4645534d0103000007000000"
         "00ca9a3b00000000"
         "2a000000"
@@ -189,6 +198,18 @@ def test_sizes_and_helpers():
         "29000000"
         "01000000"
     )
+    assert encode_sensor(7, 42, 0.42, 1.5, 0.0, 41, 1, stamp_ns=10**9, motor_Nm=-12.5).hex() == (
+        "4645534d0203000007000000"
+        "00ca9a3b00000000"
+        "2a000000"
+        "e17a14ae47e1da3f"
+        "000000000000f83f"
+        "0000000000000000"
+        "29000000"
+        "01000000"
+        "00000000000029c0"
+    )
+    assert decode(encode_command(5, 1, 0.5, stamp_ns=1, motor_Nm=3.0)).motor_Nm == 3.0
     s = decode(encode_sensor(1, 1, 0, 0, 0, 0, int(SensorFlag.WATCHDOG | SensorFlag.REJECTED)))
     assert s.watchdog_tripped and s.rejected and not s.stimulating and not s.arm_locked
 
@@ -208,6 +229,11 @@ def test_encode_rejects_fields_that_do_not_fit():
         encode(Sensor(0, 0, 0, 0, 0, 0, seq=2**32))
     with pytest.raises(TypeError):
         encode("hello")  # type: ignore[arg-type]
+    # version 1 has no motor: a torque is refused, never dropped
+    with pytest.raises(ValueError, match=r"COMMAND in version 1, which carries no motor: `motor_Nm` = 5.0"):
+        encode(Command(1, 0.0, seq=1, motor_Nm=5.0, version=1))
+    with pytest.raises(ValueError, match=r"version 3 is not one of \(1, 2\)"):
+        encode(Heartbeat(seq=1, version=3))
 
 
 def _wrong_sizes():
@@ -216,7 +242,8 @@ def _wrong_sizes():
             next(
                 m
                 for m in MESSAGES
-                if isinstance(
+                if m.version == VERSION
+                and isinstance(
                     m,
                     {
                         MsgType.HELLO: Hello,
@@ -229,9 +256,10 @@ def _wrong_sizes():
                 )
             )
         )
-        yield pytest.param(good + b"\0", f"{t.name} datagram must be {n} bytes, got {n + 1}", "size", id=f"{t.name}+1")
+        text = f"{t.name} datagram of version {VERSION} must be {n} bytes"
+        yield pytest.param(good + b"\0", f"{text}, got {n + 1}", "size", id=f"{t.name}+1")
         if n > HEADER.size:
-            yield pytest.param(good[:-1], f"{t.name} datagram must be {n} bytes, got {n - 1}", "size", id=f"{t.name}-1")
+            yield pytest.param(good[:-1], f"{text}, got {n - 1}", "size", id=f"{t.name}-1")
 
 
 @pytest.mark.parametrize(
@@ -241,7 +269,10 @@ def _wrong_sizes():
         pytest.param(b"FESM\x01\x03", "too short for the header: 6 bytes", "short", id="short"),
         pytest.param(raw_header(magic=b"FESX") + bytes(36), "bad magic b'FESX'", "magic", id="magic"),
         pytest.param(
-            raw_header(version=2) + bytes(36), "unsupported version 2 (this side speaks 1)", "version", id="version"
+            raw_header(version=3) + bytes(36), "unsupported version 3 (this side speaks 1, 2)", "version", id="version"
+        ),
+        pytest.param(  # a version-1 SENSOR's size is not version 2's
+            raw_header(version=2) + bytes(36), "SENSOR datagram of version 2 must be 64 bytes, got 56", "size", id="v2"
         ),
         pytest.param(
             raw_header(version=0, t=MsgType.HELLO) + bytes(16), "unsupported version 0", "version", id="version0"
@@ -594,7 +625,7 @@ def test_rig_sim_ignores_malformed_datagrams_and_refuses_other_versions():
                 raw_header(t=17) + bytes(16),
                 encode_command(1, 0, 0.5) + b"\0",
                 encode_hello(1, 0.01, 0.1)[:-1],
-                raw_header(version=2, t=MsgType.COMMAND) + bytes(16),
+                raw_header(version=3, t=MsgType.COMMAND) + bytes(16),
                 encode_sensor(1, 0, 0, 0, 0, 0, 0),
             ]  # valid, but not for a rig (counted apart)
             for k in range(30):
@@ -603,9 +634,9 @@ def test_rig_sim_ignores_malformed_datagrams_and_refuses_other_versions():
                 if k < len(junk):
                     raw.sendto(junk[k], sim.addr)
             # wrong version: ERROR, no session; v1 HELLO from a second controller: BUSY; a command: NO_SESSION
-            raw.sendto(raw_header(version=2, t=MsgType.HELLO) + bytes(16), sim.addr)
+            raw.sendto(raw_header(version=3, t=MsgType.HELLO) + bytes(16), sim.addr)
             err, _ = recv_message(raw, Error)
-            assert err.code == ErrorCode.UNSUPPORTED_VERSION and "unsupported version 2" in err.message
+            assert err.code == ErrorCode.UNSUPPORTED_VERSION and "unsupported version 3" in err.message
             raw.sendto(encode_hello(1, 0.01, 0.1), sim.addr)
             err, _ = recv_message(raw, Error)
             assert err.code == ErrorCode.BUSY

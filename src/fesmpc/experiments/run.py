@@ -35,7 +35,7 @@ from ..runtime.log import COLUMNS, STIMULATION_COLUMNS, SessionLog
 from ..runtime.loop import SessionOptions
 from ..runtime.motor_guard import MotorGuard, MotorLimits
 from ..runtime.rig import SimulatedRig
-from ..runtime.rig_choice import OpenRig, open_rig
+from ..runtime.rig_choice import OpenRig, UdpRigChoice, open_rig
 from ..runtime.safety import Supervisor, SupervisorConfig
 from ..runtime.taps import Tap
 from .config import CONTROLLERS, MOTOR_CONTROLLERS, PLANTS, RunConfig
@@ -137,10 +137,10 @@ def check_trial(cfg: RunConfig, proto: Protocol, part: Participant) -> None:
             f"`controller`: {cfg.controller} drives the knee motor, and protocol {proto.name!r} has none "
             "(a protocol with `motor = true`, e.g. hybrid)"
         )
-    if proto.motor and cfg.on_rig:
+    if proto.motor and cfg.on_rig and not isinstance(cfg.rig_choice, UdpRigChoice):
         raise InputError(
-            f"protocol {proto.name!r} drives the knee motor, which runs on the in-process simulated leg only yet "
-            "(the UDP rig protocol and the rig files have no motor)"
+            f"protocol {proto.name!r} drives the knee motor, which runs on the simulated leg, in process or behind "
+            "rig-sim --motor (udp://...), only yet: a rig file has no motor"
         )
     proto.check_for(part)
 
@@ -263,6 +263,7 @@ def _metadata(
             "current": list(protocol.current_window),
         },
         "load_kg": protocol.load_kg,
+        **({"actuators": ["stim", "motor_Nm"]} if protocol.motor else {}),
     }
 
 
@@ -315,6 +316,7 @@ def _run_trial(cfg: RunConfig, part: Participant, proto: Protocol, monitor: Moni
         realtime=cfg.realtime,
         realtime_priority=cfg.realtime_priority,
         spin_ms=cfg.rig_spin_ms,
+        motor=proto.motor,
     ) as opened:
         trial = _Trial(cfg, part, proto, model, dt, opened, _metadata(cfg, part, proto, ctrl, observer))
         grant = trial.realtime_grant()

@@ -74,6 +74,8 @@ def _page_meta(metadata: Mapping[str, Any]) -> dict[str, str]:
             v = v.get("name", v.get("kind"))
         if v is not None:
             out[key] = str(v)[:80]
+    if metadata.get("actuators"):  # the machine's inputs: the page shows the knee motor's panel where it has one
+        out["actuators"] = ", ".join(map(str, metadata["actuators"]))[:80]
     return out
 
 

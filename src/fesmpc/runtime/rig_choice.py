@@ -149,6 +149,7 @@ def open_rig(
     realtime: bool = False,
     realtime_priority: bool = False,
     spin_ms: float = 0.8,
+    motor: bool = False,
 ) -> Iterator[OpenRig]:
     """Open the rig of ``choice`` for ``participant``; it is closed (stimulation off) on every way out.
 
@@ -169,6 +170,9 @@ def open_rig(
         Run a hardware rig's I/O thread under ``SCHED_FIFO`` (also when its rig file's ``[realtime]`` asks).
     spin_ms : float
         A network rig's read polls instead of sleeping for up to this long after each sample is due [ms].
+    motor : bool
+        The session drives the knee motor: a network rig must have one (protocol version 2); a hardware rig
+        has none yet (refused).
     """
     if isinstance(choice, SimulatedLegChoice):
         sim = simulated()
@@ -178,7 +182,7 @@ def open_rig(
         from .udp import UdpRig
 
         # the rig paces the loop: read waits for its next sample
-        udp = UdpRig(choice.url, dt=dt, read_timeout_s=1.5 * dt, spin_s=spin_ms * 1e-3)
+        udp = UdpRig(choice.url, dt=dt, read_timeout_s=1.5 * dt, spin_s=spin_ms * 1e-3, motor=motor)
         try:
             if udp.participant_name and udp.participant_name != participant.name:
                 raise InputError(

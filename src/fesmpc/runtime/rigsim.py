@@ -33,6 +33,8 @@ from .clock import sleep_until_ns
 from .rigsim_cli import rig_sim_main
 from .wire import (
     _U32,
+    VERSION,
+    VERSIONS,
     Command,
     ErrorCode,
     Heartbeat,
@@ -51,7 +53,8 @@ from .wire import (
 
 if TYPE_CHECKING:
     from ..model import Participant
-    from ..plant import Disturbance
+    from ..plant import Disturbance, SimulatedLeg
+    from ..plant.hybrid import HybridLeg
 
 __all__ = ["RigSimServer", "rig_sim_main"]
 
@@ -165,8 +168,15 @@ class RigSimServer:
     log : callable, optional
         Receives one line per incident (session start/end, watchdog, rejections) [text]; silent if omitted.
     trace : str, optional
-        CSV file receiving, at every tick, ``tick,monotonic_s,u_applied,watchdog`` (what the stimulator did)
-        [file path].
+        CSV file receiving, at every tick, ``tick,monotonic_s,u_applied,watchdog`` (what the stimulator did;
+        with the motor a fifth column, ``motor_Nm_applied``) [file path].
+    motor : bool
+        The leg has the participant's knee motor (:func:`~fesmpc.plant.hybrid.make_hybrid_plant`): a
+        version-2 session may command its torque within ``[-tau_max, tau_max]``; every stop path, the watchdog
+        and a rejected command turn it off with the stimulation [flag].
+    versions : tuple of int
+        Protocol versions this rig speaks (default all, :data:`~fesmpc.runtime.wire.VERSIONS`); ``(1,)``
+        behaves as a version-1 rig, which refuses a version-2 HELLO.
     """
 
     def __init__(
@@ -187,27 +197,29 @@ class RigSimServer:
         spin_s: float = 0.0008,
         log: Callable[[str], None] | None = None,
         trace: str | None = None,
+        motor: bool = False,
+        versions: tuple[int, ...] = VERSIONS,
     ) -> None:
         from ..model import load_participant
         from ..plant import make_plant
+        from ..plant.hybrid import make_hybrid_plant
 
         _check_timing(dt, watchdog_s, session_timeout_s, spin_s)
+        if not versions or any(v not in VERSIONS for v in versions) or (motor and 2 not in versions):
+            raise InputError(f"`versions` must be some of {VERSIONS} (2 for a motor), got {versions!r}")
+        self.versions = tuple(versions)
         self.participant = load_participant(participant) if isinstance(participant, str) else participant
+        #: The knee motor's torque bound [N m] (0: no motor).
+        self.tau_max = float(self.participant.motor.tau_max_Nm) if motor else 0.0
         self.u_max = float(min(1.0, self.participant.stimulation.u_max))
         self.dt = float(dt)
         self.watchdog_s = float(watchdog_s)
         self.session_timeout_s = float(session_timeout_s)
         self.spin_s = float(spin_s)
-        self.leg = make_plant(
-            self.participant,
-            plant_kind,
-            dt=self.dt,
-            seed=seed,
-            m_load=m_load,
-            fatigue=fatigue,
-            disturbances=disturbances,
-            locked_angle=locked_angle,
-        )
+        kw: dict[str, Any] = {"dt": self.dt, "seed": seed, "m_load": m_load, "fatigue": fatigue}
+        kw |= {"disturbances": disturbances, "locked_angle": locked_angle}
+        self._hybrid_leg: HybridLeg | None = make_hybrid_plant(self.participant, plant_kind, **kw) if motor else None
+        self.leg: SimulatedLeg = self._hybrid_leg or make_plant(self.participant, plant_kind, **kw)
         self.leg.write(0.0)  # load / compile the kernels now, not at the first tick
         self.leg.reset()
         self._log = log
@@ -231,6 +243,8 @@ class RigSimServer:
         self._last_cmd_rx_ns = 0
         self._last_cmd_seq: int | None = None
         self._u = 0.0
+        self._tau = 0.0  # the knee motor's torque held [N m]
+        self._version = VERSION  # the session's protocol version: its HELLO's
         self._u_seq = 0
         self._wd = False
         self._rejected = False
@@ -361,9 +375,12 @@ class RigSimServer:
         except OSError:
             self._c["send_errors"] += 1
 
-    def _error(self, addr: Any, code: ErrorCode, message: str) -> None:
+    def _error(self, addr: Any, code: ErrorCode, message: str, version: int | None = None) -> None:
+        """ERROR to ``addr`` in ``version`` (default: the session's to the peer, the oldest to anyone else,
+        whose version is unknown: every version decodes version 1)."""
         self._c["errors_sent"] += 1
-        self._send(encode_error(self._tx.next(), code, message), addr)
+        v = version if version is not None else (self._version if addr == self._peer else min(self.versions))
+        self._send(encode_error(self._tx.next(), code, message, version=v), addr)
 
     def _drain(self, limit: int = 256) -> None:
         stamps = self._rx_stamps
@@ -400,13 +417,19 @@ class RigSimServer:
                 if self._c["malformed"] <= 5 or self._c["malformed"] % 1000 == 0:
                     self._say(f"ignored malformed datagram #{self._c['malformed']} from {_format_addr(addr)}: {err}")
             return
+        if isinstance(msg, Hello) and msg.version not in self.versions:
+            self._c["version_refused"] += 1
+            self._say(f"refused HELLO from {_format_addr(addr)}: version {msg.version}")
+            text = f"unsupported version {msg.version} (this side speaks {', '.join(map(str, self.versions))})"
+            self._error(addr, ErrorCode.UNSUPPORTED_VERSION, text, min(self.versions))
+            return
         if isinstance(msg, Hello):
             self._hello(msg, addr, now)
         elif isinstance(msg, Command):
             self._command(msg, addr, now)
         elif isinstance(msg, Heartbeat):
             if addr != self._peer:
-                self._error(addr, ErrorCode.NO_SESSION, "no session: send HELLO first")
+                self._error(addr, ErrorCode.NO_SESSION, "no session: send HELLO first", msg.version)
             else:
                 self._c["heartbeats"] += 1
                 self._last_rx_ns = now
@@ -416,27 +439,34 @@ class RigSimServer:
     def _hello(self, msg: Hello, addr: Any, now: int) -> None:
         if self._peer is not None and addr != self._peer:
             self._c["busy"] += 1
-            self._error(addr, ErrorCode.BUSY, f"busy: session with {_format_addr(self._peer)}")
+            self._error(addr, ErrorCode.BUSY, f"busy: session with {_format_addr(self._peer)}", msg.version)
             return
         if not (math.isfinite(msg.dt_s) and math.isfinite(msg.watchdog_s)) or msg.dt_s < 0 or msg.watchdog_s < 0:
-            self._error(addr, ErrorCode.BAD_HELLO, "dt_s and watchdog_s must be finite and >= 0")
+            self._error(addr, ErrorCode.BAD_HELLO, "dt_s and watchdog_s must be finite and >= 0", msg.version)
             return
         if msg.dt_s != 0 and abs(msg.dt_s - self.dt) > 1e-9 * self.dt:
-            self._error(addr, ErrorCode.BAD_HELLO, f"rig runs at dt={self.dt:g} s, not {msg.dt_s:g} s")
+            self._error(addr, ErrorCode.BAD_HELLO, f"rig runs at dt={self.dt:g} s, not {msg.dt_s:g} s", msg.version)
             return
         wd = self.watchdog_s if msg.watchdog_s == 0 else min(msg.watchdog_s, self.watchdog_s)
         if wd < 2 * self.dt:
-            self._error(addr, ErrorCode.BAD_HELLO, f"watchdog_s must be >= 2 dt = {2 * self.dt:g} s")
+            self._error(addr, ErrorCode.BAD_HELLO, f"watchdog_s must be >= 2 dt = {2 * self.dt:g} s", msg.version)
             return
         if addr != self._peer:
             self._c["sessions"] += 1
             self._say(f"session with {_format_addr(addr)} (watchdog {wd:g} s)")
         self._peer = addr
+        self._version = msg.version  # answered in its version: a version-1 controller drives no motor
         self._wd_ns = int(round(wd * 1e9))
-        self._u, self._u_seq, self._last_cmd_seq = 0.0, 0, None
+        self._u, self._tau, self._u_seq, self._last_cmd_seq = 0.0, 0.0, 0, None
         self._wd = self._rejected = False
         self._last_rx_ns = self._last_cmd_rx_ns = now
-        self._send(encode_hello_ack(self._tx.next(), self.dt, self.u_max, wd, self.participant.name), addr)
+        tau_max = self.tau_max if msg.version >= 2 else 0.0
+        self._send(
+            encode_hello_ack(
+                self._tx.next(), self.dt, self.u_max, wd, self.participant.name, tau_max_Nm=tau_max, version=msg.version
+            ),
+            addr,
+        )
         if not self._started:  # the clock starts with the first session: tick 0 now
             self._started = True
             self._t0_ns = time.monotonic_ns()
@@ -445,11 +475,11 @@ class RigSimServer:
     def _command(self, msg: Command, addr: Any, now: int) -> None:
         if addr != self._peer:
             if not msg.stop:  # a stop is always safe: never answered
-                self._error(addr, ErrorCode.NO_SESSION, "no session: send HELLO first")
+                self._error(addr, ErrorCode.NO_SESSION, "no session: send HELLO first", msg.version)
             return
         if msg.stop:
             self._c["stops"] += 1
-            self._u, self._u_seq = 0.0, msg.seq
+            self._u, self._tau, self._u_seq = 0.0, 0.0, msg.seq
             if self._last_cmd_seq is None or _newer(msg.seq, self._last_cmd_seq):
                 self._last_cmd_seq = msg.seq
             self._last_rx_ns = self._last_cmd_rx_ns = now
@@ -462,14 +492,20 @@ class RigSimServer:
             self._c["reordered"] += 1
             return
         self._last_cmd_seq = msg.seq
+        tau_max = self.tau_max if self._version >= 2 else 0.0
+        bad = None
         if not (math.isfinite(msg.u) and 0.0 <= msg.u <= self.u_max):
+            bad = f"u={msg.u!r} outside [0, u_max={self.u_max:g}]"
+        elif not (math.isfinite(msg.motor_Nm) and abs(msg.motor_Nm) <= tau_max):
+            bad = f"motor_Nm={msg.motor_Nm!r} outside [-{tau_max:g}, {tau_max:g}]" + ("" if tau_max else " (no motor)")
+        if bad is not None:
             self._c["rejected"] += 1
-            self._u, self._u_seq, self._rejected = 0.0, 0, True
-            self._say(f"rejected command u={msg.u!r} (seq {msg.seq}): stimulation off")
-            self._error(addr, ErrorCode.BAD_COMMAND, f"u={msg.u!r} outside [0, u_max={self.u_max:g}]; stimulation off")
+            self._u, self._tau, self._u_seq, self._rejected = 0.0, 0.0, 0, True
+            self._say(f"rejected command {bad} (seq {msg.seq}): stimulation and motor off")
+            self._error(addr, ErrorCode.BAD_COMMAND, f"{bad}; stimulation off")
             return
         self._c["commands"] += 1
-        self._u, self._u_seq = float(msg.u), msg.seq
+        self._u, self._tau, self._u_seq = float(msg.u), float(msg.motor_Nm), msg.seq
         self._last_rx_ns = self._last_cmd_rx_ns = now
         if self._wd:
             self._say("commands resumed: watchdog cleared")
@@ -485,7 +521,7 @@ class RigSimServer:
         now = time.monotonic_ns()
         if self._peer is not None:
             silent = now - self._last_rx_ns > self._wd_ns
-            stale = self._u > 0.0 and now - self._last_cmd_rx_ns > self._wd_ns
+            stale = (self._u > 0.0 or self._tau != 0.0) and now - self._last_cmd_rx_ns > self._wd_ns
             if (silent or stale) and not self._wd:
                 self._wd = True
                 self._c["watchdog_trips"] += 1
@@ -493,18 +529,22 @@ class RigSimServer:
                     f"watchdog: no {'datagram' if silent else 'command'} for {self._wd_ns / 1e9:g} s, stimulation off"
                 )
             if self._wd:
-                self._u, self._u_seq = 0.0, 0
+                self._u, self._tau, self._u_seq = 0.0, 0.0, 0
             if now - self._last_rx_ns > int(self.session_timeout_s * 1e9):
                 self._say(f"session with {_format_addr(self._peer)} timed out")
                 self._peer = None
         if self._peer is None:
-            self._u, self._u_seq = 0.0, 0
+            self._u, self._tau, self._u_seq = 0.0, 0.0, 0
         j = self._j
-        u, u_seq = self._u, self._u_seq
+        u, tau, u_seq = self._u, self._tau, self._u_seq
         if j > 0:
-            self.leg.write(u)
+            if self._hybrid_leg is not None:
+                self._hybrid_leg.write((u, tau))
+            else:
+                self.leg.write(u)
         if self._trace is not None:
-            self._trace.write(f"{j},{now / 1e9:.6f},{u:.6f},{int(self._wd)}\n")
+            extra = f",{tau:.6f}" if self.tau_max else ""
+            self._trace.write(f"{j},{now / 1e9:.6f},{u:.6f},{int(self._wd)}{extra}\n")
         self._c["ticks"] += 1
         self._j += 1
         if not send or self._peer is None:
@@ -517,7 +557,11 @@ class RigSimServer:
             | (SensorFlag.REJECTED if self._rejected else 0)
         )
         sample = j & _U32
-        data = encode_sensor(self._tx.next(), sample, r.t, r.angle_rad, r.torque_Nm, u_seq if j > 0 else 0, int(flags))
+        applied = tau if j > 0 and self._version >= 2 else 0.0
+        data = encode_sensor(
+            self._tx.next(), sample, r.t, r.angle_rad, r.torque_Nm, u_seq if j > 0 else 0, int(flags),
+            motor_Nm=applied, version=self._version,
+        )  # fmt: skip
         self._send(data, self._peer)
         i = sample & 255
         self._ring_j[i] = j
@@ -525,7 +569,7 @@ class RigSimServer:
         self._c["sensors_sent"] += 1
 
     def _shutdown(self) -> None:
-        self._u, self._u_seq = 0.0, 0  # stimulation off first
+        self._u, self._tau, self._u_seq = 0.0, 0.0, 0  # stimulation and the motor off first
         if self._peer is not None:
             self._error(self._peer, ErrorCode.SHUTDOWN, "rig shutting down; stimulation off")
             self._peer = None

@@ -53,6 +53,11 @@ def _argument_parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration-s", type=float, default=None, help="stop after this long [s]")
     ap.add_argument("--load-kg", type=float, default=0.0, help="added load on the arm [kg]")
     ap.add_argument("--fatigue", action="store_true", help="fatigue at the full rate")
+    ap.add_argument(
+        "--motor",
+        action="store_true",
+        help="the leg has the participant's knee motor (protocol version 2: a session may command its torque)",
+    )
     ap.add_argument("--lock-deg", type=float, default=None, help="lock the arm at this flexion [deg]")
     ap.add_argument("--quiet", action="store_true", help="no incident lines on stderr")
     ap.add_argument("--trace", default=None, help="write the stimulation applied at every tick to this CSV file")
@@ -103,6 +108,7 @@ def rig_sim_main(argv: list[str] | None = None) -> int:
             session_timeout_s=args.session_timeout_s,
             log=None if args.quiet else _log_line,
             trace=args.trace,
+            motor=args.motor,
         )
     except (ValueError, OSError) as err:
         print(f"rig-sim: error: {err}", file=sys.stderr)

@@ -25,6 +25,7 @@ from ..plant import Reading
 from .rig import RigBase
 from .wire import (
     _U32,
+    VERSION,
     CommandFlag,
     Error,
     ErrorCode,
@@ -43,6 +44,13 @@ from .wire import (
 )
 
 __all__ = ["RigConnectionError", "UdpRig"]
+
+#: The client's counters (:meth:`UdpRig.stats`).
+_COUNTERS = (
+    "received", "sensors", "malformed", "stale_reads", "seq_gaps", "superseded", "reordered", "duplicates",
+    "unexpected", "errors_received", "commands_sent", "commands_on_time", "commands_late", "send_errors",
+    "recv_errors",
+)  # fmt: skip
 
 
 class RigConnectionError(FesmpcError, ConnectionError):
@@ -77,6 +85,10 @@ class UdpRig(RigBase):
         Keep the last this many SENSOR messages received in :attr:`sensors` [count; 0: none], for logging.
     max_events : int
         At most this many entries in :attr:`events` [count] (the counters in :meth:`stats` go on).
+    motor : bool
+        The session drives the rig's knee motor: the rig must speak protocol version 2 and have a motor (its
+        HELLO_ACK's ``tau_max_Nm`` > 0), else :class:`RigConnectionError` says which; the rig's inputs are then
+        ``("stim", "motor_Nm")``. Without, a version-1 rig is spoken to in version 1 [flag].
     spin_s : float
         :meth:`read` spins (polls the socket without sleeping) from 0.1 ms before the next sample's earliest
         expected arrival (the rig's time stamp of the newest sample plus ``dt`` plus the quickest transit
@@ -99,8 +111,14 @@ class UdpRig(RigBase):
         keep_sensors: int = 0,
         max_events: int = 1000,
         spin_s: float = 0.0008,
+        motor: bool = False,
     ) -> None:
         super().__init__()
+        self.motor = bool(motor)
+        #: The protocol version of the session (the newest both sides speak).
+        self.version = VERSION
+        #: The rig's knee-motor torque bound [N m] (0: none, or not driven).
+        self.tau_max_Nm = 0.0
         self.host, self.port = _rig_address(address)
         for name, v in (
             ("timeout_s", timeout_s),
@@ -149,26 +167,7 @@ class UdpRig(RigBase):
         self._ring_cmd_sample = np.full(256, -1, dtype=np.int64)
         self._ring_answered = np.full(256, -1, dtype=np.int64)  # sample -> answered at all
         self._ring_cmd_mA = np.zeros(256)  # seq -> the current the command stands for [mA]
-        self._c: dict[str, int] = dict.fromkeys(
-            (
-                "received",
-                "sensors",
-                "malformed",
-                "stale_reads",
-                "seq_gaps",
-                "superseded",
-                "reordered",
-                "duplicates",
-                "unexpected",
-                "errors_received",
-                "commands_sent",
-                "commands_on_time",
-                "commands_late",
-                "send_errors",
-                "recv_errors",
-            ),
-            0,
-        )
+        self._c: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
         if connect:
             self.connect()
 
@@ -234,10 +233,13 @@ class UdpRig(RigBase):
 
     def _handshake(self, url: str) -> HelloAck:
         """HELLO until HELLO_ACK, ``attempts`` times ``timeout_s``; :class:`RigConnectionError` if refused or
-        unanswered."""
+        unanswered. A rig that refuses version 2 is asked again in version 1 where the session needs no motor."""
         refused = False
+        self.version = VERSION
         for _ in range(self.attempts):
-            self._send(encode_hello(self._tx.next(), self.requested_dt, self.requested_watchdog_s))
+            self._send(
+                encode_hello(self._tx.next(), self.requested_dt, self.requested_watchdog_s, version=self.version)
+            )
             end = time.monotonic() + self.timeout_s
             while True:
                 msg, was_refused = self._recv_until(end)
@@ -246,6 +248,17 @@ class UdpRig(RigBase):
                     break
                 if isinstance(msg, HelloAck):
                     return msg
+                if isinstance(msg, Error) and msg.code == ErrorCode.UNSUPPORTED_VERSION and self.version > 1:
+                    if self.motor:
+                        raise RigConnectionError(
+                            f"rig at {url} speaks protocol version 1, which has no knee motor ({msg.message}): "
+                            "update the rig to version 2, or run a protocol without the motor"
+                        )
+                    self.version = 1  # a version-1 rig: stimulation only, as before
+                    self._event("protocol_version", f"{url} speaks version 1: stimulation only")
+                    self._send(encode_hello(self._tx.next(), self.requested_dt, self.requested_watchdog_s, version=1))
+                    end = time.monotonic() + self.timeout_s
+                    continue
                 if isinstance(msg, Error):
                     raise RigConnectionError(f"rig at {url} refused the session: {msg.code_name}: {msg.message}")
         why = (
@@ -266,7 +279,14 @@ class UdpRig(RigBase):
             )
         if not (math.isfinite(ack.u_max) and 0 < ack.u_max <= 1 and math.isfinite(ack.dt_s) and ack.dt_s > 0):
             raise RigConnectionError(f"rig at {url} sent an invalid HELLO_ACK: {ack}")
+        if self.motor and not (math.isfinite(ack.tau_max_Nm) and ack.tau_max_Nm > 0):
+            raise RigConnectionError(
+                f"rig at {url} has no knee motor (its HELLO_ACK gives tau_max {ack.tau_max_Nm:g} N m): start it with "
+                "one (fesmpc rig-sim --motor), or run a protocol without the motor"
+            )
         self.dt, self.u_max, self.watchdog_s = ack.dt_s, ack.u_max, ack.watchdog_s
+        self.tau_max_Nm = float(ack.tau_max_Nm) if self.motor else 0.0
+        self.inputs = ("stim", "motor_Nm") if self.motor else ("stim",)
         self.participant_name = ack.participant
         self.connected = True
 
@@ -359,9 +379,16 @@ class UdpRig(RigBase):
             The current ``u`` stands for [mA] (kept to report what the rig applied: :meth:`delivered_mA`; NaN
             where the caller does not say).
         motor_Nm : float
-            A knee motor's torque [N m]: this rig has none, so only 0 (anything else is refused).
+            The knee motor's torque [N m] in ``[-tau_max_Nm, tau_max_Nm]`` where the session drives it (``motor``);
+            otherwise only 0 (anything else is refused).
         """
-        self.no_motor(motor_Nm)
+        if self.motor:
+            tau = float(motor_Nm)
+            if not (math.isfinite(tau) and abs(tau) <= self.tau_max_Nm):
+                raise InputError(f"motor torque must be finite and within +-{self.tau_max_Nm:g} N m, got {motor_Nm!r}")
+        else:
+            self.no_motor(motor_Nm)
+            tau = 0.0
         u = float(u)
         if not (math.isfinite(u) and 0.0 <= u <= 1.0):
             raise InputError(f"stimulation must be finite and in [0, 1], got {u!r}")
@@ -380,7 +407,7 @@ class UdpRig(RigBase):
         self._ring_answered[sample & 255] = sample
         self.last_command_seq = seq
         self._c["commands_sent"] += 1
-        self._send(encode_command(seq, sample & _U32, u))
+        self._send(encode_command(seq, sample & _U32, u, motor_Nm=tau, version=self.version))
 
     def delivered_mA(self) -> float:
         """The current of the command the rig reported applying over the interval that ended at its newest
@@ -396,7 +423,7 @@ class UdpRig(RigBase):
         """Keep the session alive without commanding (sent by :meth:`read` when nothing else was sent for
         half the watchdog)."""
         if self._sock is not None:
-            self._send(encode_heartbeat(self._tx.next()))
+            self._send(encode_heartbeat(self._tx.next(), version=self.version))
 
     def stop_stimulation(self) -> None:
         """Stimulation off now (a stop COMMAND, sent three times). Never raises."""
@@ -466,7 +493,8 @@ class UdpRig(RigBase):
         flags = CommandFlag.STOP | (CommandFlag.RELEASE if release else 0)
         for _ in range(3):
             try:
-                self._send(encode_command(self._tx.next(), self._answer_sample() & _U32, 0.0, int(flags)))
+                seq = self._tx.next()
+                self._send(encode_command(seq, self._answer_sample() & _U32, 0.0, int(flags), version=self.version))
             except Exception:  # noqa: BLE001 - safety: the stop is sent three times on every way out, whatever one attempt raised (the rig's watchdog is the last resort)
                 pass
 

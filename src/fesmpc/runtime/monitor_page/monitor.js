@@ -17,7 +17,7 @@
   });
 
   const S = {
-    ws: null, connected: false, firstTry: true, lastMessage: 0, staleAfterMs: 500, historyS: 30, mode: "live",
+    ws: null, connected: false, firstTry: true, motor: false, lastMessage: 0, staleAfterMs: 500, historyS: 30, mode: "live",
     state: "waiting", speed: 1, columns: [], index: {}, ended: null, stopSent: false, stopAcked: false,
     latest: null, missed: 0, dropped: 0, dirty: false, plots: [], t: [], raw: {}, rateLog: [],
   };
@@ -32,6 +32,10 @@
     { id: "plot-current", title: "Stimulation current [mA]", series: [
       { col: "current_mA", label: "delivered (acknowledged)", scale: 1, stroke: "#d35400", width: 2 },
       { col: "current_req_mA", label: "requested", scale: 1, stroke: "#e59866", width: 1, dash: [6, 4] },
+    ] },
+    { id: "plot-motor", title: "Knee motor torque [N m]", motor: true, series: [
+      { col: "motor_Nm", label: "applied (after the motor guard)", scale: 1, stroke: "#2e86c1", width: 2 },
+      { col: "motor_cmd_Nm", label: "commanded", scale: 1, stroke: "#85c1e9", width: 1, dash: [6, 4] },
     ] },
     { id: "plot-states", title: "Estimated states", series: [
       { col: "a_est", label: "activation (estimated)", scale: 1, stroke: "#27ae60", width: 2 },
@@ -53,7 +57,16 @@
     ["iterations", "solver iterations", 1, 0], ["step_time", "step time [ms]", 1e3, 3],
     ["lateness", "lateness [ms]", 1e3, 3], ["t", "session time [s]", 1, 2], ["k", "sample", 1, 0],
   ];
-  const SKIP_EXTRA = new Set(["theta_true", "a_true", "mu_true", "u_cmd", "cost", "latency"]);
+  const SKIP_EXTRA = new Set(["theta_true", "a_true", "mu_true", "u_cmd", "cost", "latency", "motor_Nm",
+    "motor_cmd_Nm"]);
+  const MOTOR_VALUES = [["motor_Nm", "motor torque applied [N m]", 1, 2], ["motor_cmd_Nm", "motor torque commanded [N m]", 1, 2]];
+
+  // which actuator acts now, from the stimulation and the motor torque sent with the newest sample
+  function activeActuator(row) {
+    const u = row[S.index["u"]], tau = S.motor ? row[S.index["motor_Nm"]] : 0;
+    const stim = u != null && u > 0, motor = tau != null && Math.abs(tau) > 1e-9;
+    return stim && motor ? "stimulation + motor" : stim ? "stimulation" : motor ? "motor" : "none";
+  }
 
   function buildPlots() {
     for (const p of S.plots) p.u.destroy();
@@ -62,6 +75,8 @@
     const known = new Set(PLOTS.flatMap((p) => p.series.map((s) => s.col)).concat(["omega_est"]));
     const extra = S.columns.filter((c) => c.endsWith("_est") && !known.has(c));
     for (const def of PLOTS) {
+      $(def.id).hidden = Boolean(def.motor) && !S.motor;  // the motor's panel only on a machine with one
+      if ($(def.id).hidden) continue;
       let series = def.series.filter((s) => s.col in S.index);
       if (def.id === "plot-states") {
         series = series.concat(extra.map((c, i) => ({ col: c, label: c, scale: 1, width: 1.5,
@@ -153,7 +168,8 @@
       td.textContent = text;
       td.className = "num";
     };
-    for (const [col, label, scale, digits] of VALUES) {
+    if (S.motor) add("active actuator", live ? activeActuator(S.latest) : "–");
+    for (const [col, label, scale, digits] of VALUES.concat(S.motor ? MOTOR_VALUES : [])) {
       if (col in S.index) add(label, live ? fmt(S.latest[S.index[col]], scale, digits) : "–");
     }
     add("missed deadlines", S.connected ? String(S.missed) : "–");
@@ -258,6 +274,7 @@
       m.columns.forEach((c, i) => { S.index[c] = i; });
       S.ended = null; S.stopAcked = m.stop_requested; S.stopSent = false; S.missed = 0; S.dropped = 0;
       const meta = m.meta || {};
+      S.motor = meta.actuators === "stim, motor_Nm";
       $("session").textContent = ["participant", "protocol", "controller", "plant", "rig"]
         .filter((k) => meta[k]).map((k) => k + " " + meta[k]).join(" · ") || "fesmpc monitor";
       $("events").textContent = "";
