@@ -517,3 +517,38 @@ def test_a_study_runs_the_hybrid_nmpc_with_its_motor_weight(tmp_path):
 def test_a_hybrid_controllers_settings_are_its_own(tmp_path, controller, expected):
     with pytest.raises(StudyFileError, match=expected):
         _study(tmp_path, controllers=[controller])
+
+
+def test_a_hung_trial_is_killed_at_its_deadline_and_its_worker_replaced():
+    from fesmpc.studies.pool import TimedPool
+    from pool_helpers import nap
+
+    pool = TimedPool(nap, 2, timeout_s=1.5)
+    payloads = [{"key": "a", "sleep": 0.1}, {"key": "hung", "sleep": 60}, {"key": "b", "sleep": 0.1}]
+    payloads += [{"key": "c", "sleep": 0.1}, {"key": "dies", "exit": 3}, {"key": "d", "sleep": 0.1}]
+    t0 = time.monotonic()
+    outs = {o.payload["key"]: o for o in pool.run(payloads)}
+    took = time.monotonic() - t0
+    assert set(outs) == {"a", "hung", "b", "c", "dies", "d"}
+    assert outs["hung"].problem == "timeout" and "after 1.5 s" in outs["hung"].detail
+    assert outs["dies"].problem == "lost" and "exit code 3" in outs["dies"].detail
+    assert all(outs[k].row == {"key": k, "pid": outs[k].row["pid"]} for k in "abcd")  # the others all ran
+    assert pool.started == 4  # two workers, and one replacement for each of the hung and the dead
+    assert took < 30  # not the hung trial's 60 s
+
+
+def test_a_study_trial_past_its_timeout_is_a_failed_row(tmp_path):
+    st = _study(tmp_path, population=_population(size=2), controllers=[{"kind": "pid"}], trial_timeout_s=0.2)
+    assert st.trial_timeout_s == 0.2
+    run = run_study(st, tmp_path / "out", workers=2)  # a worker's first trial alone takes longer to start
+    rows = ResultStore(tmp_path / "out").rows()
+    assert run.failed == run.ran == len(rows) == 2 and run.lost == 0
+    assert all(
+        r["status"] == "failed" and r["error"].startswith("TrialTimeout: still running after 0.2 s") for r in rows
+    )
+    assert all(math.isnan(r["ssrms_max_deg"]) for r in rows)
+    # the timeout is a run setting, not part of a trial's key: the failed rows are stored, as any failed row is
+    again = _study(tmp_path, population=_population(size=2), controllers=[{"kind": "pid"}])
+    assert [t.key for t in again.trials()] == [t.key for t in st.trials()]
+    with pytest.raises(StudyFileError, match=r"field `trial_timeout_s`"):
+        _study(tmp_path, trial_timeout_s=0.0)

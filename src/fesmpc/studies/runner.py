@@ -2,7 +2,8 @@
 as its trial completes, the trials already done skipped.
 
 - ``workers=1`` (and no scheduler): one after the other in this process;
-- ``workers=N``: a pool of N local processes (``spawn``; one per core by default), BLAS threads pinned to 1;
+- ``workers=N``: N local processes (``spawn``; one per core by default), BLAS threads pinned to 1, each trial
+  under the study's ``trial_timeout_s`` (a hung trial is a failed row, its worker replaced);
 - ``scheduler="tcp://HOST:PORT"``: an existing Dask cluster (``distributed``). :func:`~fesmpc.studies.trial.
   run_trial` goes to the workers by reference (they import ``fesmpc``), each trial a task; start the workers
   with one thread each and BLAS pinned, e.g. ``OMP_NUM_THREADS=1 dask worker tcp://HOST:PORT --nthreads 1``.
@@ -16,17 +17,16 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import BrokenExecutor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
 from ..extras import require
+from .pool import TimedPool
 from .store import ResultStore
 from .study import Study, TrialSpec
-from .trial import run_trial
+from .trial import failed_row, run_trial
 
 __all__ = ["StudyRun", "run_study", "pin_blas_threads"]
 
@@ -83,47 +83,32 @@ def _sequential(todo: list[TrialSpec]) -> Iterator[dict[str, Any]]:
         yield run_trial(_payload(spec))
 
 
-def _exit_with_parent(ppid: int) -> None:
-    """Worker initializer: end this worker when the study's process is gone (killed), not orphan it."""
-    import threading
-
-    def watch() -> None:
-        while os.getppid() == ppid:
-            time.sleep(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
-
-
 def _lost(spec: TrialSpec, err: BaseException) -> dict[str, Any]:
     """A trial whose worker died: no row (a rerun runs it), only the news."""
     return {"key": spec.key, "lost": f"{type(err).__name__}: {err}"}
 
 
-def _local(todo: list[TrialSpec], workers: int) -> Iterator[dict[str, Any]]:
+def _local(todo: list[TrialSpec], workers: int, timeout_s: float | None) -> Iterator[dict[str, Any]]:
+    """The trials on ``workers`` spawned processes (:class:`~fesmpc.studies.pool.TimedPool`), BLAS pinned in
+    them: a trial past ``timeout_s`` is a failed row that says so, its worker killed and replaced; one whose
+    worker died is lost (a rerun runs it)."""
     env = {n: os.environ.get(n) for n in _BLAS}
-    pin_blas_threads()  # inherited by the spawned workers
+    pin_blas_threads()  # inherited by every worker spawned, the replacements too
     try:
-        pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=get_context("spawn"), initializer=_exit_with_parent, initargs=(os.getpid(),)
-        )
+        for out in TimedPool(run_trial, workers, timeout_s).run([_payload(s) for s in todo]):
+            if out.problem == "timeout":
+                yield failed_row(out.payload, f"TrialTimeout: {out.detail}")
+            elif out.problem:
+                yield {"key": out.payload["key"], "lost": out.detail}
+            else:
+                assert out.row is not None
+                yield out.row
     finally:
         for n, v in env.items():  # the caller's environment as it was
             if v is None:
                 os.environ.pop(n, None)
             else:
                 os.environ[n] = v
-    with pool:
-        futures = {pool.submit(run_trial, _payload(s)): s for s in todo}
-        try:
-            for f in as_completed(futures):
-                try:
-                    yield f.result()
-                except BrokenExecutor as err:  # a dead worker process (run_trial itself never raises)
-                    yield _lost(futures[f], err)
-        finally:
-            for f in futures:
-                f.cancel()
 
 
 def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
@@ -164,6 +149,7 @@ def run_study(
     workers: int | None = None,
     scheduler: str | None = None,
     on_row: Callable[[dict[str, Any], int, int], None] | None = None,
+    trial_timeout_s: float | None = None,
 ) -> StudyRun:
     """Run the trials of ``study`` not yet in ``out`` and store every row as it completes.
 
@@ -179,6 +165,10 @@ def run_study(
         ``tcp://HOST:PORT`` of a Dask scheduler (then ``workers`` is ignored).
     on_row : callable, optional
         Called as ``on_row(row, done, total)`` after each stored row (progress).
+    trial_timeout_s : float, optional
+        Longest time one trial may run on a local worker [s] (default: the study's ``trial_timeout_s``); a
+        trial past it is a failed row (``TrialTimeout``) and its worker is replaced. A study in this process
+        (one worker) or on Dask runs without it.
     """
     if workers is not None and not (isinstance(workers, int) and workers >= 1):
         raise InputError(f"`workers` must be a positive integer, got {workers!r}")
@@ -197,7 +187,8 @@ def run_study(
     elif n_workers == 1 or len(todo) <= 1:
         rows, mode = _sequential(todo), "single process"
     else:
-        rows, mode = _local(todo, n_workers), f"{n_workers} local workers"
+        timeout = study.trial_timeout_s if trial_timeout_s is None else trial_timeout_s
+        rows, mode = _local(todo, n_workers, timeout), f"{n_workers} local workers"
     t0 = time.perf_counter()
     ran = failed = lost = 0
     try:

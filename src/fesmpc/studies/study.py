@@ -10,6 +10,7 @@ product, each identified by a stable key.
     model = "nominal"                # the controller's model: the base participant (nominal) or the member's own
     seeds = [0]
     metrics = ["ssrms_max_deg", "rms_current_mA"]     # optional; default: all of METRICS
+    trial_timeout_s = 1800           # optional: a trial running longer on a local worker is a failed row
     [[controller]]
     name = "nmpc-5"                  # optional label (default: kind and settings)
     kind = "nmpc"                    # nmpc | pid | lqr; knee motor: switching-pid | switching-nmpc | hybrid-nmpc
@@ -77,6 +78,9 @@ class StudyFileError(InputError):
     """A study file is invalid; the message names the field."""
 
 
+#: Default longest time of one trial on a local worker [s]: the longest built-in protocol takes under a minute
+#: (the hybrid one, 240 s simulated, 10 s); half an hour is a trial that hangs.
+DEFAULT_TRIAL_TIMEOUT_S = 1800.0
 #: The NMPC's settings a study's controller may give.
 NMPC_SETTINGS: tuple[str, ...] = ("iterations", "step", "terminal", "preview", "observer", "fatigue_weight")
 #: The settings each kind of controller takes (the others take none).
@@ -141,6 +145,7 @@ class _StudyFile(StrictModel):
     controller: list[_Controller] = Field(min_length=1)
     tolerances: dict[str, float] = Field(default_factory=dict)
     output: _Output = Field(default_factory=_Output)
+    trial_timeout_s: float = Field(default=DEFAULT_TRIAL_TIMEOUT_S, gt=0, le=86400, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _check(self) -> _StudyFile:
@@ -249,6 +254,8 @@ class Study:
         Where it was read from.
     protocol_ids : tuple of str
         Per protocol, a hash of its file's text (what the trial keys use: not its path).
+    trial_timeout_s : float
+        Longest time one trial may run on a local worker [s] (a run setting: not part of the trials' keys).
     """
 
     name: str
@@ -264,6 +271,7 @@ class Study:
     series_participants: tuple[int, ...] = field(default=())
     source: str = "<dict>"
     protocol_ids: tuple[str, ...] = ()
+    trial_timeout_s: float = 1800.0
 
     def identity(self, trials: list[TrialSpec] | None = None) -> str:
         """A hash of the trials this study defines (its keys), recorded in its output folder.
@@ -386,6 +394,7 @@ def study_from_dict(data: dict[str, Any], source: str = "<dict>", root: Path | N
         tuple(f.output.series_participants),
         source,
         tuple(ids),
+        f.trial_timeout_s,
     )
 
 

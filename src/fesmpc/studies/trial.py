@@ -11,7 +11,7 @@ import time
 import traceback
 from typing import Any
 
-__all__ = ["run_trial", "row_of", "HYBRID_METRICS"]
+__all__ = ["run_trial", "row_of", "failed_row", "HYBRID_METRICS"]
 
 
 #: The hybrid machine's metrics (a protocol with the knee motor), kept where a study lists them in `metrics`.
@@ -75,17 +75,7 @@ def run_trial(fields: dict[str, Any]) -> dict[str, Any]:
     import socket
 
     t0 = time.perf_counter()
-    row: dict[str, Any] = {
-        "key": fields["key"],
-        "participant": fields["participant"],
-        "member": fields["member"],
-        "protocol": fields["protocol"],
-        "controller": fields["controller"],
-        "seed": fields["seed"],
-        "plant": fields["plant"],
-        "model": fields["model"],
-    }
-    row.update({f"p_{k}": float(v) for k, v in sorted(fields["values"].items())})
+    row = _identity(fields)
     try:
         from ..experiments.run import run_protocol
         from .population import build_participant
@@ -114,15 +104,40 @@ def run_trial(fields: dict[str, Any]) -> dict[str, Any]:
         row.update(row_of(fields, result.metrics, str(result.metadata.get("stop_reason", "completed"))))
         row["status"], row["error"] = "ok", ""
     except Exception as err:  # noqa: BLE001 - not a safety guard (a simulation): a trial that raises is one failed row with its traceback, and the study goes on
-        row.update(
-            {
-                m: ([] if m in ("ssrms_deg", "transient_rms_deg") else "" if m == "stop_reason" else math.nan)
-                for m in fields["metrics"]
-            }
-        )
-        row["status"] = "failed"
-        row["error"] = f"{type(err).__name__}: {err}"
-        row["traceback"] = traceback.format_exc(limit=6)
+        row = failed_row(fields, f"{type(err).__name__}: {err}", traceback.format_exc(limit=6))
     row["elapsed_s"] = time.perf_counter() - t0
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    return row
+
+
+def _identity(fields: dict[str, Any]) -> dict[str, Any]:
+    """The row's identity: the trial's fields and its sampled values (``p_<name>``)."""
+    row: dict[str, Any] = {
+        k: fields[k] for k in ("key", "participant", "member", "protocol", "controller", "seed", "plant", "model")
+    }
+    row.update({f"p_{k}": float(v) for k, v in sorted(fields["values"].items())})
+    return row
+
+
+def failed_row(fields: dict[str, Any], error: str, traceback_text: str = "") -> dict[str, Any]:
+    """The row of a trial that gave no result: its identity, every kept metric empty (NaN, or an empty list or
+    text), ``status`` ``failed`` and ``error``.
+
+    Parameters
+    ----------
+    fields : dict
+        The trial's fields with its ``key`` (as given to :func:`run_trial`).
+    error : str
+        What went wrong, for people.
+    traceback_text : str
+        The traceback, where there is one.
+    """
+    row = _identity(fields)
+    row.update(
+        {
+            m: ([] if m in ("ssrms_deg", "transient_rms_deg") else "" if m == "stop_reason" else math.nan)
+            for m in fields["metrics"]
+        }
+    )
+    row["status"], row["error"], row["traceback"] = "failed", error, traceback_text
     return row
