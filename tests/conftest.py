@@ -51,6 +51,7 @@ REALTIME_MODULES = frozenset(
         "test_stim_check",
         "test_stimulator_io",
         "test_udp",
+        "test_udp_motor",
     }
 )
 

@@ -169,7 +169,7 @@ def _logged_event_kinds() -> set[str]:
 
 
 #: Events that are not a safety rule's: the session's own record (stated on the log format page).
-INFORMATIONAL = {"rig_connected"}
+INFORMATIONAL = {"rig_connected", "rig_protocol_version"}
 
 
 def test_the_rig_page_states_every_safety_rule_with_the_event_it_logs():

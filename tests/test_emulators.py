@@ -455,3 +455,25 @@ def test_max_gap_s_is_the_longest_gap_between_valid_packets():
         emu.clear_record()
         assert emu.max_gap_s == 0.0
         wire.close()
+
+
+def test_the_device_record_is_bounded_and_keeps_the_whole_runs_figures():
+    from fesmpc.devices.emulators._records import DeviceRecord, ReceivedFrame, SentFrame
+
+    rec = DeviceRecord(limit=10)
+    times = [0.0, 5.0] + [5.0 + 0.01 * i for i in range(1, 24)]  # one 5 s gap, early, then 10 ms apart
+    for i, t in enumerate(times):
+        rec.receive(ReceivedFrame(t, bytes([i]), valid=i != 3, error="" if i != 3 else "crc"))
+        rec.send(SentFrame(t, b"x"))
+    assert len(rec.frames) == 10 and rec.frames[0].raw == bytes([15]) and rec.frames[-1].raw == bytes([24])
+    assert rec.dropped == {"frames": 15, "sent": 15, "current_changes": 0} and rec.received_count == 25
+    assert rec.max_gap_s == pytest.approx(5.0)  # the gap's frames are long forgotten; the figure is not
+    assert rec.last_valid_s == times[-1]
+    for i in range(25):  # current changes: the older half forgotten at once when full
+        rec.set_delivered(float(i), (float(i),))
+    assert rec.dropped["current_changes"] > 0 and len(rec.trace_t) <= 10
+    assert rec.delivered(24.5, 1) == (24.0,) and rec.delivered(rec.trace_t[0] - 1.0, 1) == rec.trace_mA[0]
+    rec.clear()
+    assert not rec.frames and rec.max_gap_s == 0.0 and rec.received_count == 0
+    with pytest.raises(ValueError, match="limit"):
+        DeviceRecord(limit=1)

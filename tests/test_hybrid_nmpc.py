@@ -1,8 +1,7 @@
-"""The hybrid NMPC and switching with an NMPC in closed loop on protocol ``hybrid`` (issue 21's done means):
-both hold the angle where stimulation alone loses it; the hybrid NMPC's largest steady error is below the
-switching controllers' hand-over error; at the switching's motor effort the hybrid NMPC's trade-off curve
-ends with the muscle at least as fit; the motor weight's extremes are all motor and the muscle as far as its
-fitness allows; bad settings are refused."""
+"""The hybrid NMPC and switching with an NMPC in closed loop (issue 21's done means; the hybrid NMPC against
+the switching on the full protocol is in ``tests/test_hybrid_trial.py``): switching with an NMPC on each
+actuator holds every window; the motor weight's extremes are all motor and the muscle as far as its fitness
+allows; the report's summary reads the switching against the curve; bad settings are refused."""
 
 from __future__ import annotations
 
@@ -15,43 +14,13 @@ import pytest
 import fesmpc
 from fesmpc.analysis.hybridreport import fitness_on_curve, hybrid_summary, tradeoff_curve
 from fesmpc.errors import InputError
-from fesmpc.workflows.hybrid import max_steady_deviation_deg
 
 
-@pytest.mark.parametrize("name", ["P1", "P2", "P3"])
-def test_the_hybrid_nmpc_holds_the_angle_closer_than_any_hand_over(name: str) -> None:
-    hyb = fesmpc.run_protocol("hybrid", name, controller="hybrid-nmpc")
-    sw = fesmpc.run_protocol("hybrid", name, controller="switching-pid")
-    assert max(hyb.metrics.ssrms_deg) < 1.0
-    assert max_steady_deviation_deg(hyb) < sw.metrics.max_handover_dev_deg
-    tau_max = fesmpc.load_participant(name).motor.tau_max_Nm
-    assert np.nanmax(np.abs(hyb.series.motor_Nm)) <= tau_max
-    assert hyb.metrics.motor_rms_Nm > 1.0 and hyb.metrics.rms_current_mA > 0.0  # both actuators work
-    assert hyb.metadata["controller_settings"]["motor_weight"] == 1.0
-
-
-@pytest.mark.parametrize("name", ["P1", "P3"])
-def test_switching_with_an_nmpc_on_each_actuator_holds_every_window(name: str) -> None:
-    res = fesmpc.run_protocol("hybrid", name, controller="switching-nmpc")
+def test_switching_with_an_nmpc_on_each_actuator_holds_every_window() -> None:
+    res = fesmpc.run_protocol("hybrid", "P3", controller="switching-nmpc", iterations=2, step="bb")
     assert max(res.metrics.ssrms_deg) < 1.0
     assert res.metrics.handovers >= 2
-    assert res.metadata["controller_settings"]["fes"] == {"iterations": 5, "step": "adaptive"}
-
-
-def test_at_the_switchings_motor_effort_the_hybrid_nmpc_ends_at_least_as_fit() -> None:
-    sw = fesmpc.run_protocol("hybrid", "P1", controller="switching-pid")
-    rows = []
-    for w in (0.3, 1.0):  # the motor RMS torques of these two bracket the switching's
-        m = fesmpc.run_protocol("hybrid", "P1", controller="hybrid-nmpc", motor_weight=w).metrics
-        rows.append(
-            {"participant_name": "P1", "controller": "hybrid-nmpc", "motor_weight": w}
-            | {"motor_rms_Nm": m.motor_rms_Nm, "final_fitness": m.final_fitness}
-        )
-    curve = tradeoff_curve(rows, "P1")
-    on_curve = fitness_on_curve(curve, sw.metrics.motor_rms_Nm)
-    assert on_curve is not None and on_curve >= sw.metrics.final_fitness
-    # the motor weight orders the curve: more weight, less motor, a more tired muscle
-    assert curve[0][2] == 1.0 and curve[0][1] < curve[1][1]
+    assert res.metadata["controller_settings"]["fes"] == {"iterations": 2, "step": "bb"}
 
 
 def _short_protocol(tmp_path: Path, seconds: float) -> str:

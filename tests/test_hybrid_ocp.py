@@ -4,6 +4,7 @@ rules, allocation-free solves, and bad input."""
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import subprocess
@@ -73,13 +74,20 @@ def test_the_gradient_is_the_derivative_of_the_cost() -> None:
         assert np.max(np.abs(G[:, j] - fd[:, j])) <= 1e-6 * np.max(np.abs(fd[:, j]))
 
 
+@functools.cache
+def _ipopt() -> IpoptHybridOCP:
+    """The IPOPT NLP of :func:`_ocp`, built once per process (its symbolic build is most of a case's time; the
+    initial state and the references are its parameters)."""
+    return IpoptHybridOCP(_ocp())
+
+
 @pytest.mark.parametrize("case", sorted(CASES))
 @pytest.mark.parametrize("step", ["adaptive", "bb", "newton"])
 def test_the_converged_solution_is_ipopts(case: str, step: str) -> None:
     ocp = _ocp()
     x0, theta, (stim, motor) = CASES[case]
     xdes, udes = _refs(ocp, theta, stim, motor)
-    ref = IpoptHybridOCP(ocp).solve(x0, xdes, udes)
+    ref = _ipopt().solve(x0, xdes, udes)
     assert ref.success
     sol = HybridSolver(ocp, GradientProjection(max_iter=5000, tol=1e-8, step=step)).solve(x0, xdes, udes)
     assert sol.status is SolveStatus.CONVERGED

@@ -1,7 +1,9 @@
 """The built-in ``hybrid`` protocol through ``run_protocol`` and ``fesmpc run`` (issue 21, items 4 and 5 in
 part): on the exact hybrid leg, stimulation alone loses 40 deg with 15 lb as the muscle tires, while
-fatigue-based switching (a PID on each actuator, the fatigue observer's fitness) holds it; the hybrid metrics
-in the result and the JSON; the log and its conversion carry the motor's columns; what cannot run is refused."""
+fatigue-based switching (a PID on each actuator, the fatigue observer's fitness) and the hybrid NMPC hold it,
+the hybrid NMPC closer than any hand-over and (P1) with the muscle as fit at the switching's motor effort;
+the hybrid metrics in the result and the JSON; the log and its conversion carry the motor's columns; what
+cannot run is refused."""
 
 from __future__ import annotations
 
@@ -14,10 +16,12 @@ import numpy as np
 import pytest
 
 import fesmpc
+from fesmpc.analysis.hybridreport import fitness_on_curve, tradeoff_curve
 from fesmpc.errors import InputError
 from fesmpc.results import TimeSeries
 from fesmpc.results.metrics import hybrid_metrics
 from fesmpc.runtime.log import log_to_result
+from fesmpc.workflows.hybrid import max_steady_deviation_deg
 
 
 @pytest.mark.parametrize("name", ["P1", "P2", "P3"])
@@ -37,6 +41,25 @@ def test_switching_holds_the_hybrid_protocol_where_stimulation_alone_loses_it(na
         assert alone.metrics.motor_rms_Nm == 0.0 and alone.metrics.handovers is None
         if controller == "pid":  # holding as long as it can tires the muscle more than the switching does
             assert alone.metrics.final_fitness < m.final_fitness - 0.3
+    # the hybrid NMPC (2 Barzilai-Borwein iterations a step, as fast as the tests need) holds it closer than any
+    # hand-over of the switching, both actuators working within their bounds
+    fast = {"controller": "hybrid-nmpc", "iterations": 2, "step": "bb"}
+    hyb = fesmpc.run_protocol("hybrid", name, **fast)
+    assert max(hyb.metrics.ssrms_deg) < 1.0
+    assert max_steady_deviation_deg(hyb) < m.max_handover_dev_deg
+    assert np.nanmax(np.abs(hyb.series.motor_Nm)) <= fesmpc.load_participant(name).motor.tau_max_Nm
+    assert hyb.metrics.motor_rms_Nm > 1.0 and hyb.metrics.rms_current_mA > 0.0
+    assert hyb.metadata["controller_settings"]["motor_weight"] == 1.0
+    if name == "P1":  # at the switching's motor effort, the hybrid NMPC's curve ends with the muscle as fit
+        rows = [
+            {"participant_name": name, "controller": "hybrid-nmpc", "motor_weight": w}
+            | {"motor_rms_Nm": r.metrics.motor_rms_Nm, "final_fitness": r.metrics.final_fitness}
+            for w, r in ((1.0, hyb), (0.3, fesmpc.run_protocol("hybrid", name, motor_weight=0.3, **fast)))
+        ]
+        curve = tradeoff_curve(rows, name)  # the two bracket the switching's motor effort
+        on_curve = fitness_on_curve(curve, m.motor_rms_Nm)
+        assert on_curve is not None and on_curve >= m.final_fitness
+        assert curve[0][2] == 1.0 and curve[0][1] < curve[1][1]  # more motor weight: less motor, more tired
 
 
 def test_the_hybrid_metrics_of_a_known_record():

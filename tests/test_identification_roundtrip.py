@@ -34,6 +34,11 @@ def _truth_value(part, name: str) -> float:
     return float(getattr(part.params, name))
 
 
+# the module's fixtures (a battery collected and fitted per participant, tens of seconds each) are computed
+# once: on one worker, not again on the other for the tests that land there
+pytestmark = pytest.mark.xdist_group("identification-roundtrip")
+
+
 @pytest.fixture(scope="module", params=["P1", "P2", "P3"])
 def exact_roundtrip(request, tmp_path_factory):
     name = request.param

@@ -483,19 +483,17 @@ def test_a_study_runs_the_hybrid_nmpc_with_its_motor_weight(tmp_path):
         protocols=["hybrid"],
         plant="exact",
         model="own",
-        controllers=[{"kind": "hybrid-nmpc", "motor_weight": 5.0}, {"kind": "hybrid-nmpc", "iterations": 3}],
+        controllers=[
+            {"kind": "hybrid-nmpc", "motor_weight": 5.0, "iterations": 2, "step": "bb"},
+            {"kind": "hybrid-nmpc", "iterations": 3, "step": "bb"},
+        ],
         metrics=["ssrms_max_deg", "motor_rms_Nm", "final_fitness"],
     )
-    assert [c.label for c in st.controllers] == ["hybrid-nmpc-5-adaptive-m5", "hybrid-nmpc-3-adaptive"]
-    assert st.controllers[0].settings == {
-        "kind": "hybrid-nmpc",
-        "iterations": 5,
-        "step": "adaptive",
-        "motor_weight": 5.0,
-    }
+    assert [c.label for c in st.controllers] == ["hybrid-nmpc-2-bb-m5", "hybrid-nmpc-3-bb"]
+    assert st.controllers[0].settings == {"kind": "hybrid-nmpc", "iterations": 2, "step": "bb", "motor_weight": 5.0}
     run_study(st, tmp_path / "out", workers=1)
     by = {r["controller"]: r for r in ResultStore(tmp_path / "out").rows()}
-    heavy, default = by["hybrid-nmpc-5-adaptive-m5"], by["hybrid-nmpc-3-adaptive"]
+    heavy, default = by["hybrid-nmpc-2-bb-m5"], by["hybrid-nmpc-3-bb"]
     assert heavy["ssrms_max_deg"] < 1.0 and default["ssrms_max_deg"] < 1.0
     # the weight reached the trial: a dearer motor works less and the muscle more
     assert heavy["motor_rms_Nm"] < default["motor_rms_Nm"] - 5.0 and heavy["final_fitness"] < default["final_fitness"]
@@ -538,13 +536,13 @@ def test_a_hung_trial_is_killed_at_its_deadline_and_its_worker_replaced():
 
 
 def test_a_study_trial_past_its_timeout_is_a_failed_row(tmp_path):
-    st = _study(tmp_path, population=_population(size=2), controllers=[{"kind": "pid"}], trial_timeout_s=0.2)
-    assert st.trial_timeout_s == 0.2
-    run = run_study(st, tmp_path / "out", workers=2)  # a worker's first trial alone takes longer to start
+    st = _study(tmp_path, population=_population(size=2), controllers=[{"kind": "pid"}], trial_timeout_s=0.01)
+    assert st.trial_timeout_s == 0.01
+    run = run_study(st, tmp_path / "out", workers=2)  # a trial (a parsed protocol, 4 s simulated) takes longer
     rows = ResultStore(tmp_path / "out").rows()
     assert run.failed == run.ran == len(rows) == 2 and run.lost == 0
     assert all(
-        r["status"] == "failed" and r["error"].startswith("TrialTimeout: still running after 0.2 s") for r in rows
+        r["status"] == "failed" and r["error"].startswith("TrialTimeout: still running after 0.01 s") for r in rows
     )
     assert all(math.isnan(r["ssrms_max_deg"]) for r in rows)
     # the timeout is a run setting, not part of a trial's key: the failed rows are stored, as any failed row is

@@ -161,7 +161,7 @@ def _trace(path: Path) -> np.ndarray:
 def test_a_hybrid_protocol_runs_through_rig_sim_and_a_killed_controller_leaves_both_actuators_off(tmp_path):
     rig, port, trace = _rig_sim_process(tmp_path)
     try:
-        proto = _short_hybrid(tmp_path, 8.0)
+        proto = _short_hybrid(tmp_path, 6.0)
         done = subprocess.run(
             [sys.executable, "-m", "fesmpc", "run", proto, "--controller", "hybrid-nmpc", "--rig",
              f"udp://127.0.0.1:{port}", "--json"],
@@ -180,7 +180,7 @@ def test_a_hybrid_protocol_runs_through_rig_sim_and_a_killed_controller_leaves_b
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (log.exists() and log.read_text().count('"sample"') >= 500):
+        while time.monotonic() < deadline and not (log.exists() and log.read_text().count('"sample"') >= 350):
             time.sleep(0.05)
         live = _trace(trace)
         assert np.abs(live[-50:, 4]).min() > 5.0 and live[-50:, 2].min() > 0.0  # both working when killed

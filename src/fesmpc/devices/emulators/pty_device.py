@@ -9,7 +9,6 @@ driver sent and the longest gap between two valid packets (:attr:`PtyDevice.max_
 
 from __future__ import annotations
 
-import bisect
 import heapq
 import itertools
 import math
@@ -22,11 +21,11 @@ import tty
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from types import TracebackType
 from typing import Generic, Self, TypeVar
 
 from ._framing import FrameSplitter
+from ._records import RECORD_LIMIT, DeviceRecord, ReceivedFrame, SentFrame
 from .faults import FaultBook, FaultSpec
 
 __all__ = ["PtyDevice", "ReceivedFrame", "SentFrame"]
@@ -39,47 +38,6 @@ _MAX_WAIT_S = 0.05
 
 #: Line noise for the ``garbled`` fault: any byte but a start or stop byte.
 _NOISE = bytes(b for b in range(256) if b not in (0xF0, 0x0F))
-
-
-@dataclass(frozen=True)
-class ReceivedFrame:
-    """One frame the device received.
-
-    Attributes
-    ----------
-    t_s : float
-        Arrival time (monotonic clock) [s].
-    raw : bytes
-        The frame as received, from start byte to stop byte.
-    valid : bool
-        Whether its framing, length and checksum are right.
-    error : str
-        Why not ("crc", "length", "escape", "short", "header"), or "" when valid.
-    ignored : bool
-        True if the device did not act on it (it was "unplugged": the ``silent`` fault).
-    """
-
-    t_s: float
-    raw: bytes
-    valid: bool
-    error: str = ""
-    ignored: bool = False
-
-
-@dataclass(frozen=True)
-class SentFrame:
-    """Bytes the device sent.
-
-    Attributes
-    ----------
-    t_s : float
-        When they were written (monotonic clock) [s].
-    data : bytes
-        The bytes (a frame, or line noise for the ``garbled`` fault).
-    """
-
-    t_s: float
-    data: bytes
 
 
 #: A device's parsed packet.
@@ -109,6 +67,9 @@ class PtyDevice(ABC, Generic[PacketT]):
         The fault kinds this device knows.
     seed : int
         Seed of the random line noise sent by the ``garbled`` fault.
+    record_limit : int
+        Entries the record of received and sent frames and of current changes keeps, per kind (the newest;
+        :attr:`record_dropped` counts the others).
     """
 
     #: Device name for messages.
@@ -123,6 +84,7 @@ class PtyDevice(ABC, Generic[PacketT]):
         faults: Sequence[FaultSpec],
         fault_kinds: tuple[str, ...],
         seed: int = 0,
+        record_limit: int = RECORD_LIMIT,
     ) -> None:
         if ack_delay_s < 0:
             raise ValueError(f"ack_delay_s must be >= 0, got {ack_delay_s}")
@@ -139,8 +101,7 @@ class PtyDevice(ABC, Generic[PacketT]):
         self._port = ""
         self._t_start = math.nan
         self._splitter = FrameSplitter()
-        self._frames: list[ReceivedFrame] = []
-        self._sent: list[SentFrame] = []
+        self._record = DeviceRecord(record_limit)
         self._outbox: list[tuple[float, int, bytes]] = []
         self._seq = itertools.count()
         self._rx_errors: dict[str, int] = {}
@@ -152,8 +113,6 @@ class PtyDevice(ABC, Generic[PacketT]):
         for spec in self._initial_faults:  # refuse unknown kinds at construction
             if spec.kind not in fault_kinds:
                 raise ValueError(f"unknown fault kind {spec.kind!r}; one of {', '.join(fault_kinds)}")
-        self._trace_t: list[float] = []
-        self._trace_mA: list[tuple[float, ...]] = []
         self._pulse_times: deque[float] = deque(maxlen=100_000)
         self._pulse_count = 0
         self._callbacks: list[tuple[float, tuple[float, ...]]] = []
@@ -297,28 +256,36 @@ class PtyDevice(ABC, Generic[PacketT]):
     # ----------------------------------------------------------------------------------------- records
     @property
     def frames(self) -> list[ReceivedFrame]:
-        """Every frame received since :meth:`start` (or :meth:`clear_record`), oldest first."""
+        """The frames received since :meth:`start` (or :meth:`clear_record`), oldest first: the newest
+        ``record_limit`` of them (:attr:`record_dropped` counts the others)."""
         with self._lock:
-            return list(self._frames)
+            return list(self._record.frames)
 
     @property
     def sent(self) -> list[SentFrame]:
-        """Everything the device sent since :meth:`start` (or :meth:`clear_record`), oldest first."""
+        """What the device sent since :meth:`start` (or :meth:`clear_record`), oldest first (the newest
+        ``record_limit``)."""
         with self._lock:
-            return list(self._sent)
+            return list(self._record.sent)
+
+    @property
+    def record_dropped(self) -> dict[str, int]:
+        """Entries the bounded record forgot, per kind (``frames``, ``sent``, ``current_changes``)."""
+        with self._lock:
+            return dict(self._record.dropped)
 
     @property
     def max_gap_s(self) -> float:
-        """Longest gap between two consecutive valid packets received [s] (0 with fewer than two)."""
+        """Longest gap between two consecutive valid packets received [s] (0 with fewer than two), over the
+        whole run since :meth:`start` (or :meth:`clear_record`), forgotten frames included."""
         with self._lock:
-            ts = [f.t_s for f in self._frames if f.valid]
-        return max((b - a for a, b in itertools.pairwise(ts)), default=0.0)
+            return self._record.max_gap_s
 
     @property
     def last_valid_s(self) -> float:
         """Arrival time of the last valid packet (monotonic clock) [s] (NaN if none)."""
         with self._lock:
-            return next((f.t_s for f in reversed(self._frames) if f.valid), math.nan)
+            return self._record.last_valid_s
 
     @property
     def rx_errors(self) -> dict[str, int]:
@@ -355,8 +322,7 @@ class PtyDevice(ABC, Generic[PacketT]):
     def clear_record(self) -> None:
         """Forget the received and sent frames (starts a new measurement of :attr:`max_gap_s`)."""
         with self._lock:
-            self._frames.clear()
-            self._sent.clear()
+            self._record.clear()
 
     # --------------------------------------------------------------------------------- delivered current
     def delivered_mA(self, t_s: float | None = None) -> tuple[float, ...]:
@@ -375,8 +341,7 @@ class PtyDevice(ABC, Generic[PacketT]):
         """
         t = time.monotonic() if t_s is None else t_s
         with self._lock:
-            i = bisect.bisect_right(self._trace_t, t)
-            return self._trace_mA[i - 1] if i else (0.0,) * self.n_channels
+            return self._record.delivered(t, self.n_channels)
 
     @property
     def current_mA(self) -> tuple[float, ...]:
@@ -385,9 +350,10 @@ class PtyDevice(ABC, Generic[PacketT]):
 
     @property
     def current_changes(self) -> list[tuple[float, tuple[float, ...]]]:
-        """Every change of the delivered current: (time [s], monotonic clock; current per channel [mA])."""
+        """The changes of the delivered current (the newest ``record_limit``): (time [s], monotonic clock; current
+        per channel [mA])."""
         with self._lock:
-            return list(zip(self._trace_t, self._trace_mA))
+            return list(zip(self._record.trace_t, self._record.trace_mA))
 
     @property
     def pulse_times(self) -> list[float]:
@@ -419,11 +385,7 @@ class PtyDevice(ABC, Generic[PacketT]):
 
     def _set_delivered(self, t_s: float, currents_mA: tuple[float, ...]) -> None:
         """Record the delivered current from ``t_s`` on, if it changed (lock held)."""
-        if not self._trace_mA or self._trace_mA[-1] != currents_mA:
-            if self._trace_t and t_s < self._trace_t[-1]:
-                t_s = self._trace_t[-1]
-            self._trace_t.append(t_s)
-            self._trace_mA.append(currents_mA)
+        self._record.set_delivered(t_s, currents_mA)
 
     def _send(self, data: bytes, at_s: float) -> None:
         """Queue ``data`` to be written at ``at_s`` (monotonic clock) [s] (lock held)."""
@@ -555,7 +517,7 @@ class PtyDevice(ABC, Generic[PacketT]):
     def _receive(self, raw: bytes, t_s: float) -> None:
         packet, error = self._parse(raw)
         ignored = self._faults.active("silent", t_s) is not None
-        self._frames.append(ReceivedFrame(t_s, raw, not error, error, ignored))
+        self._record.receive(ReceivedFrame(t_s, raw, not error, error, ignored))
         if error:
             self._count_rx_error(error)
         if ignored:
@@ -569,7 +531,7 @@ class PtyDevice(ABC, Generic[PacketT]):
         while self._outbox and self._outbox[0][0] <= now_s:
             _, _, data = heapq.heappop(self._outbox)
             written = self._write(data)
-            self._sent.append(SentFrame(time.monotonic(), data[:written]))
+            self._record.send(SentFrame(time.monotonic(), data[:written]))
             self._tx_dropped += len(data) - written
 
     def _write(self, data: bytes) -> int:
