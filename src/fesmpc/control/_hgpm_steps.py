@@ -14,16 +14,14 @@ import math
 import numba
 import numpy as np
 
-from fesmpc.control._gpm_first_order import fit_quadratic
+from fesmpc.control._gpm_first_order import _adapt_interval, fit_quadratic  # model-free: shared
 from fesmpc.control._gpm_layout import (
     O_BB_MAX,
     O_BB_MIN,
     O_LS_ADAPT,
     O_LS_INIT,
     O_LS_IVL,
-    O_LS_MAX,
     O_LS_MIN,
-    O_LS_TOL,
     S_BB,
     S_FIT,
     S_HI,
@@ -137,21 +135,6 @@ def cauchy_step(
     if curv > 0.0 and gd > 0.0:
         return gd / curv
     return 0.0
-
-
-@numba.njit(cache=True)
-def _adapt_interval(lss: np.ndarray, opt: np.ndarray) -> None:
-    """GRAMPC's interval adaptation (as the one-input solver's)."""
-    lo, hi, fit = lss[S_LO], lss[S_HI], lss[S_FIT]
-    width = hi - lo
-    if fit >= lo + (1.0 - opt[O_LS_TOL]) * width and hi * opt[O_LS_ADAPT] <= opt[O_LS_MAX]:
-        lss[S_LO] *= opt[O_LS_ADAPT]
-        lss[S_MID] *= opt[O_LS_ADAPT]
-        lss[S_HI] *= opt[O_LS_ADAPT]
-    elif fit <= lo + opt[O_LS_TOL] * width and lo / opt[O_LS_ADAPT] >= opt[O_LS_MIN]:
-        lss[S_LO] /= opt[O_LS_ADAPT]
-        lss[S_MID] /= opt[O_LS_ADAPT]
-        lss[S_HI] /= opt[O_LS_ADAPT]
 
 
 @numba.njit(cache=True)

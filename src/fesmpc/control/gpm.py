@@ -27,6 +27,8 @@ __all__ = [
     "METHODS",
     "solver_kernels",
     "STEP_RULES",
+    "pack_options",
+    "initial_step_sizes",
 ]
 
 #: The step rules, in the order of the kernel's method numbers.
@@ -244,6 +246,54 @@ class OCPSolution:
     solve_time_s: float
 
 
+def pack_options(method: GradientProjection, opt: np.ndarray, dt: float, fatigue_weight: float) -> None:
+    """Write ``method``'s settings, the stage length ``dt`` [s] and the weight on the loss of fitness into the
+    kernels' options vector ``opt`` (the indices of ``fesmpc.control._gpm_layout``, the same for every
+    problem; the bounds and the input weight are the problem's own).
+
+    Parameters
+    ----------
+    method : GradientProjection
+        The options.
+    opt : ndarray
+        The options vector, written in place.
+    dt : float
+        Stage length [s].
+    fatigue_weight : float
+        Weight on the predicted loss of fitness [J per unit of fitness].
+    """
+    from . import _gpm_layout as k
+
+    m, o = method, opt
+    o[k.O_DT], o[k.O_MAXIT], o[k.O_WFAT] = dt, m.max_iter, fatigue_weight
+    o[k.O_TOL] = -1.0 if m.tol is None else m.tol
+    o[k.O_METHOD] = STEP_RULES.index(m.step)
+    o[k.O_NT_SIGMA], o[k.O_NT_TRIALS], o[k.O_NT_DUTOL] = m.newton_sigma, m.newton_trials, m.newton_du_tol
+    o[k.O_BB_CAUCHY] = 1.0 if m.bb_first == "cauchy" else 0.0
+    o[k.O_LS_MIN], o[k.O_LS_MAX], o[k.O_LS_ADAPT], o[k.O_LS_TOL] = m.ls_min, m.ls_max, m.ls_adapt, m.ls_tol
+    o[k.O_LS_INIT], o[k.O_LS_IVL] = m.ls_init, m.ls_interval
+    o[k.O_BB_MIN], o[k.O_BB_MAX] = m.bb_min, m.bb_max
+
+
+def initial_step_sizes(method: GradientProjection, lss: np.ndarray) -> None:
+    """Write ``method``'s initial line-search interval and Barzilai-Borwein step into the step-size state
+    ``lss`` (in place).
+
+    Parameters
+    ----------
+    method : GradientProjection
+        The options.
+    lss : ndarray
+        The step-size state (the ``S_*`` indices of ``fesmpc.control._gpm_layout``).
+    """
+    from . import _gpm_layout as k
+
+    m, s = method, lss
+    s[k.S_LO], s[k.S_MID], s[k.S_HI] = m.ls_init * (1 - m.ls_interval), m.ls_init, m.ls_init * (1 + m.ls_interval)
+    s[k.S_FIT] = m.ls_init
+    s[k.S_BB] = m.bb_init
+
+
 class GPMSolver:
     """Gradient-projection solver bound to one OCP, with a preallocated workspace.
 
@@ -284,18 +334,10 @@ class GPMSolver:
         method : GradientProjection
             The new options.
         """
-        k, m, o = self._k, method, self._opt
-        self.method = m
-        o[k.O_DT], o[k.O_UMIN], o[k.O_UMAX] = self.ocp.dt, self.ocp.bounds.lower, self.ocp.bounds.upper
-        o[k.O_R], o[k.O_MAXIT] = self.ocp.cost.R, m.max_iter
-        o[k.O_TOL] = -1.0 if m.tol is None else m.tol
-        o[k.O_METHOD] = STEP_RULES.index(m.step)
-        o[k.O_NT_SIGMA], o[k.O_NT_TRIALS], o[k.O_NT_DUTOL] = m.newton_sigma, m.newton_trials, m.newton_du_tol
-        o[k.O_BB_CAUCHY] = 1.0 if m.bb_first == "cauchy" else 0.0
-        o[k.O_LS_MIN], o[k.O_LS_MAX], o[k.O_LS_ADAPT], o[k.O_LS_TOL] = m.ls_min, m.ls_max, m.ls_adapt, m.ls_tol
-        o[k.O_LS_INIT], o[k.O_LS_IVL] = m.ls_init, m.ls_interval
-        o[k.O_BB_MIN], o[k.O_BB_MAX] = m.bb_min, m.bb_max
-        o[k.O_WFAT] = self.ocp.fatigue_weight or 0.0
+        k, o = self._k, self._opt
+        self.method = method
+        pack_options(method, o, self.ocp.dt, self.ocp.fatigue_weight or 0.0)
+        o[k.O_UMIN], o[k.O_UMAX], o[k.O_R] = self.ocp.bounds.lower, self.ocp.bounds.upper, self.ocp.cost.R
 
     def set_terminal_weight(self, P: np.ndarray) -> None:
         """Replace the terminal weight in place (e.g. P re-linearised at a new reference).
@@ -309,10 +351,7 @@ class GPMSolver:
 
     def reset_line_search(self) -> None:
         """Forget the adapted step-size interval and the last Barzilai-Borwein step."""
-        k, m, s = self._k, self.method, self._lss
-        s[k.S_LO], s[k.S_MID], s[k.S_HI] = m.ls_init * (1 - m.ls_interval), m.ls_init, m.ls_init * (1 + m.ls_interval)
-        s[k.S_FIT] = m.ls_init
-        s[k.S_BB] = m.bb_init
+        initial_step_sizes(self.method, self._lss)
         V = self._ws[4]
         V[3][:] = 0.0  # previous iterate and direction of the Barzilai-Borwein pair
         V[4][:] = 0.0

@@ -27,7 +27,7 @@ from ..model import KneeModel
 from ..model.actuators import Actuator, Actuators, hybrid, motor_actuator
 from ..model.motor import MotorParams
 from ..model.symbolic import HILL
-from .gpm import STEP_RULES, GradientProjection, OCPSolution, SolveStatus
+from .gpm import GradientProjection, OCPSolution, SolveStatus, pack_options
 from .ocp import OCPDefinitionError, QuadraticCost
 
 __all__ = ["HybridOCP", "HybridSolver"]
@@ -199,17 +199,8 @@ class HybridSolver:
         method : GradientProjection
             The new options.
         """
-        lay, m, o = self._lay, method, self._opt
-        self.method = m
-        o[lay.O_DT], o[lay.O_MAXIT] = self.ocp.dt, m.max_iter
-        o[lay.O_TOL] = -1.0 if m.tol is None else m.tol
-        o[lay.O_METHOD] = STEP_RULES.index(m.step)
-        o[lay.O_NT_SIGMA], o[lay.O_NT_TRIALS], o[lay.O_NT_DUTOL] = m.newton_sigma, m.newton_trials, m.newton_du_tol
-        o[lay.O_BB_CAUCHY] = 1.0 if m.bb_first == "cauchy" else 0.0
-        o[lay.O_LS_MIN], o[lay.O_LS_MAX], o[lay.O_LS_ADAPT], o[lay.O_LS_TOL] = m.ls_min, m.ls_max, m.ls_adapt, m.ls_tol
-        o[lay.O_LS_INIT], o[lay.O_LS_IVL] = m.ls_init, m.ls_interval
-        o[lay.O_BB_MIN], o[lay.O_BB_MAX] = m.bb_min, m.bb_max
-        o[lay.O_WFAT] = self.ocp.fatigue_weight
+        self.method = method
+        pack_options(method, self._opt, self.ocp.dt, self.ocp.fatigue_weight)
 
     def set_terminal_weight(self, P: np.ndarray) -> None:
         """Replace the terminal weight on ``[theta, omega, a]`` in place.
