@@ -13,3 +13,12 @@ def nap(payload: dict[str, Any]) -> dict[str, Any]:
         os._exit(payload["exit"])
     time.sleep(payload["sleep"])
     return {"key": payload["key"], "pid": os.getpid()}
+
+
+def reply_then_die(payload: dict[str, Any]) -> dict[str, Any]:
+    """Return a row, and end the process shortly after (as a worker killed right after its answer)."""
+    import threading
+
+    if payload.get("die"):
+        threading.Timer(0.2, os._exit, args=(0,)).start()
+    return {"key": payload["key"]}

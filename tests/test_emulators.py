@@ -458,6 +458,8 @@ def test_max_gap_s_is_the_longest_gap_between_valid_packets():
 
 
 def test_the_device_record_is_bounded_and_keeps_the_whole_runs_figures():
+    import math
+
     from fesmpc.devices.emulators._records import DeviceRecord, ReceivedFrame, SentFrame
 
     rec = DeviceRecord(limit=10)
@@ -469,11 +471,16 @@ def test_the_device_record_is_bounded_and_keeps_the_whole_runs_figures():
     assert rec.dropped == {"frames": 15, "sent": 15, "current_changes": 0} and rec.received_count == 25
     assert rec.max_gap_s == pytest.approx(5.0)  # the gap's frames are long forgotten; the figure is not
     assert rec.last_valid_s == times[-1]
-    for i in range(25):  # current changes: the older half forgotten at once when full
+    for i in range(25):  # current changes at t = i s to i mA: the older half forgotten at once when full
         rec.set_delivered(float(i), (float(i),))
-    assert rec.dropped["current_changes"] > 0 and len(rec.trace_t) <= 10
-    assert rec.delivered(24.5, 1) == (24.0,) and rec.delivered(rec.trace_t[0] - 1.0, 1) == rec.trace_mA[0]
+    dropped = rec.dropped["current_changes"]
+    assert dropped > 0 and len(rec.trace_t) <= 10
+    oldest = rec.trace_t[0]
+    assert rec.delivered(24.5, 1) == (24.0,)
+    assert rec.delivered(oldest - 0.5, 1) == (oldest - 1.0,)  # until the oldest change kept: the one before
+    assert math.isnan(rec.delivered(oldest - 1.5, 1)[0])  # before a forgotten change: not known, not guessed
     rec.clear()
     assert not rec.frames and rec.max_gap_s == 0.0 and rec.received_count == 0
+    assert rec.dropped["current_changes"] == dropped and rec.delivered(oldest - 0.5, 1) == (oldest - 1.0,)
     with pytest.raises(ValueError, match="limit"):
         DeviceRecord(limit=1)

@@ -84,3 +84,32 @@ def test_a_hybrid_controller_needs_the_knee_motor() -> None:
     for controller in ("hybrid-nmpc", "switching-nmpc"):
         with pytest.raises(InputError, match="knee motor"):
             fesmpc.run_protocol("regulation", "P1", controller=controller)
+
+
+class _BrokenObserver:
+    """A fatigue observer whose estimates went bad (a test double of the observer's interface)."""
+
+    kind = "fatigue"
+    motor_held_Nm = 0.0
+
+    def model_disturbance(self) -> tuple[float, float, float]:
+        return math.nan, math.nan, math.nan
+
+    def check_references(self, angles: list[float]) -> None:
+        """Any angle."""
+
+
+def test_bad_observer_estimates_are_a_failure_not_a_frozen_command() -> None:
+    from fesmpc.control.base import InvalidEstimateError
+    from fesmpc.control.hybrid_nmpc import HybridNMPC
+    from fesmpc.control.reference import ReferenceSchedule, ReferenceTrajectory
+    from fesmpc.model import KneeModel
+
+    part = fesmpc.load_participant("P1")
+    ctrl = HybridNMPC.for_participant(part, _BrokenObserver())
+    model = KneeModel(part.params)
+    ctrl.set_reference(
+        ReferenceTrajectory(model, ReferenceSchedule.from_degrees([(0.0, 40.0)]), 0.01, 10, ctrl.horizon)
+    )
+    with pytest.raises(InvalidEstimateError, match="observer's estimates must be finite"):
+        ctrl.step(np.array([0.8, 0.0, 0.2]), 0)

@@ -550,3 +550,15 @@ def test_a_study_trial_past_its_timeout_is_a_failed_row(tmp_path):
     assert [t.key for t in again.trials()] == [t.key for t in st.trials()]
     with pytest.raises(StudyFileError, match=r"field `trial_timeout_s`"):
         _study(tmp_path, trial_timeout_s=0.0)
+
+
+def test_a_worker_that_dies_right_after_its_row_loses_nothing():
+    from fesmpc.studies.pool import TimedPool
+    from pool_helpers import reply_then_die
+
+    payloads = [{"key": "a", "die": True}, {"key": "b"}, {"key": "c", "die": True}, {"key": "d"}, {"key": "e"}]
+    seen = []
+    for out in TimedPool(reply_then_die, 2, timeout_s=30).run(payloads):
+        seen.append((out.payload["key"], out.problem))
+        time.sleep(0.4)  # a slow consumer: the worker is gone by the time the next payload is given
+    assert sorted(seen) == [(k, "") for k in "abcde"]  # every row, none lost, no broken pipe

@@ -197,3 +197,60 @@ def test_a_hybrid_protocol_runs_through_rig_sim_and_a_killed_controller_leaves_b
             rig.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             rig.kill()
+
+
+def test_a_late_second_refusal_does_not_undo_the_fall_back_to_version_1():
+    """A version-1 rig that answers late: both version-2 HELLOs are refused after the client has sent two; the
+    second refusal, arriving after the fall-back, is the answer to the old HELLO, not to the version-1 one."""
+    from fesmpc.runtime.wire import encode_error, encode_hello_ack, encode_sensor
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as fake:
+        fake.bind(("127.0.0.1", 0))
+        fake.settimeout(3.0)
+
+        def serve() -> None:
+            seen = []
+            while True:
+                try:
+                    data, addr = fake.recvfrom(256)
+                except OSError:
+                    return
+                if data[4] == 2 and len([d for d in seen if d[4] == 2]) < 2:
+                    seen.append(data)
+                    if len(seen) == 2:  # refuse both at once, late
+                        for i in (1, 2):
+                            fake.sendto(encode_error(i, ErrorCode.UNSUPPORTED_VERSION, "version 2", version=1), addr)
+                elif data[4] == 1 and data[5] == 1:  # the version-1 HELLO
+                    fake.sendto(encode_hello_ack(3, DT, 1.0, 0.1, "P1", version=1), addr)
+                    fake.sendto(encode_sensor(4, 0, 0.0, 1.0, 0.0, 0, 0, version=1), addr)
+                    return
+
+        t = threading.Thread(target=serve, daemon=True)
+        t.start()
+        rig = UdpRig(f"udp://127.0.0.1:{fake.getsockname()[1]}", timeout_s=0.08, attempts=4, read_timeout_s=0.05)
+        try:
+            assert rig.version == 1 and rig.connected
+        finally:
+            rig.close()
+        t.join(timeout=3)
+
+
+def test_a_version_1_rig_drops_a_version_2_command_but_obeys_a_stop():
+    old = Server(versions=(1,))
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.settimeout(1.0)
+            addr = ("127.0.0.1", old.rig.address[1])
+            raw.sendto(encode_hello(1, DT, 0.0, version=1), addr)
+            assert isinstance(decode(raw.recv(256)), HelloAck)
+            raw.sendto(encode_command(2, 0, 0.1, version=2), addr)  # not this session's version
+            time.sleep(0.05)
+            assert old.rig._u == 0.0
+            raw.sendto(encode_command(3, 0, 0.1, version=1), addr)
+            time.sleep(0.05)
+            assert old.rig._u == 0.1
+            raw.sendto(encode_command(4, 0, 0.0, 1, version=2), addr)  # a STOP: obeyed in any version
+            time.sleep(0.05)
+            assert old.rig._u == 0.0
+    finally:
+        assert old.close()["malformed"] == 1

@@ -15,7 +15,7 @@ from ..model import KneeModel, Participant
 from ..model.actuators import Actuators
 from ..model.motor import MotorParams
 from ..model.params import PARAM_INDEX
-from .base import DisturbanceSource, StepInfo, check_estimate
+from .base import DisturbanceSource, InvalidEstimateError, StepInfo, check_estimate
 from .gpm import GradientProjection
 from .hybrid_ocp import HybridOCP, HybridSolver
 from .ocp import OCPDefinitionError, QuadraticCost
@@ -218,6 +218,11 @@ class HybridNMPC:
             self._t = time.perf_counter() - t0
             return self._cmd.copy()
         tau_d, _, fitness = self.observer.model_disturbance()
+        if not (math.isfinite(tau_d) and math.isfinite(fitness)):
+            self._warm = False
+            raise InvalidEstimateError(
+                f"the fatigue observer's estimates must be finite, got torque offset {tau_d!r} N m, fitness {fitness!r}"
+            )
         self.solver.p[_TAU] = tau_d
         x0 = self._x0
         x0[0], x0[1], x0[2], x0[3] = x_est[0], x_est[1], x_est[2], fitness
@@ -238,6 +243,9 @@ class HybridNMPC:
             self._warm = True
         cmd = U[0] * scale
         self._t = time.perf_counter() - t0
+        if not (math.isfinite(self._diag[0]) and np.all(np.isfinite(cmd))):  # never a frozen command: a failure
+            self._warm = False
+            raise InvalidEstimateError(f"the hybrid NMPC's solve is not finite (J = {self._diag[0]!r}, command {cmd})")
         return self.actuators.project(cmd)
 
     def info(self) -> StepInfo:
@@ -307,6 +315,15 @@ class MotorNMPC(HybridNMPC):
         if not (math.isfinite(s) and 0.0 <= s <= 1.0):
             raise InputError(f"`stim` must be in [0, 1], got {stim!r}")
         self.solver.lo[0] = self.solver.hi[0] = s
+
+    def reset(self) -> None:
+        """Forget the warm start and the step sizes, and the stimulation held: its box is the OCP's again."""
+        super().reset()
+        acts = self.ocp.actuators
+        self.solver.lo[0], self.solver.hi[0] = (
+            acts.lower[0] / self.solver.scale[0],
+            acts.upper[0] / self.solver.scale[0],
+        )
 
     def step(self, x_est: np.ndarray, k: int) -> float:  # type: ignore[override]
         """The motor's torque [N m] for the estimate ``x_est`` at sample ``k``.

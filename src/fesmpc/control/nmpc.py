@@ -13,7 +13,7 @@ from ..defaults import DT_S, HORIZON
 from ..model import KneeModel, Participant
 from ..model.kernels import bind
 from ..model.params import PARAM_INDEX
-from .base import DisturbanceSource, StepInfo, check_estimate
+from .base import DisturbanceSource, InvalidEstimateError, StepInfo, check_estimate
 from .gpm import GPMSolver, GradientProjection
 from .ocp import OCP, InputBox, OCPDefinitionError, QuadraticCost
 from .reference import ReferenceTrajectory
@@ -286,6 +286,11 @@ class NMPC:
         obs = self.observer
         assert obs is not None
         tau_d, mu, fitness = obs.model_disturbance()
+        if not (math.isfinite(tau_d) and math.isfinite(mu)) or (self.ocp.nx == 4 and not math.isfinite(fitness)):
+            self._warm = False
+            raise InvalidEstimateError(
+                f"the observer's estimates must be finite, got torque offset {tau_d!r} N m, fitness {fitness!r}"
+            )
         p = self.solver.p
         p[_TAU] = tau_d - obs.motor_held_Nm  # on the hybrid knee the motor's torque is external to this model
         p[_MU] = mu  # the 4-state model's dynamics ignore it; its target is the equilibrium at this fitness

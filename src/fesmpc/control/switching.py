@@ -307,14 +307,14 @@ class SwitchingController:
         fes_share, motor_share = 1.0 - share, 1.0 - self._muscle_share
         # a controller without a share is not stepped: its integral does not wind on an error it cannot act on
         u = float(self.fes.step(x_est, k)) if fes_share > 0.0 else 0.0
-        if self._predicting is not None and motor_share > 0.0:
-            self._predicting.hold_stimulation(fes_share * u)
-        tau = float(self.motor.step(x_est, k)) if motor_share > 0.0 else 0.0
         # a motor controller that predicts the muscle takes over whole (it knows the muscle lets go); handing
-        # back, its torque fades with the muscle's share as the PID's does
+        # back, its torque fades with the muscle's share as the PID's does, and the stimulation is sent whole
         predictive = self._predicting is not None
         motor_gain = 1.0 if predictive and self.switcher.active == "motor" else motor_share
         fes_gain = 1.0 if predictive and self.switcher.active == "fes" and fes_share > 0.0 else fes_share
+        if self._predicting is not None and motor_share > 0.0:
+            self._predicting.hold_stimulation(fes_gain * u)  # the stimulation sent this step
+        tau = float(self.motor.step(x_est, k)) if motor_share > 0.0 else 0.0
         cmd = self.actuators.check((fes_gain * u, motor_gain * tau))
         self._t = time.perf_counter() - t0
         return cmd

@@ -171,8 +171,8 @@ def open_rig(
     spin_ms : float
         A network rig's read polls instead of sleeping for up to this long after each sample is due [ms].
     motor : bool
-        The session drives the knee motor: a network rig must have one (protocol version 2); a hardware rig
-        has none yet (refused).
+        The session drives the knee motor: a network rig must have one (protocol version 2). A hardware rig
+        has none yet: the trial refuses a protocol with the motor on a rig file before opening anything.
     """
     if isinstance(choice, SimulatedLegChoice):
         sim = simulated()

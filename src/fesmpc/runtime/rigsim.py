@@ -376,10 +376,10 @@ class RigSimServer:
             self._c["send_errors"] += 1
 
     def _error(self, addr: Any, code: ErrorCode, message: str, version: int | None = None) -> None:
-        """ERROR to ``addr`` in ``version`` (default: the session's to the peer, the oldest to anyone else,
+        """ERROR to ``addr`` in ``version`` (default: the session's to the peer, version 1 to anyone else,
         whose version is unknown: every version decodes version 1)."""
         self._c["errors_sent"] += 1
-        v = version if version is not None else (self._version if addr == self._peer else min(self.versions))
+        v = version if version is not None else (self._version if addr == self._peer else 1)
         self._send(encode_error(self._tx.next(), code, message, version=v), addr)
 
     def _drain(self, limit: int = 256) -> None:
@@ -411,7 +411,7 @@ class RigSimServer:
             if err.reason == "version" and err.msg_type == MsgType.HELLO:
                 self._c["version_refused"] += 1
                 self._say(f"refused HELLO from {_format_addr(addr)}: {err}")
-                self._error(addr, ErrorCode.UNSUPPORTED_VERSION, str(err))
+                self._error(addr, ErrorCode.UNSUPPORTED_VERSION, str(err), 1)
             else:
                 self._c["malformed"] += 1
                 if self._c["malformed"] <= 5 or self._c["malformed"] % 1000 == 0:
@@ -421,7 +421,13 @@ class RigSimServer:
             self._c["version_refused"] += 1
             self._say(f"refused HELLO from {_format_addr(addr)}: version {msg.version}")
             text = f"unsupported version {msg.version} (this side speaks {', '.join(map(str, self.versions))})"
-            self._error(addr, ErrorCode.UNSUPPORTED_VERSION, text, min(self.versions))
+            self._error(addr, ErrorCode.UNSUPPORTED_VERSION, text, 1)  # version 1: every version decodes it
+            return
+        stop = isinstance(msg, Command) and msg.stop  # a STOP is obeyed in any version this side decodes
+        if not (isinstance(msg, Hello) or stop) and (
+            msg.version not in self.versions or (addr == self._peer and msg.version != self._version)
+        ):  # not a version this rig speaks, or not the session's: as malformed as a datagram can be
+            self._c["malformed"] += 1
             return
         if isinstance(msg, Hello):
             self._hello(msg, addr, now)

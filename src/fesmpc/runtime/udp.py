@@ -248,6 +248,8 @@ class UdpRig(RigBase):
                     break
                 if isinstance(msg, HelloAck):
                     return msg
+                if isinstance(msg, Error) and msg.code == ErrorCode.UNSUPPORTED_VERSION and self.version == 1:
+                    continue  # the answer to an earlier version-2 HELLO, after the fall-back: not this one's
                 if isinstance(msg, Error) and msg.code == ErrorCode.UNSUPPORTED_VERSION and self.version > 1:
                     if self.motor:
                         raise RigConnectionError(
@@ -279,6 +281,8 @@ class UdpRig(RigBase):
             )
         if not (math.isfinite(ack.u_max) and 0 < ack.u_max <= 1 and math.isfinite(ack.dt_s) and ack.dt_s > 0):
             raise RigConnectionError(f"rig at {url} sent an invalid HELLO_ACK: {ack}")
+        if ack.version != self.version:
+            raise RigConnectionError(f"rig at {url} answered a version-{self.version} HELLO in version {ack.version}")
         if self.motor and not (math.isfinite(ack.tau_max_Nm) and ack.tau_max_Nm > 0):
             raise RigConnectionError(
                 f"rig at {url} has no knee motor (its HELLO_ACK gives tau_max {ack.tau_max_Nm:g} N m): start it with "

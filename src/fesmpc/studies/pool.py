@@ -77,14 +77,23 @@ class _Worker:
 
     def wait_ready(self, timeout_s: float = 120.0) -> None:
         """Block until the process has started and imported its function (its "ready")."""
-        if not self.conn.poll(timeout_s) or self.conn.recv() != "ready":
+        try:
+            ready = self.conn.poll(timeout_s) and self.conn.recv() == "ready"
+        except (EOFError, OSError):  # it died while starting
+            ready = False
+        if not ready:
             self.kill()
-            raise RuntimeError(f"a study worker did not start within {timeout_s:g} s")
+            raise RuntimeError(f"a study worker did not start within {timeout_s:g} s (exit code {self.proc.exitcode})")
 
-    def give(self, payload: dict[str, Any], timeout_s: float | None) -> None:
+    def give(self, payload: dict[str, Any], timeout_s: float | None) -> bool:
+        """Send ``payload``; False if the worker is gone (its pipe broken): then it holds nothing."""
+        try:
+            self.conn.send(payload)
+        except OSError:
+            return False
         self.payload = payload
         self.deadline = math.inf if timeout_s is None else time.monotonic() + timeout_s
-        self.conn.send(payload)
+        return True
 
     def kill(self) -> None:
         if self.proc.is_alive():
@@ -124,18 +133,27 @@ class TimedPool:
         w.wait_ready()
         return w
 
+    def _feed(self, ctx: Any, pool: list[_Worker], i: int, todo: list[dict[str, Any]]) -> None:
+        """Give worker ``i`` the next payload, replacing it while it turns out to be gone (its pipe broken)."""
+        while todo and not pool[i].give(todo[-1], self.timeout_s):
+            pool[i].kill()
+            pool[i] = self._new(ctx)
+        if pool[i].payload is not None:
+            todo.pop()
+
     def run(self, payloads: Sequence[dict[str, Any]]) -> Iterator[Outcome]:
-        """Run every payload; yield each :class:`Outcome` as it comes (in completion order)."""
+        """Run every payload; yield each :class:`Outcome` as it comes (in completion order). Every worker is
+        killed when the generator ends, however it ends (exhausted, closed, or an exception)."""
         ctx = multiprocessing.get_context("spawn")
         todo = list(reversed(payloads))
-        pool = [_Worker(ctx, self.fn) for _ in range(min(self.workers, len(todo)))]
-        self.started += len(pool)
-        for w in pool:  # started together, then each waited for
-            w.wait_ready()
+        pool: list[_Worker] = []
         try:
-            for w in pool:
-                if todo:
-                    w.give(todo.pop(), self.timeout_s)
+            pool.extend(_Worker(ctx, self.fn) for _ in range(min(self.workers, len(todo))))
+            self.started += len(pool)
+            for w in pool:  # started together, then each waited for
+                w.wait_ready()
+            for i in range(len(pool)):
+                self._feed(ctx, pool, i, todo)
             while any(w.payload is not None for w in pool):
                 busy = [w for w in pool if w.payload is not None]
                 wait_s = max(0.0, min(w.deadline for w in busy) - time.monotonic())
@@ -150,22 +168,23 @@ class TimedPool:
                             out = Outcome(w.payload, w.conn.recv())
                         except (EOFError, OSError):
                             out = None  # died while sending: handled as dead below
-                    if out is None and (w.proc.sentinel in ready or not w.proc.is_alive()):
+                    dead = w.proc.sentinel in ready or not w.proc.is_alive()
+                    if out is None and dead:
                         w.proc.join(timeout=1)  # reaped: its exit code is known
-                        code = w.proc.exitcode
-                        out = Outcome(w.payload, None, "lost", f"its worker process ended (exit code {code})")
+                        out = Outcome(
+                            w.payload, None, "lost", f"its worker process ended (exit code {w.proc.exitcode})"
+                        )
                     if out is None and now >= w.deadline:
                         out = Outcome(
                             w.payload, None, "timeout", f"still running after {self.timeout_s:g} s: worker killed"
                         )
                     if out is None:
                         continue
-                    if out.problem:  # the worker is gone or hung: a fresh one takes its place
+                    if out.problem or dead:  # gone or hung (or died right after its row): a fresh one takes over
                         w.kill()
                         w = pool[i] = self._new(ctx)
                     w.payload, w.deadline = None, math.inf
-                    if todo:
-                        w.give(todo.pop(), self.timeout_s)
+                    self._feed(ctx, pool, i, todo)
                     yield out
         finally:
             for w in pool:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -78,7 +78,7 @@ def _payload(spec: TrialSpec) -> dict[str, Any]:
     return {"key": spec.key, **spec.fields}
 
 
-def _sequential(todo: list[TrialSpec]) -> Iterator[dict[str, Any]]:
+def _sequential(todo: list[TrialSpec]) -> Generator[dict[str, Any], None, None]:
     for spec in todo:
         yield run_trial(_payload(spec))
 
@@ -88,7 +88,7 @@ def _lost(spec: TrialSpec, err: BaseException) -> dict[str, Any]:
     return {"key": spec.key, "lost": f"{type(err).__name__}: {err}"}
 
 
-def _local(todo: list[TrialSpec], workers: int, timeout_s: float | None) -> Iterator[dict[str, Any]]:
+def _local(todo: list[TrialSpec], workers: int, timeout_s: float | None) -> Generator[dict[str, Any], None, None]:
     """The trials on ``workers`` spawned processes (:class:`~fesmpc.studies.pool.TimedPool`), BLAS pinned in
     them: a trial past ``timeout_s`` is a failed row that says so, its worker killed and replaced; one whose
     worker died is lost (a rerun runs it)."""
@@ -111,7 +111,7 @@ def _local(todo: list[TrialSpec], workers: int, timeout_s: float | None) -> Iter
                 os.environ[n] = v
 
 
-def _dask(todo: list[TrialSpec], scheduler: str) -> Iterator[dict[str, Any]]:
+def _dask(todo: list[TrialSpec], scheduler: str) -> Generator[dict[str, Any], None, None]:
     distributed = require("distributed", "study", "a study on a Dask cluster (--scheduler)")
     Client, dask_completed = distributed.Client, distributed.as_completed
     try:
@@ -202,5 +202,6 @@ def run_study(
             if on_row is not None:
                 on_row(row, len(done) + ran, len(specs))
     finally:
+        rows.close()  # the generator ends now (its local workers killed), not when it is collected
         path = store.compact(order=keys)  # also on Ctrl-C: what completed is kept
     return StudyRun(len(specs), len(specs) - len(todo), ran, failed, time.perf_counter() - t0, lost, path, mode)

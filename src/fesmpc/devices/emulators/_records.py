@@ -79,14 +79,17 @@ class DeviceRecord:
         self.sent: deque[SentFrame] = deque(maxlen=limit)
         self.trace_t: list[float] = []
         self.trace_mA: list[tuple[float, ...]] = []
+        self._before: tuple[float, ...] | None = None  # the current before the oldest change kept (None: none)
+        self._before_since = math.nan
+        self._changes_dropped = 0
         self.clear()
 
     def clear(self) -> None:
         """Forget the frames and the gap statistics (the delivered-current changes stay: they are state)."""
         self.frames.clear()
         self.sent.clear()
-        #: Entries forgotten because the record was full, per kind.
-        self.dropped = {"frames": 0, "sent": 0, "current_changes": 0}
+        #: Entries forgotten because the record was full, per kind (the current changes' since the start).
+        self.dropped = {"frames": 0, "sent": 0, "current_changes": self._changes_dropped}
         #: Frames received since the last clear (kept or not).
         self.received_count = 0
         self.max_gap_s = 0.0
@@ -119,13 +122,19 @@ class DeviceRecord:
         self.trace_mA.append(currents_mA)
         if len(self.trace_t) > self.limit:  # forget the older half at once (amortised), keep the newest
             n = len(self.trace_t) - self.limit // 2
+            self._before = self.trace_mA[n - 1]  # what was delivered until the oldest change kept...
+            self._before_since = self.trace_t[n - 1]  # ...from this change on
             del self.trace_t[:n], self.trace_mA[:n]
-            self.dropped["current_changes"] += n
+            self._changes_dropped += n
+            self.dropped["current_changes"] = self._changes_dropped
 
     def delivered(self, t_s: float, n_channels: int) -> tuple[float, ...]:
-        """The current delivered at ``t_s``: the last change at or before it (0 before the first; the oldest kept
-        before that where older changes were forgotten)."""
+        """The current delivered at ``t_s``: the last change at or before it (0 before the first change; before
+        the oldest change kept, where older ones were forgotten, the current delivered until that change, or
+        NaN for a time before the forgotten change that set it)."""
         i = bisect.bisect_right(self.trace_t, t_s)
         if i:
             return self.trace_mA[i - 1]
-        return self.trace_mA[0] if self.dropped["current_changes"] else (0.0,) * n_channels
+        if self._before is None:
+            return (0.0,) * n_channels
+        return self._before if t_s >= self._before_since else (math.nan,) * n_channels
