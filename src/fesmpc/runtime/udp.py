@@ -4,9 +4,8 @@
 it opens a session (HELLO / HELLO_ACK), reads the rig's SENSOR samples and answers each with a COMMAND; the
 rig is the clock master. :class:`RigConnectionError` says why no session could be had.
 
-The wire format is :mod:`fesmpc.runtime.wire`; a simulated rig to talk to is
-:class:`~fesmpc.runtime.rigsim.RigSimServer` (``fesmpc rig-sim``). Only the standard library (socket, select,
-time) and numpy are used; there is no global mutable state.
+The wire format is :mod:`fesmpc.runtime.wire`; the simulated rig, ``fesmpc rig-sim``, is
+:class:`~fesmpc.runtime.rigsim.RigSimServer`. Only the standard library and numpy; no global mutable state.
 """
 
 from __future__ import annotations
@@ -46,11 +45,9 @@ from .wire import (
 __all__ = ["RigConnectionError", "UdpRig"]
 
 #: The client's counters (:meth:`UdpRig.stats`).
-_COUNTERS = (
-    "received", "sensors", "malformed", "stale_reads", "seq_gaps", "superseded", "reordered", "duplicates",
-    "unexpected", "errors_received", "commands_sent", "commands_on_time", "commands_late", "send_errors",
-    "recv_errors",
-)  # fmt: skip
+_COUNTERS = ("received", "sensors", "malformed", "stale_reads", "seq_gaps", "superseded", "reordered", "duplicates",
+             "unexpected", "errors_received", "commands_sent", "commands_on_time", "commands_late", "send_errors",
+             "recv_errors")  # fmt: skip
 
 
 class RigConnectionError(FesmpcError, ConnectionError):
@@ -86,9 +83,9 @@ class UdpRig(RigBase):
     max_events : int
         At most this many entries in :attr:`events` [count] (the counters in :meth:`stats` go on).
     motor : bool
-        The session drives the rig's knee motor: the rig must speak protocol version 2 and have a motor (its
-        HELLO_ACK's ``tau_max_Nm`` > 0), else :class:`RigConnectionError` says which; the rig's inputs are then
-        ``("stim", "motor_Nm")``. Without, a version-1 rig is spoken to in version 1 [flag].
+        The session drives the rig's knee motor: the rig must speak version 2 and have one (``tau_max_Nm`` > 0),
+        else :class:`RigConnectionError` says which; inputs ``("stim", "motor_Nm")``. Without: a version-1 rig is
+        spoken to in version 1 [flag].
     spin_s : float
         :meth:`read` spins (polls the socket without sleeping) from 0.1 ms before the next sample's earliest
         expected arrival (the rig's time stamp of the newest sample plus ``dt`` plus the quickest transit
@@ -248,9 +245,9 @@ class UdpRig(RigBase):
                     break
                 if isinstance(msg, HelloAck):
                     return msg
-                if isinstance(msg, Error) and msg.code == ErrorCode.UNSUPPORTED_VERSION and self.version == 1:
-                    continue  # the answer to an earlier version-2 HELLO, after the fall-back: not this one's
-                if isinstance(msg, Error) and msg.code == ErrorCode.UNSUPPORTED_VERSION and self.version > 1:
+                if isinstance(msg, Error) and msg.code == ErrorCode.UNSUPPORTED_VERSION:
+                    if self.version == 1:
+                        continue  # the answer to an earlier version-2 HELLO, after the fall-back: not this one's
                     if self.motor:
                         raise RigConnectionError(
                             f"rig at {url} speaks protocol version 1, which has no knee motor ({msg.message}): "
