@@ -52,12 +52,17 @@ def static_split(
         if c < best_c:
             best, best_c = i * h, c
     lo, hi = max(0.0, best - h), min(u_max, best + h)
-    for _ in range(40):
-        m1 = hi - _GOLDEN * (hi - lo)
-        m2 = lo + _GOLDEN * (hi - lo)
-        if _split_cost(theta, m1, mu, p, R, W, wf, tau_max)[0] <= _split_cost(theta, m2, mu, p, R, W, wf, tau_max)[0]:
-            hi = m2
+    m1, m2 = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
+    c1 = _split_cost(theta, m1, mu, p, R, W, wf, tau_max)[0]
+    c2 = _split_cost(theta, m2, mu, p, R, W, wf, tau_max)[0]
+    for _ in range(40):  # each iteration keeps one interior point and its cost: one new evaluation
+        if c1 <= c2:
+            hi, m2, c2 = m2, m1, c1
+            m1 = hi - _GOLDEN * (hi - lo)
+            c1 = _split_cost(theta, m1, mu, p, R, W, wf, tau_max)[0]
         else:
-            lo = m1
+            lo, m1, c1 = m1, m2, c2
+            m2 = lo + _GOLDEN * (hi - lo)
+            c2 = _split_cost(theta, m2, mu, p, R, W, wf, tau_max)[0]
     a = 0.5 * (lo + hi)
     return a, _split_cost(theta, a, mu, p, R, W, wf, tau_max)[1]

@@ -15,9 +15,11 @@ from ..model import KneeModel, Participant
 from ..model.actuators import Actuators
 from ..model.motor import MotorParams
 from ..model.params import PARAM_INDEX
+from ._gpm_layout import D_GNORM, D_ITER, D_J, D_STEP, N_DIAG
 from .base import DisturbanceSource, InvalidEstimateError, StepInfo, check_estimate
 from .gpm import GradientProjection
 from .hybrid_ocp import HybridOCP, HybridSolver
+from .nmpc import check_reference
 from .ocp import OCPDefinitionError, QuadraticCost
 from .reference import ReferenceTrajectory
 
@@ -87,7 +89,7 @@ class HybridNMPC:
         self._warm = False
         self._held = math.nan
         self._t = 0.0
-        self._diag = np.full(8, math.nan)
+        self._diag = np.full(N_DIAG, math.nan)
         from . import _hybrid_target
 
         self._split = _hybrid_target.static_split
@@ -173,10 +175,7 @@ class HybridNMPC:
         reference : ReferenceTrajectory
             Sampled at the control period, with at least ``horizon`` stages of look-ahead.
         """
-        if reference.horizon < self.ocp.N:
-            raise OCPDefinitionError(f"reference provides {reference.horizon} horizon stages, NMPC needs {self.ocp.N}")
-        if abs(reference.dt - self.dt) > 1e-12:
-            raise OCPDefinitionError(f"reference sampled at dt = {reference.dt} s, NMPC runs at {self.dt} s")
+        check_reference(reference, self.ocp.N, self.dt)
         self._reference = reference
         self._held = math.nan
 
@@ -243,19 +242,21 @@ class HybridNMPC:
             self._warm = True
         cmd = U[0] * scale
         self._t = time.perf_counter() - t0
-        if not (math.isfinite(self._diag[0]) and np.all(np.isfinite(cmd))):  # never a frozen command: a failure
+        if not (math.isfinite(self._diag[D_J]) and np.all(np.isfinite(cmd))):  # never a frozen command: a failure
             self._warm = False
-            raise InvalidEstimateError(f"the hybrid NMPC's solve is not finite (J = {self._diag[0]!r}, command {cmd})")
+            raise InvalidEstimateError(
+                f"the hybrid NMPC's solve is not finite (J = {self._diag[D_J]!r}, command {cmd})"
+            )
         return self.actuators.project(cmd)
 
     def info(self) -> StepInfo:
         """Diagnostics of the last step."""
         d = self._diag
         return StepInfo(
-            J=float(d[0]),
-            iterations=0 if math.isnan(d[1]) else int(d[1]),
-            grad_norm=float(d[2]),
-            step_size=float(d[3]),
+            J=float(d[D_J]),
+            iterations=0 if math.isnan(d[D_ITER]) else int(d[D_ITER]),
+            grad_norm=float(d[D_GNORM]),
+            step_size=float(d[D_STEP]),
             solve_time_s=self._t,
         )
 

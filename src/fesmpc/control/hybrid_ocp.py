@@ -28,7 +28,7 @@ from ..model.actuators import Actuator, Actuators, hybrid, motor_actuator
 from ..model.motor import MotorParams
 from ..model.symbolic import HILL
 from .gpm import GradientProjection, OCPSolution, SolveStatus, pack_options
-from .ocp import OCPDefinitionError, QuadraticCost
+from .ocp import OCPDefinitionError, QuadraticCost, check_dt, check_horizon
 
 __all__ = ["HybridOCP", "HybridSolver"]
 
@@ -78,22 +78,16 @@ class HybridOCP:
             )
         if not isinstance(self.motor, MotorParams):
             raise OCPDefinitionError(f"`motor` must be MotorParams, got {type(self.motor).__name__}")
-        for name, lo in (("motor_weight", 0.0), ("fatigue_weight", 0.0)):
+        for name in ("motor_weight", "fatigue_weight"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < lo:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0.0:
                 raise OCPDefinitionError(f"`{name}` must be a finite number >= 0, got {v!r}")
-        if not self.motor_weight > 0.0:
+        if self.motor_weight == 0.0:
             raise OCPDefinitionError("`motor_weight` must be > 0 (0 would leave the motor's torque free), got 0")
         if not (math.isfinite(self.u_max) and 0.0 <= self.u_max <= 1.0):
             raise OCPDefinitionError(f"`u_max` must be in [0, 1] (0: the motor alone), got {self.u_max!r}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)):
-            raise OCPDefinitionError(f"`horizon` must be an integer in [2, 10000] stages, got {self.horizon!r}")
-        if not 2 <= self.horizon <= 10_000:
-            raise OCPDefinitionError(f"`horizon` must be an integer in [2, 10000] stages, got {self.horizon!r}")
-        if not (math.isfinite(self.dt) and 1e-5 <= self.dt <= 0.5 * self.model.params.Ta):
-            raise OCPDefinitionError(
-                f"`dt` must be in [1e-5, Ta/2 = {self.model.params.Ta / 2:g}] s (Heun's stability), got {self.dt!r}"
-            )
+        check_horizon(self.horizon)
+        check_dt(self.dt, self.model.params.Ta)
 
     @property
     def N(self) -> int:

@@ -18,9 +18,28 @@ from .gpm import GPMSolver, GradientProjection
 from .ocp import OCP, InputBox, OCPDefinitionError, QuadraticCost
 from .reference import ReferenceTrajectory
 
-__all__ = ["NMPC"]
+__all__ = ["NMPC", "check_reference"]
 
 _TAU, _MU = PARAM_INDEX["tau_d"], PARAM_INDEX["mu"]
+
+
+def check_reference(reference: ReferenceTrajectory, horizon: int, dt: float) -> None:
+    """Refuse a reference with fewer than ``horizon`` stages of look-ahead, or sampled at another period than
+    the controller's ``dt`` [s].
+
+    Parameters
+    ----------
+    reference : ReferenceTrajectory
+        The reference.
+    horizon : int
+        The controller's stages N [-].
+    dt : float
+        The controller's period [s].
+    """
+    if reference.horizon < horizon:
+        raise OCPDefinitionError(f"reference provides {reference.horizon} horizon stages, NMPC needs {horizon}")
+    if abs(reference.dt - dt) > 1e-12:
+        raise OCPDefinitionError(f"reference sampled at dt = {reference.dt} s, NMPC runs at {dt} s")
 
 
 class NMPC:
@@ -179,10 +198,7 @@ class NMPC:
         reference : ReferenceTrajectory
             Sampled at the control period, with at least ``horizon`` stages of look-ahead.
         """
-        if reference.horizon < self.ocp.N:
-            raise OCPDefinitionError(f"reference provides {reference.horizon} horizon stages, NMPC needs {self.ocp.N}")
-        if abs(reference.dt - self.dt) > 1e-12:
-            raise OCPDefinitionError(f"reference sampled at dt = {reference.dt} s, NMPC runs at {self.dt} s")
+        check_reference(reference, self.ocp.N, self.dt)
         if self.observer is not None:
             self.observer.check_references(reference.angles)
         self._reference = reference

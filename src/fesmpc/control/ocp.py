@@ -10,11 +10,43 @@ from ..defaults import DT_S, HORIZON
 from ..errors import InputError
 from ..model import KneeModel
 
-__all__ = ["HORIZON", "DT_S", "QuadraticCost", "InputBox", "OCP", "OCPDefinitionError"]
+__all__ = ["HORIZON", "DT_S", "QuadraticCost", "InputBox", "OCP", "OCPDefinitionError", "check_horizon", "check_dt"]
 
 
 class OCPDefinitionError(InputError):
     """The OCP's horizon, sampling time, weights or bounds make no sense."""
+
+
+def check_horizon(horizon: object) -> None:
+    """Refuse a horizon that is not an integer number of stages in [2, 10000].
+
+    Parameters
+    ----------
+    horizon : int
+        Stages N [-].
+    """
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or not 2 <= horizon <= 10_000:
+        raise OCPDefinitionError(f"`horizon` must be an integer in [2, 10000] stages, got {horizon!r}")
+
+
+def check_dt(dt: float, Ta: float) -> None:
+    """Refuse a stage length outside [1e-5, 1] s, or too long for Heun's method at the activation time
+    constant ``Ta`` (it must be at most ``Ta / 2``).
+
+    Parameters
+    ----------
+    dt : float
+        Stage length [s].
+    Ta : float
+        The model's activation time constant [s].
+    """
+    if not (np.isfinite(dt) and 1e-5 <= dt <= 1.0):
+        raise OCPDefinitionError(f"`dt` must be in [1e-5, 1] s, got {dt!r}")
+    # Heun is only stable for dt well below the fastest time constant of the model
+    if dt > 0.5 * Ta:
+        raise OCPDefinitionError(
+            f"`dt` = {dt} s is too long for the activation time constant Ta = {Ta} s (need dt <= Ta/2 = {Ta / 2:g} s)"
+        )
 
 
 def _matrix(name: str, value: np.ndarray, nx: int) -> np.ndarray:
@@ -120,23 +152,11 @@ class OCP:
     def __post_init__(self) -> None:
         if not isinstance(self.model, KneeModel):
             raise OCPDefinitionError(f"`model` must be a KneeModel, got {type(self.model).__name__}")
-        if (
-            isinstance(self.horizon, bool)
-            or not isinstance(self.horizon, (int, np.integer))
-            or not 2 <= self.horizon <= 10_000
-        ):
-            raise OCPDefinitionError(f"`horizon` must be an integer in [2, 10000] stages, got {self.horizon!r}")
-        if not (np.isfinite(self.dt) and 1e-5 <= self.dt <= 1.0):
-            raise OCPDefinitionError(f"`dt` must be in [1e-5, 1] s, got {self.dt!r}")
+        check_horizon(self.horizon)
+        check_dt(self.dt, self.model.params.Ta)
         if self.fatigue_weight is not None and not (np.isfinite(self.fatigue_weight) and self.fatigue_weight >= 0):
             raise OCPDefinitionError(
                 f"`fatigue_weight` must be None or a finite number >= 0, got {self.fatigue_weight!r}"
-            )
-        # Heun is only stable for dt well below the fastest time constant of the model
-        if self.dt > 0.5 * self.model.params.Ta:
-            raise OCPDefinitionError(
-                f"`dt` = {self.dt} s is too long for the activation time constant Ta = {self.model.params.Ta} s "
-                f"(need dt <= Ta/2 = {self.model.params.Ta / 2:g} s)"
             )
 
     @property

@@ -244,7 +244,6 @@ class SwitchingController:
         law: SwitchingLaw | None = None,
         motor_predicts_muscle: bool = False,
     ) -> None:
-        self.motor_predicts_muscle = bool(motor_predicts_muscle)
         if motor_predicts_muscle and not isinstance(motor, MotorNMPC):
             raise InputError(f"motor_predicts_muscle needs a MotorNMPC as the motor's controller, got {motor!r}")
         self._predicting: MotorNMPC | None = motor if isinstance(motor, MotorNMPC) and motor_predicts_muscle else None

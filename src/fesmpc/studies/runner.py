@@ -83,9 +83,9 @@ def _sequential(todo: list[TrialSpec]) -> Generator[dict[str, Any], None, None]:
         yield run_trial(_payload(spec))
 
 
-def _lost(spec: TrialSpec, err: BaseException) -> dict[str, Any]:
+def _lost(key: str, detail: str) -> dict[str, Any]:
     """A trial whose worker died: no row (a rerun runs it), only the news."""
-    return {"key": spec.key, "lost": f"{type(err).__name__}: {err}"}
+    return {"key": key, "lost": detail}
 
 
 def _local(todo: list[TrialSpec], workers: int, timeout_s: float | None) -> Generator[dict[str, Any], None, None]:
@@ -99,7 +99,7 @@ def _local(todo: list[TrialSpec], workers: int, timeout_s: float | None) -> Gene
             if out.problem == "timeout":
                 yield failed_row(out.payload, f"TrialTimeout: {out.detail}")
             elif out.problem:
-                yield {"key": out.payload["key"], "lost": out.detail}
+                yield _lost(out.payload["key"], out.detail)
             else:
                 assert out.row is not None
                 yield out.row
@@ -135,7 +135,7 @@ def _dask(todo: list[TrialSpec], scheduler: str) -> Generator[dict[str, Any], No
             try:
                 yield f.result()
             except Exception as err:  # noqa: BLE001 - not a safety guard (a simulation): a killed Dask worker, which distributed reports with several types (KilledWorker, CommClosedError...); run_trial itself never raises
-                yield _lost(spec, err)
+                yield _lost(spec.key, f"{type(err).__name__}: {err}")
             finally:
                 f.release()  # the driver holds no finished results: memory stays flat
     finally:
